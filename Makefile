@@ -1,0 +1,31 @@
+# Two commands do all set-up on a fresh machine (see README):  make demo  ·  make test
+# Both create (or reuse) .venv/ and install what they need. torch is pinned to a wheel that lies on
+# this machine's disk; timm needs torchvision, which pairs with torch 2.14.1 here.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+TORCH  := torch==2.14.1 torchvision==0.29.1
+STAMP  := $(VENV)/.installed
+
+.PHONY: demo test bench clean
+
+$(STAMP): pyproject.toml Makefile
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q $(TORCH)
+	$(PY) -m pip install -q -e '.[test]'
+	# UniCeption (MapAnything's blocks): its declared deps pull a CUDA torch, rerun, minio — install bare.
+	$(PY) -m pip install -q --no-deps uniception==0.1.7
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(PY) examples/demo.py
+
+test: $(STAMP)
+	$(PY) -m pytest src tests
+
+bench: $(STAMP)
+	$(PY) benchmarks/run_all.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache .hypothesis

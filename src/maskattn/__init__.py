@@ -1,0 +1,30 @@
+"""maskattn — mask dynamic image tokens out of every attention call of a multi-view reconstructor.
+
+Hands and manipulated objects leak into a static 3D map because every frame's tokens attend to
+them. ``mask_dynamic`` gives the keys of dynamic patch tokens a −inf logit in every self- and
+cross-attention call of an unmodified model, so their attention weight is exactly zero, and
+restores the model when the block ends.
+
+Example::
+
+    >>> import torch
+    >>> from maskattn import mask_dynamic
+    >>> from maskattn.testing import TinyReconstructor
+    >>> model = TinyReconstructor()
+    >>> images = torch.rand(1, 4, 3, 56, 56)
+    >>> masks = torch.zeros(1, 4, 56, 56, dtype=torch.bool); masks[:, :, :14, :14] = True
+    >>> with mask_dynamic(model, masks) as session:
+    ...     out = model(images)
+    >>> session.max_masked_weight() == 0.0 or session.max_masked_weight() is None
+    True
+
+The other doors: ``maskattn.tokens`` (pixels → token grid), ``maskattn.prior`` (the dynamic
+prior D_t), ``maskattn.recon`` (chunks, Sim(3) stitching, fusion), ``maskattn.metrics`` and
+``maskattn.testing`` (the stand-in model and the synthetic sequence).
+"""
+
+from maskattn.errors import MaskAttnError
+from maskattn.masking import MaskSession, TokenLayout, mask_dynamic
+
+__all__ = ["mask_dynamic", "MaskAttnError", "MaskSession", "TokenLayout"]
+__version__ = "0.1.0"

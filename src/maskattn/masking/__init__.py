@@ -1,0 +1,6 @@
+"""How attention sees the mask: the context manager, token layouts, SDPA backends, model adapters."""
+
+from maskattn.masking.layout import TokenLayout
+from maskattn.masking.session import MaskSession, mask_dynamic
+
+__all__ = ["mask_dynamic", "MaskSession", "TokenLayout"]

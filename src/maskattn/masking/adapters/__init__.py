@@ -1,0 +1,19 @@
+"""One file per model family; ``plan_for(model)`` picks the first adapter that recognises the model."""
+
+from __future__ import annotations
+
+from maskattn.masking.adapters import generic, standin
+from maskattn.masking.adapters.base import ModelPlan, Site
+
+# Most specific first; generic last.
+ADAPTERS = [standin, generic]
+
+
+def plan_for(model) -> ModelPlan:
+    for adapter in ADAPTERS:
+        if adapter.matches(model):
+            return adapter.plan(model)
+    raise AssertionError("generic adapter matches everything")
+
+
+__all__ = ["plan_for", "ModelPlan", "Site", "ADAPTERS"]

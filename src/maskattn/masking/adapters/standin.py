@@ -1,0 +1,37 @@
+"""Adapter for ``maskattn.testing.TinyReconstructor``: exact roles and layouts from its configuration."""
+
+from __future__ import annotations
+
+from maskattn.errors import MaskAttnError
+from maskattn.masking.adapters.base import ModelPlan, Site
+from maskattn.masking.layout import TokenLayout
+
+
+def matches(model) -> bool:
+    from maskattn.testing.standin import TinyReconstructor
+
+    return isinstance(model, TinyReconstructor)
+
+
+def plan(model) -> ModelPlan:
+    k = model.n_special
+    per_frame = TokenLayout(prefix=k) if model.special == "prefix" else TokenLayout(suffix=k)
+    with_global = TokenLayout(prefix=per_frame.prefix, suffix=per_frame.suffix, global_end=model.n_global_tokens)
+    sites = [Site(f"frame_blocks.{i}.attn", b.attn, "frame", layout=per_frame) for i, b in enumerate(model.frame_blocks)]
+    sites += [Site(f"global_blocks.{i}.attn", b.attn, "global", layout=with_global) for i, b in enumerate(model.global_blocks)]
+    if model.cross is not None:
+        sites.append(Site("cross.attn", model.cross.attn, "cross", layout=per_frame))
+
+    def check_inputs(args, kwargs, shape):
+        images = args[0] if args else kwargs.get("images")
+        B, S, H, W = shape
+        if images is None or images.ndim != 5:
+            return  # the model's own check reports it
+        if tuple(images.shape[:2]) != (B, S) or tuple(images.shape[-2:]) != (H, W):
+            raise MaskAttnError(
+                f"images of {S} frames at {H}×{W}, shape ({B}, {S}, 3, {H}, {W}), to match the masks",
+                got=f"images of shape {tuple(images.shape)}",
+                fix="pass one mask per frame, at the images' resolution",
+            )
+
+    return ModelPlan("standin", sites, model.patch_size, [("patch_embed", model.patch_embed)], check_inputs)

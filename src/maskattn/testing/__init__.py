@@ -1,0 +1,9 @@
+"""Things to test with, usable by downstream repos: the stand-in model, the synthetic sequence, the chunk simulator.
+
+Nothing here is a real reconstructor: ``TinyReconstructor`` has random weights, and the chunk
+simulator returns ground truth distorted the way feed-forward models distort it.
+"""
+
+from maskattn.testing.standin import TinyAttention, TinyReconstructor
+
+__all__ = ["TinyReconstructor", "TinyAttention"]
