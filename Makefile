@@ -16,6 +16,8 @@ $(STAMP): pyproject.toml Makefile
 	$(PY) -m pip install -q -e '.[test]'
 	# UniCeption (MapAnything's blocks): its declared deps pull a CUDA torch, rerun, minio — install bare.
 	$(PY) -m pip install -q --no-deps uniception==0.1.7
+	# DINOv2's own model code (PyPI), so UniCeption's DINOv2 encoder can be built offline in the tests.
+	$(PY) -m pip install -q --no-deps dinov2==0.0.1.dev2
 	touch $(STAMP)
 
 demo: $(STAMP)

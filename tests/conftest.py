@@ -52,3 +52,55 @@ def no_hooks_left(model: torch.nn.Module) -> bool:
 
 def mode_stack_empty() -> bool:
     return torch._C._len_torch_function_stack() == 0
+
+
+def oracle_key_mask(tok: torch.Tensor, rows: int, n_keys: int, *, prefix=0, suffix=0, global_end=0,
+                    order="bs") -> torch.Tensor:
+    """Test oracle for which keys are dynamic patches, built token by token (independent of maskattn)."""
+    B, S = tok.shape[:2]
+    frames = {}
+    for b in range(B):
+        for s in range(S):
+            frames[b, s] = [False] * prefix + tok[b, s].flatten().tolist() + [False] * suffix
+    T = prefix + tok[0, 0].numel() + suffix
+    if rows == B * S and n_keys == T:
+        pairs = [(b, s) for b in range(B) for s in range(S)] if order == "bs" else [(b, s) for s in range(S) for b in range(B)]
+        return torch.tensor([frames[p] for p in pairs])
+    assert rows == B and n_keys == S * T + global_end, (rows, n_keys, B, S, T)
+    return torch.tensor([sum((frames[b, s] for s in range(S)), []) + [False] * global_end for b in range(B)])
+
+
+class WeightSpy(torch.overrides.TorchFunctionMode):
+    """Sees each SDPA / softmax *after* maskattn masked it; records the largest weight on oracle-dynamic keys.
+
+    ``oracle(rows, n_keys)`` returns the (rows, n_keys) bool mask of dynamic keys for a call.
+    """
+
+    SDPA = (torch.nn.functional.scaled_dot_product_attention, torch._C._nn.scaled_dot_product_attention)
+    SOFTMAX = (torch.Tensor.softmax, torch.softmax, torch.nn.functional.softmax)
+
+    def __init__(self, oracle):
+        super().__init__()
+        self.oracle, self.max_on_dynamic, self.calls = oracle, [], 0
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        out = func(*args, **kwargs)
+        if func in self.SDPA:
+            q, k = args[0], args[1]
+            mask = kwargs.get("attn_mask", args[3] if len(args) > 3 else None)
+            scale = kwargs.get("scale") or 1 / q.shape[-1] ** 0.5
+            logits = (q.float() @ k.float().transpose(-2, -1)) * scale
+            if mask is not None:
+                logits = logits.masked_fill(~mask, float("-inf")) if mask.dtype == torch.bool else logits + mask.float()
+            self._record(logits.softmax(-1))
+        elif func in self.SOFTMAX:
+            self._record(out)
+        return out
+
+    def _record(self, w):
+        self.calls += 1
+        km = self.oracle(w.shape[0], w.shape[-1])
+        on = w.detach().masked_select(km.view(w.shape[0], *([1] * (w.ndim - 2)), w.shape[-1]).expand_as(w))
+        if on.numel():
+            self.max_on_dynamic.append(float(on.max()))

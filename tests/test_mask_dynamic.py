@@ -20,12 +20,12 @@ import torch
 import torch.nn.functional as F
 from hypothesis import given
 from hypothesis import strategies as st
-from torch.overrides import TorchFunctionMode
 
 from maskattn import MaskAttnError, TokenLayout, mask_dynamic
 from maskattn.errors import LayoutError, UnmaskableAttentionError
 from maskattn.testing import TinyReconstructor
-from tests.conftest import mode_stack_empty, no_hooks_left, perturb, random_masks, token_grid
+from tests.conftest import (WeightSpy, mode_stack_empty, no_hooks_left, oracle_key_mask, perturb, random_masks,
+                            token_grid)
 
 P = 8
 configs = st.fixed_dictionaries({
@@ -45,51 +45,15 @@ def build(cfg):
 
 def expected_key_mask(model, tok: torch.Tensor, rows: int, n_keys: int) -> torch.Tensor:
     """The oracle: which keys of a call are dynamic patches, from the stand-in's own configuration."""
-    B, S = tok.shape[:2]
     k, g = model.n_special, model.n_global_tokens
-    frames = []
-    for b in range(B):
-        for s in range(S):
-            patches = tok[b, s].flatten().tolist()
-            specials = [False] * k
-            frames.append(specials + patches if model.special == "prefix" else patches + specials)
-    T = len(frames[0])
-    if rows == B * S and n_keys == T:
-        return torch.tensor(frames)
-    per_batch = [sum(frames[b * S:(b + 1) * S], []) for b in range(B)]
-    if n_keys == S * T + g:
-        per_batch = [row + [False] * g for row in per_batch]
-    assert n_keys == len(per_batch[0]), (rows, n_keys)
-    return torch.tensor(per_batch)
+    side = {"prefix": k} if model.special == "prefix" else {"suffix": k}
+    T = k + tok[0, 0].numel()
+    B, S = tok.shape[:2]
+    return oracle_key_mask(tok, rows, n_keys, global_end=g if n_keys == S * T + g and rows == B else 0, **side)
 
 
-class Spy(TorchFunctionMode):
-    """Sees every SDPA / softmax after maskattn has masked it; records weights on the oracle's keys."""
-
-    def __init__(self, model, tok):
-        super().__init__()
-        self.model, self.tok, self.max_on_dynamic, self.calls = model, tok, [], 0
-
-    def __torch_function__(self, func, types, args=(), kwargs=None):
-        kwargs = kwargs or {}
-        out = func(*args, **kwargs)
-        if func in (F.scaled_dot_product_attention, torch._C._nn.scaled_dot_product_attention):
-            q, k = args[0], args[1]
-            mask = kwargs.get("attn_mask", args[3] if len(args) > 3 else None)
-            logits = (q @ k.transpose(-2, -1)) / math.sqrt(q.shape[-1])
-            if mask is not None:
-                logits = logits.masked_fill(~mask, float("-inf")) if mask.dtype == torch.bool else logits + mask
-            self._record(logits.softmax(-1))
-        elif func in (torch.Tensor.softmax, torch.softmax, F.softmax):
-            self._record(out)
-        return out
-
-    def _record(self, w):
-        self.calls += 1
-        km = expected_key_mask(self.model, self.tok, w.shape[0], w.shape[-1])
-        on = w.masked_select(km[:, None, None, :].expand_as(w))
-        if on.numel():
-            self.max_on_dynamic.append(float(on.detach().max()))
+def Spy(model, tok):
+    return WeightSpy(lambda rows, n: expected_key_mask(model, tok, rows, n))
 
 
 def _case(cfg, shape, seed, density=0.3):

@@ -99,7 +99,7 @@ class MaskSession:
         self.batch, self.frames, self.grid = grid.shape[0], grid.shape[1], tuple(grid.shape[2:])
         self.tokens = grid.reshape(self.batch, self.frames, -1)
         model_p = self.plan.patch_size or self.patch_size
-        self._pixel_shape = (self.batch, self.frames, self.grid[0] * model_p, self.grid[1] * model_p)
+        self.pixel_shape = (self.batch, self.frames, self.grid[0] * model_p, self.grid[1] * model_p)
         self.stats = {s.name: _SiteStats(s.role, s.door) for s in self.sites}
         self.warnings: list[str] = []
         self._cache: dict = {}
@@ -154,8 +154,8 @@ class MaskSession:
             embeds = self.plan.patch_embeds if (self.plan.adapter != "generic" or len(self.plan.patch_embeds) == 1) else []
             for name, module in embeds:
                 self._handles.append(module.register_forward_hook(self._hook_grid(name)))
-            if self.plan.check_inputs is not None:
-                self._handles.append(self.model.register_forward_pre_hook(self._hook_inputs, with_kwargs=True))
+            for module, fn in self.plan.input_hooks:
+                self._handles.append(module.register_forward_pre_hook(self._hook_inputs(fn), with_kwargs=True))
         except BaseException:
             self._close()
             raise
@@ -216,19 +216,22 @@ class MaskSession:
         def pre(module, args, kwargs):
             if not self._is_current():
                 return None
-            x = args[0] if args else kwargs.get("x")
+            x = next((a for a in list(args) + list(kwargs.values()) if isinstance(a, torch.Tensor)), None)
+            if x is None or x.ndim != 3:
+                raise LayoutError(f"{site.name}: hidden states (rows, tokens, channels) as its first input",
+                                  got="no such tensor" if x is None else f"shape {tuple(x.shape)}")
             keymask = self._key_mask(site, x.shape[0], x.shape[1], x.device)
             if keymask is None:
                 return None
             bias = torch.zeros(keymask.shape, dtype=x.dtype, device=x.device).masked_fill_(keymask, float("-inf"))
             bias = bias.view(x.shape[0], 1, 1, x.shape[1])
-            given = kwargs.get("attn_mask")
+            given = kwargs.get(site.mask_arg)
             if given is not None:
                 given = given if given.is_floating_point() else torch.zeros_like(given, dtype=x.dtype).masked_fill(~given, float("-inf"))
                 merged = given + bias
                 bias = torch.where(torch.isneginf(merged).all(dim=-1, keepdim=True), given, merged)
             self.stats[site.name].backends.add("bias(attn_mask)")
-            return args, {**kwargs, "attn_mask": bias}
+            return args, {**kwargs, site.mask_arg: bias}
         return pre
 
     def _hook_grid(self, name: str):
@@ -246,10 +249,12 @@ class MaskSession:
             return None
         return post
 
-    def _hook_inputs(self, module, args, kwargs):
-        if self._is_current():
-            self.plan.check_inputs(args, kwargs, self._pixel_shape)
-        return None
+    def _hook_inputs(self, fn):
+        def pre(module, args, kwargs):
+            if self._is_current():
+                fn(args, kwargs, self)
+            return None
+        return pre
 
     # ---- key masks ----------------------------------------------------------------------------
     def _layout_for(self, site: Site, rows: int, n_keys: int) -> TokenLayout:

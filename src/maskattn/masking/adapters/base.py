@@ -9,6 +9,7 @@ masks.
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -35,6 +36,7 @@ class Site:
     role: str
     door: str = "intercept"
     layout: TokenLayout | None = None
+    mask_arg: str = "attn_mask"  # the keyword of the "attn_mask" door (timm: attn_mask; Hugging Face: attention_mask)
 
     def __post_init__(self):
         assert self.role in ROLES and self.door in DOORS, (self.role, self.door)
@@ -48,7 +50,9 @@ class ModelPlan:
     sites: list[Site]
     patch_size: int | None = None
     patch_embeds: list[tuple[str, nn.Module]] = field(default_factory=list)
-    check_inputs: Callable | None = None  # (args, kwargs, pixel_shape (B, S, H, W)) -> None, raises
+    # Forward pre-hooks (module, fn(args, kwargs, session)) that check the inputs against the masks and may
+    # set per-call layouts (UniCeption's extra tokens are known only from its inputs).
+    input_hooks: list[tuple[nn.Module, Callable]] = field(default_factory=list)
 
 
 def patch_size_of(conv: nn.Module) -> int | None:
@@ -61,3 +65,11 @@ def patch_size_of(conv: nn.Module) -> int | None:
 def find_patch_embeds(model: nn.Module) -> list[tuple[str, nn.Module]]:
     """Every Conv2d of ``model`` whose kernel equals its stride (ViT patch embeddings)."""
     return [(n, m) for n, m in model.named_modules() if patch_size_of(m) is not None]
+
+
+def accepts_keyword(module: nn.Module, name: str) -> bool:
+    """Whether ``module.forward`` takes a parameter called ``name`` (a mask door)."""
+    try:
+        return name in inspect.signature(module.forward).parameters
+    except (TypeError, ValueError):
+        return False

@@ -22,9 +22,9 @@ def plan(model) -> ModelPlan:
     if model.cross is not None:
         sites.append(Site("cross.attn", model.cross.attn, "cross", layout=per_frame))
 
-    def check_inputs(args, kwargs, shape):
+    def check_inputs(args, kwargs, session):
         images = args[0] if args else kwargs.get("images")
-        B, S, H, W = shape
+        B, S, H, W = session.pixel_shape
         if images is None or images.ndim != 5:
             return  # the model's own check reports it
         if tuple(images.shape[:2]) != (B, S) or tuple(images.shape[-2:]) != (H, W):
@@ -34,4 +34,4 @@ def plan(model) -> ModelPlan:
                 fix="pass one mask per frame, at the images' resolution",
             )
 
-    return ModelPlan("standin", sites, model.patch_size, [("patch_embed", model.patch_embed)], check_inputs)
+    return ModelPlan("standin", sites, model.patch_size, [("patch_embed", model.patch_embed)], [(model, check_inputs)])
