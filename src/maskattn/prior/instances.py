@@ -1,0 +1,112 @@
+"""Per-frame instance masks with persistent track ids — the container every reader returns.
+
+SAM2 / SAM3 track hands and objects through a video and give each a persistent id. maskattn keeps
+them as ``{frame: {track_id: bool (H, W)}}`` plus an optional ``{track_id: name}``, checked once: one
+frame size for all, binary masks, frame indices in range.
+
+Example::
+
+    >>> import numpy as np
+    >>> inst = InstanceMasks({0: {1: np.ones((4, 4), bool)}, 2: {}}, names={1: "hand"})
+    >>> inst.num_frames, inst.size, inst.track_ids
+    (3, (4, 4), [1])
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+
+from maskattn.errors import MaskAttnError
+
+__all__ = ["InstanceMasks", "as_instances"]
+
+
+@dataclass
+class InstanceMasks:
+    """``masks[t][track_id]`` bool (H, W); frames without any instance may be absent.
+
+    ``num_frames`` defaults to the last frame index + 1; ``names`` maps track ids to categories.
+    """
+
+    masks: dict
+    names: dict = field(default_factory=dict)
+    num_frames: int | None = None
+    size: tuple[int, int] | None = None
+
+    def __post_init__(self):
+        clean: dict[int, dict[int, np.ndarray]] = {}
+        for t, tracks in self.masks.items():
+            if not isinstance(t, (int, np.integer)) or t < 0:
+                raise MaskAttnError("non-negative integer frame indices", got=repr(t))
+            clean[int(t)] = {}
+            for tid, m in dict(tracks).items():
+                m = np.asarray(m)
+                if m.dtype != bool:
+                    values = np.unique(m)
+                    if not set(values.tolist()) <= {0, 1, 255}:
+                        raise MaskAttnError(f"a binary mask for track {tid} at frame {t}", got=f"values {values[:5].tolist()}")
+                    m = m != 0
+                if m.ndim != 2:
+                    raise MaskAttnError(f"a 2-D mask for track {tid} at frame {t}", got=f"shape {m.shape}")
+                if self.size is None:
+                    self.size = tuple(m.shape)
+                elif tuple(m.shape) != tuple(self.size):
+                    raise MaskAttnError(f"every mask of size {self.size[0]}×{self.size[1]}",
+                                        got=f"{m.shape[0]}×{m.shape[1]} for track {tid} at frame {t}",
+                                        fix="resize all masks to the video's resolution first")
+                clean[int(t)][int(tid)] = m
+        self.masks = clean
+        last = max(clean, default=-1) + 1
+        if self.num_frames is None:
+            self.num_frames = last
+        elif last > self.num_frames:
+            raise MaskAttnError(f"frame indices below num_frames={self.num_frames}", got=f"frame {last - 1}")
+        if self.size is None:
+            raise MaskAttnError("at least one instance mask (to know the frame size)", got="none")
+        self.names = {int(k): str(v) for k, v in self.names.items()}
+
+    @property
+    def track_ids(self) -> list[int]:
+        return sorted({tid for tracks in self.masks.values() for tid in tracks})
+
+    def get(self, t: int, tid: int) -> np.ndarray | None:
+        return self.masks.get(t, {}).get(tid)
+
+    def union(self, t: int, ids) -> np.ndarray:
+        """Bool (H, W): the union at frame t of the masks of ``ids`` (absent ones count as empty)."""
+        out = np.zeros(self.size, bool)
+        tracks = self.masks.get(t, {})
+        for tid in ids:
+            m = tracks.get(tid)
+            if m is not None:
+                out |= m
+        return out
+
+    def resolve(self, ids_or_names) -> set[int]:
+        """Track ids from ids and/or category names (``"hand"`` matches every track named ``…hand…``)."""
+        out = set()
+        for item in ids_or_names:
+            if isinstance(item, (int, np.integer)) or (isinstance(item, str) and item.isdigit()):
+                tid = int(item)
+                if tid not in self.track_ids and tid not in self.names:
+                    raise MaskAttnError("hand track ids that occur in the masks", got=f"id {tid}; known: {self.track_ids}")
+                out.add(tid)
+                continue
+            hits = {tid for tid, name in self.names.items() if str(item).lower() in name.lower()}
+            if not hits:
+                raise MaskAttnError(f"a category name matching a track", got=repr(item),
+                                    fix=f"use one of {sorted(set(self.names.values()))} or numeric ids")
+            out |= hits
+        return out
+
+
+def as_instances(instances, num_frames: int | None = None) -> InstanceMasks:
+    """Accept an ``InstanceMasks`` or a plain ``{t: {track_id: mask}}`` mapping."""
+    if isinstance(instances, InstanceMasks):
+        return instances
+    if isinstance(instances, Mapping):
+        return InstanceMasks(dict(instances), num_frames=num_frames)
+    raise MaskAttnError("instances as InstanceMasks or {frame: {track_id: bool (H, W)}}", got=type(instances).__name__)

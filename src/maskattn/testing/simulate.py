@@ -1,0 +1,83 @@
+"""A chunk simulator: what a feed-forward reconstructor would return per chunk, were it perfect up to its usual faults.
+
+Feed-forward models reconstruct each chunk in a frame of their own (arbitrary rotation, translation
+and scale), with some pose and depth noise and the occasional wild frame. This takes the synthetic
+ground truth and returns exactly that, so stitching, fusion and the metrics can be tested against
+truth. Dynamic pixels keep their true (moving) geometry, so fusing them over time leaves real ghost
+trails — the contamination the paper measures. It is a simulator for tests and the demo, not a model.
+
+Example::
+
+    >>> from maskattn.testing import synthetic_sequence
+    >>> seq = synthetic_sequence(num_frames=12, size=(32, 32))
+    >>> outs, truth = simulate_chunk_outputs(seq, [range(0, 8), range(4, 12)], seed=0)
+    >>> len(outs), outs[1].frames.tolist()[:3], truth[0][0] > 0
+    (2, [4, 5, 6], True)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from maskattn.errors import MaskAttnError
+from maskattn.geometry import backproject, rotation_about
+from maskattn.recon.types import ChunkOutput
+
+__all__ = ["simulate_chunk_outputs", "random_rotation"]
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A uniformly random rotation (large ones included)."""
+    q = rng.normal(size=4)
+    x, y, z, w = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def simulate_chunk_outputs(seq, chunks, *, noise: float = 0.0, outlier_fraction: float = 0.0,
+                           scale_range: tuple[float, float] = (0.5, 2.0), seed: int = 0):
+    """Per chunk, the ground truth seen through a random Sim(3) of the world, plus noise.
+
+    ``chunks``: sequences of frame indices of ``seq``. ``noise`` ≥ 0 scales every perturbation: per-frame
+    rotation noise 0.01·noise rad, camera-centre noise 0.01·noise m and per-pixel relative depth noise
+    0.01·noise (all Gaussian σ, in world units before the chunk's scale). ``outlier_fraction`` of the
+    frames get a wild pose (≈ 20° and 0.4 m off). Returns ``(outputs, truth)``: a ``ChunkOutput`` per
+    chunk, and per chunk the Sim(3) ``(s, R, t)`` with x_chunk = s R x_world + t.
+    """
+    if noise < 0 or not 0 <= outlier_fraction < 1:
+        raise MaskAttnError("noise >= 0 and 0 <= outlier_fraction < 1", got=f"noise={noise}, outlier_fraction={outlier_fraction}")
+    rng = np.random.default_rng(seed)
+    K = seq.intrinsics
+    outputs, truth = [], []
+    lo, hi = np.log(scale_range[0]), np.log(scale_range[1])
+    for frames in chunks:
+        frames = np.asarray(list(frames), dtype=np.int64)
+        if frames.size == 0 or frames.min() < 0 or frames.max() >= seq.num_frames:
+            raise MaskAttnError(f"chunk frame indices within 0..{seq.num_frames - 1}", got=str(frames[:5].tolist()))
+        s, R, t = float(np.exp(rng.uniform(lo, hi))), random_rotation(rng), rng.normal(scale=2.0, size=3)
+        poses, depths, points = [], [], []
+        for f in frames:
+            pose = seq.cam2world[f].copy()
+            if noise:
+                pose[:3, :3] = rotation_about(rng.normal(size=3), 0.01 * noise * rng.normal()) @ pose[:3, :3]
+                pose[:3, 3] += 0.01 * noise * rng.normal(size=3)
+            if outlier_fraction and rng.random() < outlier_fraction:
+                pose[:3, :3] = rotation_about(rng.normal(size=3), np.deg2rad(20)) @ pose[:3, :3]
+                pose[:3, 3] += 0.4 * rng.normal(size=3) / np.sqrt(3)
+            depth = seq.depth[f].astype(np.float64)
+            if noise:
+                depth = depth * (1 + 0.01 * noise * rng.normal(size=depth.shape))
+            chunk_pose = np.eye(4)
+            chunk_pose[:3, :3] = R @ pose[:3, :3]
+            chunk_pose[:3, 3] = s * R @ pose[:3, 3] + t
+            poses.append(chunk_pose)
+            depths.append(s * depth)
+            points.append(backproject(s * depth, K, chunk_pose))
+        S = len(frames)
+        conf = 1.0 + 0.1 * rng.random((S,) + seq.depth.shape[1:])
+        outputs.append(ChunkOutput(frames, np.stack(depths).astype(np.float32), np.repeat(K[None], S, 0),
+                                   np.stack(poses), np.stack(points).astype(np.float32), conf.astype(np.float32),
+                                   seq.rgb[frames]))
+        truth.append((s, R, t))
+    return outputs, truth
