@@ -1,5 +1,16 @@
-"""Module B: chunks, reconstructors, Sim(3) stitching (centres, dense, pose graph), the fused static map."""
+"""Module B: chunks, reconstructors, Sim(3) stitching (centres, dense, pose graph), the fused static map.
 
+Example::
+
+    >>> from maskattn.recon import plan_chunks
+    >>> len(plan_chunks(713, 180, 90))
+    8
+"""
+
+from maskattn.recon.chunks import overlap_frames, plan_chunks
+from maskattn.recon.sim3 import apply_sim3, apply_to_poses, umeyama
+from maskattn.recon.stitch import METHODS, StitchResult, Transition, stitch
 from maskattn.recon.types import ChunkOutput
 
-__all__ = ["ChunkOutput"]
+__all__ = ["ChunkOutput", "plan_chunks", "overlap_frames", "umeyama", "apply_sim3", "apply_to_poses", "stitch",
+           "StitchResult", "Transition", "METHODS"]

@@ -1,0 +1,123 @@
+"""(C) Density-normalised dynamic contamination and (A) the multi-surface ratio ρ (seed paper Sec. 4.2).
+
+For each chunk, its own point cloud (every frame's valid depth back-projected with that chunk's poses and
+intrinsics, subsampled to ``max_points`` — a documented, deterministic random subsample) is projected
+into each of its frames:
+
+- N_dyn(t): projected points landing in the dynamic region Ω_dyn(t) of the evaluation mask; H_dyn(t): dynamic
+  pixels hit by at least one point; N_static, H_static likewise on Ω_static(t);
+- C_den = E[N_dyn/|Ω_dyn|] / E[N_static/|Ω_static|]  (points per pixel, the main ghosting metric);
+- C_occ = E[H_dyn/|Ω_dyn|] / E[H_static/|Ω_static|]  (hit rate);
+- C_od  = E[N_dyn/(H_dyn+ε)] / E[N_static/(H_static+ε)]  (overdraw), ε = 1 point;
+
+expectations over frames with a non-empty region. All are lower-is-better. The *naive* contamination
+fraction ΣN_dyn / Σ(N_dyn + N_static) is reported beside them because the paper warns (Sec. 4.5) that it
+is dominated by total point coverage.
+
+ρ (auxiliary; the paper gives ingredients, not a formula). Definition used here: project as above but keep
+only points passing visibility gating z_proj ≤ z_depth(t) + ε with ε = 0.05 × the chunk's median depth
+(0.05 m at 1 m: the paper's ε = 0.05 made scale-free). Per pixel, cnt = number of gated hits. ρ over a
+region = #{pixels with cnt ≥ 2 whose gated hits span more than ε in depth} / #{pixels with cnt ≥ 2}: the
+share of multiply-hit pixels that see more than one surface. The dynamic region is the evaluation mask
+dilated by 3 pixels; the static region is the rest.
+
+Example::
+
+    >>> from maskattn.testing import synthetic_sequence, simulate_chunk_outputs
+    >>> seq = synthetic_sequence(10, (24, 32), motion="walk")
+    >>> outs, _ = simulate_chunk_outputs(seq, [range(10)])
+    >>> c = contamination(outs, seq.dynamic())
+    >>> sorted(k for k in c if k.startswith("C_"))
+    ['C_den', 'C_occ', 'C_od']
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from maskattn.geometry import backproject, project
+from maskattn.metrics._common import check_masks, frame_mask, subsample
+
+__all__ = ["contamination", "multi_surface_ratio", "chunk_cloud"]
+
+EPS_POINTS = 1.0
+
+
+def chunk_cloud(out, max_points: int, seed: int = 0) -> np.ndarray:
+    """Every frame's valid depth back-projected in the chunk frame, subsampled to ``max_points``."""
+    valid = out.valid()
+    pts = [backproject(np.where(valid[k], out.depth[k], 0.0).astype(float), out.intrinsics[k], out.cam2world[k])[valid[k]]
+           for k in range(len(out.frames))]
+    return subsample(np.concatenate(pts), max_points, seed)
+
+
+def _project(cloud, out, k):
+    H, W = out.size
+    uv, z = project(cloud, out.intrinsics[k], out.cam2world[k])
+    ok = (z > 0) & np.isfinite(uv).all(1)
+    x = np.floor(uv[ok, 0]).astype(np.int64)
+    y = np.floor(uv[ok, 1]).astype(np.int64)
+    inside = (x >= 0) & (x < W) & (y >= 0) & (y < H)
+    return y[inside] * W + x[inside], z[ok][inside]
+
+
+def contamination(outputs, masks, *, max_points: int = 100000) -> dict:
+    """C_den, C_occ, C_od and the naive fraction, for evaluation ``masks`` (N, H, W) True = dynamic."""
+    masks = check_masks(masks, outputs, "evaluation masks")
+    dens_d, dens_s, occ_d, occ_s, od_d, od_s = [], [], [], [], [], []
+    n_dyn_total = n_st_total = 0
+    for c, out in enumerate(outputs):
+        cloud = chunk_cloud(out, max_points, seed=c)
+        H, W = out.size
+        for k, f in enumerate(out.frames):
+            dyn = frame_mask(masks, int(f), out.size, "evaluation masks").reshape(-1)
+            pix, _ = _project(cloud, out, k)
+            counts = np.bincount(pix, minlength=H * W)
+            hit = counts > 0
+            for region, dens, occ, od in ((dyn, dens_d, occ_d, od_d), (~dyn, dens_s, occ_s, od_s)):
+                area = int(region.sum())
+                if area == 0:
+                    continue
+                N, Hh = int(counts[region].sum()), int(hit[region].sum())
+                dens.append(N / area)
+                occ.append(Hh / area)
+                od.append(N / (Hh + EPS_POINTS))
+            n_dyn_total += int(counts[dyn].sum())
+            n_st_total += int(counts[~dyn].sum())
+
+    def ratio(a, b):
+        return float(np.mean(a) / np.mean(b)) if a and b and np.mean(b) > 0 else float("nan")
+
+    return {"C_den": ratio(dens_d, dens_s), "C_occ": ratio(occ_d, occ_s), "C_od": ratio(od_d, od_s),
+            "naive_fraction": n_dyn_total / max(n_dyn_total + n_st_total, 1),
+            "coverage": float(np.mean([np.asarray(masks[int(f)]).mean() for o in outputs for f in o.frames]))}
+
+
+def multi_surface_ratio(outputs, masks, *, eps: float = 0.05, dilation: int = 3, max_points: int = 100000) -> dict:
+    """ρ_dyn and ρ_static as defined in the module docstring (auxiliary ghosting proxy)."""
+    masks = check_masks(masks, outputs, "evaluation masks")
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilation + 1, 2 * dilation + 1))
+    num = {"dyn": 0, "static": 0}
+    den = {"dyn": 0, "static": 0}
+    for c, out in enumerate(outputs):
+        cloud = chunk_cloud(out, max_points, seed=c)
+        H, W = out.size
+        tol = eps * float(np.median(out.depth[out.valid()]))
+        for k, f in enumerate(out.frames):
+            dyn = cv2.dilate(frame_mask(masks, int(f), out.size, "evaluation masks").astype(np.uint8), kernel) > 0
+            pix, z = _project(cloud, out, k)
+            depth = out.depth[k].reshape(-1)
+            gated = np.isfinite(depth[pix]) & (z <= depth[pix] + tol)
+            pix, z = pix[gated], z[gated]
+            cnt = np.bincount(pix, minlength=H * W)
+            zmin = np.full(H * W, np.inf)
+            zmax = np.full(H * W, -np.inf)
+            np.minimum.at(zmin, pix, z)
+            np.maximum.at(zmax, pix, z)
+            multi = cnt >= 2
+            spread = multi & (zmax - zmin > tol)
+            for name, region in (("dyn", dyn.reshape(-1)), ("static", ~dyn.reshape(-1))):
+                den[name] += int((multi & region).sum())
+                num[name] += int((spread & region).sum())
+    return {f"rho_{k}": (num[k] / den[k] if den[k] else float("nan")) for k in num}

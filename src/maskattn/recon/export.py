@@ -1,0 +1,138 @@
+"""Writing a run: PLY point cloud, TUM trajectory, safetensors pose stack, per-chunk raw outputs, summary JSON.
+
+All writers are atomic (temporary name, then rename), so an interrupted run never leaves a half file;
+per-chunk raw outputs let a long run resume where it stopped.
+
+Example::
+
+    >>> import numpy as np, tempfile, pathlib
+    >>> from maskattn.geometry import look_at
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "traj.txt"
+    >>> poses = np.stack([look_at([i, 0, 0], [i, 0, 1]) for i in range(3)])
+    >>> write_tum(p, poses, [0.0, 0.1, 0.2])
+    >>> np.allclose(read_tum(p)[1], poses)
+    True
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from maskattn.atomic import atomic_path
+from maskattn.errors import MaskAttnError
+from maskattn.geometry import check_poses, matrix_from_quat, quat_from_matrix
+from maskattn.recon.types import ChunkOutput
+
+__all__ = ["write_ply", "read_ply", "write_tum", "read_tum", "write_poses", "read_poses", "save_chunk", "load_chunk",
+           "write_json"]
+
+
+def write_ply(path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
+    """Binary little-endian PLY with float32 x y z and uint8 red green blue (readable by plyfile / Open3D)."""
+    from plyfile import PlyData, PlyElement
+
+    points = np.asarray(points, np.float32).reshape(-1, 3)
+    dtype = [("x", "f4"), ("y", "f4"), ("z", "f4")] + ([("red", "u1"), ("green", "u1"), ("blue", "u1")] if colors is not None else [])
+    vertex = np.empty(len(points), dtype=dtype)
+    vertex["x"], vertex["y"], vertex["z"] = points.T
+    if colors is not None:
+        colors = np.asarray(colors, np.uint8).reshape(-1, 3)
+        vertex["red"], vertex["green"], vertex["blue"] = colors.T
+    with atomic_path(path) as tmp:
+        PlyData([PlyElement.describe(vertex, "vertex")]).write(str(tmp))
+
+
+def read_ply(path):
+    """(points (N, 3) float32, colours (N, 3) uint8 or None)."""
+    from plyfile import PlyData
+
+    v = PlyData.read(str(path))["vertex"].data
+    pts = np.stack([v["x"], v["y"], v["z"]], 1)
+    cols = np.stack([v["red"], v["green"], v["blue"]], 1) if "red" in v.dtype.names else None
+    return pts, cols
+
+
+def write_tum(path, cam2world: np.ndarray, timestamps) -> None:
+    """TUM trajectory text: one line per pose, ``timestamp tx ty tz qx qy qz qw``."""
+    cam2world = check_poses(cam2world, "poses")
+    timestamps = np.asarray(timestamps, float)
+    if len(timestamps) != len(cam2world):
+        raise MaskAttnError("one timestamp per pose", got=f"{len(timestamps)} for {len(cam2world)}")
+    q = quat_from_matrix(cam2world[:, :3, :3])
+    lines = [f"{ts:.6f} " + " ".join(f"{v:.9f}" for v in (*p[:3, 3], *qq)) for ts, p, qq in zip(timestamps, cam2world, q)]
+    with atomic_path(path) as tmp:
+        tmp.write_text("\n".join(["# timestamp tx ty tz qx qy qz qw"] + lines) + "\n")
+
+
+def read_tum(path):
+    """(timestamps (N,), cam2world (N, 4, 4)) from a TUM trajectory file."""
+    try:
+        data = np.loadtxt(path, comments="#", ndmin=2)
+    except Exception as err:
+        raise MaskAttnError("a readable TUM trajectory (timestamp tx ty tz qx qy qz qw)", got=f"{path}: {err}") from err
+    if data.shape[1] != 8:
+        raise MaskAttnError("8 columns per TUM line", got=f"{data.shape[1]} in {path}")
+    T = np.tile(np.eye(4), (len(data), 1, 1))
+    T[:, :3, 3] = data[:, 1:4]
+    T[:, :3, :3] = matrix_from_quat(data[:, 4:8])
+    return data[:, 0], T
+
+
+def write_poses(path, cam2world: np.ndarray, frames) -> None:
+    """The trajectory as a safetensors stack: ``cam2world`` (N, 4, 4) float64 and ``frames`` (N,) int64."""
+    from safetensors.numpy import save_file
+
+    with atomic_path(path) as tmp:
+        save_file({"cam2world": np.ascontiguousarray(cam2world, np.float64),
+                   "frames": np.ascontiguousarray(frames, np.int64)}, str(tmp))
+
+
+def read_poses(path):
+    from safetensors.numpy import load_file
+
+    d = load_file(str(path))
+    return d["frames"], d["cam2world"]
+
+
+_FIELDS = ("frames", "depth", "intrinsics", "cam2world", "points", "conf")
+
+
+def save_chunk(path, out: ChunkOutput) -> None:
+    """One chunk's raw outputs as safetensors (so a long run can resume)."""
+    from safetensors.numpy import save_file
+
+    tensors = {k: np.ascontiguousarray(getattr(out, k)) for k in _FIELDS}
+    if out.rgb is not None:
+        tensors["rgb"] = np.ascontiguousarray(out.rgb)
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp))
+
+
+def load_chunk(path) -> ChunkOutput:
+    from safetensors.numpy import load_file
+
+    try:
+        d = load_file(str(path))
+    except Exception as err:
+        raise MaskAttnError("a readable chunk file", got=f"{path}: {err}", fix="delete it to recompute that chunk") from err
+    return ChunkOutput(**{k: d[k] for k in _FIELDS}, rgb=d.get("rgb"))
+
+
+def write_json(path, payload) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(payload, indent=2, default=_jsonable))
+
+
+def _jsonable(x):
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.floating,)):
+        return float(x)
+    if isinstance(x, Path):
+        return str(x)
+    raise TypeError(type(x))

@@ -1,0 +1,71 @@
+"""Frames from a folder of images or a video file, read by index, as uint8 RGB (H, W, 3).
+
+Example::
+
+    >>> import numpy as np, tempfile, pathlib, cv2
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> for i in range(3): _ = cv2.imwrite(str(d / f"{i:05d}.png"), np.full((4, 6, 3), i, np.uint8))
+    >>> src = FrameSource(d)
+    >>> len(src), src.size, int(src[2][0, 0, 0])
+    (3, (4, 6), 2)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from maskattn.errors import MaskAttnError
+
+__all__ = ["FrameSource", "IMAGE_SUFFIXES"]
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+class FrameSource:
+    """Random access to the frames of a folder (sorted by name) or a video (``cv2.VideoCapture``)."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        if not self.path.exists():
+            raise MaskAttnError("an existing frames folder or video file", got=str(self.path))
+        if self.path.is_dir():
+            self.files = sorted(p for p in self.path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+            if not self.files:
+                raise MaskAttnError(f"images ({', '.join(IMAGE_SUFFIXES)}) in the frames folder", got=f"none in {self.path}")
+            self._video = None
+            first = self[0]
+        else:
+            self.files = []
+            self._video = cv2.VideoCapture(str(self.path))
+            if not self._video.isOpened():
+                raise MaskAttnError("a video OpenCV can read", got=str(self.path))
+            self._count = int(self._video.get(cv2.CAP_PROP_FRAME_COUNT))
+            first = self[0]
+        self.size = first.shape[:2]
+
+    def __len__(self) -> int:
+        return len(self.files) if self._video is None else self._count
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        if not 0 <= i < len(self):
+            raise MaskAttnError(f"a frame index in 0..{len(self) - 1}", got=str(i))
+        if self._video is None:
+            img = cv2.imread(str(self.files[i]), cv2.IMREAD_COLOR)
+            if img is None:
+                raise MaskAttnError("a readable image", got=str(self.files[i]))
+        else:
+            self._video.set(cv2.CAP_PROP_POS_FRAMES, i)
+            ok, img = self._video.read()
+            if not ok:
+                raise MaskAttnError(f"frame {i} of the video", got=f"no frame from {self.path}")
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        if hasattr(self, "size") and img.shape[:2] != self.size:
+            raise MaskAttnError(f"every frame of size {self.size}", got=f"{img.shape[:2]} at frame {i}")
+        return img
+
+    def stack(self, indices) -> np.ndarray:
+        """(S, H, W, 3) uint8 for the given frame indices."""
+        return np.stack([self[int(i)] for i in indices])

@@ -1,0 +1,143 @@
+"""The whole of Module B on a video: chunks → reconstructor per chunk (under a variant) → stitch → fuse → files.
+
+Example::
+
+    >>> import tempfile
+    >>> from maskattn.testing import synthetic_sequence
+    >>> from maskattn.recon.reconstructors import SimulatedReconstructor
+    >>> seq = synthetic_sequence(20, (24, 32), motion="walk")
+    >>> res = run_pipeline(SimulatedReconstructor(seq, noise=0), seq.rgb, chunk=10, overlap=5, variant="none",
+    ...                    out_dir=tempfile.mkdtemp(), stitch_method="centers", gt=seq.cam2world, progress=False)
+    >>> from maskattn.metrics import ate
+    >>> ate(res.stitched.cam2world, seq.cam2world[res.stitched.frames])["rmse"] < 1e-6
+    True
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from maskattn.errors import MaskAttnError
+from maskattn.recon import export
+from maskattn.recon.chunks import plan_chunks
+from maskattn.recon.fusion import fuse_chunks
+from maskattn.recon.reconstructors import VARIANTS
+from maskattn.recon.stitch import stitch
+
+__all__ = ["run_pipeline", "reconstruct_chunks", "RunResult", "load_run"]
+
+
+@dataclass
+class RunResult:
+    outputs: list
+    stitched: object
+    fusion: object
+    out_dir: Path
+    summary: dict
+
+
+def _progress(enabled: bool, desc: str):
+    if not enabled:
+        return None
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # pragma: no cover
+        return None
+    return lambda it: tqdm(it, desc=desc, leave=False)
+
+
+def _frames(source, idx):
+    if hasattr(source, "stack"):
+        return source.stack(idx)
+    return np.asarray(source)[idx]
+
+
+def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", masks=None, out_dir=None,
+                       resume: bool = True, progress: bool = True) -> list:
+    """Run ``reconstructor`` on each chunk; with ``out_dir``, save each chunk's raw outputs and reuse them on resume."""
+    outputs = []
+    wrap = _progress(progress, "chunks") or (lambda it: it)
+    for c, idx in enumerate(wrap(chunks)):
+        path = None if out_dir is None else Path(out_dir) / "chunks" / f"chunk_{c:03d}.safetensors"
+        if path is not None and resume and path.exists():
+            out = export.load_chunk(path)
+            if np.array_equal(out.frames, idx):
+                outputs.append(out)
+                continue
+        m = None if masks is None else np.asarray(masks)[idx]
+        out = reconstructor(np.asarray(idx), _frames(source, idx), m, suppression)
+        if path is not None:
+            export.save_chunk(path, out)
+        outputs.append(out)
+    return outputs
+
+
+def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int = 1, variant: str = "cumulative",
+                 masks=None, stitch_method: str = "dense", out_dir, gt=None, fps: float = 30.0, voxel=None,
+                 resume: bool = True, progress: bool = True, plots: bool = True) -> RunResult:
+    """Reconstruct a whole sequence and write the run folder.
+
+    ``source``: frames (N, H, W, 3) uint8 or a ``FrameSource``; ``masks``: the prior (N, H, W) bool that goes
+    with ``variant`` (required unless ``"none"``; the baseline uses no prior anywhere); ``gt``: optional
+    ground-truth cam2world (N, 4, 4) for ATE / RPE in the summary. Writes ``chunks/``, ``trajectory.txt``
+    (TUM), ``trajectory.safetensors``, ``fused.ply``, ``summary.json`` and, with matplotlib, ``overlaps.png``
+    and ``trajectory.png``.
+    """
+    if variant not in VARIANTS:
+        raise MaskAttnError(f"variant in {tuple(VARIANTS)}", got=repr(variant))
+    suppression, _ = VARIANTS[variant]
+    n = len(source)
+    if masks is not None and len(masks) != n:
+        raise MaskAttnError("one mask per frame", got=f"{len(masks)} masks for {n} frames",
+                            fix="build the prior over the same frames as the video")
+    if suppression != "none" and masks is None:
+        raise MaskAttnError(f"masks (the dynamic prior) for variant {variant!r}", got="None")
+    prior = None if suppression == "none" else np.asarray(masks, bool)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    chunks = plan_chunks(n, chunk, overlap, stride)
+    outputs = reconstruct_chunks(reconstructor, source, chunks, suppression=suppression, masks=prior,
+                                 out_dir=out_dir, resume=resume, progress=progress)
+    t1 = time.perf_counter()
+    stitched = stitch(outputs, method=stitch_method, dynamic=prior)
+    t2 = time.perf_counter()
+    fusion = fuse_chunks(outputs, stitched.sims, voxel=voxel, dynamic=prior, progress=_progress(progress, "fusion"))
+    t3 = time.perf_counter()
+    export.write_ply(out_dir / "fused.ply", fusion.points(), fusion.colors())
+    export.write_tum(out_dir / "trajectory.txt", stitched.cam2world, stitched.frames / fps)
+    export.write_poses(out_dir / "trajectory.safetensors", stitched.cam2world, stitched.frames)
+    summary = {"variant": variant, "suppression": suppression, "reconstructor": getattr(reconstructor, "name", "custom"),
+               "is_network": bool(getattr(reconstructor, "is_network", True)), "chunk": chunk, "overlap": overlap,
+               "stride": stride, "num_frames": n, "num_chunks": len(chunks), "fps": fps,
+               "chunks": [c.tolist() for c in chunks], "fused_points": len(fusion), "points_in": fusion.points_in,
+               "voxel": fusion.voxel, "seconds": {"reconstruct": t1 - t0, "stitch": t2 - t1, "fuse": t3 - t2},
+               "stitch": stitched.summary()}
+    if plots:
+        try:
+            from maskattn.recon.plots import plot_overlaps, plot_trajectory
+
+            plot_overlaps(out_dir / "overlaps.png", outputs, stitched)
+            plot_trajectory(out_dir / "trajectory.png", stitched, gt)
+        except ImportError:  # matplotlib is optional
+            pass
+    export.write_json(out_dir / "summary.json", summary)
+    return RunResult(outputs, stitched, fusion, out_dir, summary)
+
+
+def load_run(run_dir):
+    """(chunk outputs, chunk → global Sim(3)s, summary) of a run folder written by ``run_pipeline``."""
+    import json
+
+    run_dir = Path(run_dir)
+    path = run_dir / "summary.json"
+    if not path.exists():
+        raise MaskAttnError("a run folder with summary.json (from `maskattn reconstruct`)", got=str(run_dir))
+    summary = json.loads(path.read_text())
+    outputs = [export.load_chunk(run_dir / "chunks" / f"chunk_{c:03d}.safetensors") for c in range(summary["num_chunks"])]
+    sims = [(s["s"], np.asarray(s["R"]), np.asarray(s["t"])) for s in summary["stitch"]["sims"]]
+    return outputs, sims, summary

@@ -1,0 +1,171 @@
+"""Reconstructors: what runs on one chunk, under one of the four variants of the paper.
+
+A reconstructor is a callable ``(frames, images, masks, suppression) -> ChunkOutput`` where ``frames`` are
+the chunk's original frame indices, ``images`` (S, H, W, 3) uint8, ``masks`` (S, H, W) bool or None and
+``suppression`` one of ``"none"`` (the baseline), ``"blackout"`` (masked pixels blanked, attention
+untouched) or ``"gating"`` (attention masking via ``mask_dynamic``). ``VARIANTS`` maps the paper's
+variant names to a suppression and the prior mode whose masks go with it.
+
+- ``StandinReconstructor``: maskattn's random-weight stand-in — a real network, meaningless geometry;
+- ``SimulatedReconstructor``: the chunk simulator on a synthetic sequence — ground truth in a random
+  Sim(3) frame plus noise; it is not a network, so suppression does not change its output (the prior
+  still acts where the pipeline uses it: dense stitching and fusion);
+- ``MapAnythingReconstructor``: ``model.infer`` on MapAnything (cam2world OpenCV poses, pts3d, conf,
+  intrinsics), needs the ``mapanything`` package.
+
+Example::
+
+    >>> VARIANTS["cumulative"]
+    ('gating', 'cumulative')
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+from maskattn.errors import MaskAttnError
+from maskattn.geometry import backproject, matrix_from_quat
+from maskattn.recon.types import ChunkOutput
+
+__all__ = ["VARIANTS", "StandinReconstructor", "SimulatedReconstructor", "MapAnythingReconstructor", "suppress"]
+
+# variant -> (suppression, prior mode of its masks)
+VARIANTS = {"none": ("none", None), "blackout": ("blackout", "cumulative"), "dynamic": ("gating", "dynamic"),
+            "cumulative": ("gating", "cumulative")}
+SUPPRESSIONS = ("none", "blackout", "gating")
+
+
+def _check(images, masks, suppression):
+    if suppression not in SUPPRESSIONS:
+        raise MaskAttnError(f"suppression in {SUPPRESSIONS}", got=repr(suppression))
+    if suppression != "none":
+        if masks is None:
+            raise MaskAttnError(f"masks for suppression={suppression!r}", got="None",
+                                fix="build a prior with maskattn.prior.dynamic_prior or `maskattn prior`")
+        if np.shape(masks) != np.shape(images)[:3]:
+            raise MaskAttnError("one mask per frame at the frames' resolution", got=f"masks {np.shape(masks)} for frames {np.shape(images)}")
+
+
+def suppress(images: np.ndarray, masks, suppression: str) -> np.ndarray:
+    """The pixel side of a variant: ``blackout`` blanks masked pixels; the others pass images through."""
+    if suppression == "blackout":
+        out = images.copy()
+        out[np.asarray(masks, bool)] = 0
+        return out
+    return images
+
+
+class StandinReconstructor:
+    """``TinyReconstructor`` as a chunk reconstructor (frames resized to a multiple of its patch size).
+
+    Its pose head gives (t, quaternion); intrinsics are a fixed pinhole with focal 0.8·W.
+    """
+
+    is_network = True
+    name = "standin"
+
+    def __init__(self, model=None):
+        from maskattn.testing import TinyReconstructor
+
+        self.model = TinyReconstructor() if model is None else model
+
+    def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
+        from maskattn import mask_dynamic
+        from maskattn.tokens import Resize, replay
+
+        _check(images, masks, suppression)
+        S, H, W = images.shape[:3]
+        P = self.model.patch_size
+        h, w = max(P, H // P * P), max(P, W // P * P)
+        x = np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in suppress(images, masks, suppression)])
+        x = torch.from_numpy(x).permute(0, 3, 1, 2).float().div(255).unsqueeze(0)
+        with torch.no_grad():
+            if suppression == "gating":
+                small = replay(masks, [Resize((h, w), "area")])
+                with mask_dynamic(self.model, torch.from_numpy(small)[None]):
+                    out = self.model(x)
+            else:
+                out = self.model(x)
+        depth = np.stack([cv2.resize(d, (W, H), interpolation=cv2.INTER_NEAREST) for d in out["depth"][0].numpy()])
+        pose = out["pose"][0].double().numpy()
+        cam = np.tile(np.eye(4), (S, 1, 1))
+        cam[:, :3, :3], cam[:, :3, 3] = matrix_from_quat(pose[:, 3:]), pose[:, :3]
+        K = np.array([[0.8 * W, 0, W / 2], [0, 0.8 * W, H / 2], [0, 0, 1.0]])
+        pts = np.stack([backproject(d, K, c) for d, c in zip(depth, cam)]).astype(np.float32)
+        return ChunkOutput(frames, depth.astype(np.float32), np.repeat(K[None], S, 0), cam, pts,
+                           np.ones_like(depth, np.float32), images)
+
+
+class SimulatedReconstructor:
+    """The chunk simulator as a reconstructor; each chunk gets its own random Sim(3) frame (seeded by its frames)."""
+
+    is_network = False
+    name = "simulated"
+
+    def __init__(self, seq, *, noise: float = 0.5, outlier_fraction: float = 0.0, seed: int = 0):
+        self.seq, self.noise, self.outlier_fraction, self.seed = seq, noise, outlier_fraction, seed
+
+    def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
+        from maskattn.testing import simulate_chunk_outputs
+
+        _check(images, masks, suppression)
+        seed = self.seed * 100003 + int(frames[0]) * 31 + len(frames)
+        (out,), _ = simulate_chunk_outputs(self.seq, [frames], noise=self.noise,
+                                           outlier_fraction=self.outlier_fraction, seed=seed)
+        return out
+
+
+class MapAnythingReconstructor:
+    """MapAnything's ``infer`` on one chunk, masked with ``mask_dynamic`` for the gating variants.
+
+    ``model``: a loaded ``mapanything.models.MapAnything``. Frames are resized + centre-cropped exactly as
+    ``load_images(resize_mode="fixed_mapping")`` does; masks follow through ``mapanything_masks``.
+    Outputs (depth, pts3d, conf, intrinsics, camera_poses) come back at that resolution.
+    """
+
+    is_network = True
+    name = "mapanything"
+
+    def __init__(self, model, resolution_set: int = 518, **infer_kwargs):
+        self.model, self.resolution_set, self.infer_kwargs = model, resolution_set, infer_kwargs
+
+    def _views(self, images):
+        from PIL import Image
+
+        from maskattn.masking.adapters.mapanything import fixed_mapping_size
+
+        target = fixed_mapping_size([im.shape[:2] for im in images], self.resolution_set)
+        mean = torch.tensor([0.485, 0.456, 0.406]).view(3, 1, 1)
+        std = torch.tensor([0.229, 0.224, 0.225]).view(3, 1, 1)
+        views = []
+        for im in images:
+            pil = Image.fromarray(im)
+            W, H = pil.size
+            scale = max(target[0] / W, target[1] / H) + 1e-8
+            size = (int(W * scale), int(H * scale))
+            pil = pil.resize(size, Image.LANCZOS if scale < 1 else Image.BICUBIC)
+            left, top = (size[0] - target[0]) // 2, (size[1] - target[1]) // 2
+            pil = pil.crop((left, top, left + target[0], top + target[1]))
+            img = (torch.from_numpy(np.asarray(pil)).permute(2, 0, 1).float() / 255 - mean) / std
+            views.append({"img": img[None], "data_norm_type": ["dinov2"]})
+        return views
+
+    def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
+        from maskattn import mask_dynamic
+        from maskattn.masking import mapanything_masks
+
+        _check(images, masks, suppression)
+        views = self._views(suppress(images, masks, suppression))
+        if suppression == "gating":
+            with mask_dynamic(self.model, torch.from_numpy(mapanything_masks(masks, self.resolution_set))):
+                preds = self.model.infer(views, **self.infer_kwargs)
+        else:
+            preds = self.model.infer(views, **self.infer_kwargs)
+        get = lambda key: np.stack([p[key][0].float().cpu().numpy() for p in preds])  # noqa: E731
+        depth = get("depth_z")[..., 0]
+        rgb = np.stack([((v["img"][0].permute(1, 2, 0).numpy() * [0.229, 0.224, 0.225] + [0.485, 0.456, 0.406]) * 255)
+                        .clip(0, 255).astype(np.uint8) for v in views])
+        return ChunkOutput(frames, depth, get("intrinsics"), get("camera_poses").astype(np.float64), get("pts3d"),
+                           get("conf"), rgb)

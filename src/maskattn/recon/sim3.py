@@ -1,0 +1,95 @@
+"""Sim(3) transforms: Umeyama's closed form (eq. 14), weighted, and composing them with poses and points.
+
+A Sim(3) here is a tuple ``(s, R, t)`` meaning x ↦ s R x + t, with R ∈ SO(3) and s > 0.
+
+Example::
+
+    >>> import numpy as np
+    >>> X = np.random.default_rng(0).normal(size=(10, 3))
+    >>> s, R, t = umeyama(X, 2.0 * X + 1.0)
+    >>> round(s, 6), np.allclose(R, np.eye(3)), np.allclose(t, 1.0)
+    (2.0, True, True)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from maskattn.errors import MaskAttnError
+
+__all__ = ["umeyama", "apply_sim3", "apply_to_poses", "compose", "invert", "identity", "singular_values", "align_poses"]
+
+
+def identity():
+    return 1.0, np.eye(3), np.zeros(3)
+
+
+def umeyama(X, Y, with_scale: bool = True, weights=None):
+    """(s, R, t) minimising Σ w_k ‖Y_k − (s R X_k + t)‖² over R ∈ SO(3), s > 0 (reflections excluded).
+
+    ``X``, ``Y``: (N, 3) corresponding points, N ≥ 3; ``weights``: optional (N,) ≥ 0.
+    """
+    X, Y = np.asarray(X, float), np.asarray(Y, float)
+    if X.ndim != 2 or X.shape[1] != 3 or X.shape != Y.shape:
+        raise MaskAttnError("X and Y of the same shape (N, 3)", got=f"{X.shape} and {Y.shape}")
+    if X.shape[0] < 3:
+        raise MaskAttnError("at least 3 correspondences for a Sim(3)", got=f"{X.shape[0]}")
+    if not (np.isfinite(X).all() and np.isfinite(Y).all()):
+        raise MaskAttnError("finite correspondences", got="NaN or inf")
+    w = np.ones(len(X)) if weights is None else np.asarray(weights, float)
+    if w.shape != (len(X),) or (w < 0).any() or w.sum() <= 0:
+        raise MaskAttnError("non-negative weights, one per correspondence, not all zero", got=f"shape {w.shape}")
+    w = w / w.sum()
+    mx, my = w @ X, w @ Y
+    Xc, Yc = X - mx, Y - my
+    cov = (Yc * w[:, None]).T @ Xc
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1
+    R = U @ S @ Vt
+    var_x = (w * (Xc ** 2).sum(1)).sum()
+    s = float(np.trace(np.diag(D) @ S) / var_x) if (with_scale and var_x > 0) else 1.0
+    if s <= 0:
+        s = 1.0
+    t = my - s * R @ mx
+    return s, R, t
+
+
+def apply_sim3(sim, pts):
+    """Points (…, 3) ↦ s R x + t."""
+    s, R, t = sim
+    return s * (np.asarray(pts) @ R.T) + t
+
+
+def apply_to_poses(sim, cam2world):
+    """Map camera-to-chunk poses (N, 4, 4) into the global frame: R ↦ R_s R, t ↦ s R_s t + t_s (rotations stay in SO(3))."""
+    s, R, t = sim
+    out = np.array(cam2world, float, copy=True)
+    out[:, :3, :3] = R @ out[:, :3, :3]
+    out[:, :3, 3] = s * out[:, :3, 3] @ R.T + t
+    return out
+
+
+def compose(a, b):
+    """a ∘ b: first b, then a."""
+    sa, Ra, ta = a
+    sb, Rb, tb = b
+    return sa * sb, Ra @ Rb, sa * Ra @ tb + ta
+
+
+def invert(sim):
+    s, R, t = sim
+    return 1.0 / s, R.T, -(R.T @ t) / s
+
+
+def singular_values(points) -> np.ndarray:
+    """Singular values of the centred point set (3,), largest first: the spread along its principal axes."""
+    P = np.asarray(points, float)
+    return np.linalg.svd(P - P.mean(0), compute_uv=False) / np.sqrt(max(len(P), 1))
+
+
+def align_poses(est, gt, with_scale: bool = True):
+    """``est`` (N, 4, 4) mapped onto ``gt`` by the Umeyama alignment of their camera centres."""
+    sim = umeyama(np.asarray(est)[:, :3, 3], np.asarray(gt)[:, :3, 3], with_scale=with_scale)
+    return apply_to_poses(sim, est)
