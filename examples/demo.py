@@ -1,9 +1,102 @@
-"""The main job (``make demo``): the masking proof on the stand-in model (the pipeline grows here)."""
+"""The main job (``make demo``): the whole maskattn system on a synthetic egocentric sequence, no download.
+
+1. synthesise a kitchen clip with ground truth (hands, two manipulated objects, walk + pure rotation + standstill);
+2. build the dynamic prior D_t (cumulative and dynamic-only) and the evaluation masks (instantaneous, footprint);
+3. prove the masking on a real network: maskattn's random-weight stand-in model (examples/quickstart.py);
+4. reconstruct in overlapping chunks with the chunk simulator, for each variant (none, blackout, dynamic,
+   cumulative), stitch (centres and dense), fuse a PLY, evaluate (Tables 2 and 3, ATE), compare.
+
+    python examples/demo.py [--out runs/demo] [--tiny]
+"""
 
 from __future__ import annotations
 
+import argparse
 import runpy
+import time
 from pathlib import Path
 
-if __name__ == "__main__":
+import numpy as np
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="runs/demo")
+    ap.add_argument("--tiny", action="store_true", help="a few seconds' version (used by the tests)")
+    args = ap.parse_args(argv)
+    from maskattn.metrics import ate, evaluate, format_tables
+    from maskattn.metrics.plots import plot_comparison
+    from maskattn.prior import dynamic_prior, evaluation_masks
+    from maskattn.prior.io import write_prior_pngs
+    from maskattn.prior.sheet import contact_sheet
+    from maskattn.recon.export import write_json
+    from maskattn.recon.pipeline import run_pipeline
+    from maskattn.recon.reconstructors import VARIANTS, SimulatedReconstructor
+    from maskattn.testing import synthetic_sequence
+    from maskattn.testing.synthetic_io import write_synthetic
+
+    t0 = time.perf_counter()
+    out = Path(args.out)
+    frames, size, chunk, overlap = (36, (48, 64), 12, 6) if args.tiny else (180, (96, 128), 40, 20)
+    print(f"[1/4] synthetic sequence: {frames} frames at {size[0]}×{size[1]}, motion=mixed (walk, pure rotation, standstill)")
+    seq = synthetic_sequence(frames, size, seed=0, motion="mixed")
+    write_synthetic(seq, out / "synthetic", overwrite=True)
+
+    print("[2/4] dynamic prior from the instance tracks, hands always, objects from their onset")
+    priors = {m: dynamic_prior(seq.instances, seq.hands, seq.windows, mode=m, num_frames=frames)
+              for m in ("cumulative", "dynamic")}
+    ev = evaluation_masks(seq.instances, seq.hands, seq.windows, num_frames=frames)
+    for name, m in {**priors, **ev}.items():
+        write_prior_pngs(m, out / "prior" / name, overwrite=True)
+        print(f"      {name:13s} {100 * m.mean():5.1f}% of pixels dynamic")
+    contact_sheet(out / "prior" / "cumulative_sheet.png", priors["cumulative"], seq.rgb)
+
+    print("[3/4] the masking proof on a real network (the stand-in model, random weights):\n")
     runpy.run_path(str(Path(__file__).with_name("quickstart.py")), run_name="__main__")
+
+    print(f"\n[4/4] chunked reconstruction (K={chunk}, O={overlap}) with the chunk simulator, per variant")
+    results = {}
+    recon = SimulatedReconstructor(seq, noise=0.5, seed=1)
+    for variant, (suppression, prior_mode) in VARIANTS.items():
+        for method in ("centers", "dense"):
+            name = f"{variant}-{method}"
+            masks = None if prior_mode is None else priors[prior_mode]
+            run = run_pipeline(recon, seq.rgb, chunk=chunk, overlap=overlap, variant=variant, masks=masks,
+                               stitch_method=method, out_dir=out / "runs" / name, gt=seq.cam2world, fps=seq.fps,
+                               progress=False, resume=False)
+            m = evaluate(run.outputs, run.stitched.sims, instantaneous=ev["instantaneous"], footprint=ev["footprint"],
+                         gt=seq.cam2world, frames=run.stitched.frames, cam2world=run.stitched.cam2world,
+                         max_points=20000 if args.tiny else 60000)
+            m["fused_points"] = len(run.fusion)
+            m["degenerate_transitions"] = sum(t.degenerate for t in run.stitched.transitions)
+            write_json(out / "runs" / name / "metrics.json", m)
+            results[name] = m
+    md = format_tables(results)
+    rows = ["", "| run | ATE Sim(3) RMSE | fused points | degenerate transitions |", "|---|---|---|---|"]
+    rows += [f"| {n} | {m['trajectory']['ate_sim3']['rmse']:.4g} | {m['fused_points']} | {m['degenerate_transitions']} |"
+             for n, m in results.items()]
+    md += "\n" + "\n".join(rows)
+    (out / "compare.md").write_text(md + "\n")
+    plot_comparison(out / "compare.png", results)
+    print(md)
+    print(f"""
+What ran what:
+  * a real network: the stand-in TinyReconstructor (random weights) in step 3 — the masking proof;
+  * the chunk simulator (ground truth in a random Sim(3) per chunk + pose and depth noise) in step 4.
+    It is not a network, so masking cannot change its raw outputs: Table 3 (computed from raw outputs, as in
+    the paper) is the same for every variant here. What the variants change in step 4 is where the pipeline
+    itself uses the prior: dense stitching uses static pixels only and fusion drops points under D_t
+    (see 'fused points'). Dense stitching stays correct through the pure-rotation segment, where centre
+    alignment is flagged degenerate (see 'degenerate transitions' and ATE).
+  * To run it on MapAnything (GPU, weights): maskattn reconstruct --model mapanything --frames VIDEO
+    --masks PRIOR_DIR --variant cumulative --out RUN   (see README).
+
+Files: {out}/synthetic (frames, masks, ground truth) · {out}/prior (D_t PNGs, contact sheet) ·
+       {out}/runs/<variant>-<stitch>/ (fused.ply, trajectory.txt, overlaps.png, trajectory.png, metrics.json) ·
+       {out}/compare.md, {out}/compare.png
+Done in {time.perf_counter() - t0:.0f} s.""")
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -98,8 +98,10 @@ def _check(outputs):
 
 
 def _degeneracy(centres: np.ndarray, scale: float):
+    """Centres spread less than 1 % of the viewing distance (``scale``) → coincident; a second axis under 2 % of
+    the first → collinear."""
     sv = singular_values(centres)
-    if sv[0] < 1e-3 * scale:
+    if sv[0] < 1e-2 * scale:
         return True, "overlap camera centres (near-)coincide: standstill or pure rotation", sv
     if sv[1] < 0.02 * sv[0]:
         return True, "overlap camera centres are (near-)collinear: rotation about their line is unconstrained", sv

@@ -1,0 +1,92 @@
+"""The command line end to end at a tiny size, and the demo (the README's main job) itself."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from maskattn.cli import main
+from maskattn.prior.io import read_prior_pngs
+from maskattn.recon.export import read_ply, read_tum
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli")
+    assert main(["synth", "--out", str(d / "s"), "--frames", "30", "--size", "32", "40"]) == 0
+    return d
+
+
+def test_synth_prior_reconstruct_eval_compare(synth, capsys):
+    d = synth
+    s = d / "s"
+    assert sorted(p.name for p in s.iterdir()) == ["depth.safetensors", "frames", "hands.json", "instances",
+                                                  "intrinsics.json", "names.json", "onsets.json", "trajectory_gt.txt"]
+    assert main(["prior", "--instances", str(s / "instances"), "--hands", "hand", "--onsets", str(s / "onsets.json"),
+                 "--frames", str(s / "frames"), "--out", str(d / "p")]) == 0
+    D = read_prior_pngs(d / "p" / "cumulative")
+    assert D.shape == (30, 32, 40) and D.any()
+    assert (d / "p" / "cumulative_sheet.png").exists() and (d / "p" / "footprint").is_dir()
+    for variant, masks in (("none", []), ("cumulative", ["--masks", str(d / "p" / "cumulative")])):
+        run = d / f"run-{variant}"
+        assert main(["reconstruct", "--frames", str(s / "frames"), *masks, "--variant", variant, "--chunk", "12",
+                     "--overlap", "6", "--out", str(run)]) == 0
+        pts, cols = read_ply(run / "fused.ply")
+        assert len(pts) > 100 and cols is not None
+        _, poses = read_tum(run / "trajectory.txt")
+        assert poses.shape == (30, 4, 4)
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["ate_sim3"]["rmse"] < 0.05  # against the synthetic ground truth
+        assert main(["eval", str(run), "--masks-instant", str(d / "p" / "instantaneous"),
+                     "--masks-footprint", str(d / "p" / "footprint"), "--gt", str(s / "trajectory_gt.txt"),
+                     "--max-points", "5000"]) == 0
+    out = capsys.readouterr().out
+    assert "Table 2" in out and "Table 3" in out
+    assert main(["compare", str(d / "run-none"), str(d / "run-cumulative"), "--out", str(d / "cmp.md")]) == 0
+    assert "run-cumulative" in (d / "cmp.md").read_text() and (d / "cmp.png").exists()
+    # fewer points are fused when the prior drops the dynamic ones
+    assert len(read_ply(d / "run-cumulative" / "fused.ply")[0]) < len(read_ply(d / "run-none" / "fused.ply")[0])
+
+
+def test_resume_reuses_saved_chunks(synth):
+    d = synth
+    run = d / "resume"
+    args = ["reconstruct", "--frames", str(d / "s" / "frames"), "--variant", "none", "--chunk", "12", "--overlap", "6",
+            "--out", str(run)]
+    assert main(args) == 0
+    first = (run / "chunks" / "chunk_000.safetensors").stat().st_mtime_ns
+    assert main(args) == 0
+    assert (run / "chunks" / "chunk_000.safetensors").stat().st_mtime_ns == first
+
+
+def test_bad_input_gives_a_clear_error_and_exit_code(synth, tmp_path, capsys):
+    d = synth
+    few = tmp_path / "few"
+    few.mkdir()
+    masks = read_prior_pngs(d / "p" / "cumulative")[:5] if (d / "p").exists() else np.zeros((5, 32, 40), bool)
+    from maskattn.prior.io import write_prior_pngs
+
+    write_prior_pngs(masks, few / "m")
+    code = main(["reconstruct", "--frames", str(d / "s" / "frames"), "--masks", str(few / "m"), "--chunk", "12",
+                 "--overlap", "6", "--out", str(tmp_path / "r")])
+    assert code == 2 and "30 masks, one per frame" in capsys.readouterr().err
+    assert main(["reconstruct", "--frames", str(d / "s" / "frames"), "--model", "mapanything", "--out",
+                 str(tmp_path / "r2")]) == 2
+    assert main(["prior", "--instances", str(d / "s" / "instances"), "--hands", "spoon", "--onsets",
+                 str(d / "s" / "onsets.json"), "--out", str(tmp_path / "p")]) == 2
+
+
+def test_the_demo_runs_end_to_end(tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location("demo", Path(__file__).parents[1] / "examples" / "demo.py")
+    demo = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(demo)
+    results = demo.main(["--tiny", "--out", str(tmp_path / "demo")])
+    out = capsys.readouterr().out
+    assert "largest attention weight on a masked key:        0.0" in out
+    assert (tmp_path / "demo" / "compare.md").exists()
+    for variant in ("none", "blackout", "dynamic", "cumulative"):
+        assert results[f"{variant}-dense"]["trajectory"]["ate_sim3"]["rmse"] < 0.05
