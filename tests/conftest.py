@@ -47,7 +47,9 @@ def token_grid(masks: torch.Tensor, P: int) -> torch.Tensor:
 
 
 def no_hooks_left(model: torch.nn.Module) -> bool:
-    return all(not (m._forward_hooks or m._forward_pre_hooks) for m in model.modules())
+    """No hook on any module, and torch.nn.functional's SDPA is the original builtin again."""
+    unpatched = torch.nn.functional.scaled_dot_product_attention is torch._C._nn.scaled_dot_product_attention
+    return unpatched and all(not (m._forward_hooks or m._forward_pre_hooks) for m in model.modules())
 
 
 def mode_stack_empty() -> bool:

@@ -404,3 +404,64 @@ def test_coverage_check_names_modules_never_called():
         model(images)
     session.assert_covered()
     assert "frame_blocks.0.attn" in session.summary()
+
+
+# ---------------------------------------------------------------- the fast SDPA door
+class SwitchableAttention(torch.nn.Module):
+    """SDPA by attribute or a hand-written softmax, chosen per call by a flag (like timm / UniCeption ``fused_attn``)."""
+
+    def __init__(self):
+        super().__init__()
+        self.qkv, self.fused = torch.nn.Linear(8, 24), True
+
+    def forward(self, x):
+        q, k, v = self.qkv(x).unsqueeze(1).chunk(3, dim=-1)
+        if self.fused:
+            return F.scaled_dot_product_attention(q, k, v)
+        return ((q @ k.transpose(-2, -1)) / math.sqrt(8)).softmax(-1) @ v
+
+
+class SwitchModel(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.embed = torch.nn.Conv2d(3, 8, P, P)
+        self.attention = SwitchableAttention()
+
+    def forward(self, x):
+        return self.attention(self.embed(x).flatten(2).transpose(1, 2))
+
+
+def test_fast_door_is_learned_and_a_switch_to_manual_is_still_masked():
+    torch.manual_seed(0)
+    model = SwitchModel()
+    x = torch.rand(2, 3, 16, 16)
+    masks = torch.zeros(2, 16, 16, dtype=torch.bool)
+    masks[:, :8, :8] = True
+    with mask_dynamic(model, masks) as session:
+        first = model(x)          # learns: SDPA by attribute, no softmax
+        fast = model(x)           # the fast door
+        assert F.scaled_dot_product_attention is not torch._C._nn.scaled_dot_product_attention
+        model.attention.fused = False
+        switched = model(x)       # the fast door sees no SDPA: redone under the full mode
+        again = model(x)
+    model.attention.fused = True
+    assert no_hooks_left(model)
+    assert torch.allclose(first, fast) and torch.allclose(switched, first, atol=1e-6) and torch.allclose(again, first, atol=1e-6)
+    assert session.report()[0]["calls"] >= 4
+    unmasked = model(x)
+    assert not torch.allclose(unmasked, first, atol=1e-4)  # twin: the mask did something
+
+
+def test_fast_door_passes_other_threads_calls_through():
+    q = torch.randn(1, 1, 4, 8)
+    model, images, masks = _case({}, (1, 2, 2, 2), seed=12)
+    expected = F.scaled_dot_product_attention(q, q, q)
+    with mask_dynamic(model, masks):
+        model(images)
+        model(images)  # now on the fast door: F.scaled_dot_product_attention is the dispatcher
+        out = {}
+        t = threading.Thread(target=lambda: out.setdefault("r", F.scaled_dot_product_attention(q, q, q)))
+        t.start()
+        t.join()
+        assert torch.equal(F.scaled_dot_product_attention(q, q, q), expected)  # outside any attention module
+    assert torch.equal(out["r"], expected) and no_hooks_left(model)

@@ -26,7 +26,7 @@ class AttentionInterceptor(TorchFunctionMode):
 
     def __init__(self, session, site):
         super().__init__()
-        self.session, self.site, self.seen = session, site, 0
+        self.session, self.site, self.seen, self.seen_softmax = session, site, 0, 0
 
     def __torch_function__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
@@ -37,6 +37,7 @@ class AttentionInterceptor(TorchFunctionMode):
             return self.session._sdpa(self.site, func, call)
         if func in SOFTMAX_FUNCS:
             self.seen += 1
+            self.seen_softmax += 1
             return self._softmax(func, args, kwargs)
         return func(*args, **kwargs)
 
@@ -49,10 +50,10 @@ class AttentionInterceptor(TorchFunctionMode):
                 got=f"softmax over dim={dim} of shape {tuple(getattr(x, 'shape', ()))}",
                 fix=f"pass skip=['{self.site.name}'] if this module is not attention, or report the model",
             )
-        keymask = self.session._key_mask(self.site, x.shape[0], x.shape[-1], x.device)
-        if keymask is None:
+        entry = self.session._entry(self.site, x.shape[0], x.shape[-1], x.device)
+        if entry.keymask is None:
             return func(*args, **kwargs)
-        view = keymask.view(x.shape[0], *([1] * (x.ndim - 2)), x.shape[-1])
+        view = entry.view(x.ndim, "masked")
         rest = args[1:] if args else ()
         kwargs = {k: v for k, v in kwargs.items() if k != "input"}
         weights = func(x.masked_fill(view, float("-inf")), *rest, **kwargs)

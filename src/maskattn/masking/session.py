@@ -31,7 +31,7 @@ from typing import Iterable, Mapping
 import torch
 
 from maskattn.errors import LayoutError, MaskAttnError, UnmaskableAttentionError
-from maskattn.masking import backends
+from maskattn.masking import backends, fastpath
 from maskattn.masking.adapters import Site, plan_for
 from maskattn.masking.intercept import AttentionInterceptor
 from maskattn.masking.layout import TokenLayout
@@ -47,6 +47,34 @@ def _active_sessions() -> list:
     if not hasattr(_THREAD, "sessions"):
         _THREAD.sessions = []
     return _THREAD.sessions
+
+
+@dataclass
+class _KeyMaskEntry:
+    layout: TokenLayout
+    label: str
+    keymask: torch.Tensor | None  # (rows, N) bool, True = masked; None if nothing is masked
+    n_masked: int
+    fraction: float
+    full_rows: int
+    views: dict = field(default_factory=dict)  # (ndim, kind, dtype) -> broadcast view (rows, 1…, 1, N)
+
+    def view(self, ndim: int, kind: str = "keep", dtype=None) -> torch.Tensor:
+        """The key mask shaped (rows, 1…, 1, N) for an ndim-dim call: ``keep`` (bool, True = attend),
+        ``masked`` (bool, True = masked) or ``bias`` (0 / −inf in ``dtype``); made once, then reused."""
+        k = (ndim, kind, dtype)
+        v = self.views.get(k)
+        if v is None:
+            rows, n = self.keymask.shape
+            m = self.keymask.view((rows,) + (1,) * (ndim - 2) + (n,))
+            if kind == "keep":
+                v = ~m
+            elif kind == "masked":
+                v = m
+            else:
+                v = torch.zeros(m.shape, dtype=dtype, device=m.device).masked_fill_(m, float("-inf"))
+            self.views[k] = v
+        return v
 
 
 @dataclass
@@ -107,6 +135,10 @@ class MaskSession:
         self._handles: list = []
         self._tls = threading.local()
         self._entered = False
+        # per attention module: "mode" (TorchFunctionMode), "learn" (mode now, maybe fast later) or "fast"
+        self._route = {id(s.module): ("learn" if s.door == "intercept" and fastpath.uses_functional_sdpa(s.module)
+                                      else "mode") for s in self.sites}
+        self._acquired = False
 
     # ---- set-up -------------------------------------------------------------------------------
     def _skipped(self, name: str) -> bool:
@@ -143,6 +175,9 @@ class MaskSession:
             raise MaskAttnError("a fresh mask_dynamic(...) per with-block", got="a session entered twice")
         self._entered = True
         try:
+            if "learn" in self._route.values():
+                fastpath.acquire()
+                self._acquired = True
             for site in self.sites:
                 if site.door == "attn_mask":
                     self._handles.append(site.module.register_forward_pre_hook(
@@ -150,7 +185,7 @@ class MaskSession:
                 else:
                     self._handles.append(site.module.register_forward_pre_hook(self._hook_pre_intercept(site)))
                     self._handles.append(site.module.register_forward_hook(
-                        self._hook_post_intercept(site), always_call=True))
+                        self._hook_post_intercept(site), with_kwargs=True, always_call=True))
             embeds = self.plan.patch_embeds if (self.plan.adapter != "generic" or len(self.plan.patch_embeds) == 1) else []
             for name, module in embeds:
                 self._handles.append(module.register_forward_hook(self._hook_grid(name)))
@@ -170,8 +205,13 @@ class MaskSession:
             handle.remove()
         self._handles.clear()
         for _, mode in reversed(getattr(self._tls, "stack", [])):
-            mode.__exit__(None, None, None)
+            if isinstance(mode, AttentionInterceptor):
+                mode.__exit__(None, None, None)
         self._tls.stack = []
+        fastpath.clear(self)
+        if self._acquired:
+            fastpath.release()
+            self._acquired = False
         sessions = _active_sessions()
         if self in sessions:
             sessions.remove(self)
@@ -188,21 +228,38 @@ class MaskSession:
         def pre(module, args):
             if not self._is_current():
                 return None
-            mode = AttentionInterceptor(self, site)
-            mode.__enter__()
             if not hasattr(self._tls, "stack"):
                 self._tls.stack = []
+            if self._route[id(module)] == "fast":
+                self._tls.stack.append((site, fastpath.push(self, site)))
+                return None
+            mode = AttentionInterceptor(self, site)
+            mode.__enter__()
             self._tls.stack.append((site, mode))
             return None
         return pre
 
     def _hook_post_intercept(self, site: Site):
-        def post(module, args, output):
+        def post(module, args, kwargs, output):
             stack = getattr(self._tls, "stack", [])
             if not stack or stack[-1][0] is not site:
                 return None
             _, mode = stack.pop()
-            mode.__exit__(None, None, None)
+            if isinstance(mode, fastpath.Counter):
+                fastpath.pop(self, site)
+                if mode.seen == 0 and output is not None:
+                    # the fast door saw no SDPA: redo this forward under the full mode, and keep the mode
+                    self._route[id(module)] = "mode"
+                    rerun = AttentionInterceptor(self, site)
+                    with rerun:
+                        output = module.forward(*args, **kwargs)
+                    mode = rerun
+                    if mode.seen:
+                        return output
+            else:
+                mode.__exit__(None, None, None)
+                if self._route[id(module)] == "learn" and mode.seen and not mode.seen_softmax:
+                    self._route[id(module)] = "fast"
             if mode.seen == 0 and output is not None:
                 raise UnmaskableAttentionError(
                     f"{site.name} ({type(module).__name__}): an attention module that calls "
@@ -220,11 +277,10 @@ class MaskSession:
             if x is None or x.ndim != 3:
                 raise LayoutError(f"{site.name}: hidden states (rows, tokens, channels) as its first input",
                                   got="no such tensor" if x is None else f"shape {tuple(x.shape)}")
-            keymask = self._key_mask(site, x.shape[0], x.shape[1], x.device)
-            if keymask is None:
+            entry = self._entry(site, x.shape[0], x.shape[1], x.device)
+            if entry.keymask is None:
                 return None
-            bias = torch.zeros(keymask.shape, dtype=x.dtype, device=x.device).masked_fill_(keymask, float("-inf"))
-            bias = bias.view(x.shape[0], 1, 1, x.shape[1])
+            bias = entry.view(4, "bias", x.dtype)
             given = kwargs.get(site.mask_arg)
             if given is not None:
                 given = given if given.is_floating_point() else torch.zeros_like(given, dtype=x.dtype).masked_fill(~given, float("-inf"))
@@ -283,26 +339,29 @@ class MaskSession:
             f"{hw} patch tokens per frame", got=f"{rows} rows × {n_keys} keys",
             fix="check the masks' frame count and resolution, or pass layout=TokenLayout(...)")
 
-    def _key_mask(self, site: Site, rows: int, n_keys: int, device) -> torch.Tensor | None:
-        """(rows, n_keys) bool on ``device``, True = masked; None when this call masks nothing."""
-        stats = self.stats[site.name]
-        key = (site.layout, rows, n_keys, str(device))
-        hit = self._cache.get(key)
-        if hit is None:
+    def _entry(self, site: Site, rows: int, n_keys: int, device) -> "_KeyMaskEntry":
+        """The prepared key mask of one call shape, built once per (layout, shape, device) and reused by every layer."""
+        key = (site.layout, rows, n_keys, device)
+        entry = self._cache.get(key)
+        if entry is None:
             layout = self._layout_for(site, rows, n_keys)
             keymask = layout.key_mask(self.tokens, rows, n_keys, where=site.name)
             dead = keymask.all(dim=1)
-            if bool(dead.any()):
+            full_rows = int(dead.sum())
+            if full_rows:
                 keymask = self._full_rows(site, keymask, dead)
-            hit = (layout, keymask.to(device) if bool(keymask.any()) else None, int(keymask.sum()))
+            entry = _KeyMaskEntry(layout, f"{layout.kind_of(self.tokens, rows, n_keys)} {layout}",
+                                  keymask.to(device) if bool(keymask.any()) else None, int(keymask.sum()),
+                                  float(keymask.float().mean()), full_rows)
             if site.layout is not None:
-                self._cache[key] = hit
-        layout, keymask, n_masked = hit
+                self._cache[key] = entry
+        stats = self.stats[site.name]
         stats.calls += 1
         stats.keys += rows * n_keys
-        stats.masked += n_masked
-        stats.layouts.add(f"{layout.kind_of(self.tokens, rows, n_keys)} {layout}")
-        return keymask
+        stats.masked += entry.n_masked
+        stats.unmasked_full_rows += entry.full_rows
+        stats.layouts.add(entry.label)
+        return entry
 
     def _full_rows(self, site: Site, keymask: torch.Tensor, dead: torch.Tensor) -> torch.Tensor:
         msg = (f"{site.name}: {int(dead.sum())} attention row(s) would have every key masked (a frame whose "
@@ -310,7 +369,6 @@ class MaskSession:
         if self.full_frame == "raise":
             raise MaskAttnError(msg.replace("would have", "to have at least one static key, but"),
                                 fix='pass full_frame="unmask" to leave such rows unmasked in that layer')
-        self.stats[site.name].unmasked_full_rows += int(dead.sum())
         if msg not in self.warnings:
             self.warnings.append(msg)
             warnings.warn(msg + "; their keys are left unmasked there (full_frame='unmask')", stacklevel=4)
@@ -321,21 +379,20 @@ class MaskSession:
     # ---- the masked calls ---------------------------------------------------------------------
     def _sdpa(self, site: Site, func, call: dict):
         q, k, v = call.pop("query"), call.pop("key"), call.pop("value")
-        keymask = self._key_mask(site, k.shape[0], k.shape[-2], k.device)
-        if keymask is None:
+        entry = self._entry(site, k.shape[0], k.shape[-2], k.device)
+        if entry.keymask is None:
             return func(q, k, v, **call)
+        keymask = entry.keymask
         attn_mask, is_causal = call.pop("attn_mask", None), bool(call.pop("is_causal", False))
-        stats = self.stats[site.name]
-        fraction = float(keymask.float().mean())
-        chosen = backends.choose(self.backend, k.shape[-2], fraction, attn_mask is not None or is_causal)
-        stats.backends.add(chosen)
+        model_mask = attn_mask is not None or is_causal
+        chosen = backends.choose(self.backend, k.shape[-2], entry.fraction, model_mask)
+        self.stats[site.name].backends.add(chosen)
+        keep = entry.view(k.ndim, "keep")
         if chosen == "compact":
-            out = backends.compact_sdpa(func, q, k, v, keymask, **call)
             if self.audit:
-                self._audit_sdpa(site, q, k, v, ~keymask.view((k.shape[0],) + (1,) * (k.ndim - 3) + (1, k.shape[-2])), keymask, call)
-            return out
-        keep = ~keymask.view((k.shape[0],) + (1,) * (k.ndim - 3) + (1, k.shape[-2]))
-        mask = backends.combine(keep, attn_mask, is_causal, q, k)
+                self._audit_sdpa(site, q, k, v, keep, keymask, call)
+            return backends.compact_sdpa(func, q, k, v, keymask, **call)
+        mask = backends.combine(keep, attn_mask, is_causal, q, k) if model_mask else keep
         if mask.is_floating_point() and mask.dtype != q.dtype:
             mask = mask.to(q.dtype)
         if self.audit:

@@ -27,49 +27,86 @@ _OFFSET = 1 << (_BITS - 1)
 
 
 class VoxelFusion:
-    """A streaming voxel accumulator: ``add`` points (N, 3) with colours (N, 3) uint8; read ``points()``, ``colors()``."""
+    """A streaming voxel accumulator: ``add`` points (N, 3) with colours (N, 3) uint8; read ``points()``, ``colors()``.
+
+    Each ``add`` sorts only its own points, reduces them to one sum per voxel, and merges those into the sorted
+    voxels kept so far: ``searchsorted`` finds the voxels already there (their sums grow in place) and the new
+    ones are interleaved in one pass.
+    """
 
     def __init__(self, voxel: float):
         if not voxel > 0:
             raise MaskAttnError("a positive voxel size", got=repr(voxel))
         self.voxel = float(voxel)
         self._keys = np.zeros(0, np.int64)
-        self._sum = np.zeros((0, 3))
-        self._col = np.zeros((0, 3))
-        self._count = np.zeros(0, np.int64)
+        self._data = np.zeros((7, 0))  # rows: sum x, y, z, sum r, g, b, count (one column per voxel)
         self.points_in = 0
 
     def __len__(self) -> int:
         return len(self._keys)
 
     def _encode(self, pts: np.ndarray) -> np.ndarray:
-        q = np.floor(pts / self.voxel).astype(np.int64) + _OFFSET
-        if (q < 0).any() or (q >= (1 << _BITS)).any():
+        q = pts * (1.0 / self.voxel)
+        q += _OFFSET  # positive, so truncation is floor
+        if q.size and (q.min() < 0 or q.max() >= (1 << _BITS)):
             raise MaskAttnError(f"points within ±{_OFFSET * self.voxel:.3g} of the origin at voxel {self.voxel}",
                                 got="points outside that range", fix="use a larger voxel or drop far outliers")
-        return (q[:, 0] << (2 * _BITS)) | (q[:, 1] << _BITS) | q[:, 2]
+        q = q.astype(np.int64)
+        keys = q[:, 0] << (2 * _BITS)
+        keys |= q[:, 1] << _BITS
+        keys |= q[:, 2]
+        return keys
 
     def add(self, pts: np.ndarray, colors: np.ndarray | None = None) -> None:
-        pts = np.asarray(pts, float).reshape(-1, 3)
-        if len(pts) == 0:
+        pts = np.asarray(pts).reshape(-1, 3)
+        n = len(pts)
+        if n == 0:
             return
-        cols = np.zeros_like(pts) if colors is None else np.asarray(colors, float).reshape(-1, 3)
+        if not np.isfinite(pts).all():
+            raise MaskAttnError("finite points to fuse", got="NaN or inf coordinates")
         keys = self._encode(pts)
-        keys = np.concatenate([self._keys, keys])
-        uniq, inv = np.unique(keys, return_inverse=True)
-        count = np.bincount(inv, weights=np.concatenate([self._count, np.ones(len(pts))]), minlength=len(uniq))
-        summed = np.stack([np.bincount(inv, weights=np.concatenate([self._sum[:, k], pts[:, k]]), minlength=len(uniq))
-                           for k in range(3)], 1)
-        col = np.stack([np.bincount(inv, weights=np.concatenate([self._col[:, k], cols[:, k]]), minlength=len(uniq))
-                        for k in range(3)], 1)
-        self._keys, self._sum, self._col, self._count = uniq, summed, col, count.astype(np.int64)
-        self.points_in += len(pts)
+        order = np.argsort(keys)
+        keys = keys[order]
+        starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+        new = np.empty((7, len(starts)))
+        cols = np.ascontiguousarray(pts.T, dtype=np.float64)
+        for k in range(3):
+            new[k] = np.add.reduceat(cols[k][order], starts)
+        if colors is None:
+            new[3:6] = 0
+        else:
+            c = np.ascontiguousarray(np.asarray(colors).reshape(-1, 3).T, dtype=np.float64)
+            for k in range(3):
+                new[3 + k] = np.add.reduceat(c[k][order], starts)
+        new[6] = np.diff(np.r_[starts, n])
+        self._merge(keys[starts], new)
+        self.points_in += n
+
+    def _merge(self, new_keys: np.ndarray, new: np.ndarray) -> None:
+        if not len(self._keys):
+            self._keys, self._data = new_keys, new
+            return
+        pos = np.searchsorted(self._keys, new_keys)
+        hit = pos < len(self._keys)
+        hit[hit] = self._keys[pos[hit]] == new_keys[hit]
+        self._data[:, pos[hit]] += new[:, hit]
+        miss = np.flatnonzero(~hit)
+        if miss.size:
+            # both sides are sorted: the i-th new voxel lands at its searchsorted position + i
+            total = len(self._keys) + miss.size
+            is_new = np.zeros(total, bool)
+            is_new[pos[miss] + np.arange(miss.size)] = True
+            keys = np.empty(total, np.int64)
+            keys[is_new], keys[~is_new] = new_keys[miss], self._keys
+            data = np.empty((7, total))
+            data[:, is_new], data[:, ~is_new] = new[:, miss], self._data
+            self._keys, self._data = keys, data
 
     def points(self) -> np.ndarray:
-        return self._sum / self._count[:, None]
+        return (self._data[:3] / self._data[6]).T
 
     def colors(self) -> np.ndarray:
-        return np.clip(np.round(self._col / self._count[:, None]), 0, 255).astype(np.uint8)
+        return np.clip(np.round(self._data[3:6] / self._data[6]), 0, 255).astype(np.uint8).T
 
 
 def fuse_chunks(outputs, sims, *, voxel: float | None = None, conf_quantile: float = 0.1, dynamic=None,

@@ -1,0 +1,47 @@
+"""Timing helpers for the benchmarks: A/B interleaved in one process, medians of repeated runs."""
+
+from __future__ import annotations
+
+import platform
+import statistics
+import time
+
+import torch
+
+
+def machine() -> dict:
+    import numpy
+
+    return {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(), "cpus": torch.get_num_threads(),
+            "python": platform.python_version(), "torch": torch.__version__, "numpy": numpy.__version__,
+            "date": time.strftime("%Y-%m-%d")}
+
+
+def interleaved(fns: dict, repeats: int = 15, warmup: int = 3) -> dict:
+    """Median seconds per call of each callable, calling them in turn every round (so drift hits all alike).
+
+    Also the median, over rounds, of each one's time divided by the first one's time in the same round.
+    """
+    names = list(fns)
+    for _ in range(warmup):
+        for n in names:
+            fns[n]()
+    times = {n: [] for n in names}
+    for _ in range(repeats):
+        for n in names:
+            t = time.perf_counter()
+            fns[n]()
+            times[n].append(time.perf_counter() - t)
+    base = names[0]
+    return {n: {"median_s": statistics.median(times[n]),
+                "ratio": statistics.median(a / b for a, b in zip(times[n], times[base]))} for n in names}
+
+
+def once(fn, repeats: int = 5) -> float:
+    """Median seconds of ``repeats`` calls of ``fn``."""
+    out = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return statistics.median(out)

@@ -1,0 +1,98 @@
+"""Run every benchmark and write benchmarks/results.json and the results table in benchmarks/README.md.
+
+    make bench            (or: python benchmarks/run_all.py [--quick])
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+import bench_attention  # noqa: E402
+import bench_pipeline  # noqa: E402
+
+TABLE_START, TABLE_END = "<!-- results:start -->", "<!-- results:end -->"
+
+
+def verdict(ok: bool, text: str) -> str:
+    return ("met" if ok else "**missed**") + (f" ({text})" if text else "")
+
+
+def table(att: dict, pipe: dict) -> str:
+    m = att["machine"]
+    lines = [f"Machine: {m['machine']}, {m['cpus']} CPU threads, Python {m['python']}, torch {m['torch']}, "
+             f"numpy {m['numpy']}; run {m['date']}.", "",
+             "### SDPA alone (per call; ratios are medians of per-round ratios to unmasked SDPA)", "",
+             "| B | H | N | masked | unmasked ms | raw masked SDPA | maskattn bias | maskattn compact | raw index_select |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in att["sdpa"]:
+        ix = f"{r['raw index_select']['ratio']:.3f}×" if "raw index_select" in r else "–"
+        lines.append(f"| {r['B']} | {r['H']} | {r['N']} | {r['masked']:.2f} | {1e3 * r['unmasked SDPA']['median_s']:.2f} | "
+                     f"{r['raw masked SDPA']['ratio']:.3f}× | {r['maskattn bias']['ratio']:.3f}× | "
+                     f"{r['maskattn compact']['ratio']:.3f}× | {ix} |")
+    st = att["standin"]
+    lines += ["", f"### Stand-in end to end ({st['frames']} frames of {st['patches']} patches, dim {st['dim']}, "
+              f"{st['heads']} heads, {st['masked']:.2f} of tokens masked)", "",
+              "| unmasked s | bias | compact | auto |", "|---|---|---|---|",
+              f"| {st['unmasked']['median_s']:.3f} | {st['bias']['ratio']:.3f}× | {st['compact']['ratio']:.3f}× | "
+              f"{st['auto']['ratio']:.3f}× |"]
+    h, mem = att["hooks"], att["memory"]
+    bias_vs_raw = max(r["maskattn bias"]["median_s"] / r["raw masked SDPA"]["median_s"] for r in att["sdpa"])
+    big = [r for r in att["sdpa"] if r["N"] >= 2048]
+    compact_gap = max(r["maskattn compact"]["ratio"] - (1 - r["masked"]) for r in big)
+    p = pipe
+    auto, per_call, extra = st["auto"]["ratio"], h["per_call_us"], mem["extra_bytes"]
+    fps, fps_nh = p["prior"]["frames_per_s"], p["prior"]["frames_per_s_near_hand"]
+    centres, dense = p["stitch"]["centers_40_chunks_s"], p["stitch"]["dense_per_transition_s"]
+    fusion, synth = p["fusion"]["points_per_s"], p["synthetic"]["seconds"]
+    fusion_surface = p["fusion"]["surface_points_per_s"]
+    rows = [
+        ("bias path ≤ 1.02× PyTorch's own masked SDPA", f"worst {bias_vs_raw:.3f}×",
+         verdict(bias_vs_raw <= 1.02, f"{100 * (bias_vs_raw - 1):+.1f}%")),
+        ("compact ≤ (1 − f) + 0.05 of unmasked, N ≥ 2048", f"worst margin {compact_gap:+.3f} over (1 − f)",
+         verdict(compact_gap <= 0.05, f"{compact_gap - 0.05:+.3f} vs the allowance")),
+        ("stand-in masked forward with auto ≤ 1.00× unmasked at f≈0.17", f"{auto:.3f}×",
+         verdict(auto <= 1.0, f"{100 * (auto - 1):+.1f}%")),
+        ("hook cost ≤ 20 µs per attention call",
+         f"{per_call:.1f} µs (+{h['masked_kernel_extra_us']:.1f} µs that PyTorch's masked kernel costs itself; "
+         f"block set-up {h['block_setup_us']:.0f} µs, once)",
+         verdict(per_call <= 20, f"{per_call - 20:+.1f} µs")),
+        ("extra peak memory ≤ 1 MB at N = 16 k", f"{extra / 1e6:.3f} MB allocated by masking (torch profiler)",
+         verdict(extra <= 1e6, f"{extra / 1e6:.3f} MB")),
+        ("D_t ≥ 100 frames/s at 1408², 10 instances, one core", f"{fps:.0f} fps; {fps_nh:.0f} fps with the near-hand filter",
+         verdict(fps >= 100, "filter off")),
+        ("stitch 40 chunks by centres < 0.2 s", f"{centres:.3f} s", verdict(centres < 0.2, "")),
+        ("dense Sim(3), 90 × 37×37 points, 5 IRLS < 0.3 s per transition", f"{dense:.3f} s", verdict(dense < 0.3, "")),
+        ("fusion ≥ 10 M points/s (surface-like map)", f"{fusion_surface / 1e6:.2f} M/s",
+         verdict(fusion_surface >= 1e7, f"{fusion_surface / 1e7:.2f}× of the target")),
+        ("fusion ≥ 10 M points/s (uniform points, nearly every voxel new)", f"{fusion / 1e6:.2f} M/s",
+         verdict(fusion >= 1e7, f"{fusion / 1e7:.2f}× of the target")),
+        ("synthetic: 120 frames at 128² in a few seconds", f"{synth:.2f} s", verdict(synth < 5, "")),
+    ]
+    lines += ["", "### Targets", "", "| target | measured | verdict |", "|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    quick = "--quick" in sys.argv
+    att, pipe = bench_attention.main(quick), bench_pipeline.main(quick)
+    (HERE / "results.json").write_text(json.dumps({"attention": att, "pipeline": pipe}, indent=1))
+    md = table(att, pipe)
+    readme = HERE / "README.md"
+    text = readme.read_text() if readme.exists() else ""
+    if TABLE_START in text:
+        head, rest = text.split(TABLE_START, 1)
+        text = head + TABLE_START + "\n" + md + "\n" + TABLE_END + rest.split(TABLE_END, 1)[1]
+    else:
+        text += f"\n{TABLE_START}\n{md}\n{TABLE_END}\n"
+    readme.write_text(text)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
