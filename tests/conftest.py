@@ -106,3 +106,17 @@ class WeightSpy(torch.overrides.TorchFunctionMode):
         on = w.detach().masked_select(km.view(w.shape[0], *([1] * (w.ndim - 2)), w.shape[-1]).expand_as(w))
         if on.numel():
             self.max_on_dynamic.append(float(on.max()))
+
+
+def masked_twin_runs(model, masks, run, inputs, changed, spy, **mask_kw):
+    """``run(inputs)`` (seen by ``spy``) and ``run(changed)`` inside one mask_dynamic block, then both again
+    without it — the masked pair for the guarantee, the plain pair for its twin."""
+    from maskattn import mask_dynamic
+
+    with torch.no_grad():
+        with mask_dynamic(model, masks, **mask_kw) as session:
+            with spy:
+                a = run(inputs)
+            b = run(changed)
+        plain_a, plain_b = run(inputs), run(changed)
+    return session, a, b, plain_a, plain_b

@@ -41,7 +41,15 @@ def test_replayed_masks_cover_every_pixel_the_image_resize_touches(hw, seed):
     assert ours.mean() < 0.9 or mask.mean() > 0.005
 
 
-def test_mapanything_adapter_on_the_real_model():
-    pytest.importorskip("mapanything", reason="mapanything is not on PyPI and is not installed here")
-    pytest.skip("needs MapAnything weights or its hub DINOv2 repo; the encoder and info-sharing blocks it is "
-                "made of are tested in test_real_models.py and test_uniception_encoder.py")
+def test_upstream_mapanything_still_has_what_the_adapter_relies_on():
+    """Where mapanything is importable: its model still has ``encoder`` and ``info_sharing`` built from UniCeption and
+    passes per-view registers and a scale token to the info-sharing input (the layout the adapter reads)."""
+    ma = pytest.importorskip("mapanything.models", reason="mapanything is not on PyPI and is not installed here")
+    import inspect
+
+    from maskattn.masking.adapters import mapanything as adapter
+
+    source = inspect.getsource(ma.MapAnything)
+    for needle in ("self.encoder", "self.info_sharing", "additional_input_tokens_per_view", "additional_input_tokens"):
+        assert needle in source, needle
+    assert type(ma.MapAnything).__module__ and ma.MapAnything.__module__.startswith("mapanything.")

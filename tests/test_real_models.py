@@ -17,7 +17,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from maskattn import mask_dynamic
-from tests.conftest import WeightSpy, no_hooks_left, oracle_key_mask, perturb, random_masks, token_grid
+from tests.conftest import (WeightSpy, masked_twin_runs, no_hooks_left, oracle_key_mask, perturb, random_masks,
+                            token_grid)
 
 timm = pytest.importorskip("timm", reason="timm (needs torchvision) is not installed")
 transformers = pytest.importorskip("transformers", reason="transformers is not installed")
@@ -94,12 +95,7 @@ def test_frame_models_zero_weight_and_static_tokens_bit_identical(name, shape, s
     tok = token_grid(masks, P)
     other = perturb(images, masks, seed + 1)
     spy = WeightSpy(lambda rows, n: oracle_key_mask(tok, rows, n, prefix=prefix))
-    with torch.no_grad():
-        with mask_dynamic(model, masks) as session:
-            with spy:
-                a = run(images)
-            b = run(other)
-        plain_a, plain_b = run(images), run(other)
+    session, a, b, plain_a, plain_b = masked_twin_runs(model, masks, run, images, other, spy)
     static = torch.cat([torch.ones(1, S, prefix, dtype=torch.bool), ~tok.flatten(2)], dim=2)[0]  # (S, T)
     assert torch.equal(a[static], b[static])
     assert not torch.equal(plain_a[static], plain_b[static])  # twin: the same change moves them unmasked
@@ -177,13 +173,8 @@ def test_uniception_transformers(kind, fused, extra):
 
     changed = [torch.where(tok[:, v].unsqueeze(1), torch.randn(B, 16, h, w, generator=g) * 5, feats[v]) for v in range(V)]
     spy = WeightSpy(lambda rows, n: oracle_key_mask(tok, rows, n, suffix=extra[0], global_end=extra[1]))
-    with torch.no_grad():
-        with mask_dynamic(model, tok, patch_size=1) as session:
-            with spy:
-                a, out_a = run(feats)
-            b, out_b = run(changed)
-        plain_a, _ = run(feats)
-        plain_b, _ = run(changed)
+    session, (a, out_a), (b, out_b), (plain_a, _), (plain_b, _) = masked_twin_runs(model, tok, run, feats, changed, spy,
+                                                                                     patch_size=1)
     static = (~tok).unsqueeze(2).expand_as(a)
     assert torch.equal(a[static], b[static])
     assert not torch.equal(plain_a[static], plain_b[static])

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 import torch
 
-from maskattn import mask_dynamic
-from tests.conftest import WeightSpy, no_hooks_left, oracle_key_mask, perturb, random_masks, token_grid
+from tests.conftest import (WeightSpy, masked_twin_runs, no_hooks_left, oracle_key_mask, perturb, random_masks,
+                            token_grid)
 
 pytest.importorskip("uniception.models.encoders.dinov2", reason="uniception is not installed")
 pytest.importorskip("dinov2.models.vision_transformer", reason="the dinov2 package (PyPI) is not installed")
@@ -77,13 +77,7 @@ def test_uniception_dinov2_encoder(encoder):
 
     other = perturb(images, masks, 1)
     spy = WeightSpy(lambda rows, n: oracle_key_mask(tok, rows, n, prefix=1))
-    with torch.no_grad():
-        with mask_dynamic(encoder, masks) as session:
-            with spy:
-                fa, ra = run(images)
-            fb, rb = run(other)
-        pa, _ = run(images)
-        pb, _ = run(other)
+    session, (fa, ra), (fb, rb), (pa, _), (pb, _) = masked_twin_runs(encoder, masks, run, images, other, spy)
     static = (~tok[0]).unsqueeze(1).expand_as(fa)  # (S, C, h, w)
     assert torch.equal(fa[static], fb[static]) and torch.equal(ra, rb)
     assert not torch.equal(pa[static], pb[static])  # twin
@@ -146,13 +140,7 @@ def test_mapanything_adapter_on_mapanything_wiring(encoder):
 
     spy = WeightSpy(oracle)
     run = lambda imgs: model([imgs[:, v] for v in range(V)])  # noqa: E731
-    with torch.no_grad():
-        with mask_dynamic(model, masks) as session:
-            with spy:
-                fa, sa = run(images)
-            fb, sb = run(other)
-        pa, _ = run(images)
-        pb, _ = run(other)
+    session, (fa, sa), (fb, sb), (pa, _), (pb, _) = masked_twin_runs(model, masks, run, images, other, spy)
     static = (~tok).unsqueeze(2).expand_as(fa)
     assert session.plan.adapter == "mapanything"
     assert torch.equal(fa[static], fb[static]) and torch.equal(sa, sb)
