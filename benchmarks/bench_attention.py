@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import interleaved, machine  # noqa: E402
+from common import interleaved, machine, paired_ratio  # noqa: E402
 
 from maskattn import TokenLayout, mask_dynamic  # noqa: E402
 from maskattn.testing import TinyReconstructor  # noqa: E402
@@ -71,6 +71,7 @@ def sdpa_case(B, H, N, D, f, prefix=0, S=1, seed=0):
 
     fns = {
         "unmasked SDPA": repeat(lambda: sdpa(q, k, v)),
+        "unmasked SDPA again": repeat(lambda: sdpa(q, k, v)),  # A/A control: the noise floor of this machine
         "raw masked SDPA": repeat(lambda: sdpa(q, k, v, attn_mask=keep)),
         "maskattn bias": ours("bias"),
         "maskattn compact": ours("compact"),
@@ -89,6 +90,12 @@ def bench_sdpa(repeats):
         res = interleaved(fns, repeats=repeats)
         for r in res.values():
             r["median_s"] /= 10  # per call
+        res["bias_vs_raw"] = paired_ratio(res["maskattn bias"], res["raw masked SDPA"])
+        if "raw index_select" in res:
+            res["compact_vs_index_select"] = paired_ratio(res["maskattn compact"], res["raw index_select"])
+        for r in res.values():
+            if isinstance(r, dict):
+                r.pop("times", None)
         rows.append({"B": B, "H": H, "N": N, "D": D, "masked": round(frac, 3), **res})
     return rows
 
@@ -114,6 +121,8 @@ def bench_standin(repeats):
 
     res = interleaved({"unmasked": plain, "bias": masked("bias"), "compact": masked("compact"), "auto": masked("auto")},
                       repeats=repeats)
+    for r in res.values():
+        r.pop("times", None)
     return {"frames": 16, "patches": "16x16", "dim": 384, "heads": 6, "masked": round(float(tok.float().mean()), 3), **res}
 
 

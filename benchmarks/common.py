@@ -33,8 +33,13 @@ def interleaved(fns: dict, repeats: int = 15, warmup: int = 3) -> dict:
             fns[n]()
             times[n].append(time.perf_counter() - t)
     base = names[0]
-    return {n: {"median_s": statistics.median(times[n]),
+    return {n: {"median_s": statistics.median(times[n]), "times": times[n],
                 "ratio": statistics.median(a / b for a, b in zip(times[n], times[base]))} for n in names}
+
+
+def paired_ratio(a: dict, b: dict) -> float:
+    """Median over rounds of a's time / b's time in the same round (two entries of ``interleaved``)."""
+    return statistics.median(x / y for x, y in zip(a["times"], b["times"]))
 
 
 def once(fn, repeats: int = 5) -> float:

@@ -27,13 +27,15 @@ def table(att: dict, pipe: dict) -> str:
     lines = [f"Machine: {m['machine']}, {m['cpus']} CPU threads, Python {m['python']}, torch {m['torch']}, "
              f"numpy {m['numpy']}; run {m['date']}.", "",
              "### SDPA alone (per call; ratios are medians of per-round ratios to unmasked SDPA)", "",
-             "| B | H | N | masked | unmasked ms | raw masked SDPA | maskattn bias | maskattn compact | raw index_select |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| B | H | N | masked | unmasked ms | A/A control | raw masked SDPA | maskattn bias | maskattn compact | raw index_select | bias ÷ raw masked | compact ÷ index_select |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in att["sdpa"]:
         ix = f"{r['raw index_select']['ratio']:.3f}×" if "raw index_select" in r else "–"
+        cx = f"{r['compact_vs_index_select']:.3f}×" if "compact_vs_index_select" in r else "–"
         lines.append(f"| {r['B']} | {r['H']} | {r['N']} | {r['masked']:.2f} | {1e3 * r['unmasked SDPA']['median_s']:.2f} | "
-                     f"{r['raw masked SDPA']['ratio']:.3f}× | {r['maskattn bias']['ratio']:.3f}× | "
-                     f"{r['maskattn compact']['ratio']:.3f}× | {ix} |")
+                     f"{r['unmasked SDPA again']['ratio']:.3f}× | {r['raw masked SDPA']['ratio']:.3f}× | "
+                     f"{r['maskattn bias']['ratio']:.3f}× | {r['maskattn compact']['ratio']:.3f}× | {ix} | "
+                     f"{r['bias_vs_raw']:.3f}× | {cx} |")
     st = att["standin"]
     lines += ["", f"### Stand-in end to end ({st['frames']} frames of {st['patches']} patches, dim {st['dim']}, "
               f"{st['heads']} heads, {st['masked']:.2f} of tokens masked)", "",
@@ -41,7 +43,8 @@ def table(att: dict, pipe: dict) -> str:
               f"| {st['unmasked']['median_s']:.3f} | {st['bias']['ratio']:.3f}× | {st['compact']['ratio']:.3f}× | "
               f"{st['auto']['ratio']:.3f}× |"]
     h, mem = att["hooks"], att["memory"]
-    bias_vs_raw = max(r["maskattn bias"]["median_s"] / r["raw masked SDPA"]["median_s"] for r in att["sdpa"])
+    bias_vs_raw = max(r["bias_vs_raw"] for r in att["sdpa"])
+    noise = max(abs(r["unmasked SDPA again"]["ratio"] - 1) for r in att["sdpa"])
     big = [r for r in att["sdpa"] if r["N"] >= 2048]
     compact_gap = max(r["maskattn compact"]["ratio"] - (1 - r["masked"]) for r in big)
     p = pipe
@@ -51,7 +54,7 @@ def table(att: dict, pipe: dict) -> str:
     fusion, synth = p["fusion"]["points_per_s"], p["synthetic"]["seconds"]
     fusion_surface = p["fusion"]["surface_points_per_s"]
     rows = [
-        ("bias path ≤ 1.02× PyTorch's own masked SDPA", f"worst {bias_vs_raw:.3f}×",
+        ("bias path ≤ 1.02× PyTorch's own masked SDPA", f"worst {bias_vs_raw:.3f}× (A/A control: ±{100 * noise:.1f}%)",
          verdict(bias_vs_raw <= 1.02, f"{100 * (bias_vs_raw - 1):+.1f}%")),
         ("compact ≤ (1 − f) + 0.05 of unmasked, N ≥ 2048", f"worst margin {compact_gap:+.3f} over (1 − f)",
          verdict(compact_gap <= 0.05, f"{compact_gap - 0.05:+.3f} vs the allowance")),

@@ -47,8 +47,6 @@ def test_upstream_mapanything_still_has_what_the_adapter_relies_on():
     ma = pytest.importorskip("mapanything.models", reason="mapanything is not on PyPI and is not installed here")
     import inspect
 
-    from maskattn.masking.adapters import mapanything as adapter
-
     source = inspect.getsource(ma.MapAnything)
     for needle in ("self.encoder", "self.info_sharing", "additional_input_tokens_per_view", "additional_input_tokens"):
         assert needle in source, needle

@@ -80,10 +80,12 @@ def test_prior_properties(seed, T):
     for tid, ((start, _),) in windows.items():
         for t in range(start, T):
             assert not (inst[t][tid] & ~priors["cumulative"][t]).any()
-    # the near-hand filter keeps more with a larger r and less with a larger tau
-    kept = lambda r, tau: dynamic_prior(inst, {1, 2}, windows, near_hand=(r, tau)).sum()  # noqa: E731
-    assert kept(0, 0.5) <= kept(2, 0.5) <= kept(5, 0.5)
-    assert kept(2, 0.9) <= kept(2, 0.5) <= kept(2, 0.1)
+    # the near-hand filter's kept set grows with r and shrinks with tau (pixel-wise inclusion)
+    kept = lambda r, tau: dynamic_prior(inst, {1, 2}, windows, near_hand=(r, tau))  # noqa: E731
+    subset = lambda a, b: not (a & ~b).any()  # noqa: E731
+    assert subset(kept(0, 0.5), kept(2, 0.5)) and subset(kept(2, 0.5), kept(5, 0.5))
+    assert subset(kept(2, 0.9), kept(2, 0.5)) and subset(kept(2, 0.5), kept(2, 0.1))
+    assert subset(kept(2, 0.5), priors["cumulative"])
 
 
 def test_evaluation_masks():

@@ -158,7 +158,7 @@ def cmd_eval(args) -> None:
     frames, cam = read_poses(Path(args.run) / "trajectory.safetensors")
     gt = read_tum(args.gt)[1] if args.gt else None
     m = evaluate(outputs, sims, instantaneous=inst, footprint=foot, gt=gt, frames=frames, cam2world=cam,
-                 max_points=args.max_points)
+                 max_points=args.max_points, progress=_progress("metrics"))
     write_json(Path(args.run) / "metrics.json", m)
     print(format_tables({Path(args.run).name: m}))
 

@@ -30,22 +30,26 @@ TABLE3 = ("C_den", "C_occ", "C_od", "naive_fraction", "coverage")
 
 
 def evaluate(outputs, sims, *, instantaneous=None, footprint=None, static_from: str = "footprint", gt=None,
-             frames=None, cam2world=None, rho: bool = True, max_points: int = 100000) -> dict:
-    """Every metric of one run. ``gt`` (N, 4, 4) with the stitched ``frames`` / ``cam2world`` adds ATE / RPE."""
+             frames=None, cam2world=None, rho: bool = True, max_points: int = 100000, progress=None) -> dict:
+    """Every metric of one run. ``gt`` (N, 4, 4) with the stitched ``frames`` / ``cam2world`` adds ATE / RPE.
+    ``progress``: an optional wrapper (e.g. tqdm) around the metric steps."""
     static_masks = footprint if static_from == "footprint" else instantaneous
-    e = centre_residuals(outputs, sims)
-    b = geometry_consistency(outputs, sims, static_masks)
-    d = depth_coverage(outputs, static_masks)
+    steps = [("E", lambda: centre_residuals(outputs, sims)),
+             ("B", lambda: geometry_consistency(outputs, sims, static_masks)),
+             ("D", lambda: depth_coverage(outputs, static_masks))]
+    for name, masks in (("instantaneous", instantaneous), ("footprint", footprint)):
+        if masks is not None:
+            steps.append((f"C {name}", lambda m=masks: contamination(outputs, m, max_points=max_points)))
+            if rho:
+                steps.append((f"A {name}", lambda m=masks: multi_surface_ratio(outputs, m, max_points=max_points)))
+    got = {name: fn() for name, fn in (steps if progress is None else progress(steps))}
+    e, b, d = got["E"], got["B"], got["D"]
     table2 = {"e_cen_mean": e["mean"], "e_cen_median": e["median"], "B_all": b["B_all"],
               "B_static": b.get("B_static", float("nan")), "D_all": d["D_all"],
               "D_static": d.get("D_static", float("nan")), "D_dyn": d.get("D_dyn", float("nan")),
               "s_mean": scale_stability(sims), "static_from": static_from}
-    table3 = {}
-    for name, masks in (("instantaneous", instantaneous), ("footprint", footprint)):
-        if masks is not None:
-            table3[name] = contamination(outputs, masks, max_points=max_points)
-            if rho:
-                table3[name].update(multi_surface_ratio(outputs, masks, max_points=max_points))
+    table3 = {name: {**got[f"C {name}"], **got.get(f"A {name}", {})}
+              for name in ("instantaneous", "footprint") if f"C {name}" in got}
     result = {"table2": table2, "table3": table3, "e_cen_per_transition": e["per_transition"]}
     if gt is not None and frames is not None and cam2world is not None:
         from maskattn.metrics.trajectory import ate, rpe
