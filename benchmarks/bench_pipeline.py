@@ -62,10 +62,20 @@ def bench_stitch():
     return {"centers_40_chunks_s": centres, "dense_per_transition_s": dense, "dense_points": 90 * 37 * 37}
 
 
+def _depth_map_points(n):
+    """~n points back-projected from synthetic depth maps, in pixel order — what ``fuse_chunks`` feeds the fusion."""
+    seq = synthetic_sequence(24, (392, 518), seed=0, motion="walk")
+    pts = np.concatenate([backproject(seq.depth[t].astype(float), seq.intrinsics, seq.cam2world[t]).reshape(-1, 3)
+                          for t in range(24)])
+    reps = -(-n // len(pts))
+    return np.concatenate([pts] * reps)[:n]
+
+
 def bench_fusion(n=10_000_000):
-    """Two clouds of ``n`` coloured points fed in 10 chunks: uniform in a 10 m cube at 5 cm voxels (nearly every
-    voxel new: the worst case) and a surface-like map (walls of a 10 m room with 1 cm noise at 2 cm voxels,
-    what a fused static map looks like)."""
+    """``n`` coloured points fed in 10 parts: from depth maps in pixel order at 2 cm voxels (what fusion gets
+    in the pipeline: 24 synthetic frames at 518×392, repeated), uniform in a 10 m cube at 5 cm voxels in random
+    order (nearly every voxel new: the worst case), and a surface-like map in random order (walls of a 10 m room
+    with 1 cm noise at 2 cm voxels)."""
     rng = np.random.default_rng(0)
     cols = rng.integers(0, 255, size=(n, 3), dtype=np.uint8)
     uniform = rng.uniform(-5, 5, size=(n, 3))
@@ -82,7 +92,8 @@ def bench_fusion(n=10_000_000):
         return go
 
     return {"points": n, "points_per_s": n / once(run(uniform, 0.05), repeats=2),
-            "surface_points_per_s": n / once(run(surface, 0.02), repeats=2)}
+            "surface_points_per_s": n / once(run(surface, 0.02), repeats=2),
+            "depth_map_points_per_s": n / once(run(_depth_map_points(n), 0.02), repeats=2)}
 
 
 def bench_synthetic():

@@ -52,7 +52,7 @@ def table(att: dict, pipe: dict) -> str:
     fps, fps_nh = p["prior"]["frames_per_s"], p["prior"]["frames_per_s_near_hand"]
     centres, dense = p["stitch"]["centers_40_chunks_s"], p["stitch"]["dense_per_transition_s"]
     fusion, synth = p["fusion"]["points_per_s"], p["synthetic"]["seconds"]
-    fusion_surface = p["fusion"]["surface_points_per_s"]
+    fusion_surface, fusion_depth = p["fusion"]["surface_points_per_s"], p["fusion"]["depth_map_points_per_s"]
     rows = [
         ("bias path ≤ 1.02× PyTorch's own masked SDPA", f"worst {bias_vs_raw:.3f}× (A/A control: ±{100 * noise:.1f}%)",
          verdict(bias_vs_raw <= 1.02, f"{100 * (bias_vs_raw - 1):+.1f}%")),
@@ -70,7 +70,9 @@ def table(att: dict, pipe: dict) -> str:
          verdict(fps >= 100, "filter off")),
         ("stitch 40 chunks by centres < 0.2 s", f"{centres:.3f} s", verdict(centres < 0.2, "")),
         ("dense Sim(3), 90 × 37×37 points, 5 IRLS < 0.3 s per transition", f"{dense:.3f} s", verdict(dense < 0.3, "")),
-        ("fusion ≥ 10 M points/s (surface-like map)", f"{fusion_surface / 1e6:.2f} M/s",
+        ("fusion ≥ 10 M points/s (depth-map points in pixel order, as in the pipeline)", f"{fusion_depth / 1e6:.2f} M/s",
+         verdict(fusion_depth >= 1e7, f"{fusion_depth / 1e7:.2f}× of the target")),
+        ("fusion ≥ 10 M points/s (surface-like map, random order)", f"{fusion_surface / 1e6:.2f} M/s",
          verdict(fusion_surface >= 1e7, f"{fusion_surface / 1e7:.2f}× of the target")),
         ("fusion ≥ 10 M points/s (uniform points, nearly every voxel new)", f"{fusion / 1e6:.2f} M/s",
          verdict(fusion >= 1e7, f"{fusion / 1e7:.2f}× of the target")),

@@ -29,9 +29,11 @@ _OFFSET = 1 << (_BITS - 1)
 class VoxelFusion:
     """A streaming voxel accumulator: ``add`` points (N, 3) with colours (N, 3) uint8; read ``points()``, ``colors()``.
 
-    Each ``add`` sorts only its own points, reduces them to one sum per voxel, and merges those into the sorted
-    voxels kept so far: ``searchsorted`` finds the voxels already there (their sums grow in place) and the new
-    ones are interleaved in one pass.
+    Each ``add`` first sums runs of consecutive points that fall in the same voxel (points from a depth map
+    arrive in pixel order, and neighbouring pixels share voxels: this shrinks the work without any sort),
+    then sorts what is left, reduces it to one sum per voxel, and merges those into the sorted voxels kept so
+    far: ``searchsorted`` finds the voxels already there (their sums grow in place) and the new ones are
+    interleaved in one pass.
     """
 
     def __init__(self, voxel: float):
@@ -65,20 +67,21 @@ class VoxelFusion:
         if not np.isfinite(pts).all():
             raise MaskAttnError("finite points to fuse", got="NaN or inf coordinates")
         keys = self._encode(pts)
+        # per-add partial sums in float32 (points are float32 model outputs; a voxel's partial sum stays
+        # far inside float32 precision), accumulated across adds in float64
+        data = np.empty((6, n), np.float32)
+        data[:3] = pts.T
+        data[3:6] = 0 if colors is None else np.asarray(colors).reshape(-1, 3).T
+        count = None
+        runs = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])  # consecutive points in one voxel
+        if len(runs) < 0.9 * n:
+            keys, data, count = keys[runs], np.add.reduceat(data, runs, axis=1), np.diff(np.r_[runs, n])
         order = np.argsort(keys)
         keys = keys[order]
         starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
         new = np.empty((7, len(starts)))
-        cols = np.ascontiguousarray(pts.T, dtype=np.float64)
-        for k in range(3):
-            new[k] = np.add.reduceat(cols[k][order], starts)
-        if colors is None:
-            new[3:6] = 0
-        else:
-            c = np.ascontiguousarray(np.asarray(colors).reshape(-1, 3).T, dtype=np.float64)
-            for k in range(3):
-                new[3 + k] = np.add.reduceat(c[k][order], starts)
-        new[6] = np.diff(np.r_[starts, n])
+        new[:6] = np.add.reduceat(data[:, order], starts, axis=1)
+        new[6] = np.diff(np.r_[starts, len(keys)]) if count is None else np.add.reduceat(count[order], starts)
         self._merge(keys[starts], new)
         self.points_in += n
 
