@@ -13,10 +13,10 @@ Example::
     >>> model = TinyReconstructor()
     >>> images = torch.rand(1, 4, 3, 56, 56)
     >>> masks = torch.zeros(1, 4, 56, 56, dtype=torch.bool); masks[:, :, :14, :14] = True
-    >>> with mask_dynamic(model, masks) as session:
+    >>> with mask_dynamic(model, masks, audit=True) as session:
     ...     out = model(images)
-    >>> session.max_masked_weight() == 0.0 or session.max_masked_weight() is None
-    True
+    >>> session.max_masked_weight()                     # the largest attention weight on a masked key
+    0.0
 
 The other doors: ``maskattn.tokens`` (pixels → token grid), ``maskattn.prior`` (the dynamic
 prior D_t), ``maskattn.recon`` (chunks, Sim(3) stitching, fusion), ``maskattn.metrics`` and
