@@ -465,3 +465,43 @@ def test_fast_door_passes_other_threads_calls_through():
         t.join()
         assert torch.equal(F.scaled_dot_product_attention(q, q, q), expected)  # outside any attention module
     assert torch.equal(out["r"], expected) and no_hooks_left(model)
+
+
+from torch.nn.functional import scaled_dot_product_attention as imported_sdpa  # noqa: E402
+
+_REFERENCES = {
+    "F attribute": lambda q, k, v: F.scaled_dot_product_attention(q, k, v),
+    "imported name": lambda q, k, v: imported_sdpa(q, k, v),
+    "torch._C._nn": lambda q, k, v: torch._C._nn.scaled_dot_product_attention(q, k, v),
+    "F.softmax by hand": lambda q, k, v: F.softmax(q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1]), dim=-1) @ v,
+    "torch.softmax by hand": lambda q, k, v: torch.softmax(q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1]), -1) @ v,
+}
+
+
+class ReferencedAttention(torch.nn.Module):
+    def __init__(self, how):
+        super().__init__()
+        self.qkv, self.how = torch.nn.Linear(8, 24), how
+
+    def forward(self, x):
+        q, k, v = self.qkv(x).unsqueeze(1).chunk(3, dim=-1)
+        return _REFERENCES[self.how](q, k, v)
+
+
+@pytest.mark.parametrize("how", sorted(_REFERENCES))
+def test_every_way_of_calling_attention_is_masked(how):
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(torch.nn.Conv2d(3, 8, P, P), torch.nn.Flatten(2), Transpose(), ReferencedAttention(how))
+    x = torch.rand(2, 3, 16, 16)
+    masks = torch.zeros(2, 16, 16, dtype=torch.bool)
+    masks[:, 8:, :8] = True  # token 2 of each frame
+    q, k, v = model[3].qkv(model[:3](x)).unsqueeze(1).chunk(3, dim=-1)
+    keep = torch.ones(2, 1, 1, 4, dtype=torch.bool)
+    keep[..., 2] = False
+    expected = F.scaled_dot_product_attention(q, k, v, attn_mask=keep)
+    with torch.no_grad(), mask_dynamic(model, masks) as session:
+        outs = [model(x) for _ in range(3)]  # the first call may teach the fast door; all must be masked
+    for out in outs:
+        assert torch.allclose(out, expected, atol=1e-6)
+    assert session.report()[0]["calls"] == 3 and no_hooks_left(model)
+    assert not torch.allclose(model(x), expected, atol=1e-4)  # twin
