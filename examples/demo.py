@@ -16,7 +16,6 @@ import runpy
 import time
 from pathlib import Path
 
-import numpy as np
 
 
 def main(argv=None) -> dict:
@@ -24,7 +23,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", default="runs/demo")
     ap.add_argument("--tiny", action="store_true", help="a few seconds' version (used by the tests)")
     args = ap.parse_args(argv)
-    from maskattn.metrics import ate, evaluate, format_tables
+    from maskattn.metrics import evaluate, format_tables
     from maskattn.metrics.plots import plot_comparison
     from maskattn.prior import dynamic_prior, evaluation_masks
     from maskattn.prior.io import write_prior_pngs
@@ -57,7 +56,7 @@ def main(argv=None) -> dict:
     print(f"\n[4/4] chunked reconstruction (K={chunk}, O={overlap}) with the chunk simulator, per variant")
     results = {}
     recon = SimulatedReconstructor(seq, noise=0.5, seed=1)
-    for variant, (suppression, prior_mode) in VARIANTS.items():
+    for variant, (_, prior_mode) in VARIANTS.items():
         for method in ("centers", "dense"):
             name = f"{variant}-{method}"
             masks = None if prior_mode is None else priors[prior_mode]

@@ -10,7 +10,6 @@ from hypothesis import strategies as st
 from maskattn import MaskAttnError
 from maskattn.metrics import ate
 from maskattn.recon import ChunkOutput, plan_chunks, stitch, umeyama
-from maskattn.recon.sim3 import apply_sim3
 from maskattn.testing import simulate_chunk_outputs, synthetic_sequence
 from maskattn.testing.simulate import random_rotation
 

@@ -48,7 +48,7 @@ def atomic_dir(path, overwrite: bool = False):
     """
     path = Path(path)
     if path.exists() and any(path.iterdir()) and not overwrite:
-        raise MaskAttnError(f"an empty or new output folder", got=f"{path} with files in it",
+        raise MaskAttnError("an empty or new output folder", got=f"{path} with files in it",
                             fix="choose another --out, or pass overwrite=True / --overwrite")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent))

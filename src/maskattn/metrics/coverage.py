@@ -13,7 +13,6 @@ Example::
 
 from __future__ import annotations
 
-import numpy as np
 
 from maskattn.metrics._common import check_masks, frame_mask
 

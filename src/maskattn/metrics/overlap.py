@@ -36,7 +36,7 @@ def _pairs(outputs):
 def centre_residuals(outputs, sims) -> dict:
     """(E) e_cen per transition c→c+1: RMS over overlap frames of ‖S_c(c_t^(c)) − S_{c+1}(c_t^(c+1))‖ (eq. 19)."""
     per = []
-    for c, a, b, frames, ia, ib in _pairs(outputs):
+    for c, a, b, _, ia, ib in _pairs(outputs):
         ca = apply_sim3(sims[c], a.cam2world[ia, :3, 3])
         cb = apply_sim3(sims[c + 1], b.cam2world[ib, :3, 3])
         per.append(float(np.sqrt(np.mean(np.sum((ca - cb) ** 2, axis=1)))))

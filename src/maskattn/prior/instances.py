@@ -97,7 +97,7 @@ class InstanceMasks:
                 continue
             hits = {tid for tid, name in self.names.items() if str(item).lower() in name.lower()}
             if not hits:
-                raise MaskAttnError(f"a category name matching a track", got=repr(item),
+                raise MaskAttnError("a category name matching a track", got=repr(item),
                                     fix=f"use one of {sorted(set(self.names.values()))} or numeric ids")
             out |= hits
         return out

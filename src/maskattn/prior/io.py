@@ -60,7 +60,7 @@ def _open_png(path: Path):
         img = Image.open(path)
         img.load()
     except Exception as err:
-        raise MaskAttnError(f"a readable PNG", got=f"{path}: {err}") from err
+        raise MaskAttnError("a readable PNG", got=f"{path}: {err}") from err
     return img
 
 
@@ -89,7 +89,7 @@ def read_davis(folder, names: dict | None = None) -> InstanceMasks:
     for f in files:
         img = _open_png(f)
         if img.mode != "P":
-            raise MaskAttnError(f"a palette (mode P) PNG with track ids as pixel values", got=f"{f} in mode {img.mode}",
+            raise MaskAttnError("a palette (mode P) PNG with track ids as pixel values", got=f"{f} in mode {img.mode}",
                                 fix="for one 0/255 mask per object use read_object_folders")
         labels = np.asarray(img)
         t = _frame_index(f)
@@ -119,7 +119,7 @@ def _binary_png(path: Path) -> np.ndarray:
     arr = np.asarray(img.convert("L") if img.mode not in ("L", "1", "P") else img)
     values = set(np.unique(arr).tolist())
     if not values <= {0, 1, 255} or values >= {1, 255}:
-        raise MaskAttnError(f"a binary PNG with values 0/1 or 0/255", got=f"{path} with values {sorted(values)[:6]}")
+        raise MaskAttnError("a binary PNG with values 0/1 or 0/255", got=f"{path} with values {sorted(values)[:6]}")
     return arr != 0
 
 

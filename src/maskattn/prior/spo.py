@@ -55,7 +55,7 @@ def onsets_from_spo(clips, names: dict, *, predicates=MOTION_PREDICATES, fps: fl
     for k, clip in enumerate(clips):
         for key in ("start", "end", "predicate", "object"):
             if key not in clip:
-                raise MaskAttnError(f"clip records with start, end, predicate, object", got=f"clip {k} without {key!r}")
+                raise MaskAttnError("clip records with start, end, predicate, object", got=f"clip {k} without {key!r}")
         if _norm(clip["predicate"]) not in wanted:
             continue
         scale = fps if units == "seconds" else 1
