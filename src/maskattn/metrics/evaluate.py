@@ -25,7 +25,7 @@ from maskattn.metrics.overlap import centre_residuals, geometry_consistency, sca
 
 __all__ = ["evaluate", "format_tables", "TABLE2", "TABLE3"]
 
-TABLE2 = ("e_cen_mean", "e_cen_median", "B_all", "B_static", "D_all", "D_static", "s_mean")
+TABLE2 = ("e_cen_mean", "e_cen_median", "B_all", "B_static", "D_all", "D_static", "s_mean", "mask_coverage")
 TABLE3 = ("C_den", "C_occ", "C_od", "naive_fraction", "coverage")
 
 
@@ -47,7 +47,9 @@ def evaluate(outputs, sims, *, instantaneous=None, footprint=None, static_from: 
     table2 = {"e_cen_mean": e["mean"], "e_cen_median": e["median"], "B_all": b["B_all"],
               "B_static": b.get("B_static", float("nan")), "D_all": d["D_all"],
               "D_static": d.get("D_static", float("nan")), "D_dyn": d.get("D_dyn", float("nan")),
-              "s_mean": scale_stability(sims), "static_from": static_from}
+              "s_mean": scale_stability(sims), "static_from": static_from,
+              "mask_coverage": (float(np.mean([np.asarray(static_masks[int(f)]).mean() for o in outputs for f in o.frames]))
+                                if static_masks is not None else float("nan"))}
     table3 = {name: {**got[f"C {name}"], **got.get(f"A {name}", {})}
               for name in ("instantaneous", "footprint") if f"C {name}" in got}
     result = {"table2": table2, "table3": table3, "e_cen_per_transition": e["per_transition"]}
@@ -66,8 +68,8 @@ def _fmt(v) -> str:
 
 def format_tables(runs: dict) -> str:
     """Markdown for {run name: evaluate(...)}: Table 2 then Table 3 (both masks), one row per run."""
-    lines = ["**Table 2** — stitching and completeness (static from the "
-             f"{next(iter(runs.values()))['table2']['static_from']} mask)", "",
+    lines = ["**Table 2** — stitching and completeness (static = outside the "
+             f"{next(iter(runs.values()))['table2']['static_from']} mask; mask_coverage = share of pixels it covers)", "",
              "| run | " + " | ".join(TABLE2) + " |", "|---" * (len(TABLE2) + 1) + "|"]
     for name, m in runs.items():
         lines.append(f"| {name} | " + " | ".join(_fmt(m["table2"].get(k)) for k in TABLE2) + " |")
