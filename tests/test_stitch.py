@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from maskattn import MaskAttnError
 from maskattn.metrics import ate
 from maskattn.recon import ChunkOutput, plan_chunks, stitch, umeyama
+from maskattn.recon.sim3 import compose, invert
 from maskattn.testing import simulate_chunk_outputs, synthetic_sequence
 from maskattn.testing.simulate import random_rotation
 
@@ -138,9 +139,7 @@ def test_dense_uses_static_pixels_only(walk):
 def test_loop_constraints_enter_the_graph(walk):
     outs, truth = simulate_chunk_outputs(walk, plan_chunks(60, 20, 10), seed=9, noise=0.5)
     # a loop between chunk 0 and the last chunk from the true relative Sim(3)
-    s0, R0, t0 = truth[0]
-    s2, R2, t2 = truth[-1]
-    rel = (s0 / s2, R0 @ R2.T, t0 - (s0 / s2) * R0 @ R2.T @ t2)  # chunk last → chunk 0
+    rel = compose(truth[0], invert(truth[-1]))  # chunk last → world → chunk 0
     res = stitch(outs, method="graph", loops=[(0, len(outs) - 1, rel)])
     assert res.graph["edges"] >= len(outs) and res.graph["residual_after"] <= res.graph["residual_before"]
 

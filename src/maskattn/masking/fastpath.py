@@ -19,7 +19,7 @@ import types
 
 import torch.nn.functional as F
 
-__all__ = ["uses_functional_sdpa", "acquire", "release", "push", "pop", "is_installed"]
+__all__ = ["uses_functional_sdpa", "acquire", "release", "push", "pop", "clear"]
 
 _LOCK = threading.Lock()
 _USERS = 0
@@ -75,10 +75,6 @@ def release() -> None:
         _USERS -= 1
         if _USERS == 0:
             F.scaled_dot_product_attention = _ORIGINAL
-
-
-def is_installed() -> bool:
-    return F.scaled_dot_product_attention is _dispatch
 
 
 def push(session, site) -> Counter:

@@ -282,10 +282,10 @@ class MaskSession:
                 return None
             bias = entry.view(4, "bias", x.dtype)
             given = kwargs.get(site.mask_arg)
-            if given is not None:
-                given = given if given.is_floating_point() else torch.zeros_like(given, dtype=x.dtype).masked_fill(~given, float("-inf"))
-                merged = given + bias
-                bias = torch.where(torch.isneginf(merged).all(dim=-1, keepdim=True), given, merged)
+            if given is not None:  # always additive here: timm's manual path adds the mask to its logits
+                if not given.is_floating_point():
+                    given = torch.zeros_like(given, dtype=x.dtype).masked_fill(~given, float("-inf"))
+                bias = backends.combine(entry.view(4, "keep"), given, False, None, None)
             self.stats[site.name].backends.add("bias(attn_mask)")
             return args, {**kwargs, site.mask_arg: bias}
         return pre
