@@ -23,6 +23,7 @@ from hypothesis import strategies as st
 
 from maskattn import MaskAttnError, TokenLayout, mask_dynamic
 from maskattn.errors import LayoutError, UnmaskableAttentionError
+from maskattn.masking import state
 from maskattn.testing import TinyReconstructor
 from tests.conftest import (WeightSpy, mode_stack_empty, no_hooks_left, oracle_key_mask, perturb, random_masks,
                             token_grid)
@@ -195,7 +196,7 @@ def test_exception_in_block_restores_model():
     assert all(torch.equal(ref[k], model(images)[k]) for k in ref)
 
 
-def test_exception_inside_attention_forward_pops_the_mode():
+def test_exception_inside_attention_forward_leaves_no_running_call():
     model, images, masks = _case({}, (1, 2, 2, 2), seed=6, density=1.0)
     masks[:, :, :P, :P] = True
 
@@ -207,7 +208,7 @@ def test_exception_inside_attention_forward_pops_the_mode():
         with mask_dynamic(model, masks):
             with pytest.raises(RuntimeError, match="inside attention"):
                 model(images)
-            assert mode_stack_empty()  # popped by the always-called post hook already
+            assert not state.running()  # popped by the always-called post hook already
     finally:
         handle.remove()
     assert no_hooks_left(model) and mode_stack_empty()
@@ -406,7 +407,7 @@ def test_coverage_check_names_modules_never_called():
     assert "frame_blocks.0.attn" in session.summary()
 
 
-# ---------------------------------------------------------------- the fast SDPA door
+# ---------------------------------------------------------------- switching kernels, other callers, user patches
 class SwitchableAttention(torch.nn.Module):
     """SDPA by attribute or a hand-written softmax, chosen per call by a flag (like timm / UniCeption ``fused_attn``)."""
 
@@ -431,18 +432,17 @@ class SwitchModel(torch.nn.Module):
         return self.attention(self.embed(x).flatten(2).transpose(1, 2))
 
 
-def test_fast_door_is_learned_and_a_switch_to_manual_is_still_masked():
+def test_a_switch_from_sdpa_to_manual_softmax_is_still_masked():
     torch.manual_seed(0)
     model = SwitchModel()
     x = torch.rand(2, 3, 16, 16)
     masks = torch.zeros(2, 16, 16, dtype=torch.bool)
     masks[:, :8, :8] = True
     with mask_dynamic(model, masks) as session:
-        first = model(x)          # learns: SDPA by attribute, no softmax
-        fast = model(x)           # the fast door
-        assert F.scaled_dot_product_attention is not torch._C._nn.scaled_dot_product_attention
+        first = model(x)
+        fast = model(x)
         model.attention.fused = False
-        switched = model(x)       # the fast door sees no SDPA: redone under the full mode
+        switched = model(x)       # now a hand-written softmax: still masked
         again = model(x)
     model.attention.fused = True
     assert no_hooks_left(model)
@@ -452,13 +452,13 @@ def test_fast_door_is_learned_and_a_switch_to_manual_is_still_masked():
     assert not torch.allclose(unmasked, first, atol=1e-4)  # twin: the mask did something
 
 
-def test_fast_door_passes_other_threads_calls_through():
+def test_sdpa_outside_the_model_and_in_other_threads_passes_through():
     q = torch.randn(1, 1, 4, 8)
     model, images, masks = _case({}, (1, 2, 2, 2), seed=12)
     expected = F.scaled_dot_product_attention(q, q, q)
     with mask_dynamic(model, masks):
         model(images)
-        model(images)  # now on the fast door: F.scaled_dot_product_attention is the dispatcher
+        assert F.scaled_dot_product_attention is torch._C._nn.scaled_dot_product_attention  # nothing patched
         out = {}
         t = threading.Thread(target=lambda: out.setdefault("r", F.scaled_dot_product_attention(q, q, q)))
         t.start()

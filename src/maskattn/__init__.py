@@ -25,6 +25,7 @@ prior D_t), ``maskattn.recon`` (chunks, Sim(3) stitching, fusion), ``maskattn.me
 
 from maskattn.errors import MaskAttnError
 from maskattn.masking import MaskSession, TokenLayout, mask_dynamic
+from maskattn.verification import VerifyReport, verify
 
-__all__ = ["mask_dynamic", "MaskAttnError", "MaskSession", "TokenLayout"]
+__all__ = ["mask_dynamic", "verify", "MaskAttnError", "MaskSession", "TokenLayout", "VerifyReport"]
 __version__ = "0.1.0"

@@ -23,7 +23,7 @@ import torch
 
 from maskattn.errors import LayoutError, MaskAttnError
 
-__all__ = ["TokenLayout"]
+__all__ = ["TokenLayout", "SpanLayout"]
 
 
 @dataclass(frozen=True)
@@ -99,3 +99,37 @@ class TokenLayout:
             fix="check that the masks have one frame per image at the model's input resolution, or describe "
                 "the model with layout=TokenLayout(...)",
         )
+
+
+@dataclass(frozen=True)
+class SpanLayout:
+    """A global sequence whose frame s has its patches at ``start + s·period + [0, h·w)``, as followed from the
+    patch embedding (``maskattn.masking.provenance``); every other key is a special or global token.
+
+    Example::
+
+        >>> tok = torch.tensor([[[True, False], [False, True]]])   # B=1, S=2 frames of 2 patches
+        >>> SpanLayout(start=1, period=3).key_mask(tok, rows=1, n_keys=7).int().tolist()
+        [[0, 1, 0, 0, 0, 1, 0]]
+    """
+
+    start: int
+    period: int
+
+    def __str__(self) -> str:
+        return f"SpanLayout(start={self.start}, period={self.period})"
+
+    def kind_of(self, tokens: torch.Tensor, rows: int, n_keys: int) -> str | None:
+        B, S, hw = tokens.shape
+        return "global" if rows == B and self.start + (S - 1) * self.period + hw <= n_keys else None
+
+    def key_mask(self, tokens: torch.Tensor, rows: int, n_keys: int, *, where: str = "an attention call") -> torch.Tensor:
+        B, S, hw = tokens.shape
+        if self.kind_of(tokens, rows, n_keys) is None:
+            raise LayoutError(f"{where}: a global call of {B} rows holding {S} frames of {hw} patches under {self}",
+                              got=f"{rows} rows × {n_keys} keys",
+                              fix="pass layout=TokenLayout(...) for this module")
+        out = tokens.new_zeros(B, n_keys)
+        idx = (self.start + torch.arange(S)[:, None] * self.period + torch.arange(hw)[None, :]).reshape(-1)
+        out[:, idx] = tokens.reshape(B, S * hw)
+        return out

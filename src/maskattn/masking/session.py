@@ -1,10 +1,15 @@
 """``mask_dynamic``: a context manager that gives dynamic image-token keys −inf in every attention call.
 
-Inside the block, each attention module of the model (found by its family's adapter) has its keys
-masked: the module's own ``attn_mask`` keyword where it has one, else SDPA / softmax interception
-for the duration of that module's forward. Queries are untouched (the paper masks keys/values only)
-and special tokens (cls, registers, camera, scale) are never masked. Leaving the block — normally or
-by an exception — removes every hook and mode; the model is exactly as before.
+Inside the block, every attention module of the model — those its family's adapter names, and any
+other module seen computing attention (``scaled_dot_product_attention`` or a softmax over keys) —
+has its keys masked: through the module's own mask keyword where it has one (timm ``attn_mask``,
+Hugging Face ``attention_mask``, ``nn.MultiheadAttention``'s ``key_padding_mask``), else by
+interception of the call itself (``watch``). Queries are untouched (the paper masks keys/values
+only) and special tokens (cls, registers, camera, scale) are never masked. Nothing is guessed
+silently: the patch size and grid come from the module that consumes the images, the order of the
+views is checked against the model's inputs, and a layout is taken from the adapter, from ``layout=``,
+or established by following the patch tokens (``provenance``) — otherwise the call is refused.
+Leaving the block — normally or by an exception — removes every hook and mode.
 
 Example::
 
@@ -24,64 +29,31 @@ from __future__ import annotations
 import fnmatch
 import math
 import threading
-import warnings
 from dataclasses import dataclass, field
 from typing import Iterable, Mapping
 
 import torch
 
 from maskattn.errors import LayoutError, MaskAttnError, UnmaskableAttentionError
-from maskattn.masking import backends, fastpath
+from maskattn.masking import backends, doors, hooks, images, provenance, state, watch
 from maskattn.masking.adapters import Site, plan_for
-from maskattn.masking.intercept import AttentionInterceptor
-from maskattn.masking.layout import TokenLayout
+from maskattn.masking.keymask import FULL_FRAME_POLICIES, KeyMask, build
+from maskattn.masking.layout import SpanLayout, TokenLayout
 from maskattn.tokens import as_bool_masks, pixel_to_token
 
 __all__ = ["mask_dynamic", "MaskSession"]
 
-FULL_FRAME_POLICIES = ("unmask", "raise")
-_THREAD = threading.local()  # .sessions: the active sessions of this thread, innermost last
-
-
-def _active_sessions() -> list:
-    if not hasattr(_THREAD, "sessions"):
-        _THREAD.sessions = []
-    return _THREAD.sessions
-
-
-@dataclass
-class _KeyMaskEntry:
-    layout: TokenLayout
-    label: str
-    keymask: torch.Tensor | None  # (rows, N) bool, True = masked; None if nothing is masked
-    n_masked: int
-    fraction: float
-    full_rows: int
-    views: dict = field(default_factory=dict)  # (ndim, kind, dtype) -> broadcast view (rows, 1…, 1, N)
-
-    def view(self, ndim: int, kind: str = "keep", dtype=None) -> torch.Tensor:
-        """The key mask shaped (rows, 1…, 1, N) for an ndim-dim call: ``keep`` (bool, True = attend),
-        ``masked`` (bool, True = masked) or ``bias`` (0 / −inf in ``dtype``); made once, then reused."""
-        k = (ndim, kind, dtype)
-        v = self.views.get(k)
-        if v is None:
-            rows, n = self.keymask.shape
-            m = self.keymask.view((rows,) + (1,) * (ndim - 2) + (n,))
-            if kind == "keep":
-                v = ~m
-            elif kind == "masked":
-                v = m
-            else:
-                v = torch.zeros(m.shape, dtype=dtype, device=m.device).masked_fill_(m, float("-inf"))
-            self.views[k] = v
-        return v
+MAX_SPECIAL_TOKENS = 64  # per frame; more "special tokens" than this means the call is not what it seems
+PASS = "pass"  # a call with no patch keys: nothing to mask
 
 
 @dataclass
 class _SiteStats:
     role: str
     door: str
+    found: str = "adapter"
     calls: int = 0
+    passed: int = 0
     keys: int = 0
     masked: int = 0
     layouts: set = field(default_factory=set)
@@ -90,12 +62,24 @@ class _SiteStats:
     unmasked_full_rows: int = 0
 
 
+@dataclass
+class _Call:
+    """One running forward of an attention module: its tensor inputs and what was seen inside."""
+
+    site: Site
+    inputs: list
+    seen: int = 0
+    softmax: int = 0
+    entry: object = None
+
+
 class MaskSession:
     """The state of one ``mask_dynamic`` block: token masks, hooks, per-module statistics.
 
     Use it through ``mask_dynamic``. After (or inside) the block, ``report()`` lists per attention
-    module its role, the layout used, the number of calls and the fraction of keys masked;
-    ``summary()`` prints that as a table; ``assert_covered()`` raises if a module was never reached.
+    module its role, how it was found, the mask door, the layouts used, the number of calls and the
+    fraction of keys masked; ``summary()`` prints that as a table; ``assert_covered()`` raises if a
+    module was never reached.
     """
 
     def __init__(self, model: torch.nn.Module, masks, *, patch_size: int | None = None,
@@ -103,42 +87,52 @@ class MaskSession:
                  skip: Iterable[str] = (), full_frame: str = "unmask", audit: bool = False):
         if not isinstance(model, torch.nn.Module):
             raise MaskAttnError("a torch.nn.Module", got=type(model).__name__)
+        _refuse_compiled(model)
         if backend not in backends.BACKENDS:
             raise MaskAttnError(f"backend in {backends.BACKENDS}", got=repr(backend))
         if full_frame not in FULL_FRAME_POLICIES:
             raise MaskAttnError(f"full_frame in {FULL_FRAME_POLICIES}", got=repr(full_frame))
+        if patch_size is not None and (isinstance(patch_size, bool) or not isinstance(patch_size, int) or patch_size < 1):
+            raise MaskAttnError("patch_size as a positive int", got=repr(patch_size))
         self.model, self.backend, self.full_frame, self.audit = model, backend, full_frame, audit
         self.plan = plan_for(model)
         self.skip = tuple(skip)
-        self.sites = [s for s in self.plan.sites if not self._skipped(s.name)]
         if not self.plan.sites:
             raise MaskAttnError(
                 "a model with attention modules", got=f"none found in {type(model).__name__} by the {self.plan.adapter} adapter",
                 fix="describe the model with an adapter, or check that this is a transformer")
+        self.sites = [s for s in self.plan.sites if not self._skipped(s.name)]
         self._apply_layout_override(layout)
-        self.patch_size = self._resolve_patch_size(patch_size)
         pixels = as_bool_masks(masks)
         if pixels.ndim == 3:
             pixels = pixels.unsqueeze(0)
         if pixels.ndim != 4:
             raise MaskAttnError("masks of shape (S, H, W) or (B, S, H, W)", got=f"shape {tuple(pixels.shape)}",
                                 fix="stack one mask per frame; add a leading batch axis for B > 1")
-        grid = pixel_to_token(pixels, self.patch_size)  # (B, S, h, w)
-        self.batch, self.frames, self.grid = grid.shape[0], grid.shape[1], tuple(grid.shape[2:])
-        self.tokens = grid.reshape(self.batch, self.frames, -1)
-        model_p = self.plan.patch_size or self.patch_size
-        self.pixel_shape = (self.batch, self.frames, self.grid[0] * model_p, self.grid[1] * model_p)
+        self.pixels = pixels
+        self.batch, self.frames = pixels.shape[:2]
+        self.pixel_hw = tuple(pixels.shape[2:])
+        self._convs = {id(m): (n, m) for n, m in images.image_convs(model)}
+        self._require_consumer = any(m.in_channels == 3 for _, m in self._convs.values())
+        self.patch_size = patch_size if patch_size is not None else self.plan.patch_size
+        self.patch_source = "patch_size=" if patch_size is not None else (f"{self.plan.adapter} adapter" if self.plan.patch_size else None)
+        if self.patch_size is None and not self._convs:
+            raise MaskAttnError("patch_size= for this model", got="no patch embedding (a Conv2d with kernel == stride) in it",
+                                fix="pass patch_size=P (or patch_size=1 for masks that are already token grids)")
+        self.tokens = self.grid = None
+        if self.patch_size is not None:
+            self._set_grid(self.patch_size)
         self.stats = {s.name: _SiteStats(s.role, s.door) for s in self.sites}
         self.warnings: list[str] = []
+        self._by_module = {id(s.module): s for s in self.sites}
+        self._skipped_ids = {id(s.module) for s in self.plan.sites if self._skipped(s.name)}
+        self._names = {id(m): n for n, m in model.named_modules()}
         self._cache: dict = {}
-        self._inferred_prefix: int | None = None
-        self._handles: list = []
         self._tls = threading.local()
+        self._attached: list = []
         self._entered = False
-        # per attention module: "mode" (TorchFunctionMode), "learn" (mode now, maybe fast later) or "fast"
-        self._route = {id(s.module): ("learn" if s.door == "intercept" and fastpath.uses_functional_sdpa(s.module)
-                                      else "mode") for s in self.sites}
-        self._acquired = False
+        self._tracks = any(s.layout is None for s in self.sites)
+        self.view_order = "not checked"
 
     # ---- set-up -------------------------------------------------------------------------------
     def _skipped(self, name: str) -> bool:
@@ -149,7 +143,8 @@ class MaskSession:
             return
         if isinstance(layout, TokenLayout):
             for s in self.sites:
-                s.layout = layout
+                if s.role != PASS:
+                    s.layout = layout
             return
         if not isinstance(layout, Mapping):
             raise MaskAttnError("layout= a TokenLayout or a mapping {role or module-name pattern: TokenLayout}",
@@ -159,15 +154,18 @@ class MaskSession:
                 if key == s.role or fnmatch.fnmatchcase(s.name, key):
                     s.layout = value
 
-    def _resolve_patch_size(self, patch_size):
-        if patch_size is None:
-            patch_size = self.plan.patch_size
-        if patch_size is None:
-            raise MaskAttnError("patch_size= for this model", got="none found on its patch embedding",
-                                fix="pass patch_size=P (or patch_size=1 for masks that are already token grids)")
-        if not isinstance(patch_size, int) or patch_size < 1:
-            raise MaskAttnError("patch_size as a positive int", got=repr(patch_size))
-        return patch_size
+    def _set_grid(self, P: int) -> None:
+        grid = pixel_to_token(self.pixels, P)  # (B, S, h, w); checks H % P, W % P
+        self.patch_size, self.grid = P, tuple(grid.shape[2:])
+        self.tokens = grid.reshape(self.batch, self.frames, -1)
+
+    @property
+    def pixel_shape(self) -> tuple[int, int, int, int]:
+        """(B, S, H, W) of the masks."""
+        return (self.batch, self.frames) + self.pixel_hw
+
+    def contains(self, module) -> bool:
+        return id(module) in self._names
 
     # ---- context ------------------------------------------------------------------------------
     def __enter__(self) -> "MaskSession":
@@ -175,187 +173,176 @@ class MaskSession:
             raise MaskAttnError("a fresh mask_dynamic(...) per with-block", got="a session entered twice")
         self._entered = True
         try:
-            if "learn" in self._route.values():
-                fastpath.acquire()
-                self._acquired = True
-            for site in self.sites:
-                if site.door == "attn_mask":
-                    self._handles.append(site.module.register_forward_pre_hook(
-                        self._hook_pre_kwarg(site), with_kwargs=True))
-                else:
-                    self._handles.append(site.module.register_forward_pre_hook(self._hook_pre_intercept(site)))
-                    self._handles.append(site.module.register_forward_hook(
-                        self._hook_post_intercept(site), with_kwargs=True, always_call=True))
-            embeds = self.plan.patch_embeds if (self.plan.adapter != "generic" or len(self.plan.patch_embeds) == 1) else []
-            for name, module in embeds:
-                self._handles.append(module.register_forward_hook(self._hook_grid(name)))
-            for module, fn in self.plan.input_hooks:
-                self._handles.append(module.register_forward_pre_hook(self._hook_inputs(fn), with_kwargs=True))
+            modules = {id(self.model): self.model}
+            modules.update({id(s.module): s.module for s in self.sites})
+            modules.update({i: m for i, (_, m) in self._convs.items()})
+            modules.update({id(m): m for m, _ in self.plan.input_hooks})
+            modules.update({id(m): m for m in self.plan.entries})
+            for module in modules.values():
+                hooks.attach(module)
+                self._attached.append(module)
+            state.sessions().append(self)
+            watch.enter()
+            self._watching = True
         except BaseException:
             self._close()
             raise
-        _active_sessions().append(self)
+        if self._tracks:
+            provenance.start()
         return self
 
     def __exit__(self, *exc) -> None:
         self._close()
 
     def _close(self) -> None:
-        for handle in self._handles:
-            handle.remove()
-        self._handles.clear()
-        for _, mode in reversed(getattr(self._tls, "stack", [])):
-            if isinstance(mode, AttentionInterceptor):
-                mode.__exit__(None, None, None)
-        self._tls.stack = []
-        fastpath.clear(self)
-        if self._acquired:
-            fastpath.release()
-            self._acquired = False
-        sessions = _active_sessions()
+        sessions = state.sessions()
         if self in sessions:
             sessions.remove(self)
+        state.running()[:] = [r for r in state.running() if r[0] is not self]
+        if getattr(self, "_watching", False):
+            self._watching = False
+            watch.exit()
+        for module in self._attached:
+            hooks.detach(module)
+        self._attached.clear()
         self._cache.clear()
 
-    def _is_current(self) -> bool:
-        for session in reversed(_active_sessions()):
-            if session.model is self.model:
-                return session is self
-        return False
-
-    # ---- hooks --------------------------------------------------------------------------------
-    def _hook_pre_intercept(self, site: Site):
-        def pre(module, args):
-            if not self._is_current():
-                return None
-            if not hasattr(self._tls, "stack"):
-                self._tls.stack = []
-            if self._route[id(module)] == "fast":
-                self._tls.stack.append((site, fastpath.push(self, site)))
-                return None
-            mode = AttentionInterceptor(self, site)
-            mode.__enter__()
-            self._tls.stack.append((site, mode))
-            return None
-        return pre
-
-    def _hook_post_intercept(self, site: Site):
-        def post(module, args, kwargs, output):
-            stack = getattr(self._tls, "stack", [])
-            if not stack or stack[-1][0] is not site:
-                return None
-            _, mode = stack.pop()
-            if isinstance(mode, fastpath.Counter):
-                fastpath.pop(self, site)
-                if mode.seen == 0 and output is not None:
-                    # the fast door saw no SDPA: redo this forward under the full mode, and keep the mode
-                    self._route[id(module)] = "mode"
-                    rerun = AttentionInterceptor(self, site)
-                    with rerun:
-                        output = module.forward(*args, **kwargs)
-                    mode = rerun
-                    if mode.seen:
-                        return output
-            else:
-                mode.__exit__(None, None, None)
-                if self._route[id(module)] == "learn" and mode.seen and not mode.seen_softmax:
-                    self._route[id(module)] = "fast"
-            if mode.seen == 0 and output is not None:
-                raise UnmaskableAttentionError(
-                    f"{site.name} ({type(module).__name__}): an attention module that calls "
-                    "scaled_dot_product_attention or a softmax over its keys",
-                    got="a forward in which maskattn saw neither, so its keys could not be masked",
-                    fix=f"pass skip=['{site.name}'] if it is not attention, or add an adapter for this model")
-            return None
-        return post
-
-    def _hook_pre_kwarg(self, site: Site):
-        def pre(module, args, kwargs):
-            if not self._is_current():
-                return None
-            x = next((a for a in list(args) + list(kwargs.values()) if isinstance(a, torch.Tensor)), None)
-            if x is None or x.ndim != 3:
-                raise LayoutError(f"{site.name}: hidden states (rows, tokens, channels) as its first input",
-                                  got="no such tensor" if x is None else f"shape {tuple(x.shape)}")
-            entry = self._entry(site, x.shape[0], x.shape[1], x.device)
-            if entry.keymask is None:
-                return None
-            bias = entry.view(4, "bias", x.dtype)
-            given = kwargs.get(site.mask_arg)
-            if given is not None:  # always additive here: timm's manual path adds the mask to its logits
-                if not given.is_floating_point():
-                    given = torch.zeros_like(given, dtype=x.dtype).masked_fill(~given, float("-inf"))
-                bias = backends.combine(entry.view(4, "keep"), given, False, None, None)
-            self.stats[site.name].backends.add("bias(attn_mask)")
-            return args, {**kwargs, site.mask_arg: bias}
-        return pre
-
-    def _hook_grid(self, name: str):
-        def post(module, args, output):
-            if not self._is_current() or not isinstance(output, torch.Tensor) or output.ndim != 4:
-                return None
-            rows, h, w = output.shape[0], output.shape[2], output.shape[3]
-            if (h, w) != self.grid or rows != self.batch * self.frames:
-                raise LayoutError(
-                    f"{name}: the patch embedding to produce {self.batch * self.frames} frames (B={self.batch} × "
-                    f"S={self.frames}) of {self.grid[0]}×{self.grid[1]} tokens, as the masks say",
-                    got=f"{rows} frames of {h}×{w} tokens",
-                    fix="give one mask per input frame, at the resolution the model receives "
-                        "(after its resize/crop/pad; see maskattn.tokens.replay)")
-            return None
-        return post
-
-    def _hook_inputs(self, fn):
-        def pre(module, args, kwargs):
-            if self._is_current():
+    # ---- called by the hooks ------------------------------------------------------------------
+    def before(self, module, args, kwargs):
+        if module is self.model:  # a new forward: the images it was given, to check the order tokenized
+            H, W = self.pixel_hw
+            self._tls.frames = images.frames_of(images.find_images((args, kwargs), H, W), self.batch, self.frames)
+        for m, fn in self.plan.input_hooks:
+            if m is module:
                 fn(args, kwargs, self)
+        site = self._by_module.get(id(module))
+        if site is None:
             return None
-        return pre
+        record = _Call(site, _tensor_inputs(list(args) + list(kwargs.values())))
+        state.running().append((self, site, record))
+        if site.door in doors.KWARG_DOORS:
+            return doors.open_door(self, site, args, kwargs, record)
+        return None
+
+    def after(self, module, args, kwargs, output) -> None:
+        conv = self._convs.get(id(module))
+        if conv is not None and output is not None and args:
+            self._observe_conv(conv[0], module, args[0], output)
+        site = self._by_module.get(id(module))
+        if site is None:
+            return
+        running = state.running()
+        if not running or running[-1][1] is not site:
+            return
+        _, _, record = running.pop()
+        if site.door == "intercept" and record.seen == 0 and output is not None:
+            raise UnmaskableAttentionError(
+                f"{site.name} ({type(module).__name__}): an attention module that calls "
+                "scaled_dot_product_attention or a softmax over its keys",
+                got="a forward in which maskattn saw neither, so its keys could not be masked",
+                fix=f"pass skip=['{site.name}'] if it is not attention, or add an adapter for this model")
+
+    def adopt(self, module, frame, softmax=None):
+        """A module computing attention where no adapter pointed: mask it from now on (found by behaviour)."""
+        if id(module) in self._skipped_ids:
+            return None
+        site = self._by_module.get(id(module))
+        inputs = _tensor_inputs(list(frame.f_locals.values()))
+        if softmax is not None and not self._looks_like_attention(softmax):
+            return None
+        if site is None:
+            name = self._names.get(id(module), type(module).__name__) or "<model>"
+            site = Site(name, module, "auto", "intercept", None)
+            self.sites.append(site)
+            self._by_module[id(module)] = site
+            self.stats[name] = _SiteStats("auto", "intercept", found="behaviour")
+            self._tracks = True
+            provenance.start()
+            hooks.attach(module)
+            self._attached.append(module)
+        return self, site, _Call(site, inputs)
+
+    def _looks_like_attention(self, softmax) -> bool:
+        args, kwargs = softmax
+        x = args[0] if args else kwargs.get("input")
+        dim = args[1] if len(args) > 1 else kwargs.get("dim")
+        if not isinstance(x, torch.Tensor) or x.ndim < 3 or dim is None or dim % x.ndim != x.ndim - 1 or self.tokens is None:
+            return False
+        hw = self.tokens.shape[-1]
+        return (x.shape[0] == self.batch * self.frames and x.shape[-1] >= hw) or (
+            x.shape[0] == self.batch and x.shape[-1] >= self.frames * hw)
+
+    def _observe_conv(self, name, conv, x, out) -> None:
+        if not isinstance(x, torch.Tensor) or x.ndim != 4 or not isinstance(out, torch.Tensor):
+            return
+        consumer = getattr(self._tls, "consumer", None)
+        if tuple(x.shape[-2:]) != self.pixel_hw:
+            if x.shape[1] == 3:
+                self._tls.seen_sizes = getattr(self._tls, "seen_sizes", set()) | {f"{name}: {x.shape[-2]}×{x.shape[-1]}"}
+                if consumer in (None, id(conv)):
+                    self._tls.consumer = None  # the images now reach the patch embedding at another size
+            return
+        if consumer not in (None, id(conv)):
+            return  # another module tokenizes the images; this one embeds something else at that size
+        ph, pw = conv.kernel_size
+        if ph != pw:
+            raise LayoutError(f"{name}: square patches", got=f"{ph}×{pw} patches", fix="pass layout= and token-grid masks (patch_size=1)")
+        if self.patch_size is None:
+            self._set_grid(ph)
+            self.patch_source = f"observed on {name}"
+        elif self.patch_size != ph and self.patch_size != 1:
+            raise LayoutError(f"{name}: the images tokenized with {self.patch_size}×{self.patch_size} patches ({self.patch_source})",
+                              got=f"{name} consumes {x.shape[-2]}×{x.shape[-1]} images with {ph}×{ph} patches",
+                              fix=f"pass patch_size={ph} or leave it out")
+        B, S = self.batch, self.frames
+        rows, h, w = out.shape[0], out.shape[2], out.shape[3]
+        if (h, w) != self.grid or rows != B * S:
+            raise LayoutError(
+                f"{name}: the patch embedding to produce {B * S} frames (B={B} × S={S}) of {self.grid[0]}×{self.grid[1]} "
+                "tokens, as the masks say",
+                got=f"{rows} frames of {h}×{w} tokens",
+                fix="give one mask per input frame, at the resolution the model receives "
+                    "(after its resize/crop/pad; see maskattn.tokens.replay)")
+        self._tls.consumer = id(conv)
+        if self._tracks:
+            provenance.seed(out, h, w)
+        frames = getattr(self._tls, "frames", None)
+        if frames is not None:
+            self._tls.frames = None  # checked once per forward
+            images.check_order(x, frames, self.plan.image_order, name)
+            self.view_order = "checked against the model's inputs"
 
     # ---- key masks ----------------------------------------------------------------------------
-    def _layout_for(self, site: Site, rows: int, n_keys: int) -> TokenLayout:
-        if site.layout is not None:
-            return site.layout
-        B, S, hw = self.tokens.shape
-        if rows == B * S and n_keys >= hw:
-            k = n_keys - hw
-            self._inferred_prefix = k
-            return TokenLayout(prefix=k)
-        extra = n_keys - S * hw
-        if rows == B and extra >= 0:
-            k = self._inferred_prefix
-            if k is not None and extra - S * k >= 0:
-                return TokenLayout(prefix=k, global_end=extra - S * k)
-            if extra % S == 0:
-                return TokenLayout(prefix=extra // S)
-            candidates = [TokenLayout(prefix=p, global_end=extra - S * p) for p in range(extra // S + 1)]
+    def _check_tokenized(self, site: Site) -> None:
+        if self.tokens is None or (self._require_consumer and getattr(self._tls, "consumer", None) is None
+                                   and self.patch_size != 1):
+            H, W = self.pixel_hw
+            seen = sorted(getattr(self._tls, "seen_sizes", set()))
             raise LayoutError(
-                f"{site.name}: a global call whose extra tokens can be placed unambiguously",
-                got=f"{rows} rows × {n_keys} keys = {S} frames × {hw} patches + {extra} others; candidates: "
-                    + ", ".join(map(str, candidates[:6])),
-                fix="pass layout=TokenLayout(...) naming where the special tokens sit")
-        raise LayoutError(
-            f"{site.name}: frame attention ({B * S} rows) or global attention ({B} rows) over at least "
-            f"{hw} patch tokens per frame", got=f"{rows} rows × {n_keys} keys",
-            fix="check the masks' frame count and resolution, or pass layout=TokenLayout(...)")
+                f"{site.name}: the model's patch embedding to receive images at the masks' resolution {H}×{W} "
+                "before its attention runs",
+                got=("images of other sizes: " + "; ".join(seen)) if seen else "no patch embedding consumed such images",
+                fix="give masks at the resolution the model tokenizes (after its own resize / crop / pad: see "
+                    "maskattn.tokens.replay and the family's *_masks helper), one per input frame, as (S, H, W) — "
+                    "check H and W are not swapped")
 
-    def _entry(self, site: Site, rows: int, n_keys: int, device) -> "_KeyMaskEntry":
-        """The prepared key mask of one call shape, built once per (layout, shape, device) and reused by every layer."""
-        key = (site.layout, rows, n_keys, device)
+    def entry(self, site: Site, rows: int, n_keys: int, device, record: _Call | None) -> KeyMask | None:
+        """The key mask of one call (None: the call has no patch keys and passes through unchanged)."""
+        self._check_tokenized(site)
+        stats = self.stats[site.name]
+        layout = site.layout if site.layout is not None else self._establish(site, rows, n_keys, record)
+        if layout == PASS or site.role == PASS:
+            stats.calls += 1
+            stats.passed += 1
+            stats.layouts.add(f"passed through: {rows} rows × {n_keys} keys, no patch keys")
+            return None
+        key = (layout, rows, n_keys, device)
         entry = self._cache.get(key)
         if entry is None:
-            layout = self._layout_for(site, rows, n_keys)
-            keymask = layout.key_mask(self.tokens, rows, n_keys, where=site.name)
-            dead = keymask.all(dim=1)
-            full_rows = int(dead.sum())
-            if full_rows:
-                keymask = self._full_rows(site, keymask, dead)
-            entry = _KeyMaskEntry(layout, f"{layout.kind_of(self.tokens, rows, n_keys)} {layout}",
-                                  keymask.to(device) if bool(keymask.any()) else None, int(keymask.sum()),
-                                  float(keymask.float().mean()), full_rows)
-            if site.layout is not None:
-                self._cache[key] = entry
-        stats = self.stats[site.name]
+            km = layout.key_mask(self.tokens, rows, n_keys, where=site.name)
+            kind = layout.kind_of(self.tokens, rows, n_keys)
+            entry = build(f"{kind} {layout}", km, device, where=site.name, policy=self.full_frame, seen_warnings=self.warnings)
+            self._cache[key] = entry
         stats.calls += 1
         stats.keys += rows * n_keys
         stats.masked += entry.n_masked
@@ -363,24 +350,44 @@ class MaskSession:
         stats.layouts.add(entry.label)
         return entry
 
-    def _full_rows(self, site: Site, keymask: torch.Tensor, dead: torch.Tensor) -> torch.Tensor:
-        msg = (f"{site.name}: {int(dead.sum())} attention row(s) would have every key masked (a frame whose "
-               "patches are all dynamic, in a layer without special tokens)")
-        if self.full_frame == "raise":
-            raise MaskAttnError(msg.replace("would have", "to have at least one static key, but"),
-                                fix='pass full_frame="unmask" to leave such rows unmasked in that layer')
-        if msg not in self.warnings:
-            self.warnings.append(msg)
-            warnings.warn(msg + "; their keys are left unmasked there (full_frame='unmask')", stacklevel=4)
-        keymask = keymask.clone()
-        keymask[dead] = False
-        return keymask
+    def _establish(self, site: Site, rows: int, n_keys: int, record: _Call | None):
+        """The layout of a call to an attention module no adapter described: proven on this call, or refused."""
+        B, S, hw = self.tokens.shape
+        frame, glob = rows == B * S, rows == B
+        for t in (record.inputs if record else []):
+            span = provenance.span_of(t)
+            if not isinstance(span, provenance.Span) or (span.h * span.w) != hw:
+                continue
+            if span.dim == 1 and tuple(t.shape[:2]) == (rows, n_keys) or span.dim == 0 and tuple(t.shape[:2]) == (n_keys, rows):
+                lay = _layout_from_span(span, rows, n_keys, B, S, hw)
+                if lay is not None:
+                    return lay
+        if frame and n_keys == hw or glob and n_keys == S * hw:
+            return TokenLayout()  # no token beside the patches: nothing to place
+        if (frame and n_keys < hw) or (glob and not frame and n_keys < S * hw) or not (frame or glob):
+            if self._require_consumer:
+                return PASS  # the grid is proven by the patch embedding: this call holds no frame of patches
+        extra = n_keys - (hw if frame else S * hw)
+        cands = [TokenLayout(prefix=extra), TokenLayout(suffix=extra)] if frame else \
+                [TokenLayout(prefix=p, global_end=extra - S * p) for p in range(0, extra // S + 1)][:4]
+        raise LayoutError(
+            f"{site.name}: where the image-patch tokens sit among this call's keys, established by following them "
+            "from the patch embedding",
+            got=f"{rows} rows × {n_keys} keys = {'one frame' if frame else f'{S} frames'} of {hw} patches + {extra} other "
+                f"tokens, and the patch tokens could not be followed to this call; candidates: " + ", ".join(map(str, cands)),
+            fix="pass layout=TokenLayout(...) (or {module pattern: TokenLayout}) naming where the special tokens sit")
 
     # ---- the masked calls ---------------------------------------------------------------------
-    def _sdpa(self, site: Site, func, call: dict):
+    def sdpa(self, site: Site, func, call: dict, record: _Call):
         q, k, v = call.pop("query"), call.pop("key"), call.pop("value")
-        entry = self._entry(site, k.shape[0], k.shape[-2], k.device)
-        if entry.keymask is None:
+        if site.door in doors.KWARG_DOORS:  # the mask came in by keyword already
+            entry = record.entry
+            mask = call.get("attn_mask")
+            if self.audit and entry is not None and entry.keymask is not None and mask is not None:
+                self._audit_sdpa(site, q, k, mask, entry.keymask, call)
+            return func(q, k, v, **call)
+        entry = self.entry(site, k.shape[0], k.shape[-2], k.device, record)
+        if entry is None or entry.keymask is None:
             return func(q, k, v, **call)
         keymask = entry.keymask
         attn_mask, is_causal = call.pop("attn_mask", None), bool(call.pop("is_causal", False))
@@ -390,28 +397,58 @@ class MaskSession:
         keep = entry.view(k.ndim, "keep")
         if chosen == "compact":
             if self.audit:
-                self._audit_sdpa(site, q, k, v, keep, keymask, call)
+                self._audit_sdpa(site, q, k, keep, keymask, call)
             return backends.compact_sdpa(func, q, k, v, keymask, **call)
         mask = backends.combine(keep, attn_mask, is_causal, q, k) if model_mask else keep
         if mask.is_floating_point() and mask.dtype != q.dtype:
             mask = mask.to(q.dtype)
         if self.audit:
-            self._audit_sdpa(site, q, k, v, mask, keymask, call)
+            self._audit_sdpa(site, q, k, mask, keymask, call)
         return func(q, k, v, attn_mask=mask, is_causal=False, **call)
 
-    def _audit_sdpa(self, site, q, k, v, mask, keymask, call):
+    def softmax(self, site: Site, func, args, kwargs, record: _Call):
+        x = args[0] if args else kwargs["input"]
+        dim = args[1] if len(args) > 1 else kwargs.get("dim")
+        if not isinstance(x, torch.Tensor) or x.ndim < 3 or dim is None or dim % x.ndim != x.ndim - 1:
+            if site.door in doors.KWARG_DOORS:
+                return func(*args, **kwargs)
+            raise UnmaskableAttentionError(
+                f"{site.name}: a softmax over the last (key) axis of attention logits (rows, …, queries, keys)",
+                got=f"softmax over dim={dim} of shape {tuple(getattr(x, 'shape', ()))}",
+                fix=f"pass skip=['{site.name}'] if this module is not attention, or report the model")
+        if site.door in doors.KWARG_DOORS:
+            weights = func(*args, **kwargs)
+            entry = record.entry
+            if entry is not None and entry.keymask is not None:
+                self._audit_weights(site, weights, entry.keymask)
+            return weights
+        entry = self.entry(site, x.shape[0], x.shape[-1], x.device, record)
+        if entry is None or entry.keymask is None:
+            return func(*args, **kwargs)
+        view = entry.view(x.ndim, "masked")
+        rest = args[1:] if args else ()
+        kwargs = {k: v for k, v in kwargs.items() if k != "input"}
+        weights = func(x.masked_fill(view, float("-inf")), *rest, **kwargs)
+        self._audit_weights(site, weights, entry.keymask)
+        return weights
+
+    def _audit_sdpa(self, site, q, k, mask, keymask, call):
         if call.get("enable_gqa") and q.shape[-3] != k.shape[-3]:
             k = k.repeat_interleave(q.shape[-3] // k.shape[-3], dim=-3)
         scale = call.get("scale") or 1.0 / math.sqrt(q.shape[-1])
         logits = (q.float() @ k.float().transpose(-2, -1)) * scale
         logits = logits.masked_fill(~mask, float("-inf")) if mask.dtype == torch.bool else logits + mask.float()
-        view = keymask.view((k.shape[0],) + (1,) * (k.ndim - 3) + (1, k.shape[-2]))
-        self._audit_weights(site, logits.softmax(-1), view)
+        self._audit_weights(site, logits.softmax(-1), keymask)
 
-    def _audit_weights(self, site, weights: torch.Tensor, masked_view: torch.Tensor):
+    def _audit_weights(self, site, weights: torch.Tensor, keymask: torch.Tensor):
         if not self.audit:
             return
-        on_masked = weights.detach().masked_select(masked_view.expand_as(weights))
+        rows, n = keymask.shape
+        w = weights.detach()
+        if w.shape[0] != rows and w.shape[0] % rows == 0:  # (rows·heads, L, N), as nn.MultiheadAttention computes it
+            w = w.reshape(rows, w.shape[0] // rows, *w.shape[1:])
+        view = keymask.view((rows,) + (1,) * (w.ndim - 2) + (n,))
+        on_masked = w.masked_select(view.expand_as(w))
         if on_masked.numel():
             top = float(on_masked.abs().max())
             stats = self.stats[site.name]
@@ -419,20 +456,20 @@ class MaskSession:
 
     # ---- reporting ----------------------------------------------------------------------------
     def report(self) -> list[dict]:
-        """Per attention module: name, role, door, calls, layouts, masked_fraction, backends, max_masked_weight."""
+        """Per attention module: name, role, found (adapter / behaviour), door, calls, passed, layouts,
+        masked_fraction, backends, max_masked_weight, unmasked_full_rows."""
         rows = []
         for site in self.sites:
             s = self.stats[site.name]
-            rows.append({"name": site.name, "role": s.role, "door": s.door, "calls": s.calls,
-                         "layouts": sorted(s.layouts), "backends": sorted(s.backends),
+            rows.append({"name": site.name, "role": s.role, "found": s.found, "door": s.door, "calls": s.calls,
+                         "passed": s.passed, "layouts": sorted(s.layouts), "backends": sorted(s.backends),
                          "masked_fraction": (s.masked / s.keys) if s.keys else 0.0,
                          "max_masked_weight": s.max_masked_weight, "unmasked_full_rows": s.unmasked_full_rows})
-        for pattern in self.skip:
-            for site in self.plan.sites:
-                if fnmatch.fnmatchcase(site.name, pattern):
-                    rows.append({"name": site.name, "role": site.role, "door": "skipped by user", "calls": 0,
-                                 "layouts": [], "backends": [], "masked_fraction": 0.0,
-                                 "max_masked_weight": None, "unmasked_full_rows": 0})
+        for site in self.plan.sites:
+            if self._skipped(site.name):
+                rows.append({"name": site.name, "role": site.role, "found": "adapter", "door": "skipped by user",
+                             "calls": 0, "passed": 0, "layouts": [], "backends": [], "masked_fraction": 0.0,
+                             "max_masked_weight": None, "unmasked_full_rows": 0})
         return rows
 
     def max_masked_weight(self) -> float | None:
@@ -449,12 +486,47 @@ class MaskSession:
                                 fix="run the model inside the block; pass skip=[...] for modules you mean to leave")
 
     def summary(self) -> str:
-        """A readable table of ``report()``."""
-        lines = [f"{'module':34} {'role':8} {'calls':>5} {'masked':>7}  layout"]
-        for r in self.report():
-            lay = "; ".join(r["layouts"]) or "-"
-            lines.append(f"{r['name'][:34]:34} {r['role']:8} {r['calls']:5d} {100 * r['masked_fraction']:6.1f}%  {lay}")
+        """A readable table of ``report()``: full module names; skipped and never-called modules say so."""
+        rows = self.report()
+        width = max([len("module")] + [len(r["name"]) for r in rows])
+        lines = [f"{'module':{width}} {'role':7} {'found':9} {'door':16} {'calls':>5} {'masked':>7}  layout"]
+        for r in rows:
+            if r["door"] == "skipped by user":
+                lay, masked = "skipped on purpose (skip=)", "-"
+            elif r["calls"] == 0:
+                lay, masked = "NEVER CALLED in this block", "-"
+            else:
+                lay, masked = "; ".join(r["layouts"]), f"{100 * r['masked_fraction']:6.1f}%"
+            lines.append(f"{r['name']:{width}} {r['role']:7} {r['found']:9} {r['door']:16} {r['calls']:5d} {masked:>7}  {lay}")
+        lines.append(f"patch size {self.patch_size} ({self.patch_source}); view order {self.view_order}")
         return "\n".join(lines)
+
+
+def _tensor_inputs(values) -> list:
+    return [v for v in values if isinstance(v, torch.Tensor) and v.ndim == 3]
+
+
+def _layout_from_span(span, rows, n_keys, B, S, hw):
+    if span.count == 1 and rows == B * S:
+        suffix = n_keys - span.start - hw
+        if suffix < 0 or span.start + suffix > MAX_SPECIAL_TOKENS:
+            return None
+        return TokenLayout(prefix=span.start, suffix=suffix)
+    if span.count == S and rows == B:
+        if span.start + S * span.period > n_keys + (span.period - hw) or span.period - hw > MAX_SPECIAL_TOKENS:
+            return None
+        return SpanLayout(start=span.start, period=span.period)
+    return None
+
+
+def _refuse_compiled(model) -> None:
+    compiled = type(model).__name__ == "OptimizedModule" or any(
+        getattr(m, "_compiled_call_impl", None) is not None for m in model.modules())
+    if compiled:
+        raise MaskAttnError(
+            "an eager (uncompiled) model: masking runs in Python around each attention call",
+            got="a torch.compile'd model" + (" (torch.compile wrapper)" if type(model).__name__ == "OptimizedModule" else " (module.compile())"),
+            fix="pass the eager module (for a wrapper: compiled._orig_mod) inside the block, and compile outside it")
 
 
 def mask_dynamic(model: torch.nn.Module, masks, *, patch_size: int | None = None,
@@ -463,13 +535,14 @@ def mask_dynamic(model: torch.nn.Module, masks, *, patch_size: int | None = None
     """Mask dynamic image tokens out of every attention call of ``model`` inside a ``with`` block.
 
     ``masks`` — bool (or 0/1, 0/255) tensor/array (S, H, W) or (B, S, H, W), True = dynamic, at the
-    resolution of the images the model receives; a token is dynamic if any pixel of its patch is.
-    ``patch_size`` — taken from the model's patch embedding when found; ``1`` means the masks are token
-    grids already. ``layout`` — a ``TokenLayout`` (or {role / module-name pattern: TokenLayout}) for a
-    model the adapters do not know. ``backend`` — ``"bias"``, ``"compact"`` or ``"auto"``. ``skip`` —
-    module-name patterns to leave unmasked on purpose. ``full_frame`` — what to do where a row would
-    have every key masked: ``"unmask"`` (leave that row's keys unmasked in that layer, warn) or ``"raise"``.
-    ``audit`` — recompute attention weights to record the largest weight on a masked key (slow; for proofs).
+    resolution of the images the model tokenizes; a token is dynamic if any pixel of its patch is.
+    ``patch_size`` — read from the module that consumes the images when left out; ``1`` means the masks
+    are token grids already. ``layout`` — a ``TokenLayout`` (or {role / module-name pattern: TokenLayout})
+    for a model whose special tokens cannot be followed. ``backend`` — ``"bias"``, ``"compact"`` or
+    ``"auto"``. ``skip`` — module-name patterns to leave unmasked on purpose. ``full_frame`` — what to do
+    where a row would have every key masked: ``"unmask"`` (leave that row's keys unmasked in that
+    layer, warn) or ``"raise"``. ``audit`` — recompute attention weights to record the largest weight on
+    a masked key (slow; for proofs; see also ``maskattn.verify``).
 
     Example::
 

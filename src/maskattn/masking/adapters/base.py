@@ -2,9 +2,9 @@
 
 An adapter never runs or copies a model's forward. It only *points*: which modules compute attention,
 what role each plays, how their keys are laid out, how the mask reaches them (the module's own
-``attn_mask`` keyword where it has one, else interception of SDPA / softmax for the duration of the
-module's forward), the patch size, and the patch-embedding modules whose output grid must match the
-masks.
+mask keyword where it has one, else interception of SDPA / softmax while the module runs), the patch
+size where the family fixes it, and the row order in which its patch embedding receives the frames.
+The patch embedding itself is never named: the session observes which module consumes the images.
 """
 
 from __future__ import annotations
@@ -17,18 +17,20 @@ from torch import nn
 
 from maskattn.masking.layout import TokenLayout
 
-ROLES = ("frame", "global", "cross", "encoder", "auto")
-DOORS = ("intercept", "attn_mask")
+ROLES = ("frame", "global", "cross", "encoder", "auto", "pass")
+DOORS = ("intercept", "attn_mask", "key_padding_mask")
 
 
 @dataclass
 class Site:
     """One attention module to mask.
 
-    ``role``: frame / global / cross / encoder, or ``"auto"`` (decided per call from the shape).
-    ``door``: ``"intercept"`` (SDPA and softmax are intercepted while the module runs) or
-    ``"attn_mask"`` (the module takes an ``attn_mask`` keyword, timm style, and gets an additive bias).
-    ``layout``: the key layout, or None to infer it from the call shapes (generic fallback).
+    ``role``: frame / global / cross / encoder, ``"auto"`` (decided per call from the shape), or ``"pass"``
+    (attention over tokens that hold no image patch, e.g. VGGT's camera trunk: passed through, reported).
+    ``door``: ``"intercept"`` (SDPA and softmax are intercepted while the module runs), ``"attn_mask"``
+    (the module takes a mask keyword, ``mask_arg``, and gets an additive bias) or ``"key_padding_mask"``
+    (``nn.MultiheadAttention``).
+    ``layout``: the key layout, or None to establish it per call (``maskattn.masking.provenance``).
     """
 
     name: str
@@ -49,22 +51,13 @@ class ModelPlan:
     adapter: str
     sites: list[Site]
     patch_size: int | None = None
-    patch_embeds: list[tuple[str, nn.Module]] = field(default_factory=list)
     # Forward pre-hooks (module, fn(args, kwargs, session)) that check the inputs against the masks and may
     # set per-call layouts (UniCeption's extra tokens are known only from its inputs).
     input_hooks: list[tuple[nn.Module, Callable]] = field(default_factory=list)
-
-
-def patch_size_of(conv: nn.Module) -> int | None:
-    """P for a Conv2d with square kernel == stride (a patch embedding), else None."""
-    if isinstance(conv, nn.Conv2d) and conv.kernel_size == conv.stride and conv.kernel_size[0] == conv.kernel_size[1]:
-        return int(conv.kernel_size[0])
-    return None
-
-
-def find_patch_embeds(model: nn.Module) -> list[tuple[str, nn.Module]]:
-    """Every Conv2d of ``model`` whose kernel equals its stride (ViT patch embeddings)."""
-    return [(n, m) for n, m in model.named_modules() if patch_size_of(m) is not None]
+    # Row order in which the patch embedding receives the frames: "bs" (b·S + s) or "sb" (s·B + b).
+    image_order: str = "bs"
+    # Further modules whose forward opens the interception scope (e.g. layers with a fused fast path).
+    entries: list[nn.Module] = field(default_factory=list)
 
 
 def accepts_keyword(module: nn.Module, name: str) -> bool:

@@ -1,30 +1,47 @@
-"""Generic fallback for an unknown ViT: attention modules found by name, layouts inferred from call shapes.
+"""Fallback adapter for any other PyTorch transformer: attention found by behaviour, layouts established per call.
 
-Any module whose class name contains "Attention" (and that holds no such module itself) is a site.
-Its role and layout are decided per call: rows = B·S is frame attention, rows = B is global; the
-number of special tokens per frame is whatever the key count leaves beside the patches, assumed to sit
-*before* the patches (the timm / Hugging Face / DINOv2 / VGGT convention). An ambiguous global call
-(extra tokens that could be per-frame or per-sequence) raises ``LayoutError`` with the candidates.
+A site is any module that is ``nn.MultiheadAttention`` (masked through its ``key_padding_mask``), whose
+``forward`` calls ``scaled_dot_product_attention``, or whose class name says attention — the innermost
+of nested candidates. Attention computed anywhere else (a ``TokenMixer`` with a hand-written softmax)
+is found when it runs and masked from then on. Roles and layouts are decided per call: rows = B·S is
+frame attention, rows = B global; where the special tokens sit is established by following the patch
+tokens from the patch embedding (``maskattn.masking.provenance``), never assumed; a call that cannot
+be placed raises ``LayoutError`` with the candidates and the ``layout=`` fix.
 """
 
 from __future__ import annotations
 
-from maskattn.masking.adapters.base import ModelPlan, Site, find_patch_embeds, patch_size_of
+from torch import nn
+
+from maskattn.masking.adapters.base import ModelPlan, Site
+
+_FAST_PATH_LAYERS = (nn.TransformerEncoderLayer, nn.TransformerDecoderLayer, nn.TransformerEncoder)
+
+
+def _calls_sdpa(module) -> bool:
+    code = getattr(getattr(type(module), "forward", None), "__code__", None)
+    return code is not None and "scaled_dot_product_attention" in code.co_names
 
 
 def attention_modules(model) -> list[tuple[str, object]]:
-    """(name, module) of the innermost modules whose class name contains 'attention'."""
-    found = [(n, m) for n, m in model.named_modules() if "attention" in type(m).__name__.lower() and n]
+    """(name, module) of the innermost modules that are attention: MHA, a forward calling SDPA, or named so."""
+    found = [(n, m) for n, m in model.named_modules()
+             if isinstance(m, nn.MultiheadAttention) or _calls_sdpa(m) or "attention" in type(m).__name__.lower()]
     names = [n for n, _ in found]
-    return [(n, m) for n, m in found if not any(o.startswith(n + ".") for o in names)]
+    return [(n, m) for n, m in found
+            if isinstance(m, nn.MultiheadAttention) or not any(o.startswith(n + ".") if n else o for o in names if o != n)]
 
 
 def matches(model) -> bool:
     return True
 
 
+def sites_of(model, prefix: str = "") -> list[Site]:
+    return [Site(prefix + n if n else prefix.rstrip(".") or n, m, "auto",
+                 "key_padding_mask" if isinstance(m, nn.MultiheadAttention) else "intercept")
+            for n, m in attention_modules(model)]
+
+
 def plan(model) -> ModelPlan:
-    sites = [Site(n, m, "auto") for n, m in attention_modules(model)]
-    embeds = find_patch_embeds(model)
-    sizes = {patch_size_of(m) for _, m in embeds}
-    return ModelPlan("generic", sites, sizes.pop() if len(sizes) == 1 else None, embeds)
+    return ModelPlan("generic", sites_of(model), None,
+                     entries=[m for m in model.modules() if isinstance(m, _FAST_PATH_LAYERS)])

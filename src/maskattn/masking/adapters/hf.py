@@ -8,7 +8,7 @@ whose attention takes no mask are intercepted instead (eager's softmax, or SDPA)
 
 from __future__ import annotations
 
-from maskattn.masking.adapters.base import ModelPlan, Site, accepts_keyword, find_patch_embeds
+from maskattn.masking.adapters.base import ModelPlan, Site, accepts_keyword
 from maskattn.masking.adapters.generic import attention_modules
 from maskattn.masking.layout import TokenLayout
 
@@ -26,4 +26,4 @@ def plan(model) -> ModelPlan:
         door = "attn_mask" if accepts_keyword(module, "attention_mask") else "intercept"
         sites.append(Site(name, module, "encoder", door, layout, mask_arg="attention_mask"))
     patch = config.patch_size
-    return ModelPlan("hf", sites, int(patch[0] if isinstance(patch, (tuple, list)) else patch), find_patch_embeds(model))
+    return ModelPlan("hf", sites, int(patch[0] if isinstance(patch, (tuple, list)) else patch))

@@ -10,7 +10,7 @@ resolution MapAnything feeds the encoder: use ``maskattn.masking.mapanything_mas
 from __future__ import annotations
 
 from maskattn.masking.adapters import uniception
-from maskattn.masking.adapters.base import ModelPlan, Site, find_patch_embeds
+from maskattn.masking.adapters.base import ModelPlan, Site
 from maskattn.masking.adapters.generic import attention_modules
 
 
@@ -24,9 +24,8 @@ def plan(model) -> ModelPlan:
     known = {id(s.module) for s in enc_sites + info_sites}
     # Any other attention module (e.g. in optional geometric-input encoders) is still masked or refused.
     others = [Site(n, m, "auto") for n, m in attention_modules(model) if id(m) not in known]
-    embeds = [("encoder." + n, m) for n, m in find_patch_embeds(model.encoder)]
-    return ModelPlan("mapanything", enc_sites + info_sites + others, patch, embeds,
-                     [(model.info_sharing, uniception.info_sharing_input_hook(info_sites))])
+    return ModelPlan("mapanything", enc_sites + info_sites + others, patch,
+                     [(model.info_sharing, uniception.info_sharing_input_hook(info_sites))], image_order="sb")
 
 
 # MapAnything's fixed-mapping resolutions (W, H) per resolution set, as ``load_images`` uses them.

@@ -34,4 +34,4 @@ def plan(model) -> ModelPlan:
                 fix="pass one mask per frame, at the images' resolution",
             )
 
-    return ModelPlan("standin", sites, model.patch_size, [("patch_embed", model.patch_embed)], [(model, check_inputs)])
+    return ModelPlan("standin", sites, model.patch_size, [(model, check_inputs)])

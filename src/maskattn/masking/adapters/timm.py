@@ -9,7 +9,7 @@ dynamic patch keys.
 
 from __future__ import annotations
 
-from maskattn.masking.adapters.base import ModelPlan, Site, accepts_keyword, find_patch_embeds
+from maskattn.masking.adapters.base import ModelPlan, Site, accepts_keyword
 from maskattn.masking.adapters.generic import attention_modules
 from maskattn.masking.layout import TokenLayout
 
@@ -24,5 +24,4 @@ def plan(model) -> ModelPlan:
              for name, module in attention_modules(model)]
     patch = model.patch_embed.patch_size
     patch = patch[0] if isinstance(patch, (tuple, list)) else patch
-    embeds = [("patch_embed." + n, m) for n, m in find_patch_embeds(model.patch_embed)]
-    return ModelPlan("timm", sites, int(patch), embeds)
+    return ModelPlan("timm", sites, int(patch))

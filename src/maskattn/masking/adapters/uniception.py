@@ -17,7 +17,7 @@ Masks for the transformers on their own are token grids: ``mask_dynamic(transfor
 from __future__ import annotations
 
 from maskattn.errors import MaskAttnError
-from maskattn.masking.adapters.base import ModelPlan, Site, find_patch_embeds
+from maskattn.masking.adapters.base import ModelPlan, Site
 from maskattn.masking.adapters.generic import attention_modules
 from maskattn.masking.layout import TokenLayout
 
@@ -83,6 +83,6 @@ def info_sharing_input_hook(sites: list[Site]):
 def plan(model) -> ModelPlan:
     if is_info_sharing(model):
         sites = info_sharing_sites(model)
-        return ModelPlan("uniception", sites, 1, [], [(model, info_sharing_input_hook(sites))])
+        return ModelPlan("uniception", sites, 1, [(model, info_sharing_input_hook(sites))])
     sites, patch = encoder_sites(model)
-    return ModelPlan("uniception", sites, patch, find_patch_embeds(model))
+    return ModelPlan("uniception", sites, patch)

@@ -1,0 +1,76 @@
+"""Mask doors a module already has: a keyword that carries a mask into its attention.
+
+- ``attn_mask`` (timm ``Attention``) and ``attention_mask`` (Hugging Face attention modules): an
+  additive (rows, 1, 1, N) bias, −inf on dynamic patch keys, combined with any mask the caller passes.
+- ``key_padding_mask`` (``nn.MultiheadAttention``, also inside ``nn.TransformerEncoderLayer``):
+  (rows, N) bool, True = ignore, OR-ed with the caller's own; a row the combination would leave with
+  no key keeps the caller's mask. While a block runs, PyTorch's fused fast paths of these modules are
+  off (a torch-function mode is active), so the keyword is honoured by the reference path.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from maskattn.errors import LayoutError
+from maskattn.masking import backends
+
+KWARG_DOORS = ("attn_mask", "key_padding_mask")
+
+
+def first_tensor(args, kwargs):
+    return next((a for a in list(args) + list(kwargs.values()) if isinstance(a, torch.Tensor)), None)
+
+
+def open_door(session, site, args, kwargs, record):
+    """New (args, kwargs) carrying the key mask through ``site``'s own keyword, or None when nothing is masked."""
+    if site.door == "key_padding_mask":
+        return _key_padding(session, site, args, kwargs, record)
+    x = first_tensor(args, kwargs)
+    if x is None or x.ndim != 3:
+        raise LayoutError(f"{site.name}: hidden states (rows, tokens, channels) as its first input",
+                          got="no such tensor" if x is None else f"shape {tuple(x.shape)}")
+    entry = session.entry(site, x.shape[0], x.shape[1], x.device, record)
+    record.entry = entry
+    if entry is None or entry.keymask is None:
+        return None
+    bias = entry.view(4, "bias", x.dtype)
+    given = kwargs.get(site.mask_arg)
+    if given is not None:  # always additive here: timm's manual path adds the mask to its logits
+        if not given.is_floating_point():
+            given = torch.zeros_like(given, dtype=x.dtype).masked_fill(~given, float("-inf"))
+        bias = backends.combine(entry.view(4, "keep"), given, False, None, None)
+    session.stats[site.name].backends.add(f"bias({site.mask_arg})")
+    return args, {**kwargs, site.mask_arg: bias}
+
+
+def _key_padding(session, site, args, kwargs, record):
+    module = site.module
+    key = args[1] if len(args) > 1 else kwargs.get("key")
+    if not isinstance(key, torch.Tensor):
+        return None
+    if key.ndim == 2:
+        rows, n = 1, key.shape[0]
+    elif getattr(module, "batch_first", False):
+        rows, n = key.shape[0], key.shape[1]
+    else:
+        n, rows = key.shape[0], key.shape[1]
+    entry = session.entry(site, rows, n, key.device, record)
+    record.entry = entry
+    if entry is None or entry.keymask is None:
+        return None
+    ours = entry.keymask if key.ndim == 3 else entry.keymask[0]
+    positional = len(args) > 3
+    given = args[3] if positional else kwargs.get("key_padding_mask")
+    if given is None:
+        merged = ours
+    elif given.dtype == torch.bool:
+        merged = given | ours
+        merged = torch.where(merged.all(-1, keepdim=True), given, merged)
+    else:
+        merged = given.masked_fill(ours, float("-inf"))
+        merged = torch.where(torch.isneginf(merged).all(-1, keepdim=True), given, merged)
+    session.stats[site.name].backends.add("key_padding_mask")
+    if positional:
+        return args[:3] + (merged,) + args[4:], kwargs
+    return args, {**kwargs, "key_padding_mask": merged}

@@ -1,0 +1,64 @@
+"""The prepared key mask of one attention call shape, and the policy for rows that would have no key left.
+
+A ``KeyMask`` is built once per (layout, rows, keys, device) and reused by every layer with that
+shape: (rows, N) bool, True = masked key, with broadcast views for SDPA (``keep``), softmax logits
+(``masked``) and additive masks (``bias``).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+
+import torch
+
+from maskattn.errors import MaskAttnError
+
+FULL_FRAME_POLICIES = ("unmask", "raise")
+
+
+@dataclass
+class KeyMask:
+    label: str
+    keymask: torch.Tensor | None  # (rows, N) bool, True = masked; None if nothing is masked
+    n_masked: int
+    fraction: float
+    full_rows: int
+    views: dict = field(default_factory=dict)  # (ndim, kind, dtype) -> broadcast view (rows, 1…, 1, N)
+
+    def view(self, ndim: int, kind: str = "keep", dtype=None) -> torch.Tensor:
+        """The key mask shaped (rows, 1…, 1, N) for an ndim-dim call: ``keep`` (bool, True = attend),
+        ``masked`` (bool, True = masked) or ``bias`` (0 / −inf in ``dtype``); made once, then reused."""
+        k = (ndim, kind, dtype)
+        v = self.views.get(k)
+        if v is None:
+            rows, n = self.keymask.shape
+            m = self.keymask.view((rows,) + (1,) * (ndim - 2) + (n,))
+            if kind == "keep":
+                v = ~m
+            elif kind == "masked":
+                v = m
+            else:
+                v = torch.zeros(m.shape, dtype=dtype, device=m.device).masked_fill_(m, float("-inf"))
+            self.views[k] = v
+        return v
+
+
+def build(label: str, keymask: torch.Tensor, device, *, where: str, policy: str, seen_warnings: list) -> KeyMask:
+    """A ``KeyMask`` from a (rows, N) bool mask, applying the full-row policy (``"unmask"`` warns, ``"raise"`` raises)."""
+    dead = keymask.all(dim=1)
+    full_rows = int(dead.sum())
+    if full_rows:
+        msg = (f"{where}: {full_rows} attention row(s) would have every key masked (a frame whose "
+               "patches are all dynamic, in a layer without special tokens)")
+        if policy == "raise":
+            raise MaskAttnError(msg.replace("would have", "to have at least one static key, but"),
+                                fix='pass full_frame="unmask" to leave such rows unmasked in that layer')
+        if msg not in seen_warnings:
+            seen_warnings.append(msg)
+            warnings.warn(msg + "; their keys are left unmasked there (full_frame='unmask')", stacklevel=6)
+        keymask = keymask.clone()
+        keymask[dead] = False
+    any_masked = bool(keymask.any())
+    return KeyMask(label, keymask.to(device) if any_masked else None, int(keymask.sum()),
+                   float(keymask.float().mean()), full_rows)

@@ -1,0 +1,97 @@
+"""The one ``TorchFunctionMode`` a thread runs while a masked model's forward is running.
+
+It is entered when the first block of the thread opens and left when the last one closes, so it
+sees attention however the model is called (``model(x)``, ``model.forward_features(x)``,
+``model.infer(views)``) and wherever it runs, also outside any module an adapter named. It sees every ``scaled_dot_product_attention`` call however the model refers to it
+(``F.…``, a name imported from ``torch.nn.functional``, ``torch._C._nn.…``) and every softmax, and
+sends each to the session and attention module it belongs to: the innermost masked module running
+in this thread, or — for attention computed where no adapter pointed — the innermost module whose
+``forward`` is on the Python stack, which the session then adopts (attention found by behaviour,
+not by class name). Every other op runs untouched; while a session needs to establish where patch
+tokens sit, the op's output is handed to ``provenance.follow``.
+
+Nothing is patched: a user's own replacement of ``F.scaled_dot_product_attention`` keeps running
+inside a block and stays installed after it.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+
+import torch
+import torch.nn.functional as F
+from torch.overrides import TorchFunctionMode
+
+from maskattn.masking import provenance, state
+
+SDPA_FUNCS = {F.scaled_dot_product_attention, torch._C._nn.scaled_dot_product_attention}
+SOFTMAX_FUNCS = {torch.softmax, torch.Tensor.softmax, F.softmax, torch.special.softmax}
+SDPA_ARGS = ("query", "key", "value", "attn_mask", "dropout_p", "is_causal", "scale", "enable_gqa")
+
+_TLS = threading.local()  # .depth, .mode
+
+
+class Watcher(TorchFunctionMode):
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func in SDPA_FUNCS:
+            call = dict(zip(SDPA_ARGS, args))
+            call.update(kwargs)
+            where = _locate()
+            if where is None:
+                return func(**call)
+            session, site, record = where
+            record.seen += 1
+            return session.sdpa(site, func, call, record)
+        if func in SOFTMAX_FUNCS:
+            where = _locate(softmax=(args, kwargs))
+            if where is None:
+                return func(*args, **kwargs)
+            session, site, record = where
+            record.seen += 1
+            record.softmax += 1
+            return session.softmax(site, func, args, kwargs, record)
+        out = func(*args, **kwargs)
+        if provenance.active():
+            provenance.follow(func, args, kwargs, out)
+        return out
+
+
+def _locate(softmax=None):
+    """(session, site, call record) of the attention call being made now, or None (not attention we mask)."""
+    running = state.running()
+    if running:
+        return running[-1]
+    frame = sys._getframe(2)
+    while frame is not None:
+        me = frame.f_locals.get("self") if frame.f_code.co_name == "forward" else None
+        if isinstance(me, torch.nn.Module):
+            session = state.owner_of(me)
+            if session is not None:
+                return session.adopt(me, frame, softmax)
+        frame = frame.f_back
+    return None
+
+
+def enter() -> None:
+    depth = getattr(_TLS, "depth", 0)
+    if depth == 0:
+        provenance.reset()
+        _TLS.mode = Watcher()
+        _TLS.mode.__enter__()
+    _TLS.depth = depth + 1
+
+
+def exit() -> None:
+    depth = getattr(_TLS, "depth", 0)
+    if depth <= 0:
+        return
+    _TLS.depth = depth - 1
+    if depth == 1:
+        mode, _TLS.mode = _TLS.mode, None
+        provenance.reset()
+        if mode is not None:
+            mode.__exit__(None, None, None)
+
+

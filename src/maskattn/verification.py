@@ -1,0 +1,302 @@
+"""``maskattn.verify``: certify, on the model and inputs in front of you, what masking keeps exact.
+
+It runs the model masked on ``inputs`` and on copies in which every masked pixel is replaced by
+strong noise (``seeds`` of them), and — as the twin that shows each check can fail — the same pair
+without the block. Per output tensor (walking dicts, lists, tuples) it reports whether it stayed
+bit-identical, the largest absolute difference and how many elements changed; for per-pixel
+outputs (trailing (H, W) or (H, W, C) at the masks' resolution) only the pixels of static tokens
+must stay, and it says how far (in patches) from any dynamic token changes still reach. It also
+runs the zero-weight audit and checks that every attention module was called and masked, and that
+the outputs of every attention module are bit-identical at static and special tokens.
+
+``report.exact`` is True only when the attention is exact (largest weight on a masked key 0.0,
+every module covered), every attention module's static-token outputs are identical, and every
+output that should not see dynamic content — whole non-spatial outputs (poses, intrinsics, scale),
+per-pixel outputs at static-token pixels — is bit-identical. ``str(report)`` is the table.
+
+Example::
+
+    >>> import torch
+    >>> from maskattn import verify
+    >>> from maskattn.testing import TinyReconstructor
+    >>> model = TinyReconstructor(seed=0)
+    >>> masks = torch.zeros(1, 2, 28, 28, dtype=torch.bool); masks[:, 0, :14, :14] = True
+    >>> report = verify(model, torch.rand(1, 2, 3, 28, 28), masks)
+    >>> report.attention_exact, report.tokens_exact
+    (True, True)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+
+from maskattn.errors import MaskAttnError
+from maskattn.masking import images as _images
+from maskattn.masking.session import MaskSession
+from maskattn.tokens import as_bool_masks
+
+__all__ = ["verify", "VerifyReport", "OutputCheck"]
+
+
+@dataclass
+class OutputCheck:
+    """One output tensor: ``identical`` where it must be, ``max_abs`` / ``changed`` over those elements,
+    ``moves_unmasked`` (the twin), and for per-pixel outputs ``inside_dynamic`` and ``reach_patches``."""
+
+    name: str
+    shape: tuple
+    per_pixel: bool
+    identical: bool
+    max_abs: float
+    changed: int
+    moves_unmasked: bool
+    inside_dynamic: bool | None = None
+    reach_patches: int | None = None
+
+
+@dataclass
+class VerifyReport:
+    outputs: list[OutputCheck]
+    max_masked_weight: float | None
+    covered: bool
+    uncovered: list[str]
+    token_mismatches: list[str]
+    summary: str
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def attention_exact(self) -> bool:
+        return self.covered and self.max_masked_weight in (None, 0.0)
+
+    @property
+    def tokens_exact(self) -> bool:
+        return not self.token_mismatches
+
+    @property
+    def exact(self) -> bool:
+        return self.attention_exact and self.tokens_exact and all(o.identical for o in self.outputs)
+
+    def not_exact(self) -> list[str]:
+        """Names of the outputs that moved where they must not."""
+        return [o.name for o in self.outputs if not o.identical]
+
+    def __str__(self) -> str:
+        width = max([6] + [len(o.name) for o in self.outputs])
+        lines = [f"attention: largest weight on a masked key {self.max_masked_weight}; "
+                 f"{'every attention module covered' if self.covered else 'NOT covered: ' + ', '.join(self.uncovered)}",
+                 "attention outputs at static / special tokens: " + (
+                     "bit-identical" if self.tokens_exact else "MOVED in " + ", ".join(self.token_mismatches)),
+                 f"{'output':{width}}  {'shape':18} {'checked':13} {'exact':5} {'max |Δ|':>9} {'changed':>8}  "
+                 f"{'unmasked moves':14} reach"]
+        for o in self.outputs:
+            where = "static pixels" if o.per_pixel else "all"
+            reach = "-" if o.reach_patches is None else (f"{o.reach_patches} patches" + ("" if o.inside_dynamic else " (outside dynamic tokens)"))
+            lines.append(f"{o.name:{width}}  {str(o.shape):18} {where:13} {'yes' if o.identical else 'NO':5} "
+                         f"{o.max_abs:9.3g} {o.changed:8d}  {'yes' if o.moves_unmasked else 'no (check proves nothing)':14} {reach}")
+        lines.append(f"exact: {self.exact}")
+        lines += self.notes
+        return "\n".join(lines)
+
+
+def verify(model: torch.nn.Module, inputs, masks, *, call=None, seeds: int = 2, noise: float = 5.0,
+           **mask_dynamic_kwargs) -> VerifyReport:
+    """Run ``model`` masked on ``inputs`` and on copies whose masked pixels are noise; report what stayed exact.
+
+    ``inputs``: what the model takes (a tensor, or lists / dicts of tensors such as MapAnything's views);
+    the image tensors in it are found by their trailing (3, H, W) matching the masks. ``call(model, inputs)``
+    runs the model (default ``model(inputs)``). Other keywords go to ``mask_dynamic``.
+    """
+    if not isinstance(seeds, int) or seeds < 1:
+        raise MaskAttnError("seeds as a positive int", got=repr(seeds))
+    pix = as_bool_masks(masks)
+    pix4 = pix.unsqueeze(0) if pix.ndim == 3 else pix
+    if pix4.ndim != 4:
+        raise MaskAttnError("masks of shape (S, H, W) or (B, S, H, W)", got=f"shape {tuple(pix.shape)}")
+    B, S, H, W = pix4.shape
+    found = _images.find_images(inputs, H, W)
+    if not found:
+        raise MaskAttnError(f"image tensors (…, 3, {H}, {W}) in inputs, at the masks' resolution",
+                            got="none", fix="give masks at the resolution of the images you pass, or pass the images")
+    run = call or (lambda m, x: m(x))
+    perturbed = [_perturb(inputs, found, pix4, seed, noise) for seed in range(seeds)]
+
+    site_outputs: dict = {}
+    with torch.no_grad():
+        session = MaskSession(model, masks, audit=True, **mask_dynamic_kwargs)
+        with session:
+            hooks = _capture_sites(session, site_outputs)
+            try:
+                base = run(model, inputs)
+                masked = [run(model, p) for p in perturbed]
+            finally:
+                for h in hooks:
+                    h.remove()
+            keymasks = [e.keymask for e in session._cache.values() if e.keymask is not None]
+        plain_base = run(model, inputs)
+        plain = [run(model, p) for p in perturbed]
+    P, grid = session.patch_size, session.grid
+    dyn_tokens = session.tokens.reshape(B, S, *grid)  # (B, S, h, w)
+    checks = []
+    flat_base, flat_plain_base = _flatten(base), _flatten(plain_base)
+    for name, ref in flat_base.items():
+        if not isinstance(ref, torch.Tensor) or not ref.is_floating_point() and ref.dtype != torch.bool:
+            continue
+        others = [_flatten(m).get(name) for m in masked]
+        twins = [_flatten(p).get(name) for p in plain]
+        checks.append(_check(name, ref, others, flat_plain_base.get(name), twins, dyn_tokens, P, H, W))
+    mismatches = _token_mismatches(keymasks, site_outputs, seeds)
+    uncovered = [s.name for s in session.sites if session.stats[s.name].calls == 0]
+    notes = [f"view order {session.view_order}; patch size {session.patch_size} ({session.patch_source})"]
+    return VerifyReport(checks, session.max_masked_weight(), not uncovered, uncovered, mismatches, session.summary(), notes)
+
+
+def _perturb(inputs, found, pix4, seed, noise):
+    B, S, H, W = pix4.shape
+    g = torch.Generator().manual_seed(1000 + seed)
+    ids = {id(t): i for i, t in enumerate(found)}
+
+    def mask_for(t, i):
+        if len(found) == 1:
+            m = pix4.reshape(-1, H, W)
+            if m.shape[0] * t.shape[-3:].numel() != t.numel():
+                raise MaskAttnError(f"the image tensor to hold the masks' {B * S} frames", got=f"shape {tuple(t.shape)}")
+            return m.reshape(*t.shape[:-3], 1, H, W)
+        return pix4[:, i].reshape(*t.shape[:-3], 1, H, W)
+
+    def walk(x):
+        if isinstance(x, torch.Tensor) and id(x) in ids:
+            m = mask_for(x, ids[id(x)]).to(x.device)
+            n = (torch.rand(x.shape, generator=g) * 2 * noise - noise).to(x.device, x.dtype)
+            return torch.where(m, n, x)
+        if isinstance(x, list):
+            return [walk(y) for y in x]
+        if isinstance(x, tuple):
+            return tuple(walk(y) for y in x)
+        if isinstance(x, dict):
+            return {k: walk(v) for k, v in x.items()}
+        return x
+
+    return walk(inputs)
+
+
+def _flatten(x, prefix="") -> dict:
+    if isinstance(x, torch.Tensor):
+        return {prefix or "output": x}
+    out = {}
+    if isinstance(x, dict):
+        for k, v in x.items():
+            out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+    elif isinstance(x, (list, tuple)):
+        for i, v in enumerate(x):
+            out.update(_flatten(v, f"{prefix}[{i}]"))
+    elif hasattr(x, "__dict__") and not callable(x):
+        for k, v in vars(x).items():
+            out.update(_flatten(v, f"{prefix}.{k}" if prefix else k))
+    return out
+
+
+def _spatial(t: torch.Tensor, H: int, W: int):
+    """'hw' or 'hwc' when t's trailing dims are (H, W) or (H, W, C), else None."""
+    if t.ndim >= 2 and tuple(t.shape[-2:]) == (H, W):
+        return "hw"
+    if t.ndim >= 3 and tuple(t.shape[-3:-1]) == (H, W):
+        return "hwc"
+    return None
+
+
+def _check(name, ref, others, plain_ref, twins, dyn_tokens, P, H, W) -> OutputCheck:
+    kind = _spatial(ref, H, W)
+    if kind is None and P > 1 and _spatial(ref, H // P, W // P) is not None:
+        kind, H, W, P = _spatial(ref, H // P, W // P), H // P, W // P, 1  # a token-grid output
+    diff = torch.zeros_like(ref, dtype=torch.float32)
+    for o in others:
+        if o is None or o.shape != ref.shape:
+            return OutputCheck(name, tuple(ref.shape), kind is not None, False, float("inf"), ref.numel(), True)
+        diff = torch.maximum(diff, (o.float() - ref.float()).abs().nan_to_num(float("inf")))
+        diff = torch.where((o != ref) & (diff == 0), torch.full_like(diff, float("inf")), diff)
+    moves = any(t is not None and plain_ref is not None and t.shape == plain_ref.shape and not torch.equal(t, plain_ref)
+                for t in twins)
+    if kind is None:
+        changed = int((diff > 0).sum())
+        return OutputCheck(name, tuple(ref.shape), False, changed == 0, float(diff.max()) if diff.numel() else 0.0,
+                           changed, moves)
+    per_pixel = diff if kind == "hw" else diff.amax(-1)
+    dyn = F.interpolate(dyn_tokens.float().reshape(-1, 1, *dyn_tokens.shape[-2:]), scale_factor=P, mode="nearest")
+    dyn = dyn.reshape(-1, H, W).bool()
+    flat = per_pixel.reshape(-1, H, W)
+    if flat.shape[0] != dyn.shape[0]:
+        dyn = dyn.reshape(-1, H, W)[:1].expand(flat.shape[0], H, W) if dyn.shape[0] == 1 else None
+    if dyn is None:
+        changed = int((diff > 0).sum())
+        return OutputCheck(name, tuple(ref.shape), False, changed == 0, float(diff.max()), changed, moves)
+    static_changed = (flat > 0) & ~dyn
+    changed = int(static_changed.sum())
+    reach = _reach(flat > 0, dyn_tokens.reshape(-1, *dyn_tokens.shape[-2:]), P) if changed or bool((flat > 0).any()) else 0
+    max_abs = float(flat[~dyn].max()) if bool((~dyn).any()) else 0.0
+    return OutputCheck(name, tuple(ref.shape), True, changed == 0, max_abs, changed, moves, changed == 0, reach)
+
+
+def _reach(changed: torch.Tensor, dyn_tokens: torch.Tensor, P: int) -> int:
+    """The largest Chebyshev distance, in patches, from a changed pixel's token to the nearest dynamic token."""
+    n, h, w = dyn_tokens.shape
+    tok_changed = changed.reshape(n, h, P, w, P).any(4).any(2)
+    worst = 0
+    for i in range(n):
+        if not bool(tok_changed[i].any()):
+            continue
+        dist = torch.full((h, w), float("inf"))
+        ys, xs = torch.nonzero(dyn_tokens[i], as_tuple=True)
+        if len(ys) == 0:
+            return max(h, w)
+        gy, gx = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+        for y, x in zip(ys.tolist(), xs.tolist()):
+            dist = torch.minimum(dist, torch.maximum((gy - y).abs(), (gx - x).abs()).float())
+        worst = max(worst, int(dist[tok_changed[i]].max()))
+    return worst
+
+
+def _capture_sites(session, store):
+    hooks = []
+    for site in session.sites:
+        def post(module, args, output, name=site.name):
+            out = output[0] if isinstance(output, tuple) else output
+            if isinstance(out, torch.Tensor):
+                store.setdefault(name, []).append(out.detach().clone())
+        hooks.append(site.module.register_forward_hook(post))
+    return hooks
+
+
+def _token_mismatches(keymasks, site_outputs, seeds) -> list[str]:
+    """Attention modules whose outputs moved at static / special query tokens between the runs."""
+    bad = []
+    for name, outs in site_outputs.items():
+        if len(outs) % (seeds + 1):
+            continue
+        per_run = len(outs) // (seeds + 1)
+        for j in range(per_run):
+            ref = outs[j]
+            static = _static_rows(keymasks, ref)
+            if static is None:
+                continue
+            for r in range(1, seeds + 1):
+                other = outs[r * per_run + j]
+                if other.shape != ref.shape or not torch.equal(ref[static], other[static]):
+                    bad.append(name)
+                    break
+            if bad and bad[-1] == name:
+                break
+    return bad
+
+
+def _static_rows(keymasks, out):
+    """Bool (rows, N) of the static and special query tokens of a (rows, N, C) attention output, or None."""
+    if out.ndim != 3:
+        return None
+    rows, n = out.shape[:2]
+    for km in keymasks:
+        if tuple(km.shape) == (rows, n):
+            return ~km.to(out.device)
+    return torch.ones(rows, n, dtype=torch.bool, device=out.device)  # no dynamic key among them: all must stay
