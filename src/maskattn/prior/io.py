@@ -10,7 +10,10 @@ Formats:
 - COCO RLE JSON in YouTube-VIS style (one RLE or null per frame per track), via pycocotools;
 - D_t out as 0/255 PNG per frame (the paper's export) and as one safetensors stack.
 
-Every reader names the file and frame in its ``MaskAttnError``; every writer is atomic.
+Every reader names the file and frame in its ``MaskAttnError``; every writer is atomic. Per-frame files
+are indexed by the number their names end in (``maskattn.frameindex``, never by name order); DAVIS
+and SAM3 folders hold one file per frame, so they must be numbered 0, 1, … without gaps (a missing
+file would otherwise read as a frame without hands).
 
 Example::
 
@@ -25,18 +28,18 @@ Example::
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 
 import numpy as np
 
 from maskattn.atomic import atomic_dir, atomic_path
 from maskattn.errors import MaskAttnError
+from maskattn.frameindex import contiguous, numbered
 from maskattn.prior.instances import InstanceMasks
 
 __all__ = ["read_davis", "write_davis", "read_object_folders", "write_object_folders", "read_sam3", "write_sam3",
            "read_coco_rle", "write_coco_rle", "write_prior_pngs", "read_prior_pngs", "write_prior_safetensors",
-           "read_prior_safetensors", "read_instances"]
+           "read_prior_safetensors", "prior_png_numbers", "read_instances"]
 
 
 def _pil():
@@ -47,11 +50,10 @@ def _pil():
     return Image
 
 
-def _frame_index(path: Path) -> int:
-    m = re.search(r"(\d+)$", path.stem)
-    if not m:
-        raise MaskAttnError("file names that end in the frame number (e.g. 00042.png)", got=path.name)
-    return int(m.group(1))
+def _per_frame(folder: Path, patterns, what: str, start: int | None = 0) -> list[tuple[Path, int]]:
+    """The visible files of ``folder`` matching ``patterns`` as (path, frame number), numbered without gaps."""
+    files = [f for pat in patterns for f in folder.glob(pat) if not f.name.startswith(".")]
+    return contiguous(numbered(files), f"{what} in {folder}", start=start)
 
 
 def _open_png(path: Path):
@@ -82,17 +84,16 @@ def _palette() -> list[int]:
 def read_davis(folder, names: dict | None = None) -> InstanceMasks:
     """Palette PNGs ``<frame>.png`` (pixel = track id) → InstanceMasks."""
     folder = Path(folder)
-    files = sorted(folder.glob("*.png"))
+    files = _per_frame(folder, ["*.png"], "DAVIS palette PNGs")
     if not files:
         raise MaskAttnError("a folder of DAVIS palette PNGs", got=f"no .png in {folder}")
     masks = {}
-    for f in files:
+    for f, t in files:
         img = _open_png(f)
         if img.mode != "P":
             raise MaskAttnError("a palette (mode P) PNG with track ids as pixel values", got=f"{f} in mode {img.mode}",
                                 fix="for one 0/255 mask per object use read_object_folders")
         labels = np.asarray(img)
-        t = _frame_index(f)
         masks[t] = {int(i): labels == i for i in np.unique(labels) if i != 0}
     return InstanceMasks(masks, names=names or {})
 
@@ -133,8 +134,8 @@ def read_object_folders(folder, names: dict | None = None) -> InstanceMasks:
     for d in tracks:
         if not d.name.isdigit():
             raise MaskAttnError("track folders named by their integer id", got=str(d))
-        for f in sorted(d.glob("*.png")):
-            masks.setdefault(_frame_index(f), {})[int(d.name)] = _binary_png(f)
+        for f, t in numbered(f for f in d.glob("*.png") if not f.name.startswith(".")):
+            masks.setdefault(t, {})[int(d.name)] = _binary_png(f)
     return InstanceMasks(masks, names=names or {})
 
 
@@ -152,11 +153,11 @@ def write_object_folders(inst: InstanceMasks, folder, overwrite: bool = False, n
 def read_sam3(folder, names: dict | None = None) -> InstanceMasks:
     """SAM3 per-frame outputs (``<frame>.npz`` / ``.safetensors`` with out_obj_ids, out_binary_masks) → InstanceMasks."""
     folder = Path(folder)
-    files = sorted(list(folder.glob("*.npz")) + list(folder.glob("*.safetensors")))
+    files = _per_frame(folder, ["*.npz", "*.safetensors"], "SAM3 outputs")
     if not files:
         raise MaskAttnError("per-frame SAM3 outputs as .npz or .safetensors", got=f"none in {folder}")
     masks = {}
-    for f in files:
+    for f, t in files:
         try:
             if f.suffix == ".npz":
                 with np.load(f) as z:
@@ -172,7 +173,7 @@ def read_sam3(folder, names: dict | None = None) -> InstanceMasks:
         ids, bm = np.asarray(data["out_obj_ids"]).reshape(-1), np.asarray(data["out_binary_masks"])
         if bm.ndim != 3 or bm.shape[0] != ids.shape[0]:
             raise MaskAttnError("out_binary_masks (N, H, W) for N ids", got=f"{f}: ids {ids.shape}, masks {bm.shape}")
-        masks[_frame_index(f)] = {int(i): m for i, m in zip(ids, bm)}
+        masks[t] = {int(i): m for i, m in zip(ids, bm)}
     return InstanceMasks(masks, names=names or {})
 
 
@@ -259,15 +260,27 @@ def write_prior_pngs(D: np.ndarray, folder, overwrite: bool = False, num_digits:
 
 
 def read_prior_pngs(folder) -> np.ndarray:
-    """0/255 (or 0/1) PNG per frame → bool (T, H, W), frames in numeric order; sizes must agree."""
-    files = sorted(Path(folder).glob("*.png"), key=_frame_index)
+    """0/255 (or 0/1) PNG per frame → bool (T, H, W), frames in numeric order (no gaps); sizes must agree.
+
+    ``prior_png_numbers(folder)`` gives the frame numbers the files name, to pair them with the frames.
+    """
+    files = prior_png_numbers(folder, paths=True)
     if not files:
         raise MaskAttnError("a folder of binary mask PNGs", got=f"none in {folder}")
-    frames = [_binary_png(f) for f in files]
+    frames = [_binary_png(f) for f, _ in files]
     sizes = {m.shape for m in frames}
     if len(sizes) > 1:
         raise MaskAttnError("mask PNGs of one size", got=f"sizes {sorted(sizes)} in {folder}")
     return np.stack(frames)
+
+
+def prior_png_numbers(folder, paths: bool = False):
+    """The frame numbers a folder of mask PNGs names, in order (numbered without gaps, any first number)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise MaskAttnError("a folder of binary mask PNGs or a .safetensors stack", got=str(folder))
+    pairs = _per_frame(folder, ["*.png"], "mask PNGs", start=None)
+    return pairs if paths else [n for _, n in pairs]
 
 
 def write_prior_safetensors(D: np.ndarray, path, key: str = "dynamic") -> None:

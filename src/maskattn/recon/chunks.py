@@ -2,14 +2,18 @@
 
 Feed-forward reconstructors cannot take a whole long video at once, so it is cut into chunks of K
 frames, each sharing O frames with the previous one (the overlap that stitching aligns on).
-The defaults reproduce the paper's counts.
+The defaults reproduce the paper's counts. Every plan stitches: each chunk shares at least 3 frames
+with the one before it (a tail that would share fewer lies wholly inside the previous chunk and is
+merged into it), and ``check_plan`` proves that before any chunk is reconstructed.
 
 Example::
 
     >>> len(plan_chunks(3565, 180, 90)), len(plan_chunks(3565, 180, 90, stride=5))
     (40, 8)
     >>> [c.tolist() for c in plan_chunks(10, 6, 3)]
-    [[0, 1, 2, 3, 4, 5], [3, 4, 5, 6, 7, 8], [6, 7, 8, 9], [9]]
+    [[0, 1, 2, 3, 4, 5], [3, 4, 5, 6, 7, 8], [6, 7, 8, 9]]
+    >>> [len(c) for c in plan_chunks(182, 180, 90)]      # the 2-frame tail is merged, not left alone
+    [180, 92]
 """
 
 from __future__ import annotations
@@ -18,30 +22,69 @@ import numpy as np
 
 from maskattn.errors import MaskAttnError
 
-__all__ = ["plan_chunks", "overlap_frames"]
+__all__ = ["plan_chunks", "overlap_frames", "check_plan", "MIN_SHARED"]
+
+MIN_SHARED = 3  # a Sim(3) needs at least 3 shared camera centres
 
 
 def plan_chunks(num_frames: int, chunk: int, overlap: int, stride: int = 1, drop_contained: bool = False) -> list[np.ndarray]:
     """The chunks as arrays of original frame indices.
 
     Every ``stride``-th frame is kept first (30 Hz → 6 Hz with stride 5); chunk c then starts at kept
-    frame c·(K − O). ``drop_contained`` drops trailing chunks that lie wholly inside the previous one
-    (they add no frame, only another Sim(3) to estimate).
+    frame c·(K − O). A trailing chunk that would share fewer than 3 frames with the previous one (it is
+    then shorter than 3 frames and wholly inside the previous chunk) is dropped, so every plan stitches.
+    ``drop_contained`` also drops longer trailing chunks that lie wholly inside the previous one (they
+    add no frame, only another Sim(3) to estimate).
     """
     for name, value in (("num_frames", num_frames), ("chunk", chunk), ("stride", stride)):
-        if not isinstance(value, (int, np.integer)) or value < 1:
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
             raise MaskAttnError(f"{name} as a positive integer", got=repr(value))
-    if not isinstance(overlap, (int, np.integer)) or overlap < 3:
-        raise MaskAttnError("overlap >= 3 frames (a Sim(3) needs at least 3 shared camera centres)", got=repr(overlap))
+    if isinstance(overlap, bool) or not isinstance(overlap, (int, np.integer)) or overlap < MIN_SHARED:
+        raise MaskAttnError(f"overlap >= {MIN_SHARED} frames (a Sim(3) needs at least 3 shared camera centres)",
+                            got=repr(overlap))
     if chunk <= overlap:
-        raise MaskAttnError("chunk > overlap, so that every chunk adds new frames", got=f"chunk={chunk}, overlap={overlap}")
+        raise MaskAttnError("chunk > overlap, so that every chunk adds new frames", got=f"chunk={chunk}, overlap={overlap}",
+                            fix=f"pass --overlap below --chunk (e.g. --overlap {max(MIN_SHARED, chunk // 2)})")
     kept = np.arange(0, num_frames, stride)
     step = chunk - overlap
     chunks = [kept[s:s + chunk] for s in range(0, len(kept), step)]
+    while len(chunks) > 1 and len(np.intersect1d(chunks[-1], chunks[-2])) < MIN_SHARED:
+        chunks.pop()  # wholly inside the previous chunk: its frames are already reconstructed there
     if drop_contained:
         while len(chunks) > 1 and chunks[-1][-1] <= chunks[-2][-1]:
             chunks.pop()
+    check_plan(chunks, num_frames, stride)
     return chunks
+
+
+def check_plan(chunks, num_frames: int | None = None, stride: int = 1) -> None:
+    """Refuse a plan that cannot be stitched: consecutive chunks must share >= 3 frames, indices must be
+    strictly increasing and in range, and (with ``num_frames``) every kept frame must be in some chunk.
+
+    >>> check_plan([np.arange(0, 6), np.arange(4, 9)])
+    Traceback (most recent call last):
+    ...
+    maskattn.errors.MaskAttnError: chunks 0 and 1 to share at least 3 frames; got 2 shared ([4, 5]). Fix: ...
+    """
+    if not len(chunks):
+        raise MaskAttnError("a plan with at least one chunk", got="none", fix="give a video with at least one frame")
+    for c, idx in enumerate(chunks):
+        idx = np.asarray(idx)
+        if idx.ndim != 1 or idx.size == 0 or np.any(np.diff(idx) <= 0) or idx[0] < 0:
+            raise MaskAttnError(f"chunk {c} as strictly increasing non-negative frame indices", got=str(idx[:8].tolist()))
+        if num_frames is not None and idx[-1] >= num_frames:
+            raise MaskAttnError(f"chunk {c} within frames 0..{num_frames - 1}", got=f"frame {int(idx[-1])}")
+        if c:
+            shared = np.intersect1d(chunks[c - 1], idx)
+            if len(shared) < MIN_SHARED:
+                raise MaskAttnError(f"chunks {c - 1} and {c} to share at least {MIN_SHARED} frames",
+                                    got=f"{len(shared)} shared ({shared.tolist()})",
+                                    fix="plan with maskattn.recon.plan_chunks (overlap >= 3), which merges short tails")
+    if num_frames is not None:
+        covered = np.unique(np.concatenate([np.asarray(c) for c in chunks]))
+        missing = np.setdiff1d(np.arange(0, num_frames, stride), covered)
+        if len(missing):
+            raise MaskAttnError("every kept frame in some chunk", got=f"frames {missing[:8].tolist()} in none")
 
 
 def overlap_frames(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -27,7 +27,7 @@ from maskattn.geometry import check_poses, matrix_from_quat, quat_from_matrix
 from maskattn.recon.types import ChunkOutput
 
 __all__ = ["write_ply", "read_ply", "write_tum", "read_tum", "write_poses", "read_poses", "save_chunk", "load_chunk",
-           "write_json"]
+           "read_chunk_provenance", "write_json"]
 
 
 def write_ply(path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
@@ -97,18 +97,24 @@ def read_poses(path):
     return d["frames"], d["cam2world"]
 
 
+_PROVENANCE = "maskattn.provenance"
 _FIELDS = ("frames", "depth", "intrinsics", "cam2world", "points", "conf")
 
 
-def save_chunk(path, out: ChunkOutput) -> None:
-    """One chunk's raw outputs as safetensors (so a long run can resume)."""
+def save_chunk(path, out: ChunkOutput, provenance: dict | None = None) -> None:
+    """One chunk's raw outputs as safetensors (so a long run can resume), with what made it in the metadata.
+
+    ``provenance`` (``maskattn.recon.provenance.chunk_provenance``) is stored as JSON under the
+    ``maskattn.provenance`` metadata key; ``read_chunk_provenance`` gives it back.
+    """
     from safetensors.numpy import save_file
 
     tensors = {k: np.ascontiguousarray(getattr(out, k)) for k in _FIELDS}
     if out.rgb is not None:
         tensors["rgb"] = np.ascontiguousarray(out.rgb)
+    metadata = None if provenance is None else {_PROVENANCE: json.dumps(provenance, sort_keys=True)}
     with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp))
+        save_file(tensors, str(tmp), metadata=metadata)
 
 
 def load_chunk(path) -> ChunkOutput:
@@ -116,9 +122,21 @@ def load_chunk(path) -> ChunkOutput:
 
     try:
         d = load_file(str(path))
+        return ChunkOutput(**{k: d[k] for k in _FIELDS}, rgb=d.get("rgb"))
     except Exception as err:
         raise MaskAttnError("a readable chunk file", got=f"{path}: {err}", fix="delete it to recompute that chunk") from err
-    return ChunkOutput(**{k: d[k] for k in _FIELDS}, rgb=d.get("rgb"))
+
+
+def read_chunk_provenance(path) -> dict | None:
+    """The provenance saved with a chunk file, or None when it has none (an older file)."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            meta = f.metadata() or {}
+        return json.loads(meta[_PROVENANCE]) if _PROVENANCE in meta else None
+    except Exception as err:
+        raise MaskAttnError("a readable chunk file", got=f"{path}: {err}", fix="delete it to recompute that chunk") from err
 
 
 def write_json(path, payload) -> None:

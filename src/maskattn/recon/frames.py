@@ -1,5 +1,9 @@
 """Frames from a folder of images or a video file, read by index, as uint8 RGB (H, W, 3).
 
+A folder's frames are ordered by the number their names end in (``maskattn.frameindex``: ``0.png``,
+``1.png`` … ``10.png`` in that order), must be numbered without gaps, and keep those numbers in
+``numbers`` so masks can be checked to name the same frames.
+
 Example::
 
     >>> import numpy as np, tempfile, pathlib, cv2
@@ -18,6 +22,7 @@ import cv2
 import numpy as np
 
 from maskattn.errors import MaskAttnError
+from maskattn.frameindex import contiguous, numbered
 
 __all__ = ["FrameSource", "IMAGE_SUFFIXES"]
 
@@ -25,16 +30,22 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
 class FrameSource:
-    """Random access to the frames of a folder (sorted by name) or a video (``cv2.VideoCapture``)."""
+    """Random access to the frames of a folder (ordered by frame number) or a video (``cv2.VideoCapture``).
+
+    ``numbers``: the frame number of each index (the file names' numbers; 0..N-1 for a video).
+    """
 
     def __init__(self, path):
         self.path = Path(path)
         if not self.path.exists():
             raise MaskAttnError("an existing frames folder or video file", got=str(self.path))
         if self.path.is_dir():
-            self.files = sorted(p for p in self.path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-            if not self.files:
+            images = [p for p in self.path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")]
+            if not images:
                 raise MaskAttnError(f"images ({', '.join(IMAGE_SUFFIXES)}) in the frames folder", got=f"none in {self.path}")
+            pairs = contiguous(numbered(images), f"frames in {self.path}")
+            self.files = [f for f, _ in pairs]
+            self.numbers = [n for _, n in pairs]
             self._video = None
             first = self[0]
         else:
@@ -43,6 +54,7 @@ class FrameSource:
             if not self._video.isOpened():
                 raise MaskAttnError("a video OpenCV can read", got=str(self.path))
             self._count = int(self._video.get(cv2.CAP_PROP_FRAME_COUNT))
+            self.numbers = list(range(self._count))
             first = self[0]
         self.size = first.shape[:2]
 

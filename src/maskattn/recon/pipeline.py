@@ -23,12 +23,12 @@ import numpy as np
 
 from maskattn.errors import MaskAttnError
 from maskattn.recon import export
-from maskattn.recon.chunks import plan_chunks
+from maskattn.recon.chunks import check_plan, plan_chunks
 from maskattn.recon.fusion import fuse_chunks
 from maskattn.recon.reconstructors import VARIANTS
-from maskattn.recon.stitch import stitch
+from maskattn.recon.stitch import METHODS, stitch
 
-__all__ = ["run_pipeline", "reconstruct_chunks", "RunResult", "load_run"]
+__all__ = ["run_pipeline", "reconstruct_chunks", "check_stitchable", "RunResult", "load_run"]
 
 
 @dataclass
@@ -56,23 +56,67 @@ def _frames(source, idx):
     return np.asarray(source)[idx]
 
 
+def check_stitchable(chunks, method: str, dynamic=None) -> None:
+    """Every precondition of ``stitch`` that the plan and the prior decide, checked before any chunk runs.
+
+    Consecutive chunks share >= 3 frames (``check_plan``); the method exists; for ``dense`` / ``graph``
+    every overlap has at least 3 pixels the prior calls static (their correspondences come from there).
+    """
+    if method not in METHODS:
+        raise MaskAttnError(f"stitch method in {METHODS}", got=repr(method))
+    check_plan(chunks)
+    if method == "centers" or dynamic is None:
+        return
+    for c in range(1, len(chunks)):
+        shared = np.intersect1d(chunks[c - 1], chunks[c])
+        static = int((~np.asarray(dynamic)[shared]).sum())
+        if static < 3:
+            raise MaskAttnError(f"static pixels in the overlap of chunks {c - 1} and {c} for stitch={method!r}",
+                                got=f"{static} static pixels in frames {shared[0]}..{shared[-1]} (the prior masks them all)",
+                                fix="check the prior on those frames, or stitch on camera centres (--stitch centers)")
+
+
 def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", masks=None, out_dir=None,
-                       resume: bool = True, progress: bool = True) -> list:
-    """Run ``reconstructor`` on each chunk; with ``out_dir``, save each chunk's raw outputs and reuse them on resume."""
-    outputs = []
+                       resume: bool = True, progress: bool = True, variant: str | None = None, report=None) -> list:
+    """Run ``reconstructor`` on each chunk; with ``out_dir``, save each chunk's raw outputs with their provenance.
+
+    On resume a saved chunk is reused only when its provenance (reconstructor identity and parameters,
+    variant, suppression, frame indices, digests of the chunk's frames and mask slices) matches this call
+    in full; otherwise it is recomputed. ``report``: an optional dict that receives
+    ``{"reused": n, "recomputed": [{"chunk": c, "reason": …}]}``.
+    """
+    from maskattn.recon.provenance import chunk_provenance, compare, reconstructor_identity
+
+    outputs, reused, recomputed = [], 0, []
+    identity = reconstructor_identity(reconstructor) if out_dir is not None else None
     wrap = _progress(progress, "chunks") or (lambda it: it)
     for c, idx in enumerate(wrap(chunks)):
+        idx = np.asarray(idx)
         path = None if out_dir is None else Path(out_dir) / "chunks" / f"chunk_{c:03d}.safetensors"
-        if path is not None and resume and path.exists():
-            out = export.load_chunk(path)
-            if np.array_equal(out.frames, idx):
-                outputs.append(out)
-                continue
+        images = _frames(source, idx)
         m = None if masks is None else np.asarray(masks)[idx]
-        out = reconstructor(np.asarray(idx), _frames(source, idx), m, suppression)
+        wanted = None if path is None else chunk_provenance(reconstructor, idx, images, m, suppression, variant, identity)
+        if path is not None and resume and path.exists():
+            try:
+                diffs = compare(export.read_chunk_provenance(path), wanted)
+            except MaskAttnError as err:
+                diffs = [f"unreadable ({err.got})"]
+            if not diffs:
+                out = export.load_chunk(path)
+                if np.array_equal(out.frames, idx):
+                    outputs.append(out)
+                    reused += 1
+                    continue
+                diffs = ["frames stored in the file differ"]
+            recomputed.append({"chunk": c, "reason": "; ".join(diffs[:4]) + (f"; +{len(diffs) - 4} more" if len(diffs) > 4 else "")})
+        elif path is not None and resume:
+            recomputed.append({"chunk": c, "reason": "not saved yet"})
+        out = reconstructor(idx, images, m, suppression)
         if path is not None:
-            export.save_chunk(path, out)
+            export.save_chunk(path, out, wanted)
         outputs.append(out)
+    if report is not None:
+        report.update({"reused": reused, "recomputed": recomputed})
     return outputs
 
 
@@ -97,12 +141,19 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
     if suppression != "none" and masks is None:
         raise MaskAttnError(f"masks (the dynamic prior) for variant {variant!r}", got="None")
     prior = None if suppression == "none" else np.asarray(masks, bool)
+    if isinstance(fps, bool) or not isinstance(fps, (int, float, np.integer, np.floating)) or not np.isfinite(fps) or fps <= 0:
+        raise MaskAttnError("fps > 0 (TUM timestamps are frame / fps)", got=repr(fps), fix="pass the video's frame rate, e.g. --fps 30")
+    if gt is not None and len(gt) < n:
+        raise MaskAttnError(f"a ground-truth pose for each of the {n} frames", got=f"{len(gt)} poses",
+                            fix="give the ground truth of this very video (or leave --gt out)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     chunks = plan_chunks(n, chunk, overlap, stride)
+    check_stitchable(chunks, stitch_method, prior)
+    resumed: dict = {}
     outputs = reconstruct_chunks(reconstructor, source, chunks, suppression=suppression, masks=prior,
-                                 out_dir=out_dir, resume=resume, progress=progress)
+                                 out_dir=out_dir, resume=resume, progress=progress, variant=variant, report=resumed)
     t1 = time.perf_counter()
     stitched = stitch(outputs, method=stitch_method, dynamic=prior)
     t2 = time.perf_counter()
@@ -116,7 +167,7 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
                "stride": stride, "num_frames": n, "num_chunks": len(chunks), "fps": fps,
                "chunks": [c.tolist() for c in chunks], "fused_points": len(fusion), "points_in": fusion.points_in,
                "voxel": fusion.voxel, "seconds": {"reconstruct": t1 - t0, "stitch": t2 - t1, "fuse": t3 - t2},
-               "stitch": stitched.summary()}
+               "stitch": stitched.summary(), "resume": resumed}
     if plots:
         try:
             from maskattn.recon.plots import plot_overlaps, plot_trajectory

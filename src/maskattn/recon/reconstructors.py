@@ -4,7 +4,9 @@ A reconstructor is a callable ``(frames, images, masks, suppression) -> ChunkOut
 the chunk's original frame indices, ``images`` (S, H, W, 3) uint8, ``masks`` (S, H, W) bool or None and
 ``suppression`` one of ``"none"`` (the baseline), ``"blackout"`` (masked pixels blanked, attention
 untouched) or ``"gating"`` (attention masking via ``mask_dynamic``). ``VARIANTS`` maps the paper's
-variant names to a suppression and the prior mode whose masks go with it.
+variant names to a suppression and the prior mode whose masks go with it. A reconstructor's plain
+attributes, its ``checkpoint``, ``heads`` and ``provenance()`` identify it in every saved chunk
+(``maskattn.recon.provenance``), so a rerun reuses a chunk only if it was made the same way.
 
 - ``StandinReconstructor``: maskattn's random-weight stand-in — a real network, meaningless geometry;
 - ``SimulatedReconstructor``: the chunk simulator on a synthetic sequence — ground truth in a random
@@ -71,6 +73,13 @@ class StandinReconstructor:
 
         self.model = TinyReconstructor() if model is None else model
 
+    def provenance(self) -> dict:
+        from maskattn.recon.provenance import array_digest
+
+        state = self.model.state_dict()
+        return {"model": type(self.model).__qualname__,
+                "weights_sha256": array_digest(*(state[k].detach().cpu().numpy() for k in sorted(state)))}
+
     def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
         from maskattn import mask_dynamic
         from maskattn.tokens import Resize, replay
@@ -106,6 +115,14 @@ class SimulatedReconstructor:
 
     def __init__(self, seq, *, noise: float = 0.5, outlier_fraction: float = 0.0, seed: int = 0):
         self.seq, self.noise, self.outlier_fraction, self.seed = seq, noise, outlier_fraction, seed
+        self._digest = None
+
+    def provenance(self) -> dict:
+        from maskattn.recon.provenance import array_digest
+
+        if self._digest is None:  # the ground truth the simulator perturbs (frames alone do not fix it)
+            self._digest = array_digest(self.seq.cam2world, self.seq.depth, self.seq.intrinsics)
+        return {"sequence_sha256": self._digest}
 
     def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
         from maskattn.testing import simulate_chunk_outputs
@@ -128,8 +145,12 @@ class MapAnythingReconstructor:
     is_network = True
     name = "mapanything"
 
-    def __init__(self, model, resolution_set: int = 518, **infer_kwargs):
+    def __init__(self, model, resolution_set: int = 518, checkpoint: str | None = None, **infer_kwargs):
         self.model, self.resolution_set, self.infer_kwargs = model, resolution_set, infer_kwargs
+        self.checkpoint = checkpoint  # recorded in every saved chunk, so resume never mixes checkpoints
+
+    def provenance(self) -> dict:
+        return {"model": f"{type(self.model).__module__}.{type(self.model).__qualname__}"}
 
     def _views(self, images):
         from PIL import Image

@@ -77,6 +77,12 @@ def read_synthetic(folder):
     d = load_file(str(folder / "depth.safetensors"))
     inst = read_davis(folder / "instances")
     _, cam2world = read_tum(folder / "trajectory_gt.txt")
+    counts = {"frames": len(rgb), "depth maps": len(d["depth"]), "ground-truth poses": len(cam2world)}
+    if len(set(counts.values())) > 1 or src.numbers[0] != 0:
+        raise MaskAttnError("a synth folder with one frame, depth map and pose per frame, frames numbered from 0",
+                            got=", ".join(f"{v} {k}" for k, v in counts.items()) + f" (first frame {src.numbers[0]})",
+                            fix="rewrite the folder with `maskattn synth --overwrite`; RGB would be misaligned "
+                                "against depth and poses")
     names = {int(k): v for k, v in json.loads((folder / "names.json").read_text()).items()}
     windows = {int(k): [tuple(w) for w in v] for k, v in json.loads((folder / "onsets.json").read_text()).items()}
     instances = {t: inst.masks.get(t, {}) for t in range(len(rgb))}
