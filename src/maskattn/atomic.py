@@ -1,5 +1,9 @@
 """Writers that never leave half-written output: write to a temporary name in the same folder, then rename.
 
+What they leave has the modes any other file would have under the current umask (0644 / 0755 with the
+usual 022), not the private 0600 / 0700 of temporary files. Leftover temporaries of the same target
+from an earlier, killed run (``.<name>.*.part*``) are removed when that target is written again.
+
 Example::
 
     >>> import tempfile, pathlib
@@ -14,13 +18,52 @@ from __future__ import annotations
 
 import os
 import shutil
+import stat
 import tempfile
+import threading
 from contextlib import contextmanager
 from pathlib import Path
 
 from maskattn.errors import MaskAttnError
 
-__all__ = ["atomic_path", "atomic_dir"]
+__all__ = ["atomic_path", "atomic_dir", "current_umask", "remove_stale_parts"]
+
+_umask_lock = threading.Lock()
+
+
+def current_umask() -> int:
+    """The process umask (read by setting and restoring it, under a lock)."""
+    with _umask_lock:
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return mask
+
+
+def remove_stale_parts(path) -> list[Path]:
+    """Remove the temporaries ``.<name>.*.part*`` (and ``.<name>.old``) an interrupted write of ``path`` left."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        return []
+    removed = []
+    for p in path.parent.glob(f".{path.name}.*"):
+        if ".part" in p.name[len(path.name) + 2:] or p.name == f".{path.name}.old":
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
+
+
+def _chmod_tree(root: Path, umask: int) -> None:
+    os.chmod(root, 0o777 & ~umask)
+    for dirpath, dirnames, filenames in os.walk(root):
+        for d in dirnames:
+            os.chmod(os.path.join(dirpath, d), 0o777 & ~umask)
+        for f in filenames:
+            p = os.path.join(dirpath, f)
+            if stat.S_IMODE(os.lstat(p).st_mode) == 0o600:  # a mkstemp file inside: give it the usual mode
+                os.chmod(p, 0o666 & ~umask)
 
 
 @contextmanager
@@ -28,11 +71,14 @@ def atomic_path(path):
     """Yield a temporary path beside ``path``; on success it replaces ``path``, on error it is deleted."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_parts(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part" + path.suffix, dir=path.parent)
     os.close(fd)
     tmp = Path(tmp)
     try:
         yield tmp
+        if tmp.exists():
+            os.chmod(tmp, 0o666 & ~current_umask())
         os.replace(tmp, path)
     finally:
         if tmp.exists():
@@ -47,13 +93,17 @@ def atomic_dir(path, overwrite: bool = False):
     folder is complete.
     """
     path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise MaskAttnError("an output folder", got=f"{path}, which is a file", fix="choose another --out")
     if path.exists() and any(path.iterdir()) and not overwrite:
         raise MaskAttnError("an empty or new output folder", got=f"{path} with files in it",
                             fix="choose another --out, or pass overwrite=True / --overwrite")
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_parts(path)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent))
     try:
         yield tmp
+        _chmod_tree(tmp, current_umask())
         if path.exists():
             old = path.with_name(f".{path.name}.old")
             shutil.rmtree(old, ignore_errors=True)

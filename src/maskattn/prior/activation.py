@@ -14,6 +14,10 @@ Example::
 
 from __future__ import annotations
 
+from typing import Mapping
+
+import numpy as np
+
 from maskattn.errors import MaskAttnError
 
 __all__ = ["MODES", "normalise_onsets", "active"]
@@ -21,26 +25,40 @@ __all__ = ["MODES", "normalise_onsets", "active"]
 MODES = ("cumulative", "dynamic", "all", "hands")
 
 
+def _frame(value, what: str) -> int:
+    """An integer frame number (``5`` or ``5.0``); anything else (``5.5``, ``"5"``, ``None``, ``True``) is refused."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise MaskAttnError(f"{what} as an integer frame number", got=repr(value),
+                            fix="write frame numbers as JSON integers (times in seconds go through S-P-O clips and --fps)")
+    if not float(value).is_integer():
+        raise MaskAttnError(f"{what} as an integer frame number", got=repr(value),
+                            fix="round it to a frame, or give S-P-O clips in seconds with --fps")
+    if value < 0:
+        raise MaskAttnError(f"{what} as a non-negative frame number", got=repr(value))
+    return int(value)
+
+
 def normalise_onsets(onsets) -> dict[int, list[tuple[int, int | None]]]:
     """{track: int | [(start, end), …]} → {track: sorted windows}; an int onset becomes [(a, None)]."""
+    if not isinstance(onsets, Mapping):
+        raise MaskAttnError("onsets as {track_id: onset | [[start, end], …]}", got=type(onsets).__name__)
     out = {}
     for tid, value in dict(onsets).items():
         try:
             tid = int(tid)
         except (TypeError, ValueError):
             raise MaskAttnError("integer track ids as onset keys", got=repr(tid)) from None
-        if isinstance(value, bool):
-            raise MaskAttnError(f"an onset frame or windows for track {tid}", got=repr(value))
-        if isinstance(value, (int,)) or (hasattr(value, "__int__") and not hasattr(value, "__len__")):
-            if int(value) < 0:
-                raise MaskAttnError(f"a non-negative onset for track {tid}", got=str(value))
-            out[tid] = [(int(value), None)]
+        if not isinstance(value, (list, tuple, np.ndarray)):
+            out[tid] = [(_frame(value, f"the onset of track {tid}"), None)]
             continue
         windows = []
         for w in value:
-            if len(w) != 2 or int(w[0]) < 0 or int(w[1]) < int(w[0]):
+            if not isinstance(w, (list, tuple, np.ndarray)) or len(w) != 2:
+                raise MaskAttnError(f"windows [start, end] for track {tid}", got=repr(w))
+            start, end = _frame(w[0], f"a window start of track {tid}"), _frame(w[1], f"a window end of track {tid}")
+            if end < start:
                 raise MaskAttnError(f"windows (start, end) with 0 <= start <= end for track {tid}", got=repr(w))
-            windows.append((int(w[0]), int(w[1])))
+            windows.append((start, end))
         if not windows:
             raise MaskAttnError(f"at least one window for track {tid}", got="an empty list")
         out[tid] = sorted(windows)

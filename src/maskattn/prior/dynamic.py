@@ -42,6 +42,17 @@ def keep_near_hand(mask: np.ndarray, region: np.ndarray, tau: float) -> bool:
     return area > 0 and (mask & region).sum() / area >= tau
 
 
+def _check_windows(windows, T: int):
+    for tid, ws in sorted(windows.items()):
+        for start, end in ws:
+            last = start if end is None else end
+            if last >= T:
+                what = f"onset {start}" if end is None else f"window ({start}, {end})"
+                raise MaskAttnError(f"onsets and windows within the video's frames 0..{T - 1}",
+                                    got=f"{what} for track {tid}",
+                                    fix="give onsets of this video in frames (S-P-O times in seconds need --fps)")
+
+
 def _check_tracks(inst, hands, windows):
     known = set(inst.track_ids) | set(inst.names)
     unknown = sorted(set(windows) - known)
@@ -73,6 +84,7 @@ def dynamic_prior(instances, hands, onsets, mode: str = "cumulative", near_hand=
         if r < 0 or not 0 <= tau <= 1:
             raise MaskAttnError("near_hand=(r >= 0, 0 <= tau <= 1)", got=repr(near_hand))
     T = inst.num_frames if num_frames is None else num_frames
+    _check_windows(windows, T)
     out = np.zeros((T,) + tuple(inst.size), bool)
     frames = range(T) if progress is None else progress(range(T))
     for t in frames:

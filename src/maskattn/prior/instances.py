@@ -14,6 +14,7 @@ Example::
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Mapping
 
@@ -86,21 +87,45 @@ class InstanceMasks:
         return out
 
     def resolve(self, ids_or_names) -> set[int]:
-        """Track ids from ids and/or category names (``"hand"`` matches every track named ``…hand…``)."""
+        """Track ids from ids and/or category names, matched by whole words.
+
+        A name matches a track whose name, split into words at anything that is not a letter or digit
+        (case-insensitive), contains the name's words in a row: ``"hand"`` matches ``"left hand"``,
+        ``"hand_2"`` and ``"Right-Hand"``, but not ``"handle"``.
+
+        >>> InstanceMasks({0: {1: np.ones((2, 2), bool)}}, names={1: "left hand", 2: "handle"}).resolve(["hand"])
+        {1}
+        """
+        items = list(ids_or_names)
+        if not items:
+            raise MaskAttnError("at least one hand track id or name", got="none",
+                                fix=f"e.g. --hands hand, or ids from {self.track_ids}")
         out = set()
-        for item in ids_or_names:
-            if isinstance(item, (int, np.integer)) or (isinstance(item, str) and item.isdigit()):
+        for item in items:
+            if isinstance(item, (int, np.integer)) or (isinstance(item, str) and item.strip().isdigit()):
                 tid = int(item)
                 if tid not in self.track_ids and tid not in self.names:
                     raise MaskAttnError("hand track ids that occur in the masks", got=f"id {tid}; known: {self.track_ids}")
                 out.add(tid)
                 continue
-            hits = {tid for tid, name in self.names.items() if str(item).lower() in name.lower()}
+            query = _words(item)
+            if not query:
+                raise MaskAttnError("a category name with letters or digits", got=repr(item))
+            hits = {tid for tid, name in self.names.items() if _contains(_words(name), query)}
             if not hits:
-                raise MaskAttnError("a category name matching a track", got=repr(item),
+                raise MaskAttnError("a category name matching a track (whole words)", got=repr(item),
                                     fix=f"use one of {sorted(set(self.names.values()))} or numeric ids")
             out |= hits
         return out
+
+
+def _words(text) -> list[str]:
+    return re.findall(r"[^\W_]+", str(text).lower())
+
+
+def _contains(words: list[str], query: list[str]) -> bool:
+    n = len(query)
+    return any(words[i:i + n] == query for i in range(len(words) - n + 1))
 
 
 def as_instances(instances, num_frames: int | None = None) -> InstanceMasks:

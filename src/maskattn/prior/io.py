@@ -204,14 +204,33 @@ def read_coco_rle(path) -> InstanceMasks:
         data = json.loads(path.read_text())
     except Exception as err:
         raise MaskAttnError("a readable JSON file", got=f"{path}: {err}") from err
-    records = data["annotations"] if isinstance(data, dict) else data
-    categories = {c["id"]: c["name"] for c in data.get("categories", [])} if isinstance(data, dict) else {}
+    expected = '{"annotations": [{id, category_id, segmentations: [rle | null, …]}], "categories": […]}'
+    if isinstance(data, dict):
+        if "annotations" not in data:
+            raise MaskAttnError(f"COCO / YouTube-VIS JSON {expected}", got=f"{path} with keys {sorted(data)[:6]}")
+        records, cats = data["annotations"], data.get("categories", [])
+    else:
+        records, cats = data, []
+    if not isinstance(records, list) or not isinstance(cats, list):
+        raise MaskAttnError(f"COCO / YouTube-VIS JSON {expected}", got=f"{path}: annotations / categories not lists")
+    categories = {}
+    for c in cats:
+        if not isinstance(c, dict) or not isinstance(c.get("id"), int) or not isinstance(c.get("name"), str):
+            raise MaskAttnError("categories {id: int, name: str}", got=f"{path}: {c!r}"[:120])
+        categories[c["id"]] = c["name"]
     masks, names = {}, {}
     for k, rec in enumerate(records):
-        if "segmentations" not in rec:
-            raise MaskAttnError("records with 'segmentations'", got=f"{path}: record {k} has {sorted(rec)}")
-        tid = int(rec.get("id", k + 1))
+        if not isinstance(rec, dict) or "segmentations" not in rec:
+            raise MaskAttnError("records with 'segmentations'", got=f"{path}: record {k} is {str(rec)[:60]}")
+        if not isinstance(rec["segmentations"], list):
+            raise MaskAttnError("'segmentations' as a list (one RLE or null per frame)",
+                                got=f"{path}: record {k} has {type(rec['segmentations']).__name__}")
+        tid = rec.get("id", k + 1)
+        if isinstance(tid, bool) or not isinstance(tid, int) or tid < 0:
+            raise MaskAttnError("integer track ids ('id')", got=f"{path}: record {k} with id {tid!r}")
         cat = rec.get("category_id")
+        if cat is not None and (isinstance(cat, bool) or not isinstance(cat, int)):
+            raise MaskAttnError("an integer category_id (or none)", got=f"{path}: track {tid} with category_id {cat!r}")
         if categories and cat not in categories:
             raise MaskAttnError("a category for every track", got=f"{path}: track {tid} with category_id {cat!r}")
         if cat in categories:
@@ -219,6 +238,8 @@ def read_coco_rle(path) -> InstanceMasks:
         for t, rle in enumerate(rec["segmentations"]):
             if rle is None:
                 continue
+            if not isinstance(rle, dict):
+                raise MaskAttnError("valid COCO RLE {size, counts} or null", got=f"{path}: track {tid}, frame {t}: {rle!r}"[:120])
             try:
                 counts = rle["counts"]
                 m = mask_utils.decode({"size": rle["size"], "counts": counts.encode() if isinstance(counts, str) else counts})

@@ -2,7 +2,9 @@
 
 A skill segmentor cuts the video into clips and predicts (subject, predicate, object) for each. Clips
 whose predicate induces motion (pick_up, place, open, close, pour, …) give their object an
-interaction window; the first window's start is the onset. Object names are matched to track names.
+interaction window; the first window's start is the onset. Object names are matched to track names;
+a motion clip whose object matches no track is refused (its object would silently stay static), and
+so are fractional times in frame units (they are seconds: pass ``fps``).
 
 Example::
 
@@ -15,6 +17,8 @@ Example::
 from __future__ import annotations
 
 import re
+
+import numpy as np
 
 from maskattn.errors import MaskAttnError
 
@@ -35,35 +39,60 @@ def _base(name: str) -> str:
     return re.sub(r"[_\s]*\d+$", "", _norm(name))
 
 
+def _time(clip, key, k, units):
+    value = clip[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        raise MaskAttnError(f"clip {key} as a number", got=f"clip {k}: {key}={value!r}")
+    try:
+        value = float(value)
+    except ValueError:
+        raise MaskAttnError(f"clip {key} as a number", got=f"clip {k}: {key}={clip[key]!r}") from None
+    if not np.isfinite(value):
+        raise MaskAttnError(f"clip {key} as a finite number", got=f"clip {k}: {key}={clip[key]!r}")
+    if units == "frames" and not value.is_integer():
+        raise MaskAttnError(f"clip {key} as an integer frame number (units='frames')", got=f"clip {k}: {key}={clip[key]!r}",
+                            fix="times in seconds need the frame rate: pass fps (CLI: --fps)")
+    return value
+
+
 def onsets_from_spo(clips, names: dict, *, predicates=MOTION_PREDICATES, fps: float | None = None,
-                    units: str = "frames") -> dict[int, list[tuple[int, int]]]:
+                    units: str = "frames", unmatched: str = "raise") -> dict[int, list[tuple[int, int]]]:
     """{track_id: merged windows} for every track whose name matches the object of a motion-inducing clip.
 
     ``clips``: records with ``start``, ``end``, ``predicate``, ``object`` (``subject`` optional);
     ``units``: ``"frames"`` or ``"seconds"`` (then ``fps`` is required). A track named ``cup_2`` matches
-    the object ``cup`` when no track is named exactly ``cup``.
+    the object ``cup`` when no track is named exactly ``cup``. ``unmatched="raise"`` refuses a motion clip
+    whose object matches no track; ``"ignore"`` skips it.
     """
     if units not in ("frames", "seconds"):
         raise MaskAttnError('units "frames" or "seconds"', got=repr(units))
-    if units == "seconds" and not fps:
-        raise MaskAttnError("fps for clip times in seconds", got=repr(fps))
+    if unmatched not in ("raise", "ignore"):
+        raise MaskAttnError('unmatched "raise" or "ignore"', got=repr(unmatched))
+    if units == "seconds" and (isinstance(fps, bool) or not isinstance(fps, (int, float)) or not np.isfinite(fps) or fps <= 0):
+        raise MaskAttnError("fps > 0 for clip times in seconds", got=repr(fps), fix="pass the video's frame rate (--fps 30)")
     wanted = {_norm(p) for p in predicates}
     by_name: dict[str, list[int]] = {}
     for tid, name in names.items():
         by_name.setdefault(_norm(name), []).append(int(tid))
     windows: dict[int, list[tuple[int, int]]] = {}
     for k, clip in enumerate(clips):
+        if not isinstance(clip, dict):
+            raise MaskAttnError("clip records {start, end, predicate, object}", got=f"clip {k}: {clip!r}"[:80])
         for key in ("start", "end", "predicate", "object"):
             if key not in clip:
                 raise MaskAttnError("clip records with start, end, predicate, object", got=f"clip {k} without {key!r}")
         if _norm(clip["predicate"]) not in wanted:
             continue
         scale = fps if units == "seconds" else 1
-        start, end = int(round(float(clip["start"]) * scale)), int(round(float(clip["end"]) * scale))
+        start, end = int(round(_time(clip, "start", k, units) * scale)), int(round(_time(clip, "end", k, units) * scale))
         if end < start or start < 0:
             raise MaskAttnError("clips with 0 <= start <= end", got=f"clip {k}: start={clip['start']}, end={clip['end']}")
         obj = _norm(clip["object"])
         tracks = by_name.get(obj) or [tid for n, ids in by_name.items() if _base(n) == obj for tid in ids]
+        if not tracks and unmatched == "raise":
+            raise MaskAttnError("the object of every motion clip to name a track", got=f"clip {k}: object {clip['object']!r}",
+                                fix=f"name its track so in names.json (known: {sorted(set(names.values()))}), "
+                                    "or drop the clip")
         for tid in tracks:
             windows.setdefault(tid, []).append((start, end))
     return {tid: _merge(w) for tid, w in sorted(windows.items())}
