@@ -24,7 +24,23 @@ prior D_t), ``maskattn.recon`` (chunks, Sim(3) stitching, fusion), ``maskattn.me
 """
 
 from maskattn.errors import MaskAttnError
-from maskattn.masking import MaskSession, TokenLayout, mask_dynamic
 
 __all__ = ["mask_dynamic", "MaskAttnError", "MaskSession", "TokenLayout"]
 __version__ = "0.1.0"
+
+_LAZY = {"mask_dynamic", "MaskSession", "TokenLayout"}
+
+
+def __getattr__(name):
+    # torch is imported on first use, not with the package: `maskattn --help` and the I/O helpers stay fast
+    if name in _LAZY:
+        from maskattn import masking
+
+        value = getattr(masking, name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'maskattn' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | _LAZY)

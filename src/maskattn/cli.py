@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import sys
 from pathlib import Path
 
@@ -29,60 +31,144 @@ def _progress(desc):
     return lambda it: tqdm(it, desc=desc, leave=False)
 
 
+def _check_out(path, flag: str = "--out", folder: bool = True) -> Path:
+    """Refuse an output path that cannot be written, before any work is done."""
+    path = Path(path)
+    if folder and path.exists() and not path.is_dir():
+        raise MaskAttnError(f"{flag} as a folder", got=f"{path}, which is a file", fix=f"give {flag} a new or existing folder")
+    parent = path if path.exists() else path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise MaskAttnError(f"{flag} inside a folder", got=f"{path}: {parent} is a file", fix=f"choose another {flag}")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise MaskAttnError(f"a writable {flag}", got=f"{parent} is not writable", fix=f"choose another {flag}")
+    return path
+
+
+def _check_fps(fps, flag: str = "--fps") -> None:
+    if fps is not None and not (math.isfinite(fps) and fps > 0):
+        raise MaskAttnError(f"{flag} > 0 (frames per second)", got=repr(fps), fix="pass the video's frame rate, e.g. --fps 30")
+
+
+def _read_json(path, what: str):
+    path = Path(path)
+    if not path.is_file():
+        raise MaskAttnError(f"{what} as a JSON file", got=f"{path} does not exist" if not path.exists() else f"{path} is a folder")
+    try:
+        return json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise MaskAttnError(f"{what} as valid JSON", got=f"{path}: {err}") from err
+
+
 def cmd_synth(args) -> None:
     from maskattn.testing import synthetic_sequence
     from maskattn.testing.synthetic_io import write_synthetic
 
+    _check_fps(args.fps)
+    _check_out(args.out)
     seq = synthetic_sequence(args.frames, tuple(args.size), seed=args.seed, motion=args.motion, fps=args.fps)
     write_synthetic(seq, args.out, overwrite=args.overwrite)
     print(f"wrote {seq.num_frames} frames of {args.size[0]}×{args.size[1]} ({args.motion}) with ground truth to {args.out}")
 
 
-def _load_onsets(path, names, fps):
-    from maskattn.prior import onsets_from_spo
+_ONSETS = "onsets JSON as {track_id or name: onset | [[start, end], …]} or a list of S-P-O clips"
 
-    data = json.loads(Path(path).read_text())
+
+def _load_onsets(path, inst, fps):
+    from maskattn.prior import normalise_onsets, onsets_from_spo
+
+    data = _read_json(path, "--onsets")
     if isinstance(data, list):  # S-P-O clip predictions
         units = "seconds" if fps else "frames"
-        return onsets_from_spo(data, names, fps=fps, units=units)
+        return onsets_from_spo(data, inst.names, fps=fps, units=units)
     if not isinstance(data, dict):
-        raise MaskAttnError("onsets JSON as {track_id: onset | [[start, end], …]} or a list of S-P-O clips",
-                            got=type(data).__name__)
+        raise MaskAttnError(_ONSETS, got=f"{type(data).__name__} in {path}", fix="see `maskattn prior --help`")
+    out = {}
+    for key, value in data.items():
+        ids = [int(key)] if key.strip().isdigit() else sorted(inst.resolve([key]))  # a track name: whole words
+        for tid in ids:
+            if tid in out:
+                raise MaskAttnError("one onset entry per track", got=f"track {tid} given twice (key {key!r}) in {path}")
+            out[tid] = value
+    normalise_onsets(out)  # refuse null / strings / fractions here, naming the file
+    return out
+
+
+def _load_names(args):
+    names_file = Path(args.names) if args.names else Path(args.instances).parent / "names.json"
+    if not args.names and not names_file.exists():
+        return {}
+    data = _read_json(names_file, "--names")
+    if not isinstance(data, dict) or not all(isinstance(k, str) and k.strip().isdigit() and isinstance(v, str)
+                                             for k, v in data.items()):
+        raise MaskAttnError('names JSON as {"<track id>": "<name>", …}', got=f"{str(data)[:60]} in {names_file}",
+                            fix='e.g. {"1": "left hand", "3": "cup"}')
     return {int(k): v for k, v in data.items()}
 
 
+def _near_hand(text):
+    if text is None:
+        return None
+    parts = text.split(",")
+    try:
+        r, tau = (float(v) for v in parts)
+    except ValueError:
+        raise MaskAttnError("--near-hand R,TAU (pixels, fraction), e.g. 10,0.3", got=repr(text)) from None
+    if not (math.isfinite(r) and r >= 0 and 0 <= tau <= 1):
+        raise MaskAttnError("--near-hand R,TAU with R >= 0 and 0 <= TAU <= 1", got=repr(text))
+    return r, tau
+
+
 def cmd_prior(args) -> None:
-    from maskattn.prior import dynamic_prior, evaluation_masks
+    import shutil
+    import tempfile
+
+    from maskattn.prior import dynamic_prior, evaluation_masks, normalise_onsets
     from maskattn.prior.io import read_instances, write_prior_pngs, write_prior_safetensors
     from maskattn.prior.sheet import contact_sheet
 
-    names = {}
-    names_file = Path(args.names) if args.names else Path(args.instances).parent / "names.json"
-    if names_file.exists():
-        names = {int(k): v for k, v in json.loads(names_file.read_text()).items()}
-    inst = read_instances(args.instances, names)
+    _check_fps(args.fps)
+    out = _check_out(args.out)
+    near = _near_hand(args.near_hand)
+    inst = read_instances(args.instances, _load_names(args))
     hands = inst.resolve([h.strip() for h in args.hands.split(",") if h.strip()])
-    onsets = _load_onsets(args.onsets, inst.names, args.fps)
-    near = None
-    if args.near_hand:
-        r, tau = (float(v) for v in args.near_hand.split(","))
-        near = (r, tau)
-    out = Path(args.out)
-    D = dynamic_prior(inst, hands, onsets, mode=args.mode, near_hand=near, progress=_progress("prior"))
-    write_prior_pngs(D, out / args.mode, overwrite=args.overwrite)
-    write_prior_safetensors(D, out / f"{args.mode}.safetensors")
-    has_windows = all(not isinstance(v, int) for v in onsets.values())
-    if has_windows:
-        for name, m in evaluation_masks(inst, hands, onsets).items():
-            write_prior_pngs(m, out / name, overwrite=args.overwrite)
+    onsets = _load_onsets(args.onsets, inst, args.fps)
     frames = None
     if args.frames:
+        from maskattn.frameindex import same_numbers
         from maskattn.recon.frames import FrameSource
 
         src = FrameSource(args.frames)
-        picks = range(len(src))
-        frames = src.stack(picks) if len(src) == len(D) else None
-    contact_sheet(out / f"{args.mode}_sheet.png", D, frames)
+        same_numbers(src.numbers, list(range(inst.num_frames)), "frames", "instance-mask frames")
+        if src.size != tuple(inst.size):
+            raise MaskAttnError(f"frames of the masks' size {inst.size}", got=f"{src.size} in {args.frames}")
+        frames = src.stack(range(len(src)))
+    # everything is computed before anything is written, and written beside --out first:
+    # a failure leaves --out as it was
+    D = dynamic_prior(inst, hands, onsets, mode=args.mode, near_hand=near, progress=_progress("prior"))
+    windows = normalise_onsets(onsets)
+    has_windows = all(end is not None for ws in windows.values() for _, end in ws)
+    evals = evaluation_masks(inst, hands, onsets) if has_windows else {}
+    targets = [args.mode, f"{args.mode}.safetensors", f"{args.mode}_sheet.png", *evals]
+    taken = [t for t in targets if (out / t).is_file() or ((out / t).is_dir() and any((out / t).iterdir()))]
+    if taken and not args.overwrite:
+        raise MaskAttnError("outputs that do not exist yet", got=f"{', '.join(taken)} already in {out}",
+                            fix="choose another --out, or pass --overwrite")
+    out.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=".prior.", suffix=".part", dir=out))
+    try:
+        write_prior_pngs(D, stage / args.mode)
+        write_prior_safetensors(D, stage / f"{args.mode}.safetensors")
+        for name, m in evals.items():
+            write_prior_pngs(m, stage / name)
+        contact_sheet(stage / f"{args.mode}_sheet.png", D, frames)
+        for t in targets:
+            if (out / t).is_dir():
+                shutil.rmtree(out / t)
+            os.replace(stage / t, out / t)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
     print(f"prior ({args.mode}): {len(D)} frames, {100 * D.mean():.1f}% dynamic; hands {sorted(hands)}; wrote {out}")
     if not has_windows:
         print("evaluation masks need interaction windows (start, end); only onsets were given, so none were written")
@@ -98,36 +184,83 @@ def _masks_from(path, n):
     return m
 
 
+def _simulated(args, src):
+    from maskattn.recon.reconstructors import SimulatedReconstructor
+    from maskattn.testing.synthetic_io import read_synthetic
+
+    synth = Path(args.synthetic) if args.synthetic else Path(args.frames).parent
+    if not (synth / "depth.safetensors").exists():
+        raise MaskAttnError("--model simulated (the default) on a `maskattn synth` folder: it replays that folder's "
+                            "ground truth, it is not a model", got=f"{args.frames}, with no synth folder at {synth}",
+                            fix="for a real video pass --model mapanything (or --model standin, random weights, "
+                                "for a smoke test); for synthetic data pass --synthetic DIR")
+    seq = read_synthetic(synth)
+    if len(src) != seq.num_frames or not np.array_equal(src[0], seq.rgb[0]) or not np.array_equal(src[len(src) - 1], seq.rgb[-1]):
+        raise MaskAttnError("--frames to be the frames of the --synthetic folder the simulator replays",
+                            got=f"{len(src)} frames in {args.frames} that differ from the {seq.num_frames} of {synth}",
+                            fix="pass that folder's frames/ (or --model mapanything for a real video)")
+    return SimulatedReconstructor(seq, noise=args.noise, outlier_fraction=args.outliers, seed=args.seed), seq.cam2world
+
+
+def _paired_masks(args, src):
+    from maskattn.frameindex import same_numbers
+    from maskattn.prior.io import prior_png_numbers
+
+    p = Path(args.masks)
+    if not p.exists():
+        raise MaskAttnError("--masks as a folder of mask PNGs or a .safetensors stack", got=f"{p} does not exist")
+    masks = _masks_from(p, len(src))
+    if p.is_dir() and src.files:  # both name their frames: they must name the same ones
+        same_numbers(src.numbers, prior_png_numbers(p), "frames", "masks")
+    if masks.shape[1:] != tuple(src.size):
+        raise MaskAttnError(f"masks at the frames' resolution {tuple(src.size)}", got=f"{masks.shape[1:]} in {p}",
+                            fix="build the prior from instance masks of these frames")
+    return masks
+
+
+def _report_resume(summary, resumed_flag: bool) -> None:
+    r = summary.get("resume") or {}
+    if not resumed_flag or not r:
+        return
+    redo = [x for x in r.get("recomputed", []) if x["reason"] != "not saved yet"]
+    fresh = len(r.get("recomputed", [])) - len(redo)
+    if r.get("reused") or redo:
+        print(f"resume: reused {r.get('reused', 0)} of {summary['num_chunks']} saved chunks, "
+              f"recomputed {len(redo)} that differ" + (f", computed {fresh} new" if fresh else ""))
+        for x in redo[:10]:
+            print(f"  chunk {x['chunk']}: {x['reason']}")
+
+
 def cmd_reconstruct(args) -> None:
     from maskattn.recon.frames import FrameSource
     from maskattn.recon.pipeline import run_pipeline
-    from maskattn.recon.reconstructors import SimulatedReconstructor, StandinReconstructor
+    from maskattn.recon.reconstructors import StandinReconstructor
 
+    _check_fps(args.fps)
+    _check_out(args.out)
     src = FrameSource(args.frames)
     gt = None
     if args.model == "simulated":
-        from maskattn.testing.synthetic_io import read_synthetic
-
-        synth = Path(args.synthetic) if args.synthetic else Path(args.frames).parent
-        seq = read_synthetic(synth)
-        recon = SimulatedReconstructor(seq, noise=args.noise, outlier_fraction=args.outliers, seed=args.seed)
-        gt = seq.cam2world
+        recon, gt = _simulated(args, src)
     elif args.model == "standin":
         recon = StandinReconstructor()
     else:
         try:
-            from mapanything.models import MapAnything  # noqa: F401
+            from mapanything.models import MapAnything
         except ImportError as err:
             raise MaskAttnError("the mapanything package for --model mapanything", got="not importable",
                                 fix="install MapAnything from its repository and its weights; see README") from err
         from maskattn.recon.reconstructors import MapAnythingReconstructor
 
-        recon = MapAnythingReconstructor(MapAnything.from_pretrained(args.checkpoint).eval())
+        recon = MapAnythingReconstructor(MapAnything.from_pretrained(args.checkpoint).eval(), checkpoint=args.checkpoint)
     if args.gt:
         from maskattn.recon.export import read_tum
 
         gt = read_tum(args.gt)[1]
-    masks = _masks_from(args.masks, len(src)) if args.masks else None
+        if len(gt) != len(src):
+            raise MaskAttnError(f"--gt with one pose per frame ({len(src)})", got=f"{len(gt)} poses in {args.gt}",
+                                fix="give the ground-truth trajectory of this very video")
+    masks = _paired_masks(args, src) if args.masks else None
     res = run_pipeline(recon, src, chunk=args.chunk, overlap=args.overlap, stride=args.stride, variant=args.variant,
                        masks=masks, stitch_method=args.stitch, out_dir=args.out, gt=gt, fps=args.fps,
                        resume=not args.no_resume)
@@ -138,6 +271,7 @@ def cmd_reconstruct(args) -> None:
         res.summary["ate_sim3"] = ate(res.stitched.cam2world, np.asarray(gt)[res.stitched.frames], "sim3")
         write_json(Path(args.out) / "summary.json", res.summary)
     tr = res.stitched.transitions
+    _report_resume(res.summary, not args.no_resume)
     print(f"{res.summary['num_chunks']} chunks, {len(res.stitched.frames)} frames, {len(res.fusion)} fused points → {args.out}")
     if tr:
         print(f"overlap centre RMSE before → after: {np.mean([t.rmse_before for t in tr]):.4g} → "
@@ -186,63 +320,94 @@ def cmd_compare(args) -> None:
             pass
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="maskattn", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="command", required=True)
+class _Help(argparse.RawDescriptionHelpFormatter):
+    """The module docstring as written, and each option's default after its help text (unless it says its own)."""
 
-    s = sub.add_parser("synth", help="write a synthetic egocentric sequence with ground truth")
-    s.add_argument("--out", required=True)
-    s.add_argument("--frames", type=int, default=120)
-    s.add_argument("--size", type=int, nargs=2, default=(128, 128), metavar=("H", "W"))
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--motion", default="mixed", choices=("walk", "rotate", "mixed"))
-    s.add_argument("--fps", type=float, default=30.0)
-    s.add_argument("--overwrite", action="store_true")
+    def _get_help_string(self, action):
+        text = action.help or ""
+        shown = action.default is not None and action.default is not False and action.default != argparse.SUPPRESS
+        if "default" not in text and shown and action.option_strings:
+            text += " (default: %(default)s)"
+        return text
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="maskattn", description=__doc__, formatter_class=_Help)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def cmd(name, help):
+        return sub.add_parser(name, help=help, description=help, formatter_class=_Help)
+
+    s = cmd("synth", "write a synthetic egocentric sequence with ground truth")
+    s.add_argument("--out", required=True, help="the folder to write (frames/, instances/, names.json, onsets.json, …)")
+    s.add_argument("--frames", type=int, default=120, help="number of frames")
+    s.add_argument("--size", type=int, nargs=2, default=(128, 128), metavar=("H", "W"), help="frame height and width")
+    s.add_argument("--seed", type=int, default=0, help="random seed of the scene and motion")
+    s.add_argument("--motion", default="mixed", choices=("walk", "rotate", "mixed"), help="camera motion")
+    s.add_argument("--fps", type=float, default=30.0, help="frame rate (> 0) of the trajectory timestamps")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out")
     s.set_defaults(func=cmd_synth)
 
-    s = sub.add_parser("prior", help="build the dynamic prior D_t and the evaluation masks")
-    s.add_argument("--instances", required=True, help="DAVIS palette PNGs, per-object folders, SAM3 npz/safetensors or COCO RLE json")
-    s.add_argument("--hands", required=True, help="hand track ids or category names, comma separated")
-    s.add_argument("--onsets", required=True, help="JSON {track: onset | [[start, end], …]} or a list of S-P-O clips")
-    s.add_argument("--mode", default="cumulative", choices=("cumulative", "dynamic", "all", "hands"))
-    s.add_argument("--near-hand", help="R,TAU: keep an active object only if TAU of it lies within R pixels of a hand")
-    s.add_argument("--names", help="JSON {track_id: name} (default: names.json beside the instances)")
-    s.add_argument("--fps", type=float, help="frame rate, when S-P-O clip times are in seconds")
-    s.add_argument("--frames", help="frames folder, for the contact sheet")
-    s.add_argument("--out", required=True)
-    s.add_argument("--overwrite", action="store_true")
+    s = cmd("prior", "build the dynamic prior D_t and the evaluation masks")
+    s.add_argument("--instances", required=True, help="DAVIS palette PNGs, per-object folders, SAM3 npz/safetensors or "
+                   "COCO RLE json; per-frame files are indexed by the number their names end in, 0, 1, … without gaps")
+    s.add_argument("--hands", required=True, help="hand track ids or names, comma separated; a name matches tracks whose "
+                   "name contains it as whole words ('hand' matches 'left hand' and 'hand_2', not 'handle')")
+    s.add_argument("--onsets", required=True, help="JSON {track id or name: onset frame | [[start, end], …]} (inclusive "
+                   "frames), or a list of S-P-O clips {start, end, predicate, object}")
+    s.add_argument("--mode", default="cumulative", choices=("cumulative", "dynamic", "all", "hands"),
+                   help="when an object counts as dynamic: from its onset on, inside its windows, always, or never")
+    s.add_argument("--near-hand", metavar="R,TAU", help="keep an active object only if TAU (0..1) of it lies within R pixels "
+                   "of a hand (default: no filter)")
+    s.add_argument("--names", help="JSON {track_id: name} (default: names.json beside the instances, if any)")
+    s.add_argument("--fps", type=float, help="frame rate (> 0), when S-P-O clip times are in seconds (default: times are "
+                   "integer frames)")
+    s.add_argument("--frames", help="the video's frames folder: checked to name the same frames as the instances, and "
+                   "shown in the contact sheet (default: no check, sheet without frames)")
+    s.add_argument("--out", required=True, help="the folder to write <mode>/, <mode>.safetensors, <mode>_sheet.png and, "
+                   "with windows, instantaneous/ and footprint/ into (other modes' outputs may already be there)")
+    s.add_argument("--overwrite", action="store_true", help="replace this mode's existing outputs in --out")
     s.set_defaults(func=cmd_prior)
 
-    s = sub.add_parser("reconstruct", help="chunked reconstruction under the masks, stitching, fusion")
-    s.add_argument("--frames", required=True, help="a folder of frames or a video file")
-    s.add_argument("--masks", help="the prior for the variant: a folder of 0/255 PNGs or a .safetensors stack")
-    s.add_argument("--model", default="simulated", choices=("standin", "simulated", "mapanything"))
+    s = cmd("reconstruct", "chunked reconstruction under the masks, stitching, fusion")
+    s.add_argument("--frames", required=True, help="a folder of frames (indexed by the number their names end in, without "
+                   "gaps) or a video file")
+    s.add_argument("--masks", help="the prior for the variant: a folder of 0/255 PNGs naming the same frame numbers as "
+                   "--frames, or a .safetensors stack (required unless --variant none)")
+    s.add_argument("--model", default="simulated", choices=("standin", "simulated", "mapanything"),
+                   help="mapanything: the real model; simulated: the chunk simulator on a `maskattn synth` folder (not a "
+                   "model); standin: the random-weight stand-in network")
     s.add_argument("--checkpoint", default="facebook/map-anything", help="MapAnything checkpoint (model=mapanything)")
     s.add_argument("--synthetic", help="the `maskattn synth` folder (model=simulated; default: the frames' parent)")
-    s.add_argument("--chunk", type=int, default=180)
-    s.add_argument("--overlap", type=int, default=90)
-    s.add_argument("--stride", type=int, default=1)
-    s.add_argument("--variant", default="cumulative", choices=("none", "blackout", "dynamic", "cumulative"))
-    s.add_argument("--stitch", default="dense", choices=("centers", "dense", "graph"))
-    s.add_argument("--gt", help="ground-truth TUM trajectory")
-    s.add_argument("--fps", type=float, default=30.0)
+    s.add_argument("--chunk", type=int, default=180, help="frames per chunk (after --stride)")
+    s.add_argument("--overlap", type=int, default=90, help="frames each chunk shares with the previous one (>= 3)")
+    s.add_argument("--stride", type=int, default=1, help="keep every STRIDE-th frame")
+    s.add_argument("--variant", default="cumulative", choices=("none", "blackout", "dynamic", "cumulative"),
+                   help="none: baseline; blackout: masked pixels blanked; dynamic / cumulative: attention gating with "
+                   "that prior")
+    s.add_argument("--stitch", default="dense", choices=("centers", "dense", "graph"),
+                   help="Sim(3) stitching: overlap camera centres, dense static pixels, or dense + pose graph")
+    s.add_argument("--gt", help="ground-truth TUM trajectory, one pose per frame (default: the synth folder's with "
+                   "model=simulated, else none)")
+    s.add_argument("--fps", type=float, default=30.0, help="frame rate (> 0) for the TUM timestamps")
     s.add_argument("--noise", type=float, default=0.5, help="simulator noise (model=simulated)")
-    s.add_argument("--outliers", type=float, default=0.0, help="simulator outlier-frame fraction")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--no-resume", action="store_true", help="recompute chunks already saved in --out")
-    s.add_argument("--out", required=True)
+    s.add_argument("--outliers", type=float, default=0.0, help="simulator outlier-frame fraction (model=simulated)")
+    s.add_argument("--seed", type=int, default=0, help="simulator seed (model=simulated)")
+    s.add_argument("--no-resume", action="store_true", help="recompute every chunk; by default a chunk saved in --out is "
+                   "reused only if it was made with the same model, settings, frames and masks")
+    s.add_argument("--out", required=True, help="the run folder")
     s.set_defaults(func=cmd_reconstruct)
 
-    s = sub.add_parser("eval", help="the paper's metrics for one run (Tables 2 and 3)")
-    s.add_argument("run")
+    s = cmd("eval", "the paper's metrics for one run (Tables 2 and 3)")
+    s.add_argument("run", help="a run folder written by `maskattn reconstruct`")
     s.add_argument("--masks-instant", help="instantaneous evaluation masks (folder of PNGs or .safetensors)")
     s.add_argument("--masks-footprint", help="footprint evaluation masks")
     s.add_argument("--gt", help="ground-truth TUM trajectory")
     s.add_argument("--max-points", type=int, default=100000, help="per-chunk cloud subsample for (A) and (C)")
     s.set_defaults(func=cmd_eval)
 
-    s = sub.add_parser("compare", help="several evaluated runs side by side (markdown + PNG)")
-    s.add_argument("runs", nargs="+")
+    s = cmd("compare", "several evaluated runs side by side (markdown + PNG)")
+    s.add_argument("runs", nargs="+", help="run folders evaluated with `maskattn eval`")
     s.add_argument("--out", help="write the markdown here (and a .png bar chart beside it)")
     s.set_defaults(func=cmd_compare)
     return p
@@ -254,6 +419,11 @@ def main(argv=None) -> int:
         args.func(args)
     except MaskAttnError as err:
         print(f"maskattn {args.command}: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # a path the checks could not foresee (permissions, a full disk, a vanished file)
+        print(f"maskattn {args.command}: " + str(MaskAttnError("paths that can be read and written", got=str(err),
+                                                               fix="check the path, its permissions and free space")),
+              file=sys.stderr)
         return 2
     return 0
 
