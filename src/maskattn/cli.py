@@ -120,6 +120,16 @@ def _near_hand(text):
     return r, tau
 
 
+def _same_masks(folder, masks) -> bool:
+    from maskattn.prior.io import read_prior_pngs
+
+    try:
+        old = read_prior_pngs(folder)
+    except MaskAttnError:
+        return False
+    return old.shape == masks.shape and bool(np.array_equal(old, masks))
+
+
 def cmd_prior(args) -> None:
     import shutil
     import tempfile
@@ -150,8 +160,15 @@ def cmd_prior(args) -> None:
     windows = normalise_onsets(onsets)
     has_windows = all(end is not None for ws in windows.values() for _, end in ws)
     evals = evaluation_masks(inst, hands, onsets) if has_windows else {}
+    exists = lambda t: (out / t).is_file() or ((out / t).is_dir() and any((out / t).iterdir()))  # noqa: E731
+    for name in [n for n in evals if exists(n) and not args.overwrite]:
+        # the evaluation masks do not depend on --mode: a second mode into the same --out keeps identical ones
+        if not _same_masks(out / name, evals[name]):
+            raise MaskAttnError(f"{name}/ in {out} equal to the evaluation masks of these inputs",
+                                got="different masks already there", fix="choose another --out, or pass --overwrite")
+        del evals[name]
     targets = [args.mode, f"{args.mode}.safetensors", f"{args.mode}_sheet.png", *evals]
-    taken = [t for t in targets if (out / t).is_file() or ((out / t).is_dir() and any((out / t).iterdir()))]
+    taken = [t for t in targets if exists(t)]
     if taken and not args.overwrite:
         raise MaskAttnError("outputs that do not exist yet", got=f"{', '.join(taken)} already in {out}",
                             fix="choose another --out, or pass --overwrite")

@@ -146,11 +146,11 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
     if gt is not None and len(gt) < n:
         raise MaskAttnError(f"a ground-truth pose for each of the {n} frames", got=f"{len(gt)} poses",
                             fix="give the ground truth of this very video (or leave --gt out)")
+    chunks = plan_chunks(n, chunk, overlap, stride)
+    check_stitchable(chunks, stitch_method, prior)  # before any chunk runs, and before anything is written
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    chunks = plan_chunks(n, chunk, overlap, stride)
-    check_stitchable(chunks, stitch_method, prior)
     resumed: dict = {}
     outputs = reconstruct_chunks(reconstructor, source, chunks, suppression=suppression, masks=prior,
                                  out_dir=out_dir, resume=resume, progress=progress, variant=variant, report=resumed)

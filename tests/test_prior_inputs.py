@@ -1,0 +1,126 @@
+"""The prior's inputs are matched by a stated rule or refused (issue 13, rows 4, 9 and 10), and the CLI's face."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from maskattn import MaskAttnError
+from maskattn.cli import build_parser, main
+from maskattn.prior import InstanceMasks, dynamic_prior, normalise_onsets, onsets_from_spo
+from maskattn.prior.io import read_prior_pngs
+
+M = np.ones((2, 2), bool)
+
+
+@pytest.mark.parametrize("query, names, hits", [
+    ("hand", {1: "left hand", 2: "handle", 3: "Right-Hand", 4: "hand_2", 5: "handbag"}, {1, 3, 4}),
+    ("left hand", {1: "left hand", 2: "right hand", 3: "left handle"}, {1}),
+    ("HAND", {1: "hand"}, {1}),
+])
+def test_hand_names_match_whole_words(query, names, hits):
+    assert InstanceMasks({0: {1: M}}, names=names).resolve([query]) == hits
+
+
+def test_substring_of_a_word_matches_nothing():
+    with pytest.raises(MaskAttnError, match="whole words"):
+        InstanceMasks({0: {1: M}}, names={1: "handle"}).resolve(["hand"])
+
+
+def test_no_hands_is_refused():
+    with pytest.raises(MaskAttnError, match="at least one hand"):
+        InstanceMasks({0: {1: M}}, names={1: "hand"}).resolve([])
+
+
+@pytest.mark.parametrize("value", [2.5, "3", None, True, [[1, 2.5]], [["a", 2]]])
+def test_onsets_are_integer_frames(value):
+    with pytest.raises(MaskAttnError, match="integer frame number|windows"):
+        normalise_onsets({3: value})
+
+
+def test_integral_floats_are_frames():
+    assert normalise_onsets({3: 4.0, 4: [[1.0, 2]]}) == {3: [(4, None)], 4: [(1, 2)]}
+
+
+@pytest.mark.parametrize("onsets", [{3: 5}, {3: [(1, 5)]}])
+def test_windows_beyond_the_video_are_refused(onsets):
+    inst = {t: {1: M, 3: M} for t in range(5)}  # frames 0..4
+    with pytest.raises(MaskAttnError, match="within the video"):
+        dynamic_prior(inst, {1}, onsets)
+    dynamic_prior(inst, {1}, {3: 4})  # the last frame itself is fine
+
+
+def test_spo_objects_must_name_a_track_unless_told_to_ignore():
+    clips = [{"start": 1, "end": 2, "predicate": "pick up", "object": "kettle"},
+             {"start": 3, "end": 4, "predicate": "pick up", "object": "cup"}]
+    with pytest.raises(MaskAttnError, match="kettle"):
+        onsets_from_spo(clips, {3: "cup"})
+    assert onsets_from_spo(clips, {3: "cup"}, unmatched="ignore") == {3: [(3, 4)]}
+
+
+def test_spo_fractional_times_need_fps():
+    clip = [{"start": 0.5, "end": 1.0, "predicate": "take", "object": "cup"}]
+    with pytest.raises(MaskAttnError, match="fps"):
+        onsets_from_spo(clip, {3: "cup"})
+    assert onsets_from_spo(clip, {3: "cup"}, fps=30, units="seconds") == {3: [(15, 30)]}
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    d = tmp_path_factory.mktemp("prior_inputs")
+    assert main(["synth", "--out", str(d / "s"), "--frames", "12", "--size", "16", "24"]) == 0
+    return d / "s"
+
+
+def _prior(synth, out, onsets, *extra):
+    path = out.parent / f"{out.name}-onsets.json"
+    path.write_text(json.dumps(onsets))
+    return main(["prior", "--instances", str(synth / "instances"), "--hands", "hand", "--onsets", str(path),
+                 "--out", str(out), *extra])
+
+
+def test_name_keyed_onsets_resolve_to_their_tracks(synth, tmp_path):
+    assert _prior(synth, tmp_path / "a", {"cup": [[2, 6]]}) == 0
+    assert _prior(synth, tmp_path / "b", {"3": [[2, 6]]}) == 0  # cup is track 3 in the synth folder
+    assert np.array_equal(read_prior_pngs(tmp_path / "a" / "cumulative"), read_prior_pngs(tmp_path / "b" / "cumulative"))
+
+
+def test_a_second_mode_into_the_same_out_works_and_a_failing_one_leaves_nothing(synth, tmp_path, capsys):
+    out = tmp_path / "p"
+    assert _prior(synth, out, {"3": [[2, 6]]}) == 0
+    before = {p.relative_to(out): p.stat().st_mtime_ns for p in out.rglob("*")}
+    assert _prior(synth, out, {"3": [[2, 6]]}, "--mode", "dynamic") == 0  # identical evaluation masks are kept
+    assert (out / "dynamic").is_dir() and (out / "dynamic.safetensors").exists()
+    # a third mode whose evaluation masks differ from those in --out is refused, and writes nothing
+    now = {p.relative_to(out): p.stat().st_mtime_ns for p in out.rglob("*")}
+    assert _prior(synth, out, {"3": [[2, 9]]}, "--mode", "all") == 2
+    assert "different masks already there" in capsys.readouterr().err
+    assert {p.relative_to(out): p.stat().st_mtime_ns for p in out.rglob("*")} == now
+    assert all(now[k] == v for k, v in before.items())
+    assert not any(p.name.startswith(".") for p in out.iterdir())
+
+
+def test_every_option_has_help_text_and_shows_its_default():
+    parser = build_parser()
+    subs = next(a for a in parser._actions if a.dest == "command").choices
+    for name, sub in subs.items():
+        text = " ".join(sub.format_help().split())
+        for action in sub._actions:
+            if action.dest == "help":
+                continue
+            assert action.help, f"{name} {action.option_strings or action.dest} has no help"
+            if action.option_strings and action.default is not None and action.default is not False:
+                assert f"default: {action.default}" in text or "default" in action.help, \
+                    f"{name} {action.option_strings} hides its default"
+
+
+def test_help_does_not_import_torch():
+    code = ("import sys; from maskattn.cli import main\n"
+            "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().endswith("False")
