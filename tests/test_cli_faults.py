@@ -244,3 +244,28 @@ def test_rows_touch_no_output(base, tmp_path, capsys):
     assert not (tmp_path / "run").exists()
     assert main(_prior(base, tmp_path, onsets={"3": [[5, 500]]})) == 2
     assert not (tmp_path / "out").exists()
+
+
+def _frames_mixed_size(b, t):
+    import cv2
+
+    f = _copy(b / "s" / "frames", t / "f")
+    cv2.imwrite(str(f / "00009.png"), np.zeros((H, W + 8, 3), np.uint8))
+    return _recon(b, t, "--model", "standin", frames=f)
+
+
+def test_a_frame_of_another_size_is_refused_before_any_chunk_runs(base, tmp_path, capsys):
+    assert main(_frames_mixed_size(base, tmp_path)) == 2
+    assert "every frame of size" in capsys.readouterr().err and not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("command", ["synth", "prior", "reconstruct"])
+def test_an_unwritable_out_is_refused(base, tmp_path, capsys, monkeypatch, command):
+    """As root every folder is writable, so the permission answer is simulated; the check itself is real."""
+    import maskattn.cli as cli
+
+    argv = {"synth": ["synth", "--out", str(tmp_path / "s"), "--frames", "4"], "prior": _prior(base, tmp_path),
+            "reconstruct": _recon(base, tmp_path)}[command]
+    monkeypatch.setattr(cli.os, "access", lambda path, mode: False)
+    assert main(argv) == 2
+    assert "is not writable" in capsys.readouterr().err

@@ -173,6 +173,8 @@ def cmd_prior(args) -> None:
         raise MaskAttnError("outputs that do not exist yet", got=f"{', '.join(taken)} already in {out}",
                             fix="choose another --out, or pass --overwrite")
     out.mkdir(parents=True, exist_ok=True)
+    for old in out.glob(".prior.*.part"):  # what a killed earlier run left
+        shutil.rmtree(old, ignore_errors=True)
     stage = Path(tempfile.mkdtemp(prefix=".prior.", suffix=".part", dir=out))
     try:
         write_prior_pngs(D, stage / args.mode)

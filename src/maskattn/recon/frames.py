@@ -78,6 +78,24 @@ class FrameSource:
             raise MaskAttnError(f"every frame of size {self.size}", got=f"{img.shape[:2]} at frame {i}")
         return img
 
+    def check(self) -> None:
+        """Refuse, before any work, a folder whose images are not all of the first frame's size (headers only)."""
+        if self._video is not None:
+            return
+        try:
+            from PIL import Image
+        except ImportError:  # pragma: no cover - without Pillow each frame is still checked when read
+            return
+        for i, f in enumerate(self.files):
+            try:
+                with Image.open(f) as im:
+                    size = (im.height, im.width)
+            except Exception as err:
+                raise MaskAttnError("a readable image", got=f"{f}: {err}") from err
+            if size != tuple(self.size):
+                raise MaskAttnError(f"every frame of size {self.size}", got=f"{size} at frame {i} ({f.name})",
+                                    fix="resize all frames to one resolution (chunks are stitched at one resolution)")
+
     def stack(self, indices) -> np.ndarray:
         """(S, H, W, 3) uint8 for the given frame indices."""
         return np.stack([self[int(i)] for i in indices])

@@ -148,6 +148,8 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
                             fix="give the ground truth of this very video (or leave --gt out)")
     chunks = plan_chunks(n, chunk, overlap, stride)
     check_stitchable(chunks, stitch_method, prior)  # before any chunk runs, and before anything is written
+    if hasattr(source, "check"):
+        source.check()  # one resolution for every frame (stitching needs it), from the headers
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
