@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from maskattn import MaskAttnError
+from maskattn.frameindex import numbered
 from maskattn.cli import main
 from maskattn.prior.io import read_davis, read_prior_pngs, write_prior_pngs
 from maskattn.recon.frames import FrameSource
@@ -68,3 +72,10 @@ def test_unpadded_frames_with_padded_masks_pair_by_number_end_to_end(tmp_path):
     write_prior_pngs(D, tmp_path / "m")
     assert main(["reconstruct", "--frames", str(s / "frames"), "--masks", str(tmp_path / "m"), "--chunk", "8",
                  "--overlap", "4", "--out", str(tmp_path / "r")]) == 0
+
+
+@given(nums=st.lists(st.integers(0, 10**6), min_size=1, max_size=30, unique=True), pad=st.integers(0, 8),
+       prefix=st.sampled_from(["", "frame_", "img-", "x1_"]), data=st.data())
+def test_numbered_orders_by_the_trailing_number_whatever_the_padding(nums, pad, prefix, data):
+    names = [Path(f"{prefix}{n:0{pad}d}.png") for n in data.draw(st.permutations(nums))]
+    assert [n for _, n in numbered(names)] == sorted(nums)

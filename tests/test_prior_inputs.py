@@ -31,6 +31,11 @@ def test_substring_of_a_word_matches_nothing():
         InstanceMasks({0: {1: M}}, names={1: "handle"}).resolve(["hand"])
 
 
+def test_a_negative_looking_hand_name_is_not_a_word_match():
+    with pytest.raises(MaskAttnError, match="track id"):
+        InstanceMasks({0: {1: M}}, names={1: "hand 1"}).resolve(["-1"])
+
+
 def test_no_hands_is_refused():
     with pytest.raises(MaskAttnError, match="at least one hand"):
         InstanceMasks({0: {1: M}}, names={1: "hand"}).resolve([])
@@ -124,3 +129,16 @@ def test_help_does_not_import_torch():
             "print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip().endswith("False")
+
+
+def test_object_folders_may_end_before_the_video_but_davis_may_not(synth, tmp_path):
+    from maskattn.prior.io import read_davis, write_object_folders
+
+    inst = read_davis(synth / "instances")
+    last = max(inst.masks)
+    inst.masks = {t: m for t, m in inst.masks.items() if t < last - 2}  # no object in the last 3 frames
+    write_object_folders(inst, tmp_path / "objects")
+    argv = ["prior", "--instances", str(tmp_path / "objects"), "--names", str(synth / "names.json"), "--hands", "hand",
+            "--onsets", str(synth / "onsets.json"), "--frames", str(synth / "frames"), "--out", str(tmp_path / "p")]
+    assert main(argv) == 0
+    assert len(read_prior_pngs(tmp_path / "p" / "cumulative")) == last + 1

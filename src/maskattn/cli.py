@@ -150,6 +150,9 @@ def cmd_prior(args) -> None:
         from maskattn.recon.frames import FrameSource
 
         src = FrameSource(args.frames)
+        folder = Path(args.instances)
+        if folder.is_dir() and any(q.is_dir() for q in folder.iterdir()) and inst.num_frames <= len(src):
+            inst.num_frames = len(src)  # per-object folders hold no file where no object is: trailing frames are empty
         same_numbers(src.numbers, list(range(inst.num_frames)), "frames", "instance-mask frames")
         if src.size != tuple(inst.size):
             raise MaskAttnError(f"frames of the masks' size {inst.size}", got=f"{src.size} in {args.frames}")

@@ -109,8 +109,8 @@ class InstanceMasks:
                 out.add(tid)
                 continue
             query = _words(item)
-            if not query:
-                raise MaskAttnError("a category name with letters or digits", got=repr(item))
+            if not query or all(w.isdigit() for w in query):
+                raise MaskAttnError("a track id (0, 1, …) or a category name with letters", got=repr(item))
             hits = {tid for tid, name in self.names.items() if _contains(_words(name), query)}
             if not hits:
                 raise MaskAttnError("a category name matching a track (whole words)", got=repr(item),
