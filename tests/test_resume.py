@@ -124,3 +124,33 @@ def test_cli_rerun_with_another_variant_recomputes_and_says_why(tmp_path, capsys
         assert read_chunk_provenance(tmp_path / "r" / "chunks" / f"chunk_{c:03d}.safetensors")["variant"] == "cumulative"
     assert main(run + ["--variant", "cumulative", "--masks", str(tmp_path / "p" / "cumulative")]) == 0
     assert f"reused {summary['num_chunks']} of {summary['num_chunks']}" in capsys.readouterr().out
+
+
+def test_changed_weights_of_a_small_network_recompute(tmp_path):
+    import torch
+
+    from maskattn.recon.reconstructors import StandinReconstructor
+
+    frames = synthetic_sequence(N, (28, 28), motion="walk").rgb
+    a = StandinReconstructor()
+    _run(a, frames, tmp_path)
+    b = StandinReconstructor()
+    res = _run(b, frames, tmp_path)
+    assert res.summary["resume"]["reused"] == res.summary["num_chunks"]  # same seeded weights: reused
+    with torch.no_grad():
+        next(b.model.parameters()).add_(1.0)
+    res = _run(b, frames, tmp_path)
+    assert res.summary["resume"]["reused"] == 0
+    assert all("weights_sha256" in r["reason"] for r in res.summary["resume"]["recomputed"])
+
+
+def test_two_plain_functions_are_two_reconstructors():
+    from maskattn.recon.provenance import reconstructor_identity
+
+    def one(*a):  # pragma: no cover - only identified
+        pass
+
+    def two(*a):  # pragma: no cover
+        pass
+
+    assert reconstructor_identity(one) != reconstructor_identity(two)

@@ -61,11 +61,39 @@ def _plain(value):
     return None
 
 
+WEIGHTS_DIGEST_LIMIT = 50_000_000  # parameters: larger models are identified by checkpoint, class and size
+
+
+def _object(value) -> dict:
+    """What identifies a non-plain attribute: its type, and for a torch module its size and (if small) weights."""
+    cls = type(value)
+    out = {"type": f"{cls.__module__}.{cls.__qualname__}"}
+    if hasattr(value, "state_dict") and callable(value.state_dict):
+        try:
+            state = value.state_dict()
+            out["numel"] = int(sum(int(t.numel()) for t in state.values()))
+            if out["numel"] <= WEIGHTS_DIGEST_LIMIT:
+                out["weights_sha256"] = array_digest(*(_numpy(state[k]) for k in sorted(state)))
+        except Exception:  # pragma: no cover - not a torch module after all
+            out.pop("numel", None)
+    return out
+
+
+def _numpy(t):
+    t = t.detach().cpu()
+    try:
+        return t.numpy()
+    except TypeError:  # bfloat16 and friends: digest the float32 values
+        return t.float().numpy()
+
+
 def reconstructor_identity(reconstructor) -> dict:
     """Name, class, network or not, checkpoint, heads and parameters of a reconstructor.
 
-    A reconstructor may define ``provenance() -> dict`` (what identifies its weights and data); its
-    plain public attributes (numbers, strings, flags) are recorded as parameters in any case.
+    A reconstructor may define ``provenance() -> dict`` (what identifies its weights and data). Its
+    public attributes are recorded in any case: plain ones (numbers, strings, flags) by value, arrays
+    by digest, torch modules by type, size and — up to 50 M parameters — a digest of their weights,
+    anything else by type. A plain function is identified by its qualified name.
     """
     cls = type(reconstructor)
     params = {}
@@ -73,9 +101,11 @@ def reconstructor_identity(reconstructor) -> dict:
         if key.startswith("_"):
             continue
         plain = _plain(value)
-        if plain is not None or value is None:
-            params[key] = plain
-    ident = {"name": getattr(reconstructor, "name", "custom"), "class": f"{cls.__module__}.{cls.__qualname__}",
+        params[key] = plain if plain is not None or value is None else _object(value)
+    kind = f"{cls.__module__}.{cls.__qualname__}"
+    if hasattr(reconstructor, "__qualname__") and not isinstance(reconstructor, type):  # a function or method
+        kind += f":{getattr(reconstructor, '__module__', '')}.{reconstructor.__qualname__}"
+    ident = {"name": getattr(reconstructor, "name", "custom"), "class": kind,
              "is_network": bool(getattr(reconstructor, "is_network", True)),
              "checkpoint": getattr(reconstructor, "checkpoint", None), "heads": _plain(getattr(reconstructor, "heads", False)),
              "params": params}

@@ -73,13 +73,6 @@ class StandinReconstructor:
 
         self.model = TinyReconstructor() if model is None else model
 
-    def provenance(self) -> dict:
-        from maskattn.recon.provenance import array_digest
-
-        state = self.model.state_dict()
-        return {"model": type(self.model).__qualname__,
-                "weights_sha256": array_digest(*(state[k].detach().cpu().numpy() for k in sorted(state)))}
-
     def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
         from maskattn import mask_dynamic
         from maskattn.tokens import Resize, replay
