@@ -24,8 +24,24 @@ prior D_t), ``maskattn.recon`` (chunks, Sim(3) stitching, fusion), ``maskattn.me
 """
 
 from maskattn.errors import MaskAttnError
-from maskattn.masking import MaskSession, TokenLayout, mask_dynamic
-from maskattn.verification import VerifyReport, verify
 
 __all__ = ["mask_dynamic", "verify", "MaskAttnError", "MaskSession", "TokenLayout", "VerifyReport"]
 __version__ = "0.1.0"
+
+_LAZY = {"mask_dynamic": "masking", "MaskSession": "masking", "TokenLayout": "masking",
+         "verify": "verification", "VerifyReport": "verification"}
+
+
+def __getattr__(name):
+    # torch is imported on first use, not with the package: `maskattn --help` and the I/O helpers stay fast
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(f"maskattn.{_LAZY[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'maskattn' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | _LAZY)
