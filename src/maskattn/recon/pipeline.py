@@ -78,14 +78,14 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
 
 def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int = 1, variant: str = "cumulative",
                  masks=None, stitch_method: str = "dense", out_dir, gt=None, fps: float = 30.0, voxel=None,
-                 resume: bool = True, progress: bool = True, plots: bool = True) -> RunResult:
+                 conf_quantile: float = 0.1, resume: bool = True, progress: bool = True, plots: bool = True) -> RunResult:
     """Reconstruct a whole sequence and write the run folder.
 
     ``source``: frames (N, H, W, 3) uint8 or a ``FrameSource``; ``masks``: the prior (N, H, W) bool that goes
     with ``variant`` (required unless ``"none"``; the baseline uses no prior anywhere); ``gt``: optional
-    ground-truth cam2world (N, 4, 4) for ATE / RPE in the summary. Writes ``chunks/``, ``trajectory.txt``
-    (TUM), ``trajectory.safetensors``, ``fused.ply``, ``summary.json`` and, with matplotlib, ``overlaps.png``
-    and ``trajectory.png``.
+    ground-truth cam2world (N, 4, 4) for ATE / RPE in the summary; ``voxel`` / ``conf_quantile``: see
+    ``fuse_chunks``. Writes ``chunks/``, ``trajectory.txt`` (TUM), ``trajectory.safetensors``, ``fused.ply``,
+    ``summary.json`` and, with matplotlib, ``overlaps.png`` and ``trajectory.png``.
     """
     if variant not in VARIANTS:
         raise MaskAttnError(f"variant in {tuple(VARIANTS)}", got=repr(variant))
@@ -96,6 +96,12 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
                             fix="build the prior over the same frames as the video")
     if suppression != "none" and masks is None:
         raise MaskAttnError(f"masks (the dynamic prior) for variant {variant!r}", got="None")
+    if not 0 <= conf_quantile < 1:
+        raise MaskAttnError("conf_quantile in [0, 1): the share of each chunk's least confident points to drop",
+                            got=repr(conf_quantile), fix="e.g. 0.1 (the default), or 0 to keep every point")
+    if voxel is not None and not voxel > 0:
+        raise MaskAttnError("a positive voxel size in the units of chunk 0", got=repr(voxel),
+                            fix="leave it out for 1/200 of the first chunk's median depth")
     prior = None if suppression == "none" else np.asarray(masks, bool)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -106,7 +112,8 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
     t1 = time.perf_counter()
     stitched = stitch(outputs, method=stitch_method, dynamic=prior)
     t2 = time.perf_counter()
-    fusion = fuse_chunks(outputs, stitched.sims, voxel=voxel, dynamic=prior, progress=_progress(progress, "fusion"))
+    fusion = fuse_chunks(outputs, stitched.sims, voxel=voxel, conf_quantile=conf_quantile, dynamic=prior,
+                         progress=_progress(progress, "fusion"))
     t3 = time.perf_counter()
     export.write_ply(out_dir / "fused.ply", fusion.points(), fusion.colors())
     export.write_tum(out_dir / "trajectory.txt", stitched.cam2world, stitched.frames / fps)
@@ -115,14 +122,15 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
                "is_network": bool(getattr(reconstructor, "is_network", True)), "chunk": chunk, "overlap": overlap,
                "stride": stride, "num_frames": n, "num_chunks": len(chunks), "fps": fps,
                "chunks": [c.tolist() for c in chunks], "fused_points": len(fusion), "points_in": fusion.points_in,
-               "voxel": fusion.voxel, "seconds": {"reconstruct": t1 - t0, "stitch": t2 - t1, "fuse": t3 - t2},
+               "voxel": fusion.voxel, "conf_quantile": conf_quantile,
+               "seconds": {"reconstruct": t1 - t0, "stitch": t2 - t1, "fuse": t3 - t2},
                "stitch": stitched.summary()}
     if plots:
         try:
             from maskattn.recon.plots import plot_overlaps, plot_trajectory
 
             plot_overlaps(out_dir / "overlaps.png", outputs, stitched)
-            plot_trajectory(out_dir / "trajectory.png", stitched, gt)
+            plot_trajectory(out_dir / "trajectory.png", stitched, gt, outputs=outputs)
         except ImportError:  # matplotlib is optional
             pass
     export.write_json(out_dir / "summary.json", summary)

@@ -1,0 +1,87 @@
+"""Run pictures explain themselves: ATE matches the metric, a collapse in scale is flagged, overlaps form a grid."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("matplotlib", reason="the plots need matplotlib (the io extra)")
+from PIL import Image  # noqa: E402
+
+from maskattn.metrics import ate  # noqa: E402
+from maskattn.recon.chunks import plan_chunks  # noqa: E402
+from maskattn.recon.plots import plot_overlaps, plot_trajectory, scale_collapse, scene_sizes  # noqa: E402
+from maskattn.recon.stitch import StitchResult, stitch  # noqa: E402
+from maskattn.testing import simulate_chunk_outputs, synthetic_sequence  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def run():
+    seq = synthetic_sequence(60, (24, 32), motion="walk")
+    outs, _ = simulate_chunk_outputs(seq, plan_chunks(60, 12, 6), seed=3)
+    return seq, outs, stitch(outs, method="dense")
+
+
+def _shrunk(res: StitchResult, outs, from_chunk: int, factor: float) -> StitchResult:
+    """The same stitch with every chunk from ``from_chunk`` on scaled by ``factor`` about the origin."""
+    sims = [(s * factor, R, t * factor) if c >= from_chunk else (s, R, t) for c, (s, R, t) in enumerate(res.sims)]
+    return StitchResult(res.frames, res.cam2world, sims, res.transitions, res.method)
+
+
+def test_trajectory_title_ate_is_the_metric_and_no_collapse_on_a_good_run(run, tmp_path):
+    seq, outs, res = run
+    info = plot_trajectory(tmp_path / "t.png", res, seq.cam2world, outputs=outs)
+    assert info["ate_rmse"] == pytest.approx(ate(res.cam2world, seq.cam2world[res.frames])["rmse"], rel=1e-9)
+    assert info["collapsed"] == []
+    assert Image.open(tmp_path / "t.png").size[0] > 600
+
+
+def test_a_scale_collapse_is_flagged_from_the_chunk_where_it_starts(run, tmp_path):
+    seq, outs, res = run
+    bad = _shrunk(res, outs, 3, 0.01)
+    assert scale_collapse(scene_sizes(outs, bad.sims)) == list(range(3, len(outs)))
+    assert plot_trajectory(tmp_path / "t.png", bad, outputs=outs)["collapsed"] == list(range(3, len(outs)))
+    # twin: the same factor on every chunk is a change of units, not a collapse
+    assert scale_collapse(scene_sizes(outs, _shrunk(res, outs, 0, 0.01).sims)) == []
+
+
+def test_scene_size_is_scale_times_median_depth(run):
+    _, outs, res = run
+    expect = [s * np.median(o.depth[np.isfinite(o.depth) & (o.depth > 0)]) for o, (s, _, _) in zip(outs, res.sims)]
+    assert np.allclose(scene_sizes(outs, res.sims), expect)
+
+
+def test_overlaps_are_a_grid_of_every_transition(run, tmp_path):
+    _, outs, res = run
+    info = plot_overlaps(tmp_path / "o.png", outs, res)
+    assert info == {"panels": len(res.transitions), "transitions": len(res.transitions)}
+    w, h = Image.open(tmp_path / "o.png").size
+    assert w / h < 3  # not one long strip
+    few = plot_overlaps(tmp_path / "few.png", outs, res, max_panels=2)
+    assert few["panels"] == 2 + sum(t.degenerate for t in res.transitions[2:])
+
+
+def test_no_transitions_writes_no_overlap_picture(run, tmp_path):
+    _, outs, res = run
+    one = StitchResult(res.frames[:12], res.cam2world[:12], res.sims[:1], [], res.method)
+    assert plot_overlaps(tmp_path / "o.png", outs[:1], one)["panels"] == 0
+    assert not (tmp_path / "o.png").exists()
+
+
+def test_prior_sheet_outlines_the_mask_in_magenta_with_frame_numbers(tmp_path):
+    from maskattn.prior.sheet import MASK_COLOUR, contact_sheet
+
+    T, H, W = 6, 20, 30
+    frames = np.zeros((T, H, W, 3), np.uint8)
+    frames[..., 0] = 255  # an all-red scene: a red overlay would vanish in it
+    prior = np.zeros((T, H, W), bool)
+    prior[:, 5:15, 10:20] = True
+    shown = contact_sheet(tmp_path / "s.png", prior, frames, count=6, columns=3, min_width=30)
+    assert shown == list(range(6))
+    img = np.asarray(Image.open(tmp_path / "s.png").convert("RGB"))
+    magenta = np.all(img == MASK_COLOUR, axis=-1)
+    tile = img[14:14 + H, 0:W]  # first tile, below its label strip, k = 1
+    assert np.all(tile[5, 10:20] == MASK_COLOUR) and np.all(tile[10, 10] == MASK_COLOUR)  # the outline
+    assert not np.all(tile[10, 15] == MASK_COLOUR) and tile[10, 15, 2] > 0  # tinted inside, not filled
+    assert not magenta[14:14 + H, 0:W][~prior[0]].any()  # nothing outside the mask turns magenta
+    assert (img[:14, :W] < 128).any()  # the label strip holds dark text
