@@ -1,10 +1,12 @@
-"""``maskattn`` on the command line: synth, prior, reconstruct, eval, compare.
+"""``maskattn`` on the command line: synth, prior, reconstruct, eval, compare, view, export.
 
     maskattn synth --out data/synth
     maskattn prior --instances data/synth/instances --hands hand --onsets data/synth/onsets.json --out data/prior
     maskattn reconstruct --frames data/synth/frames --masks data/prior/cumulative --model simulated --out runs/cum
     maskattn eval runs/cum --masks-instant data/prior/instantaneous --masks-footprint data/prior/footprint
     maskattn compare runs/none runs/cum --out runs/compare.md
+    maskattn view runs/cum --rrd runs/cum.rrd --masks data/prior/cumulative
+    maskattn export runs/cum --glb runs/cum.glb --colmap runs/cum-colmap
 """
 
 from __future__ import annotations
@@ -130,7 +132,7 @@ def cmd_reconstruct(args) -> None:
     masks = _masks_from(args.masks, len(src)) if args.masks else None
     res = run_pipeline(recon, src, chunk=args.chunk, overlap=args.overlap, stride=args.stride, variant=args.variant,
                        masks=masks, stitch_method=args.stitch, out_dir=args.out, gt=gt, fps=args.fps,
-                       resume=not args.no_resume)
+                       resume=not args.no_resume, voxel=args.voxel, conf_quantile=args.conf_quantile)
     if gt is not None:
         from maskattn.metrics import ate
         from maskattn.recon.export import write_json
@@ -186,6 +188,37 @@ def cmd_compare(args) -> None:
             pass
 
 
+def cmd_view(args) -> None:
+    from maskattn.recon.export import read_tum
+    from maskattn.recon.pipeline import load_run
+    from maskattn.viewer import spawn_viewer, write_rrd
+
+    n = load_run(args.run)[2]["num_frames"]
+    gt = read_tum(args.gt)[1] if args.gt else None
+    masks = _masks_from(args.masks, n) if args.masks else None
+    info = write_rrd(args.rrd, args.run, gt=gt, masks=masks, max_points=args.max_points, progress=_progress("frames"))
+    print(f"wrote {args.rrd}: {info['frames']} frames, {info['chunks']} chunks, {info['fused_points']} fused points"
+          + (f", masks ({info['masks']})" if info["masks"] else "") + f"; open it with: rerun {args.rrd}")
+    if args.spawn:
+        print(spawn_viewer(args.rrd))
+
+
+def cmd_export(args) -> None:
+    if not (args.glb or args.colmap):
+        raise MaskAttnError("--glb FILE and / or --colmap DIR", got="neither", fix="say what to export")
+    if args.glb:
+        from maskattn.recon.glb import write_glb
+
+        info = write_glb(args.glb, args.run, opencv=args.opencv)
+        print(f"wrote {args.glb}: {info['points']} points, {len(info['cameras'])} camera frustums")
+    if args.colmap:
+        from maskattn.recon.colmap import write_colmap
+
+        info = write_colmap(args.colmap, args.run, max_points=args.max_points, overwrite=args.overwrite)
+        print(f"wrote {args.colmap}: {info['images']} images ({'with' if info['image_files'] else 'no'} image files), "
+              f"{info['cameras']} cameras, {info['points']} points")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="maskattn", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
@@ -230,6 +263,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--outliers", type=float, default=0.0, help="simulator outlier-frame fraction")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--no-resume", action="store_true", help="recompute chunks already saved in --out")
+    s.add_argument("--conf-quantile", type=float, default=0.1, help="fusion drops each chunk's least confident points below this quantile (0 keeps all)")
+    s.add_argument("--voxel", type=float, help="fusion voxel size in the units of chunk 0 (default: 1/200 of its median depth)")
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_reconstruct)
 
@@ -245,6 +280,24 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("runs", nargs="+")
     s.add_argument("--out", help="write the markdown here (and a .png bar chart beside it)")
     s.set_defaults(func=cmd_compare)
+
+    s = sub.add_parser("view", help="a run as a rerun recording (.rrd): clouds, cameras, images, depth, masks")
+    s.add_argument("run")
+    s.add_argument("--rrd", required=True, help="write the recording here")
+    s.add_argument("--spawn", action="store_true", help="then open it in the rerun viewer, where there is a display")
+    s.add_argument("--gt", help="ground-truth TUM trajectory of the whole video")
+    s.add_argument("--masks", help="the prior to overlay (folder of PNGs or .safetensors)")
+    s.add_argument("--max-points", type=int, default=500000, help="subsample the fused cloud to at most this many")
+    s.set_defaults(func=cmd_view)
+
+    s = sub.add_parser("export", help="a run as a GLB (cloud + camera frustums) and / or a COLMAP text model")
+    s.add_argument("run")
+    s.add_argument("--glb", help="write a binary glTF here")
+    s.add_argument("--colmap", help="write a COLMAP model here (images/ and sparse/0/*.txt)")
+    s.add_argument("--max-points", type=int, default=1000000, help="COLMAP points3D: subsample to at most this many")
+    s.add_argument("--opencv", action="store_true", help="GLB in the run's OpenCV frame (default: y-up for glTF viewers)")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing --colmap folder")
+    s.set_defaults(func=cmd_export)
     return p
 
 
