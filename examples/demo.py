@@ -17,6 +17,20 @@ import time
 from pathlib import Path
 
 
+def _ticker(label: str):
+    """A progress wrapper for ``evaluate``: prints each metric step as it starts and how long it took."""
+    def wrap(steps):
+        steps = list(steps)
+        print(f"      {label:20s} metrics:", end="", flush=True)
+        t_all = time.perf_counter()
+        for k, step in enumerate(steps, 1):
+            print(f" {step[0]}", end="", flush=True)
+            t = time.perf_counter()
+            yield step
+            print(f" {time.perf_counter() - t:.1f}s" + ("," if k < len(steps) else ""), end="", flush=True)
+        print(f"  ({time.perf_counter() - t_all:.0f} s)", flush=True)
+    return wrap
+
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -56,20 +70,23 @@ def main(argv=None) -> dict:
     print(f"\n[4/4] chunked reconstruction (K={chunk}, O={overlap}) with the chunk simulator, per variant")
     results = {}
     recon = SimulatedReconstructor(seq, noise=0.5, seed=1)
-    for variant, (_, prior_mode) in VARIANTS.items():
-        for method in ("centers", "dense"):
-            name = f"{variant}-{method}"
-            masks = None if prior_mode is None else priors[prior_mode]
-            run = run_pipeline(recon, seq.rgb, chunk=chunk, overlap=overlap, variant=variant, masks=masks,
-                               stitch_method=method, out_dir=out / "runs" / name, gt=seq.cam2world, fps=seq.fps,
-                               progress=False, resume=False)
-            m = evaluate(run.outputs, run.stitched.sims, instantaneous=ev["instantaneous"], footprint=ev["footprint"],
-                         gt=seq.cam2world, frames=run.stitched.frames, cam2world=run.stitched.cam2world,
-                         max_points=20000 if args.tiny else 60000)
-            m["fused_points"] = len(run.fusion)
-            m["degenerate_transitions"] = sum(t.degenerate for t in run.stitched.transitions)
-            write_json(out / "runs" / name / "metrics.json", m)
-            results[name] = m
+    runs = [(v, p, m) for v, (_, p) in VARIANTS.items() for m in ("centers", "dense")]
+    for k, (variant, prior_mode, method) in enumerate(runs, 1):
+        name = f"{variant}-{method}"
+        masks = None if prior_mode is None else priors[prior_mode]
+        t_run = time.perf_counter()
+        print(f"      [{k}/{len(runs)}] {name}: reconstruct, stitch, fuse …", end="", flush=True)
+        run = run_pipeline(recon, seq.rgb, chunk=chunk, overlap=overlap, variant=variant, masks=masks,
+                           stitch_method=method, out_dir=out / "runs" / name, gt=seq.cam2world, fps=seq.fps,
+                           progress=False, resume=False)
+        print(f" {time.perf_counter() - t_run:.1f} s", flush=True)
+        m = evaluate(run.outputs, run.stitched.sims, instantaneous=ev["instantaneous"], footprint=ev["footprint"],
+                     gt=seq.cam2world, frames=run.stitched.frames, cam2world=run.stitched.cam2world,
+                     max_points=20000 if args.tiny else 60000, progress=_ticker(name))
+        m["fused_points"] = len(run.fusion)
+        m["degenerate_transitions"] = sum(t.degenerate for t in run.stitched.transitions)
+        write_json(out / "runs" / name / "metrics.json", m)
+        results[name] = m
     md = format_tables(results)
     rows = ["", "| run | ATE Sim(3) RMSE | fused points | degenerate transitions |", "|---|---|---|---|"]
     rows += [f"| {n} | {m['trajectory']['ate_sim3']['rmse']:.4g} | {m['fused_points']} | {m['degenerate_transitions']} |"
@@ -93,6 +110,10 @@ What ran what:
 Files: {out}/synthetic (frames, masks, ground truth) · {out}/prior (D_t PNGs, contact sheet) ·
        {out}/runs/<variant>-<stitch>/ (fused.ply, trajectory.txt, overlaps.png, trajectory.png, metrics.json) ·
        {out}/compare.md, {out}/compare.png
+Look at a run in 3D (README, "Look at a run"):
+  maskattn view {out}/runs/cumulative-dense --rrd {out}/cumulative-dense.rrd --masks {out}/prior/cumulative \\
+      --gt {out}/synthetic/trajectory_gt.txt        (then: rerun {out}/cumulative-dense.rrd)
+  maskattn export {out}/runs/cumulative-dense --glb {out}/cumulative-dense.glb --colmap {out}/cumulative-dense-colmap
 Done in {time.perf_counter() - t0:.0f} s.""")
     return results
 
