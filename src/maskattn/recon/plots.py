@@ -145,6 +145,7 @@ def plot_overlaps(path, outputs, result, max_panels: int = 12, columns: int = 4)
         ax.set_xlabel("x (units of chunk 0)", fontsize=7)
         ax.set_ylabel("z (units of chunk 0)", fontsize=7)
         ax.tick_params(labelsize=6)
+        ax.locator_params(nbins=5)
         ax.legend(fontsize=6, loc="best")
     for ax in axes.flat[len(trans):]:
         ax.axis("off")
