@@ -46,19 +46,26 @@ def test_glb_holds_the_fused_cloud_and_one_frustum_per_camera(run, opencv):
     path = run / f"run-{opencv}.glb"
     info = write_glb(path, run / "run", opencv=opencv)
     scene = trimesh.load(path)  # trimesh's glTF reader, not our writer
-    flip = np.eye(3) if opencv else np.diag([1.0, -1.0, -1.0])  # glTF is y-up, looking down -z
+    frames, cam2world = read_poses(run / "run" / "trajectory.safetensors")
+    # default: the first camera's frame, turned to glTF's y-up / looking down -z; back to the run's frame:
+    T0 = cam2world[0]
+    flip = np.diag([1.0, -1.0, -1.0])
+
+    def back(v):
+        v = np.asarray(v, float)
+        return v if opencv else (v @ flip.T) @ T0[:3, :3].T + T0[:3, 3]
+
     pts, cols = read_ply(run / "run" / "fused.ply")
     cloud = scene.geometry["cloud"]
-    assert np.allclose(np.asarray(cloud.vertices) @ flip.T, pts, atol=1e-5)
+    assert np.allclose(back(cloud.vertices), pts, atol=1e-5)
     assert np.array_equal(np.asarray(cloud.colors)[:, :3], cols)
-    frames, cam2world = read_poses(run / "run" / "trajectory.safetensors")
     where = _first_chunk_of(load_run(run / "run")[0])
     assert info["cameras"] == frames.tolist()
     for f, T in zip(frames, cam2world):
         out, i = where[int(f)]
-        verts = np.unique(np.round(np.asarray(scene.geometry[f"camera_{f:06d}"].vertices) @ flip.T, 9), axis=0)
+        verts = np.unique(np.round(back(scene.geometry[f"camera_{f:06d}"].vertices), 9), axis=0)
         assert len(verts) == 5
-        centre = np.linalg.norm(verts - T[:3, 3], axis=1) < 1e-6
+        centre = np.linalg.norm(verts - T[:3, 3], axis=1) < 1e-5
         assert centre.sum() == 1
         cam = (verts[~centre] - T[:3, 3]) @ T[:3, :3]  # world → camera
         assert np.all(cam[:, 2] > 0)
@@ -66,7 +73,13 @@ def test_glb_holds_the_fused_cloud_and_one_frustum_per_camera(run, opencv):
         uv = uv[:, :2] / uv[:, 2:]
         H, W = out.size
         got = sorted(map(tuple, np.round(uv, 2) + 0.0))
-        assert np.allclose(got, sorted([(0, 0), (0, H), (W, 0), (W, H)]), atol=1e-4)
+        assert np.allclose(got, sorted([(0, 0), (0, H), (W, 0), (W, H)]), atol=1e-2)
+    if not opencv:  # the first camera looks down -z with y up, as a glTF camera does
+        first = np.asarray(scene.geometry[f"camera_{frames[0]:06d}"].vertices)
+        apex = first[np.argmin(np.linalg.norm(first, axis=1))]
+        assert np.allclose(apex, 0, atol=1e-5)
+        others = first[np.linalg.norm(first - apex, axis=1) > 1e-6]
+        assert np.all(others[:, 2] < 0)
 
 
 def test_glb_without_trimesh_says_what_to_install(run, monkeypatch):

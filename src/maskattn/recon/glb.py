@@ -1,9 +1,10 @@
 """A run as one GLB file (binary glTF, via trimesh): the fused static cloud with its colours and one wire
 frustum per camera, to open in any glTF viewer (Blender, three.js editor, gltf-viewer, Windows 3D Viewer).
 
-glTF is y-up with cameras looking down −z, a run is OpenCV (y down, z forward); by default the scene is
-turned 180° about x (``y → −y``, ``z → −z``) so it stands upright in a glTF viewer. ``opencv=True`` keeps
-the run's own coordinates.
+glTF is y-up with cameras looking down −z, a run is OpenCV (y down, z forward) in the frame of chunk 0
+(which may be oriented any way). By default the scene is put in the first camera's frame and turned 180°
+about x (``y → −y``, ``z → −z``), so it opens in a glTF viewer as that camera saw it, upright.
+``opencv=True`` keeps the run's own coordinates.
 
 Example::
 
@@ -51,7 +52,7 @@ def write_glb(path, run, *, max_cameras: int = 300, frustum: float = 0.15, openc
     """Write ``path`` (.glb) from the run folder ``run``: node ``cloud`` (the fused PLY's points and colours)
     and nodes ``camera_<frame>`` (8 line segments each: centre to the image corners and the image rectangle
     at ``frustum`` × that frame's median depth). At most ``max_cameras``, evenly spaced. Returns
-    ``{"points": n, "cameras": [frames], "transform": 3×3 applied to every coordinate}``."""
+    ``{"points": n, "cameras": [frames], "transform": the 4×4 applied to every coordinate}``."""
     from maskattn.recon.cameras import frustum_corners, run_cameras
     from maskattn.recon.export import read_ply
 
@@ -61,11 +62,18 @@ def write_glb(path, run, *, max_cameras: int = 300, frustum: float = 0.15, openc
         raise MaskAttnError("max_cameras ≥ 1", got=repr(max_cameras))
     cams = run_cameras(run)
     pts, cols = read_ply(run / "fused.ply")
-    M = np.eye(3) if opencv else OPENCV_TO_GLTF
+    M = np.eye(4)
+    if not opencv:
+        M[:3, :3] = OPENCV_TO_GLTF
+        M = M @ np.linalg.inv(cams.cam2world[0])
+
+    def move(p):
+        return np.asarray(p, float) @ M[:3, :3].T + M[:3, 3]
+
     scene = trimesh.Scene()
     if len(pts):
         rgba = None if cols is None else np.concatenate([cols, np.full((len(cols), 1), 255, np.uint8)], 1)
-        scene.add_geometry(trimesh.PointCloud(np.asarray(pts, float) @ M.T, colors=rgba), node_name="cloud",
+        scene.add_geometry(trimesh.PointCloud(move(pts), colors=rgba), node_name="cloud",
                            geom_name="cloud")
     picks = np.unique(np.linspace(0, len(cams.frames) - 1, min(max_cameras, len(cams.frames))).round().astype(int))
     for i in picks:
@@ -73,7 +81,7 @@ def write_glb(path, run, *, max_cameras: int = 300, frustum: float = 0.15, openc
         d = cams.depth[i]
         ok = np.isfinite(d) & (d > 0)
         depth = frustum * s * float(np.median(d[ok])) if ok.any() else frustum
-        corners = frustum_corners(cams.K[i], cams.cam2world[i], cams.size, depth) @ M.T
+        corners = move(frustum_corners(cams.K[i], cams.cam2world[i], cams.size, depth))
         segs = np.stack([corners[[a, b]] for a, b in FRUSTUM_EDGES])
         name = f"camera_{int(cams.frames[i]):06d}"
         scene.add_geometry(trimesh.load_path(segs), node_name=name, geom_name=name)
