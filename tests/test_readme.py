@@ -8,8 +8,6 @@ import re
 import shlex
 from pathlib import Path
 
-import pytest
-
 from maskattn.cli import main
 
 ROOT = Path(__file__).parents[1]
@@ -39,7 +37,8 @@ def test_readme_says_how_to_get_maskattn_on_the_path():
     cmds = readme_block()
     assert cmds[0] == ["source", ".venv/bin/activate"], "the block must start by activating the venv make created"
     # so .venv/bin/maskattn exists after the install (regex: tomllib is Python ≥ 3.11)
-    assert re.search(r'^\[project\.scripts\]\nmaskattn = "maskattn\.cli:main"', (ROOT / "pyproject.toml").read_text(), re.M)
+    pyproject = (ROOT / "pyproject.toml").read_text()
+    assert re.search(r'^\[project\.scripts\]\nmaskattn = "maskattn\.cli:main"', pyproject, re.M)
     assert all(c[0] in ("maskattn", ".venv/bin/maskattn") for c in cmds[1:])
     assert cmds[1][:2] == ["maskattn", "synth"], "a fresh clone has no data: the block must synthesise some first"
     assert f"`--size {' '.join(TEST_SIZE)}`" in (ROOT / "README.md").read_text()
@@ -47,7 +46,8 @@ def test_readme_says_how_to_get_maskattn_on_the_path():
 
 def test_readme_pipeline_block_runs_as_written(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # the block's relative paths, as from the repository root of a fresh clone
-    have = {"view": importlib.util.find_spec("rerun") is not None, "export": importlib.util.find_spec("trimesh") is not None}
+    have = {"view": importlib.util.find_spec("rerun") is not None,
+            "export": importlib.util.find_spec("trimesh") is not None}
     ran = []
     for cmd in readme_block()[1:]:
         args = list(cmd[1:])

@@ -263,8 +263,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--outliers", type=float, default=0.0, help="simulator outlier-frame fraction")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--no-resume", action="store_true", help="recompute chunks already saved in --out")
-    s.add_argument("--conf-quantile", type=float, default=0.1, help="fusion drops each chunk's least confident points below this quantile (0 keeps all)")
-    s.add_argument("--voxel", type=float, help="fusion voxel size in the units of chunk 0 (default: 1/200 of its median depth)")
+    s.add_argument("--conf-quantile", type=float, default=0.1,
+                   help="fusion drops each chunk's least confident points below this quantile (0 keeps all)")
+    s.add_argument("--voxel", type=float,
+                   help="fusion voxel size in the units of chunk 0 (default: 1/200 of its median depth)")
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_reconstruct)
 
@@ -295,7 +297,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--glb", help="write a binary glTF here")
     s.add_argument("--colmap", help="write a COLMAP model here (images/ and sparse/0/*.txt)")
     s.add_argument("--max-points", type=int, default=1000000, help="COLMAP points3D: subsample to at most this many")
-    s.add_argument("--opencv", action="store_true", help="GLB in the run's OpenCV frame (default: y-up for glTF viewers)")
+    s.add_argument("--opencv", action="store_true",
+                   help="GLB in the run's OpenCV frame (default: the first camera's, y-up for glTF viewers)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing --colmap folder")
     s.set_defaults(func=cmd_export)
     return p

@@ -83,7 +83,8 @@ def write_rrd(path, run, *, gt=None, masks=None, max_points: int = 500_000, max_
         gt = np.asarray(gt, float)
         if gt.shape != (n_video, 4, 4):
             raise MaskAttnError(f"ground truth of shape ({n_video}, 4, 4), one pose per video frame",
-                                got=f"shape {gt.shape}", fix="pass the trajectory of the whole video the run was made from")
+                                got=f"shape {gt.shape}",
+                                fix="pass the trajectory of the whole video the run was made from")
     mask_mode = None
     if masks is not None:
         masks = np.asarray(masks, bool)

@@ -57,7 +57,8 @@ def run_cameras(run) -> RunCameras:
     frames, cam2world = read_poses(run / "trajectory.safetensors")
     sizes = {o.size for o in outputs}
     if len(sizes) != 1:
-        raise MaskAttnError("every chunk at one image size", got=str(sorted(sizes)), fix="reconstruct at one resolution")
+        raise MaskAttnError("every chunk at one image size", got=str(sorted(sizes)),
+                            fix="reconstruct at one resolution")
     where = {}
     for c, o in enumerate(outputs):
         for i, f in enumerate(o.frames.tolist()):

@@ -219,7 +219,8 @@ def plot_trajectory(path, result, gt=None, outputs=None) -> dict:
         axs.bar(np.arange(len(sizes)), sizes, color=["tab:red" if c in collapsed else "tab:gray"
                                                      for c in range(len(sizes))])
         for k, t in enumerate(degenerate):
-            axs.axvline(t.chunk, color="tab:orange", ls="--", lw=1, label="degenerate transition into it" if k == 0 else None)
+            axs.axvline(t.chunk, color="tab:orange", ls="--", lw=1,
+                        label="degenerate transition into it" if k == 0 else None)
         axs.set_xlabel("chunk")
         axs.set_ylabel("median depth × Sim(3) scale (units of chunk 0)")
         axs.set_title("each chunk's scene size in the stitched frame\n(red: collapsed, < "
