@@ -185,3 +185,28 @@ def test_colmap_refuses_a_non_empty_folder_and_leaves_it_alone(run):
     with pytest.raises(MaskAttnError, match="empty or new output folder"):
         write_colmap(target, run / "run")
     assert [p.name for p in target.iterdir()] == ["mine.txt"]
+
+
+# ---------------------------------------------------------------- properties
+
+from hypothesis import given  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@given(st.floats(20, 500), st.floats(20, 500), st.floats(-20, 60), st.floats(-20, 60),
+       st.integers(8, 96), st.integers(8, 96), st.floats(0.01, 50), st.integers(0, 2**31 - 1))
+def test_frustum_corners_project_onto_the_image_corners(fx, fy, cx, cy, H, W, depth, seed):
+    from maskattn.recon.cameras import frustum_corners
+
+    rng = np.random.default_rng(seed)
+    Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    T = np.eye(4)
+    T[:3, :3] = Q * np.sign(np.linalg.det(Q))
+    T[:3, 3] = rng.normal(size=3) * 10
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    c = frustum_corners(K, T, (H, W), depth)
+    assert np.allclose(c[0], T[:3, 3])
+    cam = (c[1:] - T[:3, 3]) @ T[:3, :3]
+    assert np.allclose(cam[:, 2], depth)
+    uv = cam @ K.T
+    assert np.allclose(uv[:, :2] / uv[:, 2:], [(0, 0), (W, 0), (W, H), (0, H)], atol=1e-6 * max(H, W, 1 / depth))

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 pytest.importorskip("matplotlib", reason="the plots need matplotlib (the io extra)")
 from PIL import Image  # noqa: E402
@@ -85,3 +87,16 @@ def test_prior_sheet_outlines_the_mask_in_magenta_with_frame_numbers(tmp_path):
     assert not np.all(tile[10, 15] == MASK_COLOUR) and tile[10, 15, 2] > 0  # tinted inside, not filled
     assert not magenta[14:14 + H, 0:W][~prior[0]].any()  # nothing outside the mask turns magenta
     assert (img[:14, :W] < 128).any()  # the label strip holds dark text
+
+
+@given(st.integers(1, 12), st.integers(1, 12), st.integers(0, 2**31 - 1), st.floats(0, 1))
+def test_outline_is_the_mask_pixels_with_a_neighbour_outside(H, W, seed, density):
+    from maskattn.prior.sheet import outline
+
+    m = np.random.default_rng(seed).random((H, W)) < density
+    edge = outline(m)
+    for y in range(H):
+        for x in range(W):
+            nbrs = [(y + dy, x + dx) for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1))
+                    if 0 <= y + dy < H and 0 <= x + dx < W]  # the image border is not "outside"
+            assert edge[y, x] == (m[y, x] and any(not m[p] for p in nbrs))

@@ -117,3 +117,21 @@ def test_spawn_on_a_headless_machine_says_how_to_look(monkeypatch, tmp_path):
     monkeypatch.setattr(sys, "platform", "linux")
     msg = spawn_viewer(tmp_path / "x.rrd")
     assert f"rerun {tmp_path / 'x.rrd'}" in msg
+
+
+def test_confidence_images_follow_the_chunk_confidence(run, tmp_path):
+    from maskattn.viewer import write_rrd
+
+    d, _, _ = run
+    write_rrd(tmp_path / "c.rrd", d / "run")
+    rows = _read(tmp_path / "c.rrd")["/images/confidence"]
+    outputs, _, _ = load_run(d / "run")
+    first = {}
+    for o in outputs:
+        for i, f in enumerate(o.frames.tolist()):
+            first.setdefault(f, o.conf[i])
+    conf = np.stack([first[f] for f in rows["frame"]])
+    got = np.stack([np.frombuffer(bytes(b[0]), np.uint8).reshape(conf.shape[1:]) for b in rows["Image:buffer"]])
+    # same order of pixels by confidence: the brightest pixel is the most confident one, the darkest the least
+    assert got.reshape(-1)[np.argmax(conf)] == 255 and got.reshape(-1)[np.argmin(conf)] == 0
+    assert np.corrcoef(got.reshape(-1).astype(float), conf.reshape(-1))[0, 1] > 0.999

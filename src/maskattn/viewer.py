@@ -11,6 +11,7 @@ What the recording holds (OpenCV world: x right, y down, z forward, in the units
     world/camera/image/rgb               the chunk's image of that frame
     world/camera/image/depth             its depth, scaled by the chunk's Sim(3) into world units
     world/camera/image/mask              with ``masks``: the prior of that frame (magenta), over the image
+    images/confidence                    the chunk's confidence of that frame, 0–255 over the run's range
     masks/prior                          the same, at its own size, when it differs from the image size
 
 Example::
@@ -115,6 +116,10 @@ def write_rrd(path, run, *, gt=None, masks=None, max_points: int = 500_000, max_
             ctx = rr.AnnotationContext([(0, "static", (0, 0, 0, 0)), (MASK_CLASS, "dynamic", (*MASK_COLOUR, 255))])
             rec.log("world/camera/image/mask" if mask_mode == "overlay" else "masks", ctx, static=True)
         H, W = cams.size
+        conf = np.stack([cams.outputs[c].conf[list(cams.outputs[c].frames).index(f)]
+                         for c, f in zip(cams.chunk, cams.frames.tolist())])
+        lo, hi = float(conf.min()), float(conf.max())
+        conf8 = np.zeros(conf.shape, np.uint8) if hi <= lo else ((conf - lo) / (hi - lo) * 255).round().astype(np.uint8)
         rows = range(len(cams.frames))
         for i in (rows if progress is None else progress(rows)):
             f = int(cams.frames[i])
@@ -127,6 +132,7 @@ def write_rrd(path, run, *, gt=None, masks=None, max_points: int = 500_000, max_
             s = float(cams.sims[cams.chunk[i]][0])
             d = np.where(np.isfinite(cams.depth[i]) & (cams.depth[i] > 0), cams.depth[i] * s, 0).astype(np.float32)
             rec.log("world/camera/image/depth", rr.DepthImage(d, meter=1.0))
+            rec.log("images/confidence", rr.Image(conf8[i]))
             if mask_mode == "overlay":
                 rec.log("world/camera/image/mask", rr.SegmentationImage(masks[f].astype(np.uint8) * MASK_CLASS))
             elif mask_mode == "separate":
