@@ -85,6 +85,14 @@ class WeightSpy(torch.overrides.TorchFunctionMode):
         super().__init__()
         self.oracle, self.max_on_dynamic, self.calls = oracle, [], 0
 
+    def __enter__(self):
+        # Entered inside a block, the spy would sit above maskattn's mode: it would see the calls *before* they are
+        # masked, and its own softmax would be masked for it. It must be outside, to see what the kernel gets.
+        from maskattn.masking import state
+
+        assert not state.sessions(), "enter the WeightSpy outside the mask_dynamic block"
+        return super().__enter__()
+
     def __torch_function__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
         out = func(*args, **kwargs)
@@ -114,9 +122,9 @@ def masked_twin_runs(model, masks, run, inputs, changed, spy, **mask_kw):
     from maskattn import mask_dynamic
 
     with torch.no_grad():
-        with mask_dynamic(model, masks, **mask_kw) as session:
-            with spy:
-                a = run(inputs)
+        with spy, mask_dynamic(model, masks, **mask_kw) as session:
+            a = run(inputs)
+        with mask_dynamic(model, masks, **mask_kw):
             b = run(changed)
         plain_a, plain_b = run(inputs), run(changed)
     return session, a, b, plain_a, plain_b

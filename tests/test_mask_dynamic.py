@@ -71,9 +71,8 @@ def _case(cfg, shape, seed, density=0.3):
 def test_masked_keys_get_exactly_zero_weight(cfg, shape, seed):
     model, images, masks = _case(cfg, shape, seed)
     tok = token_grid(masks, P)
-    with mask_dynamic(model, masks, full_frame="unmask") as session:
-        with Spy(model, tok) as spy:
-            model(images)
+    with Spy(model, tok) as spy, mask_dynamic(model, masks, full_frame="unmask") as session:
+        model(images)
     unmasked_rows = sum(r["unmasked_full_rows"] for r in session.report())
     assert spy.calls == len(session.sites)
     if unmasked_rows == 0:

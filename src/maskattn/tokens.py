@@ -54,8 +54,13 @@ def as_bool_masks(masks, *, name: str = "masks") -> torch.Tensor:
         [[False, True]]
     """
     if isinstance(masks, np.ndarray):
+        if masks.dtype.kind not in "biuf":
+            raise MaskAttnError(f"{name} as a bool or numeric array", got=f"dtype {masks.dtype}",
+                                fix="convert them first, e.g. np.asarray(masks, dtype=bool)")
         t = torch.from_numpy(np.ascontiguousarray(masks))
     elif isinstance(masks, torch.Tensor):
+        if masks.is_meta:
+            raise MaskAttnError(f"{name} with data", got="a tensor on the meta device", fix="pass the real masks")
         t = masks.detach().cpu()
     else:
         raise MaskAttnError(f"{name} as a torch tensor or numpy array", got=type(masks).__name__,

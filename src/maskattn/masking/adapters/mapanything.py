@@ -28,25 +28,34 @@ def plan(model) -> ModelPlan:
                      [(model.info_sharing, uniception.info_sharing_input_hook(info_sites))], image_order="sb")
 
 
-# MapAnything's fixed-mapping resolutions (W, H) per resolution set, as ``load_images`` uses them.
+# MapAnything's fixed-mapping resolutions per resolution set, keyed by the aspect ratio (W/H) *as its own table
+# writes it* (mapanything/utils/image.py RESOLUTION_MAPPINGS, commit f7ebafb): the keys are rounded by hand
+# upstream (9:16 is 0.567, not round(294/518, 3) = 0.568), and the closest key decides, so they must be these.
 RESOLUTIONS = {
-    518: [(518, 518), (518, 392), (518, 336), (518, 294), (518, 252), (518, 168),
-          (392, 518), (336, 518), (294, 518), (252, 518)],
-    512: [(512, 512), (512, 384), (512, 336), (512, 288), (512, 256), (512, 160),
-          (384, 512), (336, 512), (288, 512), (256, 512)],
-    504: [(504, 504), (504, 378), (504, 322), (504, 280), (504, 238), (504, 154),
-          (378, 504), (322, 504), (280, 504), (238, 504)],
+    518: {1.000: (518, 518), 1.321: (518, 392), 1.542: (518, 336), 1.762: (518, 294), 2.056: (518, 252),
+          3.083: (518, 168), 0.757: (392, 518), 0.649: (336, 518), 0.567: (294, 518), 0.486: (252, 518)},
+    512: {1.000: (512, 512), 1.333: (512, 384), 1.524: (512, 336), 1.778: (512, 288), 2.000: (512, 256),
+          3.200: (512, 160), 0.750: (384, 512), 0.656: (336, 512), 0.562: (288, 512), 0.500: (256, 512)},
+    504: {1.000: (504, 504), 1.333: (504, 378), 1.565: (504, 322), 1.800: (504, 280), 2.118: (504, 238),
+          3.273: (504, 154), 0.750: (378, 504), 0.639: (322, 504), 0.556: (280, 504), 0.472: (238, 504)},
 }
 
 
 def fixed_mapping_size(sizes_hw, resolution_set: int = 518) -> tuple[int, int]:
-    """The (W, H) ``load_images(resize_mode="fixed_mapping")`` picks: closest aspect to the mean W/H of all frames."""
+    """The (W, H) ``load_images(resize_mode="fixed_mapping")`` picks: the table key closest to the mean W/H of all frames.
+
+    Example::
+
+        >>> fixed_mapping_size([(1920, 1011)])     # portrait, W/H = 0.5266: upstream's 9:16 key 0.567 is closest
+        (294, 518)
+    """
     from maskattn.errors import MaskAttnError
 
     if resolution_set not in RESOLUTIONS:
         raise MaskAttnError(f"resolution_set in {sorted(RESOLUTIONS)}", got=repr(resolution_set))
     mean_aspect = sum(w / h for h, w in sizes_hw) / len(sizes_hw)
-    return min(RESOLUTIONS[resolution_set], key=lambda wh: abs(round(wh[0] / wh[1], 3) - mean_aspect))
+    table = RESOLUTIONS[resolution_set]
+    return table[min(sorted(table), key=lambda key: abs(key - mean_aspect))]
 
 
 def load_images_steps(size_hw, target_wh):
