@@ -240,11 +240,13 @@ def _build_pi3(seed: int) -> Family:
 
 # ------------------------------------------------------------------ Depth Anything 3
 def _build_da3(seed: int) -> Family:
-    _, (cfg_mod, _) = _import("da3", "depth_anything_3.cfg", "depth_anything_3.model.da3")
+    _, (cfg_mod, _, log) = _import("da3", "depth_anything_3.cfg", "depth_anything_3.model.da3",
+                                   "depth_anything_3.utils.logger")
     from importlib.resources import files
 
+    quiet = partial(_patched, log.logger, level=log.LOG_LEVELS["WARN"])  # its INFO lines go to stdout
     cfg = cfg_mod.load_config(str(files("depth_anything_3") / "configs" / "da3-small.yaml"))
-    with torch.random.fork_rng():
+    with torch.random.fork_rng(), quiet():
         torch.manual_seed(seed)
         model = cfg_mod.create_object(cfg)  # the smallest released config, as is: ViT-S, 12 blocks
     model.eval()
@@ -253,7 +255,7 @@ def _build_da3(seed: int) -> Family:
 
     def run(model, images, **kw):
         # DA3's own input processor normalises with ImageNet mean/std before the network.
-        with torch.no_grad():
+        with torch.no_grad(), quiet():
             return model((images - mean) / std, **kw)
 
     import depth_anything_3
