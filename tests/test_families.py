@@ -58,7 +58,7 @@ def test_same_seed_same_weights_other_seed_other_weights(family):
     if family == "mapanything":
         pytest.skip("slow to build three times; the seed handling is the same code path as the others")
     first = _BUILT.get(family) or build(family, seed=0)
-    a, b, c = first.model.state_dict(), build(family, seed=0).model.state_dict(), build(family, seed=1).model.state_dict()
+    a, b, c = (m.model.state_dict() for m in (first, build(family, seed=0), build(family, seed=1)))
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert any(not torch.equal(a[k], c[k]) for k in a if a[k].is_floating_point())
 
@@ -129,3 +129,19 @@ def test_example_refuses_sizes_that_are_not_multiples_of_the_patch():
     fam = families.Family("x", torch.nn.Identity(), lambda m, x: {}, "", (), 14, "")
     with pytest.raises(MaskAttnError, match="multiples of the patch size 14"):
         fam.example(height=50, width=56)
+
+
+@pytest.mark.parametrize("family", ["da3", "mapanything"])
+def test_run_is_the_forward_on_inputs(family):
+    fam = _BUILT.get(family)
+    if fam is None:
+        if AVAILABLE[family] is not None:
+            pytest.skip(AVAILABLE[family])
+        fam = build(family)
+    images = fam.example(frames=2, height=28, width=42, seed=3)
+    with torch.no_grad():
+        direct = fam.model(fam.inputs(images))
+    via_run = fam.run(fam.model, images)
+    direct, via_run = (x if isinstance(x, list) else [x] for x in (direct, via_run))
+    for d, r in zip(direct, via_run):
+        assert all(torch.equal(d[k], r[k]) for k in fam.outputs if k in d)

@@ -20,12 +20,12 @@ Example::
 Where the code comes from (code only on GitHub is found through an environment variable naming a
 checkout, i.e. the folder that holds the package directory):
 
-| family        | source                                         | how it is found                              |
-|---------------|------------------------------------------------|----------------------------------------------|
-| ``vggt``      | github.com/facebookresearch/vggt               | ``MASKATTN_VGGT_PATH`` (folder holding ``vggt/``) |
-| ``pi3``       | github.com/yyfz/Pi3                            | ``MASKATTN_PI3_PATH`` (folder holding ``pi3/``)   |
-| ``da3``       | PyPI ``depth-anything-3==0.1.1``               | ``pip install --no-deps depth-anything-3==0.1.1 addict omegaconf`` |
-| ``mapanything`` | github.com/facebookresearch/map-anything     | ``MASKATTN_MAPANYTHING_PATH`` (folder holding ``mapanything/`` and ``configs/``) and ``MASKATTN_DINOV2_PATH`` (a facebookresearch/dinov2 checkout, for ``torch.hub``); needs ``hydra-core`` and ``uniception`` |
+- ``vggt``: github.com/facebookresearch/vggt, found through ``MASKATTN_VGGT_PATH`` (the folder holding ``vggt/``).
+- ``pi3``: github.com/yyfz/Pi3, through ``MASKATTN_PI3_PATH`` (the folder holding ``pi3/``).
+- ``da3``: PyPI, ``pip install --no-deps depth-anything-3==0.1.1 addict omegaconf``.
+- ``mapanything``: github.com/facebookresearch/map-anything, through ``MASKATTN_MAPANYTHING_PATH`` (the folder
+  holding ``mapanything/`` and ``configs/``) and ``MASKATTN_DINOV2_PATH`` (a github.com/facebookresearch/dinov2
+  checkout, for ``torch.hub``); it also needs ``hydra-core`` and ``uniception``.
 
 When a variable is unset, an already importable package is used. The checkout is put on
 ``sys.path`` only while the family is imported and while ``run`` runs (upstream code may import
@@ -74,8 +74,11 @@ class Family:
     """A built family: the model and how to feed it.
 
     ``run(model, images)`` takes images in ``layout`` (values in [0, 1]) and returns the model's own
-    outputs (a dict; for MapAnything a list of per-view dicts). ``outputs`` names the entries of
-    that dict. ``example(frames, height, width)`` makes a random image tensor of that layout.
+    outputs (a dict; for MapAnything a list of per-view dicts) under ``torch.no_grad``; it equals
+    ``model(inputs(images))``, where ``inputs`` turns the images into what the forward takes (the
+    family's normalisation; MapAnything's list of view dicts, also what ``model.infer`` takes).
+    ``outputs`` names the entries of that dict. ``example(frames, height, width)`` makes a random
+    image tensor of that layout.
     """
 
     name: str
@@ -87,6 +90,7 @@ class Family:
     source: str
     seed: int = 0
     notes: tuple[str, ...] = field(default=())
+    inputs: Callable[[torch.Tensor], Any] = lambda images: images
 
     def example(self, frames: int = 2, height: int = 56, width: int = 56, *, batch: int = 1,
                 seed: int | None = None) -> torch.Tensor:
@@ -263,7 +267,7 @@ def _build_da3(seed: int) -> Family:
     return Family("da3", model, run, "(B, S, 3, H, W) in [0, 1]", ("depth", "depth_conf", "extrinsics", "intrinsics"),
                   14, f"depth-anything-3 {getattr(depth_anything_3, '__version__', '0.1.1')} (PyPI)", seed,
                   ("with S >= 3 views the backbone reorders views (reference view first) before its global "
-                   "blocks and restores the order of the returned features",))
+                   "blocks and restores the order of the returned features",), lambda images: (images - mean) / std)
 
 
 # ------------------------------------------------------------------ MapAnything
@@ -339,7 +343,7 @@ def _build_mapanything(seed: int) -> Family:
     return Family("mapanything", model, run, "(B, V, 3, H, W) in [0, 1] -> list of V view dicts",
                   ("pts3d", "pts3d_cam", "ray_directions", "depth_along_ray", "cam_trans", "cam_quats",
                    "metric_scaling_factor", "conf", "non_ambiguous_mask", "non_ambiguous_mask_logits"),
-                  14, path, seed, ("run returns a list with one dict per view",))
+                  14, path, seed, ("run returns a list with one dict per view",), views)
 
 
 _BUILDERS = {"vggt": _build_vggt, "pi3": _build_pi3, "da3": _build_da3, "mapanything": _build_mapanything}
