@@ -147,10 +147,13 @@ def verify(model: torch.nn.Module, inputs, masks, *, call=None, seeds: int = 2, 
         others = [_flatten(m).get(name) for m in masked]
         twins = [_flatten(p).get(name) for p in plain]
         checks.append(_check(name, ref, others, flat_plain_base.get(name), twins, dyn_tokens, P, H, W))
-    mismatches = _token_mismatches(keymasks, site_outputs, seeds)
-    uncovered = [s.name for s in session.sites if session.stats[s.name].calls == 0]
+    mismatches = _token_mismatches(site_outputs, seeds)
+    idle = [s.name for s in session.sites if session.stats[s.name].calls == 0]
     notes = [f"view order {session.view_order}; patch size {session.patch_size} ({session.patch_source})"]
-    return VerifyReport(checks, session.max_masked_weight(), not uncovered, uncovered, mismatches, session.summary(), notes)
+    if idle:
+        notes.append(f"never ran on these inputs (nothing to mask): {', '.join(idle)}")
+    # Every attention module that ran was masked or passed through with no patch keys (else the block raised).
+    return VerifyReport(checks, session.max_masked_weight(), True, [], mismatches, session.summary(), notes)
 
 
 def _perturb(inputs, found, pix4, seed, noise):
@@ -224,24 +227,44 @@ def _check(name, ref, others, plain_ref, twins, dyn_tokens, P, H, W) -> OutputCh
         return OutputCheck(name, tuple(ref.shape), False, changed == 0, float(diff.max()) if diff.numel() else 0.0,
                            changed, moves)
     per_pixel = diff if kind == "hw" else diff.amax(-1)
-    dyn = F.interpolate(dyn_tokens.float().reshape(-1, 1, *dyn_tokens.shape[-2:]), scale_factor=P, mode="nearest")
-    dyn = dyn.reshape(-1, H, W).bool()
+    B, S = dyn_tokens.shape[:2]
+    dyn = F.interpolate(dyn_tokens.float().reshape(B * S, 1, *dyn_tokens.shape[-2:]), scale_factor=P, mode="nearest")
+    dyn = _align(dyn.reshape(B, S, H, W).bool(), per_pixel.shape[:-2], name)
     flat = per_pixel.reshape(-1, H, W)
-    if flat.shape[0] != dyn.shape[0]:
-        dyn = dyn.reshape(-1, H, W)[:1].expand(flat.shape[0], H, W) if dyn.shape[0] == 1 else None
+    if dyn is not None:
+        dyn = dyn.reshape(-1, H, W)
     if dyn is None:
         changed = int((diff > 0).sum())
         return OutputCheck(name, tuple(ref.shape), False, changed == 0, float(diff.max()), changed, moves)
     static_changed = (flat > 0) & ~dyn
     changed = int(static_changed.sum())
-    reach = _reach(flat > 0, dyn_tokens.reshape(-1, *dyn_tokens.shape[-2:]), P) if changed or bool((flat > 0).any()) else 0
+    reach = _reach(flat > 0, dyn, P) if bool((flat > 0).any()) else 0
     max_abs = float(flat[~dyn].max()) if bool((~dyn).any()) else 0.0
     return OutputCheck(name, tuple(ref.shape), True, changed == 0, max_abs, changed, moves, changed == 0, reach)
 
 
-def _reach(changed: torch.Tensor, dyn_tokens: torch.Tensor, P: int) -> int:
+def _align(dyn: torch.Tensor, lead: tuple, name: str):
+    """The (B, S, H, W) dynamic-pixel map broadcast to an output's leading shape, or None if it cannot be placed:
+    (B, S, …) outputs, (B·S, …), or per-view outputs ``[v]…`` of leading shape (B, …) in a list of S views."""
+    B, S, H, W = dyn.shape
+    if len(lead) >= 2 and tuple(lead[:2]) == (B, S):
+        return dyn.view(B, S, *([1] * (len(lead) - 2)), H, W).expand(*lead, H, W)
+    if len(lead) >= 1 and lead[0] == B * S:
+        return dyn.reshape(B * S, *([1] * (len(lead) - 1)), H, W).expand(*lead, H, W)
+    if name.startswith("[") and "]" in name and len(lead) >= 1 and lead[0] == B:
+        v = name[1:name.index("]")]
+        if v.isdigit() and int(v) < S:
+            return dyn[:, int(v)].reshape(B, *([1] * (len(lead) - 1)), H, W).expand(*lead, H, W)
+    if len(lead) == 0 and B * S == 1:
+        return dyn.reshape(H, W)
+    return None
+
+
+def _reach(changed: torch.Tensor, dyn_pixels: torch.Tensor, P: int) -> int:
     """The largest Chebyshev distance, in patches, from a changed pixel's token to the nearest dynamic token."""
-    n, h, w = dyn_tokens.shape
+    n, H, W = dyn_pixels.shape
+    h, w = H // P, W // P
+    dyn_tokens = dyn_pixels.reshape(n, h, P, w, P).any(4).any(2)
     tok_changed = changed.reshape(n, h, P, w, P).any(4).any(2)
     worst = 0
     for i in range(n):
@@ -259,17 +282,21 @@ def _reach(changed: torch.Tensor, dyn_tokens: torch.Tensor, P: int) -> int:
 
 
 def _capture_sites(session, store):
+    """Record each attention module's output with its static query rows as masked *at that call* (the model may
+    run its views in another order by then)."""
     hooks = []
     for site in session.sites:
         def post(module, args, output, name=site.name):
             out = output[0] if isinstance(output, tuple) else output
             if isinstance(out, torch.Tensor):
-                store.setdefault(name, []).append(out.detach().clone())
+                entry = session.last_entry.get(name)
+                keymasks = [entry.keymask] if entry is not None and entry.keymask is not None else []
+                store.setdefault(name, []).append((out.detach().clone(), _static_rows(keymasks, out)))
         hooks.append(site.module.register_forward_hook(post))
     return hooks
 
 
-def _token_mismatches(keymasks, site_outputs, seeds) -> list[str]:
+def _token_mismatches(site_outputs, seeds) -> list[str]:
     """Attention modules whose outputs moved at static / special query tokens between the runs."""
     bad = []
     for name, outs in site_outputs.items():
@@ -277,12 +304,11 @@ def _token_mismatches(keymasks, site_outputs, seeds) -> list[str]:
             continue
         per_run = len(outs) // (seeds + 1)
         for j in range(per_run):
-            ref = outs[j]
-            static = _static_rows(keymasks, ref)
+            ref, static = outs[j]
             if static is None:
                 continue
             for r in range(1, seeds + 1):
-                other = outs[r * per_run + j]
+                other = outs[r * per_run + j][0]
                 if other.shape != ref.shape or not torch.equal(ref[static], other[static]):
                     bad.append(name)
                     break

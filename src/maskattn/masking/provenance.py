@@ -102,6 +102,11 @@ def _put(t, span) -> None:
     table[id(t)] = (weakref.ref(t), span)
 
 
+def carry(t: torch.Tensor, span) -> None:
+    """Give ``t`` a span known to hold for it (an adapter that knows an op kept the tokens in place)."""
+    _put(t, span)
+
+
 def span_of(t):
     hit = _table().get(id(t)) if isinstance(t, torch.Tensor) else None
     if hit is None or hit[0]() is not t:
@@ -149,12 +154,18 @@ def _follow_cat(args, kwargs, out):
     if not isinstance(out, torch.Tensor) or not isinstance(tensors, (list, tuple)):
         return
     dim %= out.ndim
+    spans = [span_of(t) for t in tensors]
+    tracked = [s for s in spans if s is not None]
+    if any(not isinstance(s, Span) for s in tracked):
+        return
+    if all(s.dim < dim for s in tracked) and len(set(tracked)) == 1:
+        _put(out, tracked[0])  # features joined along a channel axis: the tokens stay where they were
+        return
     offset, hit = 0, None
-    for t in tensors:
-        s = span_of(t)
+    for t, s in zip(tensors, spans):
         if s is not None:
-            if hit is not None or not isinstance(s, Span) or s.dim != dim:
-                return  # two tracked pieces, or a cat along another axis: not followed
+            if hit is not None or s.dim != dim:
+                return  # two tracked pieces along the token axis, or rows joined: not followed
             hit = replace(s, start=s.start + offset)
         offset += t.shape[dim] if t.ndim else 0
     if hit is not None:
@@ -219,12 +230,15 @@ def _reshape(s, ins, outs):
             return Span(d, 0, s.h * s.w, 1, s.h, s.w)
         return None
     d = s.dim
-    if len(outs) > d and outs[:d + 1] == ins[:d + 1] and math.prod(outs[d + 1:]) == math.prod(ins[d + 1:]):
-        return s  # only axes after the tokens were split or merged
-    if d >= 1 and len(outs) == len(ins) and outs[:d - 1] == ins[:d - 1] and outs[d + 1:] == ins[d + 1:]:
-        rows_in, rows_out = ins[d - 1], outs[d - 1]
-        if s.count == 1 and rows_out and rows_in % rows_out == 0 and outs[d] == ins[d] * (rows_in // rows_out):
-            return replace(s, period=ins[d], count=rows_in // rows_out)  # frame rows merged into one sequence
-        if s.count > 1 and rows_out == rows_in * s.count and ins[d] == s.count * s.period and outs[d] == s.period:
-            return replace(s, count=1)  # a sequence of equal frames split back into frame rows
+    rows_in, n_in, ch_in = math.prod(ins[:d]), ins[d], math.prod(ins[d + 1:])
+    for d2 in range(len(outs)):
+        rows_out, n_out, ch_out = math.prod(outs[:d2]), outs[d2], math.prod(outs[d2 + 1:])
+        if ch_out != ch_in:
+            continue
+        if n_out == n_in and rows_out == rows_in:
+            return replace(s, dim=d2)  # rows split or merged among themselves, or channels reshaped
+        if s.count == 1 and n_out % n_in == 0 and rows_out * (n_out // n_in) == rows_in:
+            return replace(s, dim=d2, period=n_in, count=n_out // n_in)  # consecutive frame rows joined into one sequence
+        if s.count > 1 and n_in == s.count * s.period and n_out == s.period and rows_out == rows_in * s.count:
+            return replace(s, dim=d2, count=1)  # a sequence of equal frames split back into frame rows
     return None

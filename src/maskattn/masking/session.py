@@ -122,12 +122,15 @@ class MaskSession:
         self.tokens = self.grid = None
         if self.patch_size is not None:
             self._set_grid(self.patch_size)
-        self.stats = {s.name: _SiteStats(s.role, s.door) for s in self.sites}
+        self.stats = {s.name: _SiteStats(s.role, s.door, found=s.found) for s in self.sites}
+        self._scopes: list = []
+        self._view_order = None  # (B, S) input view at each position, while the model runs its views reordered
         self.warnings: list[str] = []
         self._by_module = {id(s.module): s for s in self.sites}
         self._skipped_ids = {id(s.module) for s in self.plan.sites if self._skipped(s.name)}
         self._names = {id(m): n for n, m in model.named_modules()}
         self._cache: dict = {}
+        self.last_entry: dict = {}  # site name -> the KeyMask of its latest call (None: nothing masked)
         self._tls = threading.local()
         self._attached: list = []
         self._entered = False
@@ -184,6 +187,10 @@ class MaskSession:
             state.sessions().append(self)
             watch.enter()
             self._watching = True
+            for scope in self.plan.scopes:
+                entered = scope(self)
+                entered.__enter__()
+                self._scopes.append(entered)
         except BaseException:
             self._close()
             raise
@@ -195,6 +202,9 @@ class MaskSession:
         self._close()
 
     def _close(self) -> None:
+        while self._scopes:
+            self._scopes.pop().__exit__(None, None, None)
+        self._restore_view_order()
         sessions = state.sessions()
         if self in sessions:
             sessions.remove(self)
@@ -210,6 +220,7 @@ class MaskSession:
     # ---- called by the hooks ------------------------------------------------------------------
     def before(self, module, args, kwargs):
         if module is self.model:  # a new forward: the images it was given, to check the order tokenized
+            self._restore_view_order()
             H, W = self.pixel_hw
             self._tls.frames = images.frames_of(images.find_images((args, kwargs), H, W), self.batch, self.frames)
         for m, fn in self.plan.input_hooks:
@@ -312,6 +323,22 @@ class MaskSession:
             images.check_order(x, frames, self.plan.image_order, name)
             self.view_order = "checked against the model's inputs"
 
+    def follow_view_order(self, order: torch.Tensor, where: str) -> None:
+        """The model now runs its views in ``order`` ((B, S): the input view at each position): mask in that order."""
+        if self.tokens is None:
+            return
+        if self._view_order is None:
+            self._tokens_in_input_order = self.tokens
+        self._view_order = order
+        self.tokens = self._tokens_in_input_order[torch.arange(self.batch)[:, None], order]
+        self._cache.clear()
+        self.view_order = f"followed the model's reordering ({where})"
+
+    def _restore_view_order(self) -> None:
+        if self._view_order is not None:
+            self.tokens, self._view_order = self._tokens_in_input_order, None
+            self._cache.clear()
+
     # ---- key masks ----------------------------------------------------------------------------
     def _check_tokenized(self, site: Site) -> None:
         if self.tokens is None or (self._require_consumer and getattr(self._tls, "consumer", None) is None
@@ -332,6 +359,7 @@ class MaskSession:
         stats = self.stats[site.name]
         layout = site.layout if site.layout is not None else self._establish(site, rows, n_keys, record)
         if layout == PASS or site.role == PASS:
+            self.last_entry[site.name] = None
             stats.calls += 1
             stats.passed += 1
             stats.layouts.add(f"passed through: {rows} rows × {n_keys} keys, no patch keys")
@@ -343,6 +371,7 @@ class MaskSession:
             kind = layout.kind_of(self.tokens, rows, n_keys)
             entry = build(f"{kind} {layout}", km, device, where=site.name, policy=self.full_frame, seen_warnings=self.warnings)
             self._cache[key] = entry
+        self.last_entry[site.name] = entry
         stats.calls += 1
         stats.keys += rows * n_keys
         stats.masked += entry.n_masked

@@ -40,6 +40,8 @@ class Site:
     layout: TokenLayout | None = None
     mask_arg: str = "attn_mask"  # the keyword of the "attn_mask" door (timm: attn_mask; Hugging Face: attention_mask)
 
+    found: str = "adapter"  # adapter / code (its forward names SDPA) / name / type (nn.MultiheadAttention) / behaviour
+
     def __post_init__(self):
         assert self.role in ROLES and self.door in DOORS, (self.role, self.door)
 
@@ -56,8 +58,10 @@ class ModelPlan:
     input_hooks: list[tuple[nn.Module, Callable]] = field(default_factory=list)
     # Row order in which the patch embedding receives the frames: "bs" (b·S + s) or "sb" (s·B + b).
     image_order: str = "bs"
-    # Further modules whose forward opens the interception scope (e.g. layers with a fused fast path).
+    # Further modules to hook (e.g. layers with a fused fast path, opened by the block's mode).
     entries: list[nn.Module] = field(default_factory=list)
+    # Context managers ``scope(session)`` held while the block is open (e.g. to follow a model's view reordering).
+    scopes: list[Callable] = field(default_factory=list)
 
 
 def accepts_keyword(module: nn.Module, name: str) -> bool:

@@ -37,8 +37,11 @@ def matches(model) -> bool:
 
 
 def sites_of(model, prefix: str = "") -> list[Site]:
+    def found(m):
+        return "type" if isinstance(m, nn.MultiheadAttention) else "code" if _calls_sdpa(m) else "name"
+
     return [Site(prefix + n if n else prefix.rstrip(".") or n, m, "auto",
-                 "key_padding_mask" if isinstance(m, nn.MultiheadAttention) else "intercept")
+                 "key_padding_mask" if isinstance(m, nn.MultiheadAttention) else "intercept", found=found(m))
             for n, m in attention_modules(model)]
 
 

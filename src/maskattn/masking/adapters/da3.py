@@ -1,0 +1,77 @@
+"""Adapter for Depth Anything 3 (PyPI ``depth-anything-3``): its views are reordered inside the forward, and the masks follow.
+
+With three or more views, DA3's DINOv2 backbone picks a reference view before its first global
+block and moves it to the front (``reorder_by_reference`` in
+``depth_anything_3.model.dinov2.vision_transformer``); every later block runs in that order and the
+returned features are put back. Masks that stayed in the input order would land on the wrong views
+there. While a DA3 block is open, that function — looked up by name from its module each call — is
+wrapped: the wrapper runs the original, asks the original for the permutation too (by reordering a
+tensor of view indices, so the rule is upstream's own), and tells the session, which masks every
+later call in the new order until the next forward. Everything else is the generic path: attention
+found by behaviour, layouts followed from the patch embedding (``provenance``).
+"""
+
+from __future__ import annotations
+
+import importlib
+import threading
+
+import torch
+
+from maskattn.masking import provenance, state
+from maskattn.masking.adapters import generic
+from maskattn.masking.adapters.base import ModelPlan
+
+_MODULE = "depth_anything_3.model.dinov2.vision_transformer"
+_NAME = "reorder_by_reference"
+_LOCK = threading.Lock()
+_USERS = 0
+_ORIGINAL = None
+
+
+def matches(model) -> bool:
+    return type(model).__module__.startswith("depth_anything_3.")
+
+
+def _following(x, b_idx, *args, **kwargs):
+    out = _ORIGINAL(x, b_idx, *args, **kwargs)
+    session = next((s for s in reversed(state.sessions()) if s.plan.adapter == "da3"), None)
+    if session is None or not isinstance(x, torch.Tensor) or x.ndim < 3 or tuple(x.shape[:2]) != (session.batch, session.frames):
+        return out
+    B, S = session.batch, session.frames
+    views = torch.arange(S, device=x.device, dtype=torch.float32).view(1, S, 1).expand(B, S, 1).contiguous()
+    order = _ORIGINAL(views, b_idx, *args, **kwargs)[..., 0].long().cpu()  # (B, S): input view at each position
+    session.follow_view_order(order, where=f"{_MODULE.rsplit('.', 1)[-1]}.{_NAME}")
+    span = provenance.span_of(x)
+    if span is not None:
+        provenance.carry(out, span)  # the views moved, the tokens inside each view did not
+    return out
+
+
+class _Scope:
+    """Installs the wrapper while any DA3 block is open (refcounted, process-wide, restored when the last closes)."""
+
+    def __init__(self, session):
+        self.session = session
+
+    def __enter__(self):
+        global _USERS, _ORIGINAL
+        with _LOCK:
+            if _USERS == 0:
+                module = importlib.import_module(_MODULE)
+                _ORIGINAL = getattr(module, _NAME)
+                setattr(module, _NAME, _following)
+            _USERS += 1
+        return self
+
+    def __exit__(self, *exc):
+        global _USERS, _ORIGINAL
+        with _LOCK:
+            _USERS -= 1
+            if _USERS == 0:
+                setattr(importlib.import_module(_MODULE), _NAME, _ORIGINAL)
+                _ORIGINAL = None
+
+
+def plan(model) -> ModelPlan:
+    return ModelPlan("da3", generic.sites_of(model), None, scopes=[_Scope])
