@@ -11,6 +11,7 @@ from maskattn import MaskAttnError
 from maskattn.metrics import ate
 from maskattn.recon import ChunkOutput, plan_chunks, stitch, umeyama
 from maskattn.recon.sim3 import compose, invert
+from maskattn.recon.stitch import StitchWarning
 from maskattn.testing import simulate_chunk_outputs, synthetic_sequence
 from maskattn.testing.simulate import random_rotation
 
@@ -92,12 +93,17 @@ def test_pure_rotation_is_flagged_and_dense_still_recovers(mixed):
     frames = np.arange(a, b + 1)
     chunks = [frames[:14], frames[8:]]
     outs, _ = simulate_chunk_outputs(mixed, chunks, seed=5)
-    centres = stitch(outs, method="centers")
-    assert centres.transitions[0].degenerate and "coincide" in centres.transitions[0].reason
+    with pytest.warns(StitchWarning, match="coincident"):
+        centres = stitch(outs, method="centers")
+    assert centres.transitions[0].degenerate and "coincident" in centres.transitions[0].reason
+    assert centres.transitions[0].used == "dense" and centres.summary()["flagged_transitions"] == [1]
     dense = stitch(outs, method="dense")
     # gauge-free check: relative rotations between a frame of chunk 0 only and every other frame
     assert _relative_rotation_error(dense, mixed) < 1e-6
-    assert _relative_rotation_error(centres, mixed) > 1e-3  # the twin: centres alone get them wrong
+    assert _relative_rotation_error(centres, mixed) < 1e-6  # the automatic fallback
+    with pytest.warns(StitchWarning):
+        raw = stitch(outs, method="centers", fallback=False)
+    assert _relative_rotation_error(raw, mixed) > 1e-3  # the twin: centres alone get them wrong
 
 
 def _relative_rotation_error(res, seq):
@@ -123,8 +129,12 @@ def test_a_chunk_turned_180_degrees_and_scale_jumps(walk):
 
 def test_outlier_frames_hurt_centres_more_than_dense(walk):
     outs, _ = simulate_chunk_outputs(walk, plan_chunks(60, 20, 10), seed=7, noise=0.3, outlier_fraction=0.1)
-    errs = {m: ate(stitch(outs, method=m).cam2world, walk.cam2world)["rmse"] for m in ("centers", "dense")}
-    assert errs["dense"] < errs["centers"]
+    with pytest.warns(StitchWarning):  # the outliers inflate the centre residual: centres are doubtful, flagged
+        errs = {m: ate(stitch(outs, method=m).cam2world, walk.cam2world)["rmse"] for m in ("centers", "dense")}
+        raw = ate(stitch(outs, method="centers", fallback=False).cam2world, walk.cam2world)["rmse"]
+    # the wild frames themselves stay wrong (≈0.4 m each) in every method; the centres that pass their test
+    # may be marginally better or worse than dense there
+    assert errs["dense"] <= 1.05 * errs["centers"] and errs["dense"] < raw
 
 
 def test_dense_uses_static_pixels_only(walk):
@@ -133,7 +143,11 @@ def test_dense_uses_static_pixels_only(walk):
     res = stitch(outs, method="dense", dynamic=dyn)
     assert ate(res.cam2world, walk.cam2world)["rmse"] < 1e-6
     with pytest.raises(MaskAttnError, match="static correspondences"):
-        stitch(outs, method="dense", dynamic=np.ones_like(dyn))
+        stitch(outs, method="dense", dynamic=np.ones_like(dyn), fallback=False)
+    with pytest.warns(StitchWarning, match="only 0 static correspondences"):  # no static pixel: sound centres, loudly
+        res = stitch(outs, method="dense", dynamic=np.ones_like(dyn))
+    assert [t.used for t in res.transitions] == ["centers"] * len(res.transitions)
+    assert ate(res.cam2world, walk.cam2world)["rmse"] < 1e-6
 
 
 def test_loop_constraints_enter_the_graph(walk):

@@ -2,9 +2,23 @@
 
 Sequential stitching lets errors accumulate. Here every pair of chunks that shares frames contributes
 its same-pixel point correspondences, and each user-given loop constraint (i, j, S_ij) contributes
-virtual correspondences; all chunk Sim(3)s (chunk 0 fixed as the gauge) are refined together by
-minimising the robust (IRLS) sum of ‖S_i(p_i) − S_j(p_j)‖². The normal equations are accumulated edge
-by edge, so memory grows with the number of chunks, not with the number of points.
+virtual correspondences; all chunk Sim(3)s (chunk 0 fixed as the gauge) are refined together.
+
+**Scale-consistent residuals.** A residual measured in global units, ‖S_i(p_i) − S_j(p_j)‖, shrinks when
+the later chunks shrink, so minimising it drifts the scale down the chain (15 % over 20 noisy chunks).
+Each edge's residual is therefore divided by its viewing distance in global units,
+n_ij = √(s_i s_j D_i D_j) with D_i the median depth of chunk i in its own units:
+
+    e = (S_i(p_i) − S_j(p_j)) / n_ij   (dimensionless: a fraction of the viewing distance),
+
+which is invariant to any common scale of the chunks, so shrinking gains nothing. The robust kernel's
+threshold is ``delta`` in the same units. The normal equations are accumulated edge by edge, so memory
+grows with the number of chunks, not with the number of points.
+
+**Never worse than its start.** The robust cost (with weights from the start) is evaluated before and
+after; if the refinement did not lower it, the start is returned (``report["kept_start"]``). Edges whose
+correspondences fail the conditioning test (``maskattn.recon.correspond``) are left out and listed
+(``report["dropped_edges"]``), so a weak edge cannot pull the graph along its free directions.
 
 Example::
 
@@ -22,6 +36,7 @@ from __future__ import annotations
 import numpy as np
 
 from maskattn.geometry import rotation_about
+from maskattn.recon.correspond import MIN_POINTS, NOISE_FACTOR, conditioning, correspondences, robust_weights
 from maskattn.recon.sim3 import apply_sim3
 
 __all__ = ["refine_pose_graph", "graph_edges"]
@@ -33,10 +48,13 @@ def _skew(v):
                      np.stack([-v[:, 1], v[:, 0], z], -1)], -2)
 
 
+def _median_depth(out) -> float:
+    d = out.depth[out.valid()]
+    return float(np.median(d)) if d.size else 1.0
+
+
 def graph_edges(outputs, dynamic=None, max_points: int = 5000, loops=()):
     """Edges (i, j, P_i, P_j, w): correspondences in chunk i's and chunk j's own frames."""
-    from maskattn.recon.stitch import correspondences
-
     edges = []
     for i in range(len(outputs)):
         for j in range(i + 1, len(outputs)):
@@ -59,55 +77,79 @@ def _perturb(sim, d):
     return s * np.exp(d[3]), rotation_about(d[:3], np.linalg.norm(d[:3])) @ R, t + d[4:]
 
 
-def _residuals(sims, edges):
-    return [apply_sim3(sims[i], Pi) - apply_sim3(sims[j], Pj) for i, j, Pi, Pj, _ in edges]
+def _rho(r, delta, kind):
+    """The robust kernel's cost of residual norms ``r`` (Huber or Cauchy), matching ``robust_weights``."""
+    if kind == "huber":
+        return np.where(r <= delta, 0.5 * r ** 2, delta * (r - 0.5 * delta))
+    return 0.5 * delta ** 2 * np.log1p((r / delta) ** 2)
 
 
 def refine_pose_graph(outputs, sims, *, dynamic=None, robust="huber", delta=0.05, max_points=5000, loops=(),
-                      iters: int = 20):
-    """Refine ``sims`` (chunk → global) jointly; returns (sims, report with residuals before and after)."""
-    from maskattn.recon.stitch import robust_weights
+                      iters: int = 20, min_points: int = MIN_POINTS, noise_factor: float = NOISE_FACTOR):
+    """Refine ``sims`` (chunk → global) jointly; returns (sims, report).
 
-    edges = graph_edges(outputs, dynamic, max_points, loops)
+    The report's residuals are RMS of the normalised residual e (fractions of the viewing distance)."""
+    D = [_median_depth(o) for o in outputs]
+    edges, dropped = [], []
+    for e in graph_edges(outputs, dynamic, max_points, loops):
+        i, j, Pi, Pj, w = e
+        r = np.linalg.norm(apply_sim3(sims[i], Pi) - apply_sim3(sims[j], Pj), axis=1)
+        view = sims[i][0] * D[i]
+        cond = conditioning(apply_sim3(sims[i], Pi), float(np.median(r)), view, noise_factor=noise_factor,
+                            min_points=min_points)
+        if cond.doubtful:
+            dropped.append({"edge": [int(i), int(j)], "reason": cond.reason})
+        else:
+            edges.append(e)
     C = len(sims)
-    sims = list(sims)
+    start = list(sims)
+    report = {"edges": len(edges), "dropped_edges": dropped, "residual_before": 0.0, "residual_after": 0.0,
+              "kept_start": False, "residual_units": "fraction of the viewing distance"}
     if C < 2 or not edges:
-        return sims, {"edges": len(edges), "residual_before": 0.0, "residual_after": 0.0}
-    # robust threshold: a fraction of the typical viewing distance in the global frame
-    view = []
-    for out, sim in zip(outputs, sims):
-        d = sim[0] * out.depth[out.valid()]
-        view.append(np.median(d) if d.size else 1.0)
-    thresh = delta * float(np.median(view))
+        return start, report
 
-    def cost(current, weights):
-        return sum(float((w * (r ** 2).sum(1)).sum()) for r, w in zip(_residuals(current, edges), weights))
+    def residuals(current):
+        out = []
+        for i, j, Pi, Pj, _ in edges:
+            n = np.sqrt(current[i][0] * current[j][0] * D[i] * D[j])
+            out.append((apply_sim3(current[i], Pi) - apply_sim3(current[j], Pj)) / n)
+        return out
 
     def weights_for(current):
-        return [w * robust_weights(np.linalg.norm(r, axis=1), thresh, robust)
-                for r, (_, _, _, _, w) in zip(_residuals(current, edges), edges)]
+        return [w * robust_weights(np.linalg.norm(r, axis=1), delta, robust)
+                for r, (_, _, _, _, w) in zip(residuals(current), edges)]
+
+    def cost(current, weights):
+        return sum(float((w * (r ** 2).sum(1)).sum()) for r, w in zip(residuals(current), weights))
+
+    def robust_cost(current):
+        return sum(float((e[4] * _rho(np.linalg.norm(r, axis=1), delta, robust)).sum())
+                   for r, e in zip(residuals(current), edges))
 
     def rms(current):
-        r = np.concatenate(_residuals(current, edges))
+        r = np.concatenate(residuals(current))
         return float(np.sqrt(np.mean((r ** 2).sum(1))))
 
-    before = rms(sims)
+    report["residual_before"] = rms(start)
     lam = 1e-3
     P = 7 * (C - 1)
     for _ in range(iters):
         W = weights_for(sims)
         A, g = np.zeros((P, P)), np.zeros(P)
         for (i, j, Pi, Pj, _), w in zip(edges, W):
+            n = np.sqrt(sims[i][0] * sims[j][0] * D[i] * D[j])
             a, b = sims[i][0] * Pi @ sims[i][1].T, sims[j][0] * Pj @ sims[j][1].T
             r = a + sims[i][2] - b - sims[j][2]
+            eye = np.broadcast_to(np.eye(3), (len(a), 3, 3))
             blocks = {}
             if i > 0:
-                blocks[i] = np.concatenate([-_skew(a), a[:, :, None], np.broadcast_to(np.eye(3), (len(a), 3, 3))], 2)
+                blocks[i] = np.concatenate([-_skew(a), (a - r / 2)[:, :, None], eye], 2) / n
             if j > 0:
-                blocks[j] = np.concatenate([_skew(b), -b[:, :, None], -np.broadcast_to(np.eye(3), (len(b), 3, 3))], 2)
+                blocks[j] = np.concatenate([_skew(b), (-b - r / 2)[:, :, None], -eye], 2) / n
+            e = r / n
             for u, Ju in blocks.items():
                 su = slice(7 * (u - 1), 7 * u)
-                g[su] += np.einsum("n,nki,nk->i", w, Ju, r)
+                g[su] += np.einsum("n,nki,nk->i", w, Ju, e)
                 for v, Jv in blocks.items():
                     sv = slice(7 * (v - 1), 7 * v)
                     A[su, sv] += np.einsum("n,nki,nkj->ij", w, Ju, Jv)
@@ -123,4 +165,7 @@ def refine_pose_graph(outputs, sims, *, dynamic=None, robust="huber", delta=0.05
             break
         if np.abs(step).max() < 1e-10:
             break
-    return sims, {"edges": len(edges), "residual_before": before, "residual_after": rms(sims)}
+    if robust_cost(sims) > robust_cost(start):
+        sims, report["kept_start"] = start, True
+    report["residual_after"] = rms(sims)
+    return sims, report

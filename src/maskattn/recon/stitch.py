@@ -10,8 +10,17 @@
 - ``graph``: ``dense`` to start, then one Sim(3) per chunk refined jointly over every pair of chunks that
   share frames (plus user-given loop constraints) by Levenberg–Marquardt with a robust kernel.
 
-Each transition reports its scale, the overlap-centre RMSE before and after alignment (eq. 19) and a
-degeneracy flag from the singular values of the centred overlap centres.
+Nothing fails silently. Each transition reports its scale, the overlap-centre RMSE before and after
+alignment (eq. 19), and two noise-aware conditioning tests (``maskattn.recon.correspond.conditioning``):
+one on the overlap camera centres, one on the dense correspondences (count, spread against the fit's
+residual, and the residual against the viewing distance). A doubtful transition raises a
+``StitchWarning``, is listed in ``flags`` and falls back where the other evidence is sound:
+
+- ``centers`` whose centres are doubtful (standstill, pure rotation, a collinear walk at this noise) →
+  the dense correspondences of that transition (``used = "dense"``);
+- ``dense`` / ``graph`` whose correspondences are doubtful (few, collinear, poorly fitting) and whose centres
+  are sound → the centres (``used = "centers"``);
+- both doubtful → the requested method is kept and the warning says so.
 
 Example::
 
@@ -26,22 +35,33 @@ Example::
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from maskattn.errors import MaskAttnError
-from maskattn.recon.sim3 import apply_sim3, apply_to_poses, identity, singular_values, umeyama
+from maskattn.recon.correspond import (MIN_POINTS, NOISE_FACTOR, conditioning, correspondences, index_of,
+                                       robust_weights)
+from maskattn.recon.sim3 import apply_sim3, apply_to_poses, identity, umeyama
 from maskattn.recon.types import ChunkOutput
 
-__all__ = ["stitch", "StitchResult", "Transition", "METHODS", "robust_weights"]
+__all__ = ["stitch", "StitchResult", "Transition", "METHODS", "robust_weights", "StitchWarning", "correspondences"]
 
 METHODS = ("centers", "dense", "graph")
 
 
+class StitchWarning(UserWarning):
+    """A chunk transition whose alignment cannot be trusted (it is also flagged in ``StitchResult.summary()``)."""
+
+
 @dataclass
 class Transition:
-    """Diagnostics of aligning chunk ``chunk`` onto the stitched trajectory."""
+    """Diagnostics of aligning chunk ``chunk`` onto the stitched trajectory.
+
+    ``degenerate`` / ``reason``: the centre test; ``dense_doubtful`` / ``dense_reason``: the correspondence
+    test; ``used``: which evidence gave the Sim(3) ("centers" or "dense"); ``flags``: every doubt, in words.
+    """
 
     chunk: int
     overlap: int
@@ -53,6 +73,10 @@ class Transition:
     singular_values: list
     n_points: int = 0
     point_residual: float | None = None
+    dense_doubtful: bool = False
+    dense_reason: str = ""
+    used: str = "centers"
+    flags: list = field(default_factory=list)
 
 
 @dataclass
@@ -66,23 +90,21 @@ class StitchResult:
     method: str
     graph: dict = field(default_factory=dict)
 
+    @property
+    def flagged(self) -> list:
+        """The transitions with at least one doubt."""
+        return [t for t in self.transitions if t.flags]
+
     def summary(self) -> dict:
         return {"method": self.method, "num_frames": int(len(self.frames)),
+                "flagged_transitions": [t.chunk for t in self.flagged],
+                "fallbacks": {str(t.chunk): t.used for t in self.transitions if t.used != _primary(self.method)},
                 "transitions": [asdict(t) for t in self.transitions],
                 "sims": [{"s": float(s), "R": R.tolist(), "t": t.tolist()} for s, R, t in self.sims], **self.graph}
 
 
-def robust_weights(r: np.ndarray, delta: float, kind: str) -> np.ndarray:
-    """IRLS weights of residual norms ``r`` for a Huber or Cauchy kernel with threshold ``delta``."""
-    if kind == "huber":
-        return np.where(r <= delta, 1.0, delta / np.maximum(r, 1e-300))
-    if kind == "cauchy":
-        return 1.0 / (1.0 + (r / delta) ** 2)
-    raise MaskAttnError('robust kernel "huber" or "cauchy"', got=repr(kind))
-
-
-def _index(out: ChunkOutput, frames: np.ndarray) -> np.ndarray:
-    return np.searchsorted(out.frames, frames)
+def _primary(method: str) -> str:
+    return "centers" if method == "centers" else "dense"
 
 
 def _check(outputs):
@@ -97,70 +119,35 @@ def _check(outputs):
             raise MaskAttnError("every chunk at one resolution", got=f"{outputs[c].size} vs {outputs[0].size}")
 
 
-def _degeneracy(centres: np.ndarray, scale: float):
-    """Centres spread less than 1 % of the viewing distance (``scale``) → coincident; a second axis under 2 % of
-    the first → collinear."""
-    sv = singular_values(centres)
-    if sv[0] < 1e-2 * scale:
-        return True, "overlap camera centres (near-)coincide: standstill or pure rotation", sv
-    if sv[1] < 0.02 * sv[0]:
-        return True, "overlap camera centres are (near-)collinear: rotation about their line is unconstrained", sv
-    return False, "", sv
-
-
 def _rmse(a, b) -> float:
     return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1))))
 
 
-def _static_mask(dynamic, frame: int, shape):
-    if dynamic is None:
-        return np.ones(shape, bool)
-    m = dynamic[frame] if not callable(dynamic) else dynamic(frame)
-    return ~np.asarray(m, bool)
-
-
-def correspondences(a: ChunkOutput, b: ChunkOutput, frames, dynamic=None, max_points: int = 20000, seed: int = 0):
-    """Same-pixel correspondences of overlap ``frames`` between chunks a and b: (Pa, Pb, weights, frame of each).
-
-    Static pixels only (where ``dynamic`` (N, H, W) is given), valid depth in both, confidence above a tenth
-    of the smaller median confidence, weights √(c_a c_b); at most ``max_points``, sampled deterministically.
-    """
-    ia, ib = _index(a, frames), _index(b, frames)
-    keep = a.valid()[ia] & b.valid()[ib]
-    keep &= np.stack([_static_mask(dynamic, f, a.size) for f in frames])
-    ca, cb = a.conf[ia], b.conf[ib]
-    floor = 0.1 * min(np.median(ca[keep]) if keep.any() else 0, np.median(cb[keep]) if keep.any() else 0)
-    keep &= (ca > floor) & (cb > floor)
-    f_idx, yy, xx = np.nonzero(keep)
-    if len(f_idx) > max_points:
-        pick = np.sort(np.random.default_rng(seed).choice(len(f_idx), max_points, replace=False))
-        f_idx, yy, xx = f_idx[pick], yy[pick], xx[pick]
-    Pa = a.points[ia[f_idx], yy, xx].astype(float)
-    Pb = b.points[ib[f_idx], yy, xx].astype(float)
-    w = np.sqrt(ca[f_idx, yy, xx] * cb[f_idx, yy, xx]).astype(float)
-    return Pa, Pb, w, np.asarray(frames)[f_idx]
-
-
 def _dense_sim3(X, Y, w, centres_Y, frame_of, frames, robust, iters, delta):
-    """Weighted Umeyama + robust IRLS; threshold = delta × median viewing distance of Y."""
+    """Weighted Umeyama + robust IRLS; threshold = delta × median viewing distance of Y.
+
+    Returns (sim, median residual, robust RMS residual of the inliers, viewing distance)."""
     cam = dict(zip(frames, centres_Y))
-    view = np.linalg.norm(Y - np.stack([cam[f] for f in frame_of]), axis=1)
-    thresh = delta * float(np.median(view))
+    view = float(np.median(np.linalg.norm(Y - np.stack([cam[f] for f in frame_of]), axis=1)))
+    thresh = delta * view
     sim = umeyama(X, Y, weights=w)
     for _ in range(iters):
         r = np.linalg.norm(Y - apply_sim3(sim, X), axis=1)
         sim = umeyama(X, Y, weights=w * robust_weights(r, thresh, robust))
     r = np.linalg.norm(Y - apply_sim3(sim, X), axis=1)
-    return sim, float(np.median(r))
+    return sim, float(np.median(r)), view
 
 
 def stitch(outputs, method: str = "centers", *, dynamic=None, robust: str = "huber", iters: int = 5,
-           delta: float = 0.05, max_points: int = 20000, loops=(), graph_iters: int = 20) -> StitchResult:
+           delta: float = 0.05, max_points: int = 20000, loops=(), graph_iters: int = 20,
+           noise_factor: float = NOISE_FACTOR, min_points: int = MIN_POINTS, fallback: bool = True) -> StitchResult:
     """Align chunk outputs into one global frame (chunk 0 is the origin and the scale).
 
     ``dynamic``: optional prior (N, H, W) bool indexed by original frame (or a callable frame → mask);
     dense and graph use only pixels it calls static. ``loops``: extra constraints for ``graph`` as
-    ``(i, j, (s, R, t))`` = the Sim(3) mapping chunk j's frame into chunk i's.
+    ``(i, j, (s, R, t))`` = the Sim(3) mapping chunk j's frame into chunk i's. ``noise_factor`` /
+    ``min_points``: the conditioning test (module docstring); ``fallback=False`` keeps the requested
+    evidence even where it is doubtful (still warned and flagged).
     """
     if method not in METHODS:
         raise MaskAttnError(f"method in {METHODS}", got=repr(method))
@@ -172,24 +159,49 @@ def stitch(outputs, method: str = "centers", *, dynamic=None, robust: str = "hub
     for c in range(1, len(outputs)):
         prev, cur = outputs[c - 1], outputs[c]
         frames = np.intersect1d(prev.frames, cur.frames)
-        X = cur.cam2world[_index(cur, frames), :3, 3]
+        X = cur.cam2world[index_of(cur, frames), :3, 3]
         Y = np.stack([poses[int(f)][:3, 3] for f in frames])
-        valid = prev.valid()[_index(prev, frames)]
-        scale = sims[c - 1][0] * float(np.median(prev.depth[_index(prev, frames)][valid])) if valid.any() else 1.0
-        degenerate, reason, sv = _degeneracy(Y, scale)
-        n_points, point_res = 0, None
+        valid = prev.valid()[index_of(prev, frames)]
+        view = sims[c - 1][0] * float(np.median(prev.depth[index_of(prev, frames)][valid])) if valid.any() else 1.0
+        sim_c = umeyama(X, Y)
+        cen = conditioning(Y, _rmse(apply_sim3(sim_c, X), Y), view, noise_factor=noise_factor)
+        flags = [f"centres: {cen.reason}"] if (cen.doubtful and method == "centers") else []
+        Pp, Pc, w, frame_of = correspondences(prev, cur, frames, dynamic, max_points, seed=c)
+        sim_d, point_res, n_points = None, None, len(Pc)
+        den_doubtful, den_reason = True, f"only {len(Pc)} static correspondences"
+        if len(Pc) >= 3:
+            Yp = apply_sim3(sims[c - 1], Pp)
+            sim_d, point_res, dview = _dense_sim3(Pc, Yp, w, Y, frame_of, frames, robust, iters, delta)
+            den = conditioning(Yp, point_res, dview, noise_factor=noise_factor, min_points=min_points)
+            den_doubtful, den_reason = den.doubtful, den.reason
+            if not den_doubtful and point_res > delta * dview:
+                den_doubtful, den_reason = True, (f"median point residual {point_res:.3g} above {delta:g} x the "
+                                                  f"viewing distance {dview:.3g}: the chunks disagree")
+        if den_doubtful and method != "centers":
+            flags.append(f"dense: {den_reason}")
         if method == "centers":
-            sim = umeyama(X, Y)
+            used = "dense" if (cen.doubtful and fallback and sim_d is not None) else "centers"
+            if used == "dense" and den_doubtful:
+                flags.append(f"dense fallback: {den_reason}")
         else:
-            Pp, Pc, w, frame_of = correspondences(prev, cur, frames, dynamic, max_points, seed=c)
-            if len(Pc) < 3:
+            if sim_d is None and (cen.doubtful or not fallback):
                 raise MaskAttnError(f"static correspondences between chunks {c - 1} and {c}", got=f"{len(Pc)}",
-                                    fix="check depth validity and the dynamic prior on the overlap frames")
-            sim, point_res = _dense_sim3(Pc, apply_sim3(sims[c - 1], Pp), w, Y, frame_of, frames, robust, iters, delta)
-            n_points = len(Pc)
+                                    fix="check depth validity and the dynamic prior on the overlap frames, or use "
+                                        "--stitch centers where the overlap camera centres are well spread")
+            used = "centers" if (sim_d is None or (den_doubtful and fallback and not cen.doubtful)) else "dense"
+            if used == "centers":
+                flags.append("fell back to the overlap camera centres, which pass their conditioning test")
+            elif den_doubtful and cen.doubtful:
+                flags.append(f"centres too: {cen.reason}")
+        sim = sim_c if used == "centers" else sim_d
+        if flags:
+            action = {"centers": "used the overlap camera centres", "dense": "used the dense correspondences"}[used]
+            warnings.warn(f"stitch transition {c - 1}->{c} is doubtful: {'; '.join(flags)}; {action}"
+                          + ("" if used == _primary(method) else " instead (fallback)"), StitchWarning, stacklevel=2)
         sims.append(sim)
         transitions.append(Transition(c, len(frames), float(sim[0]), _rmse(X, Y), _rmse(apply_sim3(sim, X), Y),
-                                      degenerate, reason, sv.tolist(), n_points, point_res))
+                                      cen.doubtful, cen.reason, cen.singular_values, n_points, point_res,
+                                      den_doubtful, den_reason, used, flags))
         for f, p in zip(cur.frames, apply_to_poses(sim, cur.cam2world)):
             poses.setdefault(int(f), p)
     extra = {}
@@ -197,7 +209,8 @@ def stitch(outputs, method: str = "centers", *, dynamic=None, robust: str = "hub
         from maskattn.recon.graph import refine_pose_graph
 
         sims, extra = refine_pose_graph(outputs, sims, dynamic=dynamic, robust=robust, delta=delta,
-                                        max_points=max_points // 4, loops=loops, iters=graph_iters)
+                                        max_points=max_points // 4, loops=loops, iters=graph_iters,
+                                        min_points=min_points, noise_factor=noise_factor)
         poses = {}
         for out, sim in zip(outputs, sims):
             for f, p in zip(out.frames, apply_to_poses(sim, out.cam2world)):
@@ -205,8 +218,8 @@ def stitch(outputs, method: str = "centers", *, dynamic=None, robust: str = "hub
         for tr in transitions:
             cur, prev = outputs[tr.chunk], outputs[tr.chunk - 1]
             frames = np.intersect1d(prev.frames, cur.frames)
-            a = apply_sim3(sims[tr.chunk - 1], prev.cam2world[_index(prev, frames), :3, 3])
-            b = apply_sim3(sims[tr.chunk], cur.cam2world[_index(cur, frames), :3, 3])
+            a = apply_sim3(sims[tr.chunk - 1], prev.cam2world[index_of(prev, frames), :3, 3])
+            b = apply_sim3(sims[tr.chunk], cur.cam2world[index_of(cur, frames), :3, 3])
             tr.rmse_after, tr.scale = _rmse(a, b), float(sims[tr.chunk][0])
     frames = np.array(sorted(poses))
     return StitchResult(frames, np.stack([poses[f] for f in frames]), sims, transitions, method, extra)
