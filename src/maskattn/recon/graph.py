@@ -18,7 +18,8 @@ grows with the number of chunks, not with the number of points.
 **Never worse than its start.** The robust cost (with weights from the start) is evaluated before and
 after; if the refinement did not lower it, the start is returned (``report["kept_start"]``). Edges whose
 correspondences fail the conditioning test (``maskattn.recon.correspond``) are left out and listed
-(``report["dropped_edges"]``), so a weak edge cannot pull the graph along its free directions.
+(``report["dropped_edges"]``), so a weak edge cannot pull the graph along its free directions; within an
+edge, correspondences beyond 3 × the edge's median residual at the start (wild frames) are left out.
 
 Example::
 
@@ -99,8 +100,9 @@ def refine_pose_graph(outputs, sims, *, dynamic=None, robust="huber", delta=0.05
                             min_points=min_points)
         if cond.doubtful:
             dropped.append({"edge": [int(i), int(j)], "reason": cond.reason})
-        else:
-            edges.append(e)
+        else:  # as in dense stitching: what lies beyond 3 x the median residual at the start is a wild frame
+            keep = r <= 3.0 * float(np.median(r)) + 1e-12 * view
+            edges.append((i, j, Pi[keep], Pj[keep], w[keep]))
     C = len(sims)
     start = list(sims)
     report = {"edges": len(edges), "dropped_edges": dropped, "residual_before": 0.0, "residual_after": 0.0,

@@ -131,9 +131,18 @@ def _dense_sim3(X, Y, w, centres_Y, frame_of, frames, robust, iters, delta):
     view = float(np.median(np.linalg.norm(Y - np.stack([cam[f] for f in frame_of]), axis=1)))
     thresh = delta * view
     sim = umeyama(X, Y, weights=w)
-    for _ in range(iters):
-        r = np.linalg.norm(Y - apply_sim3(sim, X), axis=1)
-        sim = umeyama(X, Y, weights=w * robust_weights(r, thresh, robust))
+    inlier = np.ones(len(X), bool)
+    for rnd in range(2):
+        for _ in range(iters):
+            r = np.linalg.norm(Y - apply_sim3(sim, X), axis=1)
+            sim = umeyama(X, Y, weights=w * inlier * robust_weights(r, thresh, robust))
+        if rnd == 0:
+            # wild frames move all their pixels: Huber only down-weights them. Drop what lies beyond 3 x the
+            # median residual (4.6 σ for Gaussian 3-D noise, where the median norm is 1.54 σ) and refit.
+            r = np.linalg.norm(Y - apply_sim3(sim, X), axis=1)
+            inlier = r <= 3.0 * float(np.median(r)) + 1e-12 * view
+            if inlier.sum() < 3 or inlier.all():
+                break
     r = np.linalg.norm(Y - apply_sim3(sim, X), axis=1)
     return sim, float(np.median(r)), view
 
