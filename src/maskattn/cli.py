@@ -147,43 +147,80 @@ def cmd_reconstruct(args) -> None:
 
 
 def cmd_eval(args) -> None:
-    from maskattn.metrics import evaluate, format_tables
-    from maskattn.recon.export import read_poses, read_tum, write_json
-    from maskattn.recon.pipeline import load_run
+    from maskattn.metrics import format_tables
+    from maskattn.metrics.run import evaluate_run
 
-    outputs, sims, summary = load_run(args.run)
-    n = summary["num_frames"]
+    if args.max_points < 1:
+        raise MaskAttnError("--max-points >= 1 (points per chunk cloud for (A) and (C))", got=str(args.max_points),
+                            fix="pass a positive number, e.g. --max-points 100000")
+    if not (args.tau > 0 and np.isfinite(args.tau)):
+        raise MaskAttnError("--tau > 0 (a distance in ground-truth units)", got=str(args.tau))
+    run = Path(args.run)
+    from maskattn.metrics.run import _summary
+
+    n = _summary(run)["num_frames"]
     inst = _masks_from(args.masks_instant, n) if args.masks_instant else None
     foot = _masks_from(args.masks_footprint, n) if args.masks_footprint else None
-    frames, cam = read_poses(Path(args.run) / "trajectory.safetensors")
-    gt = read_tum(args.gt)[1] if args.gt else None
-    m = evaluate(outputs, sims, instantaneous=inst, footprint=foot, gt=gt, frames=frames, cam2world=cam,
-                 max_points=args.max_points, progress=_progress("metrics"))
-    write_json(Path(args.run) / "metrics.json", m)
-    print(format_tables({Path(args.run).name: m}))
+    gt = None
+    if args.gt:
+        from maskattn.recon.export import read_tum
+
+        gt = read_tum(args.gt)[1]
+        if len(gt) < n:
+            raise MaskAttnError(f"a ground-truth pose for each of the run's {n} frames", got=f"{len(gt)} in {args.gt}",
+                                fix="pass the ground-truth trajectory of the whole video")
+    m = evaluate_run(run, instantaneous=inst, footprint=foot, gt_poses=gt, synthetic=args.synthetic, tau=args.tau,
+                     max_points=args.max_points, units=args.units, rho_eps_mode=args.rho_eps,
+                     static_from=args.static_from, show_frames=args.show, progress=_progress("metrics"))
+    print(format_tables({run.name: m}))
+    if m["stitch"]["flagged"]:
+        print(f"doubtful stitch transitions (see summary.json): {m['stitch']['flagged']}")
+    print(f"wrote {run / 'metrics.json'} and {run / 'reprojection.png'}")
 
 
 def cmd_compare(args) -> None:
     from maskattn.atomic import atomic_path
     from maskattn.metrics import format_tables
+    from maskattn.metrics.run import load_metrics, run_names
+    from maskattn.recon.export import write_json
 
-    runs = {}
-    for run in args.runs:
-        path = Path(run) / "metrics.json"
-        if not path.exists():
-            raise MaskAttnError("runs evaluated with `maskattn eval` (metrics.json)", got=f"none in {run}")
-        runs[Path(run).name] = json.loads(path.read_text())
-    md = format_tables(runs)
+    out = Path(args.out) if args.out else None
+    if out is not None and (out.is_dir() or args.out.endswith(("/", "\\"))):
+        raise MaskAttnError("--out a file name for the markdown (e.g. runs/compare.md)", got=f"{args.out} (a folder)",
+                            fix=f"pass {out / 'compare.md'}")
+    names = run_names(args.runs)
+    runs = {name: load_metrics(path) for name, path in zip(names, args.runs)}
+    md = format_tables(runs) + "\n\n" + _provenance_table(runs)
     print(md)
-    if args.out:
-        with atomic_path(args.out) as tmp:
+    if out is not None:
+        with atomic_path(out) as tmp:
             tmp.write_text(md + "\n")
+        write_json(out.with_suffix(".json"), {"runs": {n: {"provenance": m.get("provenance"), "stitch": m.get("stitch"),
+                                                            "metrics": m} for n, m in runs.items()}})
         try:
             from maskattn.metrics.plots import plot_comparison
 
-            plot_comparison(Path(args.out).with_suffix(".png"), runs)
+            plot_comparison(out.with_suffix(".png"), runs)
         except ImportError:  # pragma: no cover
             pass
+        print(f"wrote {out}, {out.with_suffix('.json')} and {out.with_suffix('.png')}")
+
+
+def _provenance_table(runs: dict) -> str:
+    cols = ("model", "network", "variant", "stitcher", "chunk/overlap/stride", "flagged transitions", "fallbacks")
+    lines = ["**Provenance** — what produced each run (from its summary.json) and its stitch flags", "",
+             "| run | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for name, m in runs.items():
+        p, st = m.get("provenance") or {}, m.get("stitch") or {}
+        net = {True: "network", False: "simulator", None: "?"}[p.get("is_network")]
+        model = str(p.get("reconstructor")) + (f" ({p['checkpoint']})" if p.get("checkpoint") else "")
+        vals = (model, net, p.get("variant"), p.get("stitcher"), f"{p.get('chunk')}/{p.get('overlap')}/{p.get('stride')}",
+                ", ".join(map(str, st.get("flagged") or [])) or "none",
+                ", ".join(f"{k}→{v}" for k, v in (st.get("fallbacks") or {}).items()) or "none")
+        lines.append(f"| {name} | " + " | ".join(str(v) for v in vals) + " |")
+    lines.append("")
+    lines.append("Paths: " + "; ".join(f"{n} = {(m.get('provenance') or {}).get('path')}" for n, m in runs.items()))
+    return "\n".join(lines)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -233,17 +270,27 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_reconstruct)
 
-    s = sub.add_parser("eval", help="the paper's metrics for one run (Tables 2 and 3)")
-    s.add_argument("run")
+    s = sub.add_parser("eval", help="the paper's metrics for one run (Tables 2 and 3), ATE / RPE, fused map vs truth",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("run", help="a run folder written by `maskattn reconstruct`")
     s.add_argument("--masks-instant", help="instantaneous evaluation masks (folder of PNGs or .safetensors)")
     s.add_argument("--masks-footprint", help="footprint evaluation masks")
-    s.add_argument("--gt", help="ground-truth TUM trajectory")
+    s.add_argument("--gt", help="ground-truth TUM trajectory of the whole video (ATE / RPE)")
+    s.add_argument("--synthetic", help="the `maskattn synth` folder: true poses and static geometry (fused-map scores)")
+    s.add_argument("--tau", type=float, default=0.05, help="fused-map threshold τ (ground-truth units)")
     s.add_argument("--max-points", type=int, default=100000, help="per-chunk cloud subsample for (A) and (C)")
+    s.add_argument("--units", default="chunk", choices=("chunk", "global"),
+                   help="e_cen and B: chunk c's units (the paper) or the stitched frame's")
+    s.add_argument("--rho-eps", default="absolute", choices=("absolute", "relative"),
+                   help="ρ's ε = 0.05: absolute (the paper) or × the chunk's median depth")
+    s.add_argument("--static-from", default="footprint", choices=("footprint", "instantaneous"),
+                   help="the evaluation mask that defines static pixels for B_static / D_static")
+    s.add_argument("--show", type=int, nargs="+", metavar="FRAME", help="frames of reprojection.png (default: 3 spread)")
     s.set_defaults(func=cmd_eval)
 
-    s = sub.add_parser("compare", help="several evaluated runs side by side (markdown + PNG)")
-    s.add_argument("runs", nargs="+")
-    s.add_argument("--out", help="write the markdown here (and a .png bar chart beside it)")
+    s = sub.add_parser("compare", help="several evaluated runs side by side (markdown + JSON + PNG)")
+    s.add_argument("runs", nargs="+", help="run folders, each evaluated with `maskattn eval`")
+    s.add_argument("--out", help="write the markdown to this file (and .json / .png beside it)")
     s.set_defaults(func=cmd_compare)
     return p
 

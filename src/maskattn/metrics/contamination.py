@@ -8,18 +8,22 @@ into each of its frames:
   pixels hit by at least one point; N_static, H_static likewise on Ω_static(t);
 - C_den = E[N_dyn/|Ω_dyn|] / E[N_static/|Ω_static|]  (points per pixel, the main ghosting metric);
 - C_occ = E[H_dyn/|Ω_dyn|] / E[H_static/|Ω_static|]  (hit rate);
-- C_od  = E[N_dyn/(H_dyn+ε)] / E[N_static/(H_static+ε)]  (overdraw), ε = 1 point;
+- C_od  = E[N_dyn/(H_dyn+ε)] / E[N_static/(H_static+ε)]  (overdraw); the paper leaves ε unstated: ε = 1 hit
+  pixel here (``od_eps``), which keeps an empty region at 0 rather than 0/0;
 
-expectations over frames with a non-empty region. All are lower-is-better. The *naive* contamination
+expectations over frames with a non-empty region. A ratio whose denominator is empty or zero is ``None``
+with the reason under ``undefined``. All are lower-is-better. The *naive* contamination
 fraction ΣN_dyn / Σ(N_dyn + N_static) is reported beside them because the paper warns (Sec. 4.5) that it
 is dominated by total point coverage.
 
 ρ (auxiliary; the paper gives ingredients, not a formula). Definition used here: project as above but keep
-only points passing visibility gating z_proj ≤ z_depth(t) + ε with ε = 0.05 × the chunk's median depth
-(0.05 m at 1 m: the paper's ε = 0.05 made scale-free). Per pixel, cnt = number of gated hits. ρ over a
-region = #{pixels with cnt ≥ 2 whose gated hits span more than ε in depth} / #{pixels with cnt ≥ 2}: the
-share of multiply-hit pixels that see more than one surface. The dynamic region is the evaluation mask
-dilated by 3 pixels; the static region is the rest.
+only points passing visibility gating z_proj ≤ z_depth(t) + ε. The paper writes ε = 0.05, an absolute
+depth in the chunk's units: that is the default (``eps_mode="absolute"``). ``eps_mode="relative"`` reads
+it as 0.05 × the chunk's median depth instead (scale-free; the same at a median depth of 1). Per pixel,
+cnt = number of gated hits. ρ over a region = #{pixels with cnt ≥ 2 whose gated hits span more than ε in
+depth} / #{pixels with cnt ≥ 2}: the share of multiply-hit pixels that see more than one surface. The
+dynamic region is the evaluation mask dilated by 3 pixels; the static region is the rest; **A_all**, the
+number the paper reports, is ρ pooled over every pixel of every frame (both regions).
 
 Example::
 
@@ -62,8 +66,17 @@ def _project(cloud, out, k):
     return y[inside] * W + x[inside], z[ok][inside]
 
 
-def contamination(outputs, masks, *, max_points: int = 100000) -> dict:
+def _check_max_points(max_points):
+    from maskattn.errors import MaskAttnError
+
+    if isinstance(max_points, bool) or not isinstance(max_points, (int, np.integer)) or max_points < 1:
+        raise MaskAttnError("max_points >= 1 (points per chunk cloud)", got=repr(max_points),
+                            fix="pass a positive --max-points, e.g. 100000")
+
+
+def contamination(outputs, masks, *, max_points: int = 100000, od_eps: float = EPS_POINTS) -> dict:
     """C_den, C_occ, C_od and the naive fraction, for evaluation ``masks`` (N, H, W) True = dynamic."""
+    _check_max_points(max_points)
     masks = check_masks(masks, outputs, "evaluation masks")
     dens_d, dens_s, occ_d, occ_s, od_d, od_s = [], [], [], [], [], []
     n_dyn_total = n_st_total = 0
@@ -82,20 +95,40 @@ def contamination(outputs, masks, *, max_points: int = 100000) -> dict:
                 N, Hh = int(counts[region].sum()), int(hit[region].sum())
                 dens.append(N / area)
                 occ.append(Hh / area)
-                od.append(N / (Hh + EPS_POINTS))
+                od.append(N / (Hh + od_eps))
             n_dyn_total += int(counts[dyn].sum())
             n_st_total += int(counts[~dyn].sum())
 
-    def ratio(a, b):
-        return float(np.mean(a) / np.mean(b)) if a and b and np.mean(b) > 0 else float("nan")
+    undefined = {}
 
-    return {"C_den": ratio(dens_d, dens_s), "C_occ": ratio(occ_d, occ_s), "C_od": ratio(od_d, od_s),
-            "naive_fraction": n_dyn_total / max(n_dyn_total + n_st_total, 1),
-            "coverage": float(np.mean([np.asarray(masks[int(f)]).mean() for o in outputs for f in o.frames]))}
+    def ratio(name, a, b):
+        if not a:
+            undefined[name] = "no frame has a dynamic region under this mask"
+        elif not b:
+            undefined[name] = "no frame has a static region under this mask"
+        elif np.mean(b) <= 0:
+            undefined[name] = "no projected point lands in the static region"
+        else:
+            return float(np.mean(a) / np.mean(b))
+        return None
+
+    result = {"C_den": ratio("C_den", dens_d, dens_s), "C_occ": ratio("C_occ", occ_d, occ_s),
+              "C_od": ratio("C_od", od_d, od_s), "od_eps": od_eps,
+              "naive_fraction": n_dyn_total / max(n_dyn_total + n_st_total, 1),
+              "coverage": float(np.mean([np.asarray(masks[int(f)]).mean() for o in outputs for f in o.frames]))}
+    if undefined:
+        result["undefined"] = undefined
+    return result
 
 
-def multi_surface_ratio(outputs, masks, *, eps: float = 0.05, dilation: int = 3, max_points: int = 100000) -> dict:
-    """ρ_dyn and ρ_static as defined in the module docstring (auxiliary ghosting proxy)."""
+def multi_surface_ratio(outputs, masks, *, eps: float = 0.05, eps_mode: str = "absolute", dilation: int = 3,
+                        max_points: int = 100000) -> dict:
+    """ρ_dyn, ρ_static and A_all (every pixel) as defined in the module docstring (auxiliary ghosting proxy)."""
+    from maskattn.errors import MaskAttnError
+
+    if eps_mode not in ("absolute", "relative"):
+        raise MaskAttnError('eps_mode "absolute" (the paper) or "relative"', got=repr(eps_mode))
+    _check_max_points(max_points)
     masks = check_masks(masks, outputs, "evaluation masks")
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilation + 1, 2 * dilation + 1))
     num = {"dyn": 0, "static": 0}
@@ -103,7 +136,8 @@ def multi_surface_ratio(outputs, masks, *, eps: float = 0.05, dilation: int = 3,
     for c, out in enumerate(outputs):
         cloud = chunk_cloud(out, max_points, seed=c)
         H, W = out.size
-        tol = eps * float(np.median(out.depth[out.valid()]))
+        valid = out.valid()
+        tol = eps if eps_mode == "absolute" else eps * (float(np.median(out.depth[valid])) if valid.any() else 1.0)
         for k, f in enumerate(out.frames):
             dyn = cv2.dilate(frame_mask(masks, int(f), out.size, "evaluation masks").astype(np.uint8), kernel) > 0
             pix, z = _project(cloud, out, k)
@@ -120,4 +154,12 @@ def multi_surface_ratio(outputs, masks, *, eps: float = 0.05, dilation: int = 3,
             for name, region in (("dyn", dyn.reshape(-1)), ("static", ~dyn.reshape(-1))):
                 den[name] += int((multi & region).sum())
                 num[name] += int((spread & region).sum())
-    return {f"rho_{k}": (num[k] / den[k] if den[k] else float("nan")) for k in num}
+    num["all"], den["all"] = num["dyn"] + num["static"], den["dyn"] + den["static"]
+    result = {f"rho_{k}": (num[k] / den[k] if den[k] else None) for k in num}
+    result["A_all"] = result.pop("rho_all")
+    result["rho_eps"], result["rho_eps_mode"] = eps, eps_mode
+    missing = {("A_all" if k == "all" else f"rho_{k}"): "no pixel with cnt >= 2 gated hits in this region"
+               for k in num if not den[k]}
+    if missing:
+        result["undefined"] = missing
+    return result

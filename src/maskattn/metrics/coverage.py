@@ -34,9 +34,13 @@ def depth_coverage(outputs, masks=None) -> dict:
                 n_dyn += int(dyn.sum())
                 valid_st += int(valid[k][~dyn].sum())
                 n_st += int((~dyn).sum())
-    result = {"D_all": valid_all / total if total else float("nan")}
+    result = {"D_all": valid_all / total if total else None}
     if masks is not None:
-        result["D_dyn"] = valid_dyn / n_dyn if n_dyn else float("nan")
-        result["D_static"] = valid_st / n_st if n_st else float("nan")
+        result["D_dyn"] = valid_dyn / n_dyn if n_dyn else None
+        result["D_static"] = valid_st / n_st if n_st else None
+        undefined = {k: f"the mask has no {r} pixel" for k, r, n in (("D_dyn", "dynamic", n_dyn),
+                                                                     ("D_static", "static", n_st)) if not n}
+        if undefined:
+            result["undefined"] = undefined
     result["pixels"] = total
     return result

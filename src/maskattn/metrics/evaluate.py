@@ -1,8 +1,17 @@
 """All of Sec. 4.2 for one run, and the paper's two tables as markdown.
 
 Table 2 (stitching and completeness): e_cen mean / median, B_all, B_static, D_all, D_static, s̄ — static
-regions from the *footprint* mask unless told otherwise (the paper's default). Table 3 (contamination):
-C_den, C_occ, C_od under both evaluation masks, with each mask's coverage.
+regions from the *footprint* mask unless told otherwise (the paper's default); e_cen and B in chunk c's
+units for transition c→c+1 (the paper's reading; ``units="global"`` for the stitched frame). Table 3
+(contamination): C_den, C_occ, C_od and A_all (ρ over every pixel, ε = 0.05 absolute unless
+``rho_eps_mode="relative"``) under both evaluation masks, with each mask's coverage. With ground truth:
+ATE / RPE, and (``fused_map``) the fused map's accuracy, completeness, F-score and ghost rate.
+
+s̄ is the mean of the chunk scales s_c; it says something only where the chunks share one scale to begin
+with (a real model's metric output): with chunks in arbitrary scales (the simulator) it is that arbitrary
+mean, and a collapsed scale can make e_cen in global units look small — read ATE beside it.
+
+Undefined values are ``None`` and ``result["undefined"]`` says why, path by path (strict JSON: no NaN).
 
 Example::
 
@@ -26,44 +35,96 @@ from maskattn.metrics.overlap import centre_residuals, geometry_consistency, sca
 __all__ = ["evaluate", "format_tables", "TABLE2", "TABLE3"]
 
 TABLE2 = ("e_cen_mean", "e_cen_median", "B_all", "B_static", "D_all", "D_static", "s_mean", "mask_coverage")
-TABLE3 = ("C_den", "C_occ", "C_od", "naive_fraction", "coverage")
+TABLE3 = ("C_den", "C_occ", "C_od", "A_all", "naive_fraction", "coverage")
+TRAJ = (("ATE sim3", ("trajectory", "ate_sim3", "rmse")), ("ATE se3", ("trajectory", "ate_se3", "rmse")),
+        ("RPE trans", ("trajectory", "rpe", "trans", "rmse")), ("RPE rot°", ("trajectory", "rpe", "rot_deg", "rmse")))
+FUSED = ("accuracy", "completeness", "precision", "recall", "f_score", "ghost_rate")
 
 
 def evaluate(outputs, sims, *, instantaneous=None, footprint=None, static_from: str = "footprint", gt=None,
-             frames=None, cam2world=None, rho: bool = True, max_points: int = 100000, progress=None) -> dict:
+             frames=None, cam2world=None, rho: bool = True, max_points: int = 100000, progress=None,
+             units: str = "chunk", rho_eps_mode: str = "absolute", overlap_points: int | None = 2000,
+             fused_map=None) -> dict:
     """Every metric of one run. ``gt`` (N, 4, 4) with the stitched ``frames`` / ``cam2world`` adds ATE / RPE.
+    ``fused_map``: optional ``(points, synthetic_sequence, tau)`` adds the fused-map scores.
     ``progress``: an optional wrapper (e.g. tqdm) around the metric steps."""
+    from maskattn.errors import MaskAttnError
+
+    if static_from not in ("footprint", "instantaneous"):
+        raise MaskAttnError('static_from "footprint" or "instantaneous"', got=repr(static_from))
     static_masks = footprint if static_from == "footprint" else instantaneous
-    steps = [("E", lambda: centre_residuals(outputs, sims)),
-             ("B", lambda: geometry_consistency(outputs, sims, static_masks)),
+    steps = [("E", lambda: centre_residuals(outputs, sims, units=units)),
+             ("B", lambda: geometry_consistency(outputs, sims, static_masks, max_points=overlap_points, units=units)),
              ("D", lambda: depth_coverage(outputs, static_masks))]
     for name, masks in (("instantaneous", instantaneous), ("footprint", footprint)):
         if masks is not None:
             steps.append((f"C {name}", lambda m=masks: contamination(outputs, m, max_points=max_points)))
             if rho:
-                steps.append((f"A {name}", lambda m=masks: multi_surface_ratio(outputs, m, max_points=max_points)))
+                steps.append((f"A {name}", lambda m=masks: multi_surface_ratio(outputs, m, max_points=max_points,
+                                                                               eps_mode=rho_eps_mode)))
     got = {name: fn() for name, fn in (steps if progress is None else progress(steps))}
     e, b, d = got["E"], got["B"], got["D"]
+    undefined = {}
     table2 = {"e_cen_mean": e["mean"], "e_cen_median": e["median"], "B_all": b["B_all"],
-              "B_static": b.get("B_static", float("nan")), "D_all": d["D_all"],
-              "D_static": d.get("D_static", float("nan")), "D_dyn": d.get("D_dyn", float("nan")),
-              "s_mean": scale_stability(sims), "static_from": static_from,
+              "B_static": b.get("B_static"), "D_all": d["D_all"], "D_static": d.get("D_static"),
+              "D_dyn": d.get("D_dyn"), "s_mean": scale_stability(sims), "static_from": static_from, "units": units,
               "mask_coverage": (float(np.mean([np.asarray(static_masks[int(f)]).mean() for o in outputs for f in o.frames]))
-                                if static_masks is not None else float("nan"))}
-    table3 = {name: {**got[f"C {name}"], **got.get(f"A {name}", {})}
-              for name in ("instantaneous", "footprint") if f"C {name}" in got}
+                                if static_masks is not None else None)}
+    if static_masks is None:
+        for k in ("B_static", "D_static", "D_dyn", "mask_coverage"):
+            undefined[f"table2.{k}"] = f"no {static_from} evaluation mask was given"
+    for src in (b, d):
+        undefined.update({f"table2.{k}": r for k, r in src.get("undefined", {}).items()})
+    if e["mean"] is None:
+        undefined["table2.e_cen_mean"] = undefined["table2.e_cen_median"] = e["undefined"]
+    table3 = {}
+    for name in ("instantaneous", "footprint"):
+        if f"C {name}" in got:
+            merged = {**got[f"C {name}"], **got.get(f"A {name}", {})}
+            reasons = {**got[f"C {name}"].get("undefined", {}), **got.get(f"A {name}", {}).get("undefined", {})}
+            merged.pop("undefined", None)
+            table3[name] = merged
+            undefined.update({f"table3.{name}.{k}": r for k, r in reasons.items()})
     result = {"table2": table2, "table3": table3, "e_cen_per_transition": e["per_transition"]}
     if gt is not None and frames is not None and cam2world is not None:
         from maskattn.metrics.trajectory import ate, rpe
 
-        g = np.asarray(gt)[np.asarray(frames)]
-        result["trajectory"] = {"ate_sim3": ate(cam2world, g, "sim3"), "ate_se3": ate(cam2world, g, "se3"),
-                                "rpe": rpe(cam2world, g, 1, "sim3")}
+        frames = np.asarray(frames)
+        if len(gt) <= int(frames.max()):
+            raise MaskAttnError(f"a ground-truth pose for every stitched frame (up to frame {int(frames.max())})",
+                                got=f"{len(gt)} poses", fix="pass the ground truth of the whole video")
+        g = np.asarray(gt)[frames]
+        traj = {"ate_sim3": ate(cam2world, g, "sim3"), "ate_se3": ate(cam2world, g, "se3")}
+        if len(g) >= 2:
+            traj["rpe"] = rpe(cam2world, g, 1, "sim3")
+        else:
+            traj["rpe"] = None
+            undefined["trajectory.rpe"] = "a single stitched frame has no relative motion"
+        result["trajectory"] = traj
+    if fused_map is not None:
+        from maskattn.metrics.fused_map import evaluate_fused_map
+
+        points, seq, tau = fused_map
+        fm = evaluate_fused_map(points, frames, cam2world, seq, tau=tau)
+        undefined.update({f"fused_map.{k}": r for k, r in fm.pop("undefined", {}).items()})
+        result["fused_map"] = fm
+    if undefined:
+        result["undefined"] = undefined
     return result
 
 
+def _get(m, path):
+    for k in path:
+        if not isinstance(m, dict) or k not in m:
+            return None
+        m = m[k]
+    return m
+
+
 def _fmt(v) -> str:
-    return "–" if v is None or (isinstance(v, float) and np.isnan(v)) else f"{v:.4g}"
+    if isinstance(v, bool) or v is None or not isinstance(v, (int, float, np.floating, np.integer)):
+        return "–" if v is None else str(v)
+    return "–" if not np.isfinite(v) else f"{v:.4g}"
 
 
 def format_tables(runs: dict) -> str:
@@ -79,4 +140,16 @@ def format_tables(runs: dict) -> str:
     for name, m in runs.items():
         vals = [m["table3"].get(mask, {}).get(k) for mask in ("instantaneous", "footprint") for k in TABLE3]
         lines.append(f"| {name} | " + " | ".join(_fmt(v) for v in vals) + " |")
+    if any("trajectory" in m for m in runs.values()):
+        lines += ["", "**Trajectory** — against ground truth (RMSE; lower is better)", "",
+                  "| run | " + " | ".join(k for k, _ in TRAJ) + " |", "|---" * (len(TRAJ) + 1) + "|"]
+        for name, m in runs.items():
+            lines.append(f"| {name} | " + " | ".join(_fmt(_get(m, p)) for _, p in TRAJ) + " |")
+    if any("fused_map" in m for m in runs.values()):
+        tau = next(m["fused_map"]["tau"] for m in runs.values() if "fused_map" in m)
+        lines += ["", f"**Fused map** — against the static ground truth at τ = {tau:g} (accuracy, completeness, "
+                      "ghost_rate lower is better; precision, recall, f_score higher)", "",
+                  "| run | " + " | ".join(FUSED) + " |", "|---" * (len(FUSED) + 1) + "|"]
+        for name, m in runs.items():
+            lines.append(f"| {name} | " + " | ".join(_fmt(_get(m, ("fused_map", k))) for k in FUSED) + " |")
     return "\n".join(lines)

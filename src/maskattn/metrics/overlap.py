@@ -1,8 +1,16 @@
 """Stitching metrics from per-chunk raw outputs: (E) overlap camera-centre residual e_cen, scale stability s̄,
 and (B) overlap geometry consistency B_all / B_static (seed paper Sec. 4.2, eqs. 15–16 and 19).
 
-Both are evaluated in the global frame (chunk 0's units) after applying each chunk's Sim(3), so every
-transition is measured on one scale.
+**Units (the paper's reading is the default).** The paper maps chunk c+1 into chunk-c coordinates
+(S_{c+1}(Q^(c+1)) "in chunk-c coordinates", eq. 19 likewise), so e_cen and B of transition c→c+1 are in
+chunk c's units: ``units="chunk"``. With ``units="global"`` they are in the stitched frame (chunk 0's
+units) instead, one scale for every transition. The two differ by the factor s_c of chunk c.
+
+**No subsampling floor in B.** Each term of eq. 16 is a mean over one set of its distances to the
+*whole* other set. With ``max_points`` the outer mean is estimated on a subset of pixels drawn once per
+frame and shared by both chunks; the nearest neighbour is always searched in the full other set. Two
+identical chunks therefore give exactly 0 (drawing a separate subset for each chunk, as before, left
+a floor of 0.03 m on perfectly aligned 518×392 chunks). ``max_points=None`` uses every pixel.
 
 Example::
 
@@ -20,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from maskattn.metrics._common import check_masks, frame_mask, global_points, subsample
+from maskattn.metrics._common import check_masks, frame_mask, global_points
 from maskattn.recon.sim3 import apply_sim3
 
 __all__ = ["centre_residuals", "scale_stability", "geometry_consistency", "symmetric_nn_distance"]
@@ -33,15 +41,30 @@ def _pairs(outputs):
         yield c, a, b, frames, np.searchsorted(a.frames, frames), np.searchsorted(b.frames, frames)
 
 
-def centre_residuals(outputs, sims) -> dict:
-    """(E) e_cen per transition c→c+1: RMS over overlap frames of ‖S_c(c_t^(c)) − S_{c+1}(c_t^(c+1))‖ (eq. 19)."""
+UNITS = ("chunk", "global")
+
+
+def _unit(sims, c, units) -> float:
+    if units not in UNITS:
+        from maskattn.errors import MaskAttnError
+
+        raise MaskAttnError(f"units in {UNITS}", got=repr(units))
+    return float(sims[c][0]) if units == "chunk" else 1.0
+
+
+def centre_residuals(outputs, sims, *, units: str = "chunk") -> dict:
+    """(E) e_cen per transition c→c+1: RMS over overlap frames of ‖c_t^(c) − S_{c+1}(c_t^(c+1))‖ with chunk c+1
+    mapped into chunk c's frame (eq. 19; ``units="chunk"``), or the same distance in the global frame."""
     per = []
     for c, a, b, _, ia, ib in _pairs(outputs):
         ca = apply_sim3(sims[c], a.cam2world[ia, :3, 3])
         cb = apply_sim3(sims[c + 1], b.cam2world[ib, :3, 3])
-        per.append(float(np.sqrt(np.mean(np.sum((ca - cb) ** 2, axis=1)))))
-    arr = np.asarray(per) if per else np.zeros(1)
-    return {"per_transition": per, "mean": float(arr.mean()), "median": float(np.median(arr))}
+        per.append(float(np.sqrt(np.mean(np.sum((ca - cb) ** 2, axis=1)))) / _unit(sims, c, units))
+    if not per:
+        return {"per_transition": [], "mean": None, "median": None, "units": units,
+                "undefined": "a single chunk has no transition"}
+    arr = np.asarray(per)
+    return {"per_transition": per, "mean": float(arr.mean()), "median": float(np.median(arr)), "units": units}
 
 
 def scale_stability(sims) -> float:
@@ -49,36 +72,66 @@ def scale_stability(sims) -> float:
     return float(np.mean([s for s, _, _ in sims[1:]])) if len(sims) > 1 else 1.0
 
 
-def symmetric_nn_distance(P: np.ndarray, Q: np.ndarray) -> float:
-    """½ (mean_p d(p, Q) + mean_q d(q, P)) with scipy's KD-tree (eq. 16)."""
+def symmetric_nn_distance(P: np.ndarray, Q: np.ndarray, P_query=None, Q_query=None) -> float:
+    """½ (mean_p d(p, Q) + mean_q d(q, P)) with scipy's KD-tree (eq. 16).
+
+    ``P_query`` / ``Q_query``: optional subsets of P / Q over which the outer means are taken (the nearest
+    neighbour is still searched in the whole other set)."""
     from scipy.spatial import cKDTree
 
     if len(P) == 0 or len(Q) == 0:
         return float("nan")
-    return 0.5 * (float(cKDTree(Q).query(P)[0].mean()) + float(cKDTree(P).query(Q)[0].mean()))
+    Pq = P if P_query is None else P_query
+    Qq = Q if Q_query is None else Q_query
+    if len(Pq) == 0 or len(Qq) == 0:
+        return float("nan")
+    return 0.5 * (float(cKDTree(Q).query(Pq)[0].mean()) + float(cKDTree(P).query(Qq)[0].mean()))
 
 
-def geometry_consistency(outputs, sims, static_masks=None, *, max_points: int = 2000) -> dict:
+def _frame_sets(out, k, sim, pixel_mask, pick):
+    pts_mask = out.valid()[k] if pixel_mask is None else out.valid()[k] & pixel_mask
+    full = global_points(out, k, sim, pixel_mask)
+    if pick is None:
+        return full, None
+    return full, full[pick[pts_mask.reshape(-1)]]
+
+
+def geometry_consistency(outputs, sims, static_masks=None, *, max_points: int | None = 2000,
+                         units: str = "chunk") -> dict:
     """(B) B_all and B_static: the mean over overlap frames of the symmetric nearest-neighbour distance between
-    both chunks' back-projected depth of that frame, in the global frame.
+    both chunks' back-projected depth of that frame (eq. 16), in chunk c's units (``units``, module docstring).
 
     ``static_masks`` (N, H, W), True = *not* static (an evaluation mask): B_static uses only pixels it calls static.
-    Each point set is subsampled to ``max_points`` (deterministic) for speed.
+    ``max_points``: the outer means over a shared random pixel subset of this size per frame (None: all).
     """
     static_masks = check_masks(static_masks, outputs, "evaluation masks")
+    if max_points is not None and (not isinstance(max_points, (int, np.integer)) or max_points < 1):
+        from maskattn.errors import MaskAttnError
+
+        raise MaskAttnError("max_points >= 1 (or None for every pixel)", got=repr(max_points))
     d_all, d_static = [], []
     for c, a, b, frames, ia, ib in _pairs(outputs):
+        unit = _unit(sims, c, units)
+        H, W = a.size
         for k, (f, ka, kb) in enumerate(zip(frames, ia, ib)):
-            seed = 1000 * c + k
-            P = subsample(global_points(a, ka, sims[c]), max_points, seed)
-            Q = subsample(global_points(b, kb, sims[c + 1]), max_points, seed + 1)
-            d_all.append(symmetric_nn_distance(P, Q))
+            pick = None
+            if max_points is not None and max_points < H * W:
+                pick = np.zeros(H * W, bool)
+                pick[np.random.default_rng(1000 * c + k).choice(H * W, max_points, replace=False)] = True
+            regions = [(None, d_all)]
             if static_masks is not None:
-                st = ~frame_mask(static_masks, int(f), a.size, "evaluation masks")
-                P = subsample(global_points(a, ka, sims[c], st), max_points, seed)
-                Q = subsample(global_points(b, kb, sims[c + 1], st), max_points, seed + 1)
-                d_static.append(symmetric_nn_distance(P, Q))
-    out = {"B_all": float(np.nanmean(d_all)) if d_all else float("nan"), "frames": len(d_all)}
-    if static_masks is not None:
-        out["B_static"] = float(np.nanmean(d_static)) if d_static else float("nan")
+                regions.append((~frame_mask(static_masks, int(f), a.size, "evaluation masks"), d_static))
+            for region, acc in regions:
+                P, Pq = _frame_sets(a, ka, sims[c], region, pick)
+                Q, Qq = _frame_sets(b, kb, sims[c + 1], region, pick)
+                acc.append(symmetric_nn_distance(P, Q, Pq, Qq) / unit)
+    out = {"frames": len(d_all), "units": units}
+    for name, vals in (("B_all", d_all), ("B_static", d_static)):
+        if name == "B_static" and static_masks is None:
+            continue
+        finite = [v for v in vals if np.isfinite(v)]
+        out[name] = float(np.mean(finite)) if finite else None
+        if not finite:
+            out.setdefault("undefined", {})[name] = ("no overlap frame" if not vals else
+                                                     "no overlap frame with valid depth in both chunks")
     return out

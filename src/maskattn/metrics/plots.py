@@ -1,4 +1,17 @@
-"""A bar chart of several runs' key metrics side by side, like the paper's tables."""
+"""A bar chart of several runs' key metrics side by side: one panel per metric that differs between the runs.
+
+Each bar is labelled with its value; each panel title says whether lower (↓) or higher (↑) is better.
+Panels whose value is the same for every run (or missing everywhere) are left out and named in a note at
+the bottom, so that identical panels do not look like evidence.
+
+Example::
+
+    >>> keep, same = panels([{"table2": {"B_static": 0.1}}, {"table2": {"B_static": 0.1}}])   # identical: no panel
+    >>> keep, "B_static" in same
+    ([], True)
+    >>> [label for label, _, _ in panels([{"table2": {"B_static": 0.1}}, {"table2": {"B_static": 0.2}}])[0]]
+    ['B_static']
+"""
 
 from __future__ import annotations
 
@@ -6,31 +19,69 @@ import numpy as np
 
 from maskattn.atomic import atomic_path
 
-__all__ = ["plot_comparison"]
+__all__ = ["plot_comparison", "panels", "KEYS"]
 
-KEYS = [("table2", None, "e_cen_mean"), ("table2", None, "B_static"), ("table2", None, "D_static"),
-        ("table3", "footprint", "C_den"), ("table3", "footprint", "C_occ"), ("table3", "footprint", "C_od")]
+# (label, path into metrics.json, lower is better)
+KEYS = [("ATE sim3", ("trajectory", "ate_sim3", "rmse"), True), ("RPE trans", ("trajectory", "rpe", "trans", "rmse"), True),
+        ("e_cen_mean", ("table2", "e_cen_mean"), True), ("B_static", ("table2", "B_static"), True),
+        ("D_static", ("table2", "D_static"), False), ("C_den (foot)", ("table3", "footprint", "C_den"), True),
+        ("C_od (foot)", ("table3", "footprint", "C_od"), True), ("A_all (foot)", ("table3", "footprint", "A_all"), True),
+        ("F-score", ("fused_map", "f_score"), False), ("ghost rate", ("fused_map", "ghost_rate"), True),
+        ("accuracy", ("fused_map", "accuracy"), True)]
+
+
+def _get(m, path):
+    for k in path:
+        if not isinstance(m, dict) or m.get(k) is None:
+            return None
+        m = m[k]
+    return float(m) if isinstance(m, (int, float)) and np.isfinite(m) else None
+
+
+def panels(metrics: list):
+    """(the KEYS whose values differ between runs, the labels of those that do not)."""
+    keep, same = [], []
+    for label, path, lower in KEYS:
+        vals = [_get(m, path) for m in metrics]
+        present = [v for v in vals if v is not None]
+        if present and (len(present) < len(vals) or not np.allclose(present, present[0], rtol=1e-9, atol=0)):
+            keep.append((label, path, lower))
+        else:
+            same.append(label)
+    return keep, same
 
 
 def plot_comparison(path, runs: dict) -> None:
-    """One panel per metric, one bar per run (lower is better except D_static)."""
+    """One panel per differing metric, one labelled bar per run."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(KEYS), figsize=(2.6 * len(KEYS), 2.8))
     names = list(runs)
-    for ax, (table, mask, key) in zip(axes, KEYS):
-        vals = []
-        for n in names:
-            src = runs[n][table] if mask is None else runs[n][table].get(mask, {})
-            vals.append(src.get(key, np.nan))
-        ax.bar(range(len(names)), vals, color=[f"C{i}" for i in range(len(names))])
-        ax.set_xticks(range(len(names)), names, rotation=35, fontsize=7, ha="right")
-        ax.set_title(key + (f" ({mask})" if mask else ""), fontsize=8)
+    keep, same = panels(list(runs.values()))
+    n = max(len(keep), 1)
+    cols = min(n, 4)
+    rows = int(np.ceil(n / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 2.9 * rows + 0.4), squeeze=False)
+    for ax in axes.ravel()[len(keep):]:
+        ax.axis("off")
+    for ax, (label, key, lower) in zip(axes.ravel(), keep):
+        vals = [_get(runs[r], key) for r in names]
+        heights = [v if v is not None else 0.0 for v in vals]
+        bars = ax.bar(range(len(names)), heights, color=[f"C{i % 10}" for i in range(len(names))])
+        for b, v in zip(bars, vals):
+            ax.annotate("n/a" if v is None else f"{v:.3g}", (b.get_x() + b.get_width() / 2, b.get_height()),
+                        ha="center", va="bottom", fontsize=6, xytext=(0, 1), textcoords="offset points")
+        ax.set_xticks(range(len(names)), names, rotation=35, fontsize=6, ha="right")
+        ax.set_title(f"{label}  {'↓ lower' if lower else '↑ higher'} is better", fontsize=8)
         ax.tick_params(axis="y", labelsize=6)
-    fig.tight_layout()
+        ax.margins(y=0.15)
+    if not keep:
+        axes.ravel()[0].text(0.5, 0.5, "every metric is identical across these runs", ha="center", va="center")
+    if same:
+        fig.text(0.01, 0.005, "identical in every run (not drawn): " + ", ".join(same), fontsize=6)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)

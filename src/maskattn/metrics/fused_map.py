@@ -1,0 +1,120 @@
+"""Beyond the paper: the fused static map against ground-truth static geometry (where it exists: the synthetic world).
+
+The paper's metrics are computed from per-chunk raw outputs, never from the fused map, so they cannot
+see the ghost trails that a picture of the fused map shows. Here the fused cloud F (in the stitched
+frame) is first mapped into the ground truth's frame by the Sim(3) that aligns the stitched camera
+centres to the true ones (Umeyama, as for ATE), then compared with the static surface G (every static
+pixel of the true depth, back-projected with the true poses), Tanks-and-Temples style at a threshold τ:
+
+- accuracy      = mean_{f∈F} d(f, G)            (lower is better, units of the ground truth)
+- completeness  = mean_{g∈G} d(g, F)            (lower is better)
+- precision(τ)  = #{f: d(f, G) < τ} / |F|,  recall(τ) = #{g: d(g, F) < τ} / |G|
+- F-score(τ)    = 2 P R / (P + R)              (higher is better)
+- ghost rate(τ) = #{f: d(f, G) ≥ τ} / |F| = 1 − precision: the share of fused points farther than τ from
+  any static surface — hands, moved objects, and their trails.
+
+G holds only what the camera saw of the static scene (pixels the ground truth calls static, every one of
+them), so completeness is measured against what could have been reconstructed. A manipulated object is
+never static in the ground truth: fused points of it — also those from before its onset, left at a place
+it later leaves — count as ghosts.
+
+Example::
+
+    >>> import numpy as np
+    >>> G = np.random.default_rng(0).uniform(size=(2000, 3))
+    >>> ghost = np.full((100, 3), 5.0)                      # 100 points far from everything static
+    >>> s = fused_map_scores(np.vstack([G, ghost]), G, tau=0.05)
+    >>> round(s["ghost_rate"], 4), s["recall"], round(s["precision"], 4)
+    (0.0476, 1.0, 0.9524)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from maskattn.errors import MaskAttnError
+from maskattn.geometry import backproject
+from maskattn.recon.sim3 import apply_sim3, umeyama
+
+__all__ = ["fused_map_scores", "static_surface", "align_to_gt", "evaluate_fused_map", "ghost_distances"]
+
+
+def static_surface(depth, intrinsics, cam2world, static, *, max_points: int | None = None, seed: int = 0) -> np.ndarray:
+    """Ground-truth static points: every valid static pixel of ``depth`` (T, H, W) back-projected with the true
+    ``cam2world`` (T, 4, 4) and ``intrinsics`` ((3, 3) or (T, 3, 3)); ``static`` (T, H, W) bool. Subsampled to
+    ``max_points`` (deterministic) if given — a sparse G makes true points look like ghosts (the spacing of
+    a subsampled far wall can exceed τ), so the default keeps every pixel."""
+    depth = np.asarray(depth, float)
+    K = np.asarray(intrinsics, float)
+    pts = []
+    for t in range(len(depth)):
+        ok = np.isfinite(depth[t]) & (depth[t] > 0) & np.asarray(static[t], bool)
+        if ok.any():
+            Kt = K if K.ndim == 2 else K[t]
+            pts.append(backproject(np.where(ok, depth[t], 0.0), Kt, cam2world[t])[ok])
+    if not pts:
+        raise MaskAttnError("ground truth with at least one valid static pixel", got="none")
+    P = np.concatenate(pts)
+    if max_points is not None and len(P) > max_points:
+        P = P[np.random.default_rng(seed).choice(len(P), max_points, replace=False)]
+    return P
+
+
+def align_to_gt(est_cam2world, gt_cam2world):
+    """The Sim(3) mapping the stitched frame onto the ground truth's (Umeyama on camera centres)."""
+    return umeyama(np.asarray(est_cam2world)[:, :3, 3], np.asarray(gt_cam2world)[:, :3, 3])
+
+
+def ghost_distances(points, gt_points) -> np.ndarray:
+    """d(f, G) for every fused point f (KD-tree)."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(gt_points).query(np.asarray(points, float))[0]
+
+
+def fused_map_scores(points, gt_points, *, tau: float) -> dict:
+    """Accuracy, completeness, precision, recall, F-score and ghost rate at ``tau`` (module docstring).
+
+    ``points`` must already be in the ground truth's frame (``align_to_gt``)."""
+    from scipy.spatial import cKDTree
+
+    if not (isinstance(tau, (int, float)) and np.isfinite(tau) and tau > 0):
+        raise MaskAttnError("tau > 0 (a distance in ground-truth units)", got=repr(tau))
+    F, G = np.asarray(points, float).reshape(-1, 3), np.asarray(gt_points, float).reshape(-1, 3)
+    if len(G) == 0:
+        raise MaskAttnError("ground-truth static points", got="none")
+    if len(F) == 0:
+        return {"tau": tau, "accuracy": None, "completeness": None, "precision": None, "recall": 0.0,
+                "f_score": None, "ghost_rate": None, "fused_points": 0, "gt_points": len(G),
+                "undefined": {k: "the fused map is empty" for k in ("accuracy", "completeness", "precision",
+                                                                   "f_score", "ghost_rate")}}
+    d_f = cKDTree(G).query(F)[0]
+    d_g = cKDTree(F).query(G)[0]
+    P, R = float((d_f < tau).mean()), float((d_g < tau).mean())
+    out = {"tau": float(tau), "accuracy": float(d_f.mean()), "completeness": float(d_g.mean()), "precision": P,
+           "recall": R, "f_score": (2 * P * R / (P + R)) if P + R > 0 else 0.0, "ghost_rate": 1.0 - P,
+           "fused_points": int(len(F)), "gt_points": int(len(G))}
+    return out
+
+
+def evaluate_fused_map(points, est_frames, est_cam2world, gt, *, tau: float = 0.05, max_gt_points: int | None = None,
+                       return_distances: bool = False):
+    """Everything above for a run: ``points`` the fused cloud in the stitched frame; ``est_frames`` /
+    ``est_cam2world`` the stitched trajectory; ``gt`` a ``SyntheticSequence`` (depth, intrinsics, cam2world,
+    static). Returns the scores plus the alignment used (``sim_to_gt``)."""
+    frames = np.asarray(est_frames, int)
+    if frames.max() >= len(gt.depth):
+        raise MaskAttnError(f"ground truth for every stitched frame (up to {frames.max()})",
+                            got=f"{len(gt.depth)} frames", fix="pass the synthetic folder the run was made from")
+    sim = align_to_gt(est_cam2world, gt.cam2world[frames])
+    G = static_surface(gt.depth, gt.intrinsics, gt.cam2world, gt.static, max_points=max_gt_points)
+    aligned = apply_sim3(sim, np.asarray(points, float))
+    scores = fused_map_scores(aligned, G, tau=tau)
+    spread = np.linalg.svd(gt.cam2world[frames][:, :3, 3] - gt.cam2world[frames][:, :3, 3].mean(0), compute_uv=False)
+    if spread[1] < 1e-3 * max(spread[0], 1e-12) or spread[0] < 1e-9:
+        scores["alignment_warning"] = ("the true camera centres are (near-)collinear or coincident: the Sim(3) to "
+                                       "the ground truth is not fixed by them, so these scores may be pessimistic")
+    scores["sim_to_gt"] = {"s": float(sim[0]), "R": sim[1].tolist(), "t": sim[2].tolist()}
+    if return_distances:
+        return scores, (ghost_distances(aligned, G) if len(aligned) else np.zeros(0))
+    return scores

@@ -1,0 +1,220 @@
+"""Evaluate a run folder (what ``maskattn eval`` does) and compare several (``maskattn compare``).
+
+``evaluate_run`` reads a folder written by ``maskattn reconstruct``, checks every file it needs and
+says which one is broken and how to fix it, computes every metric (``evaluate``), adds the run's
+provenance (model or simulator, variant, stitcher, chunking) and its stitch flags from ``summary.json``,
+writes ``metrics.json`` (strict JSON) and ``reprojection.png`` (the fused map seen from chosen frames,
+beside the frames), and returns the metrics.
+
+Example::
+
+    >>> import tempfile, pathlib
+    >>> from maskattn.testing import synthetic_sequence
+    >>> from maskattn.recon.reconstructors import SimulatedReconstructor
+    >>> from maskattn.recon.pipeline import run_pipeline
+    >>> seq = synthetic_sequence(20, (24, 32), motion="walk")
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> _ = run_pipeline(SimulatedReconstructor(seq, noise=0), seq.rgb, chunk=10, overlap=5, variant="none",
+    ...                  out_dir=d, stitch_method="dense", progress=False, plots=False)
+    >>> m = evaluate_run(d, gt_poses=seq.cam2world, synthetic=seq)
+    >>> m["provenance"]["stitcher"], m["trajectory"]["ate_sim3"]["rmse"] < 1e-6, (d / "reprojection.png").exists()
+    ('dense', True, True)
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from maskattn.errors import MaskAttnError
+
+__all__ = ["evaluate_run", "load_metrics", "provenance", "run_names", "PROVENANCE"]
+
+PROVENANCE = ("reconstructor", "is_network", "checkpoint", "variant", "suppression", "stitcher", "chunk", "overlap",
+              "stride", "num_frames", "num_chunks")
+
+
+def _read_json(path: Path, what: str, fix: str) -> dict:
+    if not path.is_file():
+        raise MaskAttnError(f"{what} at {path}", got="no such file", fix=fix)
+    try:
+        data = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as err:
+        raise MaskAttnError(f"{what} as complete JSON", got=f"{path}: {err} (truncated or not JSON)", fix=fix) from err
+    if not isinstance(data, dict):
+        raise MaskAttnError(f"{what} as a JSON object", got=f"{type(data).__name__} in {path}", fix=fix)
+    return data
+
+
+def _summary(run: Path) -> dict:
+    fix = "rerun `maskattn reconstruct` into this folder (it resumes from its chunks)"
+    if not run.is_dir():
+        raise MaskAttnError("a run folder written by `maskattn reconstruct`", got=f"{run} (not a folder)")
+    s = _read_json(run / "summary.json", "the run's summary.json", fix)
+    try:
+        n, c = int(s["num_frames"]), int(s["num_chunks"])
+        sims = s["stitch"]["sims"]
+        if n < 1 or c < 1 or len(sims) != c:
+            raise ValueError(f"{n} frames, {c} chunks, {len(sims)} Sim(3)s")
+    except (KeyError, TypeError, ValueError) as err:
+        raise MaskAttnError("summary.json with num_frames, num_chunks and one stitch Sim(3) per chunk",
+                            got=f"{err!r} in {run / 'summary.json'}", fix=fix) from err
+    return s
+
+
+def provenance(summary: dict, run) -> dict:
+    """What produced a run, as its summary.json records it (missing fields are None)."""
+    p = {k: summary.get(k) for k in PROVENANCE if k != "stitcher"}
+    p["stitcher"] = (summary.get("stitch") or {}).get("method")
+    p["path"] = str(Path(run).resolve())
+    for extra in ("provenance", "reconstructor_params", "noise", "seed"):
+        if extra in summary:
+            p[extra] = summary[extra]
+    return p
+
+
+def stitch_flags(summary: dict) -> dict:
+    st = summary.get("stitch") or {}
+    trans = st.get("transitions") or []
+    return {"method": st.get("method"), "transitions": len(trans),
+            "flagged": [t.get("chunk") for t in trans if t.get("flags") or t.get("degenerate") and st.get("method") == "centers"],
+            "fallbacks": st.get("fallbacks", {}),
+            "flags": {str(t.get("chunk")): t.get("flags") for t in trans if t.get("flags")},
+            "graph_kept_start": st.get("kept_start"), "graph_dropped_edges": st.get("dropped_edges")}
+
+
+def evaluate_run(run, *, instantaneous=None, footprint=None, gt_poses=None, synthetic=None, tau: float = 0.05,
+                 max_points: int = 100000, units: str = "chunk", rho_eps_mode: str = "absolute",
+                 static_from: str = "footprint", show_frames=None, progress=None, write: bool = True) -> dict:
+    """Every metric of the run folder ``run``; writes metrics.json and reprojection.png there (``write``).
+
+    ``gt_poses`` (N, 4, 4): true cam2world of the whole video (ATE / RPE). ``synthetic``: a
+    ``SyntheticSequence`` (or ``maskattn synth`` folder) — true poses and static geometry (fused-map scores
+    at ``tau``, ghost points in the picture). ``show_frames``: the frames of the picture (default: 3 spread)."""
+    from maskattn.metrics.evaluate import evaluate
+    from maskattn.recon.export import read_ply, read_poses
+    from maskattn.recon.pipeline import load_run
+
+    run = Path(run)
+    if isinstance(max_points, bool) or not isinstance(max_points, (int, np.integer)) or max_points < 1:
+        raise MaskAttnError("max_points >= 1 (points per chunk cloud)", got=repr(max_points),
+                            fix="pass a positive --max-points, e.g. 100000")
+    summary = _summary(run)
+    outputs, sims, _ = load_run(run)
+    n = int(summary["num_frames"])
+    try:
+        frames, cam = read_poses(run / "trajectory.safetensors")
+        frames, cam = np.asarray(frames), np.asarray(cam, float)
+        if cam.shape != (len(frames), 4, 4) or len(frames) == 0:
+            raise ValueError(f"cam2world {cam.shape} for {len(frames)} frames")
+    except MaskAttnError:
+        raise
+    except Exception as err:  # safetensors raises its own error types on a truncated file
+        raise MaskAttnError("a readable trajectory.safetensors (cam2world, frames)",
+                            got=f"{run / 'trajectory.safetensors'}: {err}",
+                            fix="rerun `maskattn reconstruct` into this folder (it resumes from its chunks)") from err
+    seq = None
+    if synthetic is not None:
+        if isinstance(synthetic, (str, Path)):
+            from maskattn.testing.synthetic_io import read_synthetic
+
+            seq = read_synthetic(synthetic)
+        else:
+            seq = synthetic
+        if len(seq.depth) < n:
+            raise MaskAttnError(f"ground truth for all {n} frames of the run", got=f"{len(seq.depth)} in the synthetic folder",
+                                fix="pass the synthetic folder the run was reconstructed from")
+        if gt_poses is None:
+            gt_poses = seq.cam2world
+    if gt_poses is not None and len(gt_poses) < n:
+        raise MaskAttnError(f"a ground-truth pose for each of the run's {n} frames", got=f"{len(gt_poses)} poses",
+                            fix="pass the ground-truth trajectory of the whole video (--gt)")
+    fused = None
+    if seq is not None or write:
+        try:
+            fused = read_ply(run / "fused.ply")
+        except Exception as err:
+            raise MaskAttnError("a readable fused.ply", got=f"{run / 'fused.ply'}: {err}",
+                                fix="rerun `maskattn reconstruct` into this folder") from err
+    m = evaluate(outputs, sims, instantaneous=instantaneous, footprint=footprint, static_from=static_from,
+                 gt=gt_poses, frames=frames, cam2world=cam, max_points=max_points, progress=progress, units=units,
+                 rho_eps_mode=rho_eps_mode)
+    undefined = m.setdefault("undefined", {})
+    dist = None
+    if seq is not None:
+        from maskattn.metrics.fused_map import evaluate_fused_map
+
+        fm, dist = evaluate_fused_map(fused[0], frames, cam, seq, tau=tau, return_distances=True)
+        undefined.update({f"fused_map.{k}": r for k, r in fm.pop("undefined", {}).items()})
+        m["fused_map"] = fm
+    if seq is None:
+        undefined["fused_map"] = "no ground-truth static geometry (pass --synthetic, the `maskattn synth` folder)"
+    if gt_poses is None:
+        undefined["trajectory"] = "no ground-truth trajectory (pass --gt or --synthetic)"
+    if not undefined:
+        m.pop("undefined")
+    m["provenance"] = provenance(summary, run)
+    m["stitch"] = stitch_flags(summary)
+    if write:
+        _picture(run, m, outputs, frames, cam, fused, dist, tau, show_frames)
+        from maskattn.recon.export import write_json
+
+        write_json(run / "metrics.json", m)
+    return m
+
+
+def _picture(run, m, outputs, frames, cam, fused, dist, tau, show_frames):
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:  # pragma: no cover
+        return
+    from maskattn.metrics.reprojection import pick_frames, plot_reprojection
+
+    chosen = pick_frames(frames) if show_frames is None else [int(f) for f in show_frames]
+    missing = [f for f in chosen if f not in set(frames.tolist())]
+    if missing:
+        raise MaskAttnError(f"frames to show among the stitched frames 0..{int(frames.max())}", got=str(missing))
+    pose = dict(zip(frames.tolist(), cam))
+
+    def where(f):
+        for o in outputs:
+            k = int(np.searchsorted(o.frames, f))
+            if k < len(o.frames) and o.frames[k] == f:
+                return o, k
+        raise MaskAttnError(f"frame {f} in a chunk", got="none")  # pragma: no cover (frames come from the chunks)
+
+    ghost = None
+    pts, cols = fused
+    if dist is not None and len(pts):
+        ghost = dist >= tau
+    prov = m.get("provenance", {})
+    title = f"{Path(run).name}: variant {prov.get('variant')}, stitch {prov.get('stitcher')}"
+    if "fused_map" in m and m["fused_map"].get("ghost_rate") is not None:
+        title += f" — ghost rate {m['fused_map']['ghost_rate']:.3f}, F-score {m['fused_map']['f_score']:.3f} at τ={tau:g}"
+    plot_reprojection(Path(run) / "reprojection.png", pts, cols, chosen, lambda f: pose[f],
+                      lambda f: where(f)[0].intrinsics[where(f)[1]],
+                      lambda f: None if where(f)[0].rgb is None else where(f)[0].rgb[where(f)[1]],
+                      ghost=ghost, tau=tau, title=title)
+
+
+def load_metrics(run) -> dict:
+    """A run's metrics.json, checked."""
+    run = Path(run)
+    return _read_json(run / "metrics.json", f"the metrics of run {run} (metrics.json from `maskattn eval`)",
+                      f"run `maskattn eval {run}` (again)")
+
+
+def run_names(paths) -> list:
+    """Distinct display names: the folder name, or as many parent folders as it takes to tell runs apart."""
+    paths = [Path(p).resolve() for p in paths]
+    if len(set(paths)) != len(paths):
+        dup = sorted({str(p) for p in paths if paths.count(p) > 1})
+        raise MaskAttnError("each run once", got=f"{dup} more than once")
+    depth = 1
+    while True:
+        names = ["/".join(p.parts[-depth:]) for p in paths]
+        if len(set(names)) == len(names) or depth > max(len(p.parts) for p in paths):
+            return names
+        depth += 1

@@ -1,0 +1,145 @@
+"""`maskattn eval` and `maskattn compare` on bad input: exit 2 and a message that names the problem (issue 13),
+and what a good eval / compare must record (issue 13 #8, issue 14)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import warnings
+
+import numpy as np
+import pytest
+
+from maskattn.cli import main
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    from maskattn.recon.pipeline import run_pipeline
+    from maskattn.recon.reconstructors import SimulatedReconstructor
+    from maskattn.testing import synthetic_sequence
+    from maskattn.testing.synthetic_io import write_synthetic
+
+    d = tmp_path_factory.mktemp("evalfaults")
+    seq = synthetic_sequence(24, (24, 32), seed=0, motion="walk")
+    write_synthetic(seq, d / "s")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for name, variant, masks in (("a/run", "none", None), ("b/run", "cumulative", seq.dynamic())):
+            run_pipeline(SimulatedReconstructor(seq, noise=0.5, seed=1), seq.rgb, chunk=12, overlap=6, variant=variant,
+                         masks=masks, stitch_method="dense", out_dir=d / name, progress=False, plots=False)
+    lines = (d / "s" / "trajectory_gt.txt").read_text().splitlines()
+    (d / "short_gt.txt").write_text("\n".join(lines[:10]) + "\n")
+    return d
+
+
+def _copy(world, tmp_path, name="a/run"):
+    dst = tmp_path / "run"
+    shutil.copytree(world / name, dst)
+    return dst
+
+
+def _truncate(path):
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+EVAL_FAULTS = [
+    ("gt shorter than the video", lambda w, r: ["--gt", str(w / "short_gt.txt")], "ground-truth pose for each"),
+    ("truncated summary.json", lambda w, r: _truncate(r / "summary.json") or [], "complete JSON"),
+    ("summary.json without its fields", lambda w, r: (r / "summary.json").write_text("{}") and [], "num_frames"),
+    ("summary.json not an object", lambda w, r: (r / "summary.json").write_text("[1]") and [], "JSON object"),
+    ("truncated trajectory.safetensors", lambda w, r: _truncate(r / "trajectory.safetensors") or [],
+     "readable trajectory.safetensors"),
+    ("truncated chunk", lambda w, r: _truncate(r / "chunks" / "chunk_001.safetensors") or [], "readable chunk file"),
+    ("truncated fused.ply", lambda w, r: _truncate(r / "fused.ply") or [], "readable fused.ply"),
+    ("--max-points 0", lambda w, r: ["--max-points", "0"], "--max-points >= 1"),
+    ("--max-points negative", lambda w, r: ["--max-points", "-5"], "--max-points >= 1"),
+    ("--tau 0", lambda w, r: ["--tau", "0"], "--tau > 0"),
+    ("--show a frame not in the run", lambda w, r: ["--show", "999"], "frames to show"),
+    ("--synthetic not a synth folder", lambda w, r: ["--synthetic", str(r)], "written by `maskattn synth`"),
+]
+
+
+@pytest.mark.parametrize("name, make, fragment", EVAL_FAULTS, ids=[f[0] for f in EVAL_FAULTS])
+def test_eval_bad_input_exits_2_with_a_message(world, tmp_path, capsys, name, make, fragment):
+    run = _copy(world, tmp_path)
+    extra = make(world, run)
+    assert main(["eval", str(run), *extra]) == 2
+    err = capsys.readouterr().err
+    assert fragment in err and "Traceback" not in err
+    assert not (run / "metrics.json").exists()  # nothing half-written
+
+
+def test_eval_of_a_missing_folder(tmp_path, capsys):
+    assert main(["eval", str(tmp_path / "nope")]) == 2
+    assert "not a folder" in capsys.readouterr().err
+
+
+COMPARE_FAULTS = [
+    ("--out a directory", lambda w, t: [str(w / "a/run"), str(w / "b/run"), "--out", str(t)], "a file name"),
+    ("truncated metrics.json", lambda w, t: [str(_evaluated(w, t, truncate=True)), "--out", str(t / "c.md")],
+     "complete JSON"),
+    ("a run never evaluated", lambda w, t: [str(_unevaluated(w, t)), "--out", str(t / "c.md")], "maskattn eval"),
+    ("the same run twice", lambda w, t: [str(w / "a/run"), str(w / "a/run")], "each run once"),
+]
+
+
+def _unevaluated(world, tmp_path):
+    run = _copy(world, tmp_path)
+    (run / "metrics.json").unlink(missing_ok=True)
+    return run
+
+
+def _evaluated(world, tmp_path, truncate=False):
+    run = _copy(world, tmp_path)
+    assert main(["eval", str(run), "--max-points", "2000"]) == 0
+    if truncate:
+        _truncate(run / "metrics.json")
+    return run
+
+
+@pytest.mark.parametrize("name, make, fragment", COMPARE_FAULTS, ids=[f[0] for f in COMPARE_FAULTS])
+def test_compare_bad_input_exits_2_with_a_message(world, tmp_path, capsys, name, make, fragment):
+    for run in ("a/run", "b/run"):
+        if not (world / run / "metrics.json").exists():
+            assert main(["eval", str(world / run), "--synthetic", str(world / "s"), "--max-points", "2000"]) == 0
+    capsys.readouterr()
+    assert main(["compare", *make(world, tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert fragment in err and "Traceback" not in err
+
+
+def test_eval_writes_strict_json_with_provenance_flags_and_a_picture(world, capsys):
+    run = world / "a/run"
+    assert main(["eval", str(run), "--synthetic", str(world / "s"), "--max-points", "2000"]) == 0
+    text = (run / "metrics.json").read_text()
+    m = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
+    assert m["provenance"]["reconstructor"] == "simulated" and m["provenance"]["is_network"] is False
+    assert m["provenance"]["variant"] == "none" and m["provenance"]["stitcher"] == "dense"
+    assert "flagged" in m["stitch"] and m["trajectory"]["ate_sim3"]["rmse"] < 0.05
+    assert 0 <= m["fused_map"]["ghost_rate"] <= 1 and m["fused_map"]["f_score"] > 0.5
+    # no evaluation masks were given: the mask-conditioned values are null, each with its reason
+    assert m["table2"]["B_static"] is None and "evaluation mask" in m["undefined"]["table2.B_static"]
+    from PIL import Image
+
+    assert Image.open(run / "reprojection.png").size[0] > 300
+
+
+def test_compare_keeps_runs_whose_folders_share_a_name(world, tmp_path, capsys):
+    for run in ("a/run", "b/run"):
+        assert main(["eval", str(world / run), "--synthetic", str(world / "s"), "--max-points", "2000"]) == 0
+    out = tmp_path / "cmp.md"
+    assert main(["compare", str(world / "a/run"), str(world / "b/run"), "--out", str(out)]) == 0
+    md = out.read_text()
+    assert "| a/run |" in md and "| b/run |" in md  # both rows, told apart by their parent folders
+    assert "ATE sim3" in md and "ghost_rate" in md and "Provenance" in md
+    assert "| a/run | simulated | simulator | none | dense |" in md
+    assert "| b/run | simulated | simulator | cumulative | dense |" in md
+    data = json.loads(out.with_suffix(".json").read_text())
+    assert set(data["runs"]) == {"a/run", "b/run"}
+    assert data["runs"]["b/run"]["provenance"]["variant"] == "cumulative"
+    assert out.with_suffix(".png").exists()
+    # the masked run fuses no hand: fewer ghosts than the baseline, as its reprojection picture shows
+    ghost = {n: r["metrics"]["fused_map"]["ghost_rate"] for n, r in data["runs"].items()}
+    assert ghost["b/run"] < ghost["a/run"]
