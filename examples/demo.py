@@ -23,7 +23,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", default="runs/demo")
     ap.add_argument("--tiny", action="store_true", help="a few seconds' version (used by the tests)")
     args = ap.parse_args(argv)
-    from maskattn.metrics import evaluate, format_tables
+    from maskattn.metrics import format_tables
+    from maskattn.metrics.run import evaluate_run
     from maskattn.metrics.plots import plot_comparison
     from maskattn.prior import dynamic_prior, evaluation_masks
     from maskattn.prior.io import write_prior_pngs
@@ -63,9 +64,9 @@ def main(argv=None) -> dict:
             run = run_pipeline(recon, seq.rgb, chunk=chunk, overlap=overlap, variant=variant, masks=masks,
                                stitch_method=method, out_dir=out / "runs" / name, gt=seq.cam2world, fps=seq.fps,
                                progress=False, resume=False)
-            m = evaluate(run.outputs, run.stitched.sims, instantaneous=ev["instantaneous"], footprint=ev["footprint"],
-                         gt=seq.cam2world, frames=run.stitched.frames, cam2world=run.stitched.cam2world,
-                         max_points=20000 if args.tiny else 60000)
+            # metrics.json and reprojection.png in the run folder; the fused map is scored against the static truth
+            m = evaluate_run(out / "runs" / name, instantaneous=ev["instantaneous"], footprint=ev["footprint"],
+                             synthetic=seq, max_points=20000 if args.tiny else 60000)
             m["fused_points"] = len(run.fusion)
             m["degenerate_transitions"] = sum(t.degenerate for t in run.stitched.transitions)
             write_json(out / "runs" / name / "metrics.json", m)
@@ -85,13 +86,15 @@ What ran what:
     It is not a network, so masking cannot change its raw outputs: Table 3 (computed from raw outputs, as in
     the paper) is the same for every variant here. What the variants change in step 4 is where the pipeline
     itself uses the prior: dense stitching uses static pixels only and fusion drops points under D_t
-    (see 'fused points'). Dense stitching stays correct through the pure-rotation segment, where centre
-    alignment is flagged degenerate (see 'degenerate transitions' and ATE).
+    (see 'fused points', and the fused-map ghost rate against the static ground truth, which each run's
+    reprojection.png shows). Centre alignment is flagged where it is doubtful (pure rotation, standstill,
+    near-collinear overlaps) and falls back to dense points (see 'degenerate transitions' and ATE).
   * To run it on MapAnything (GPU, weights): maskattn reconstruct --model mapanything --frames VIDEO
     --masks PRIOR_DIR --variant cumulative --out RUN   (see README).
 
 Files: {out}/synthetic (frames, masks, ground truth) · {out}/prior (D_t PNGs, contact sheet) ·
-       {out}/runs/<variant>-<stitch>/ (fused.ply, trajectory.txt, overlaps.png, trajectory.png, metrics.json) ·
+       {out}/runs/<variant>-<stitch>/ (fused.ply, trajectory.txt, overlaps.png, trajectory.png, metrics.json,
+       reprojection.png) ·
        {out}/compare.md, {out}/compare.png
 Done in {time.perf_counter() - t0:.0f} s.""")
     return results

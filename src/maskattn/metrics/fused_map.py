@@ -14,7 +14,8 @@ pixel of the true depth, back-projected with the true poses), Tanks-and-Temples 
   any static surface — hands, moved objects, and their trails.
 
 G holds only what the camera saw of the static scene (pixels the ground truth calls static, every one of
-them), so completeness is measured against what could have been reconstructed. A manipulated object is
+them, upsampled to a spacing of τ/4 so that a sparse far wall does not turn true points into ghosts —
+``static_surface``), so completeness is measured against what could have been reconstructed. A manipulated object is
 never static in the ground truth: fused points of it — also those from before its onset, left at a place
 it later leaves — count as ghosts.
 
@@ -39,22 +40,47 @@ from maskattn.recon.sim3 import apply_sim3, umeyama
 __all__ = ["fused_map_scores", "static_surface", "align_to_gt", "evaluate_fused_map", "ghost_distances"]
 
 
-def static_surface(depth, intrinsics, cam2world, static, *, max_points: int | None = None, seed: int = 0) -> np.ndarray:
+def static_surface(depth, intrinsics, cam2world, static, *, spacing: float | None = None, max_upsample: int = 8,
+                   max_points: int | None = None, seed: int = 0) -> np.ndarray:
     """Ground-truth static points: every valid static pixel of ``depth`` (T, H, W) back-projected with the true
-    ``cam2world`` (T, 4, 4) and ``intrinsics`` ((3, 3) or (T, 3, 3)); ``static`` (T, H, W) bool. Subsampled to
-    ``max_points`` (deterministic) if given — a sparse G makes true points look like ghosts (the spacing of
-    a subsampled far wall can exceed τ), so the default keeps every pixel."""
+    ``cam2world`` (T, 4, 4) and ``intrinsics`` ((3, 3) or (T, 3, 3)); ``static`` (T, H, W) bool.
+
+    A pixel's footprint on a far wall can exceed τ, and a true fused point between two samples would then
+    count as a ghost. With ``spacing``, each frame's depth is therefore upsampled (bilinear, up to
+    ``max_upsample`` ×) until its footprint at the median depth is below ``spacing``, only where all four
+    neighbours are valid, static and agree with the nearest sample within 1 % (no points across depth
+    edges), and the result is thinned to one point per ``spacing`` voxel. ``max_points``: optional random
+    subsample (deterministic)."""
+    import cv2
+
     depth = np.asarray(depth, float)
     K = np.asarray(intrinsics, float)
     pts = []
     for t in range(len(depth)):
         ok = np.isfinite(depth[t]) & (depth[t] > 0) & np.asarray(static[t], bool)
-        if ok.any():
-            Kt = K if K.ndim == 2 else K[t]
-            pts.append(backproject(np.where(ok, depth[t], 0.0), Kt, cam2world[t])[ok])
+        if not ok.any():
+            continue
+        Kt = (K if K.ndim == 2 else K[t]).copy()
+        d = np.where(ok, depth[t], 0.0)
+        up = 1
+        if spacing:
+            up = int(np.clip(np.ceil(float(np.median(d[ok])) / Kt[0, 0] / spacing), 1, max_upsample))
+        if up > 1:
+            H, W = d.shape
+            size = (W * up, H * up)
+            lin = cv2.resize(d, size, interpolation=cv2.INTER_LINEAR)
+            near = cv2.resize(d, size, interpolation=cv2.INTER_NEAREST)
+            full = cv2.resize(ok.astype(np.float64), size, interpolation=cv2.INTER_LINEAR) > 1 - 1e-9
+            good = full & (np.abs(lin - near) <= 0.01 * np.maximum(near, 1e-12))
+            Kt[:2] *= up
+            d, ok = np.where(good, lin, 0.0), good
+        pts.append(backproject(d, Kt, cam2world[t])[ok])
     if not pts:
         raise MaskAttnError("ground truth with at least one valid static pixel", got="none")
     P = np.concatenate(pts)
+    if spacing:
+        _, first = np.unique(np.floor(P / spacing).astype(np.int64), axis=0, return_index=True)
+        P = P[np.sort(first)]
     if max_points is not None and len(P) > max_points:
         P = P[np.random.default_rng(seed).choice(len(P), max_points, replace=False)]
     return P
@@ -107,7 +133,7 @@ def evaluate_fused_map(points, est_frames, est_cam2world, gt, *, tau: float = 0.
         raise MaskAttnError(f"ground truth for every stitched frame (up to {frames.max()})",
                             got=f"{len(gt.depth)} frames", fix="pass the synthetic folder the run was made from")
     sim = align_to_gt(est_cam2world, gt.cam2world[frames])
-    G = static_surface(gt.depth, gt.intrinsics, gt.cam2world, gt.static, max_points=max_gt_points)
+    G = static_surface(gt.depth, gt.intrinsics, gt.cam2world, gt.static, spacing=tau / 4, max_points=max_gt_points)
     aligned = apply_sim3(sim, np.asarray(points, float))
     scores = fused_map_scores(aligned, G, tau=tau)
     spread = np.linalg.svd(gt.cam2world[frames][:, :3, 3] - gt.cam2world[frames][:, :3, 3].mean(0), compute_uv=False)
