@@ -62,6 +62,7 @@ def static_surface(depth, intrinsics, cam2world, static, *, spacing: float | Non
             continue
         Kt = (K if K.ndim == 2 else K[t]).copy()
         d = np.where(ok, depth[t], 0.0)
+        pts.append(backproject(d, Kt, cam2world[t])[ok])  # the samples themselves, always
         up = 1
         if spacing:
             up = int(np.clip(np.ceil(float(np.median(d[ok])) / Kt[0, 0] / spacing), 1, max_upsample))
@@ -73,8 +74,7 @@ def static_surface(depth, intrinsics, cam2world, static, *, spacing: float | Non
             full = cv2.resize(ok.astype(np.float64), size, interpolation=cv2.INTER_LINEAR) > 1 - 1e-9
             good = full & (np.abs(lin - near) <= 0.01 * np.maximum(near, 1e-12))
             Kt[:2] *= up
-            d, ok = np.where(good, lin, 0.0), good
-        pts.append(backproject(d, Kt, cam2world[t])[ok])
+            pts.append(backproject(np.where(good, lin, 0.0), Kt, cam2world[t])[good])
     if not pts:
         raise MaskAttnError("ground truth with at least one valid static pixel", got="none")
     P = np.concatenate(pts)
