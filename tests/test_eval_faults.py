@@ -7,7 +7,6 @@ import json
 import shutil
 import warnings
 
-import numpy as np
 import pytest
 
 from maskattn.cli import main

@@ -270,3 +270,47 @@ def test_the_fused_map_of_the_baseline_has_more_ghosts(seq):
         pts = fuse_chunks(outs, res.sims, dynamic=dyn).points()
         scores[name] = evaluate_fused_map(pts, res.frames, res.cam2world, seq, tau=0.02)
     assert scores["masked"]["ghost_rate"] < 1e-3 < scores["none"]["ghost_rate"]  # noise-free: no static point is off
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_leaves = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10, 10), st.none(), st.text(max_size=3))
+_trees = st.recursive(_leaves, lambda kids: st.one_of(st.lists(kids, max_size=3),
+                                                      st.dictionaries(st.text("abc", min_size=1, max_size=2), kids,
+                                                                      max_size=3)), max_leaves=12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.dictionaries(st.text("xyz", min_size=1, max_size=2), _trees, max_size=4))
+def test_write_json_output_is_always_strict_and_keeps_every_finite_value(tmp_path_factory, payload):
+    import json
+    import math
+
+    from maskattn.recon.export import write_json
+
+    path = tmp_path_factory.mktemp("j") / "m.json"
+    write_json(path, payload)
+    data = json.loads(path.read_text(), parse_constant=lambda c: pytest.fail(f"non-standard constant {c}"))
+
+    def same(a, b, where):
+        if isinstance(a, float) and not math.isfinite(a):
+            assert b is None and where.rstrip(".") in data["undefined"]
+        elif isinstance(a, dict):
+            for k in a:
+                same(a[k], b[k], f"{where}{k}.")
+        elif isinstance(a, list):
+            for i, (x, y) in enumerate(zip(a, b)):
+                same(x, y, f"{where}{i}.")
+        else:
+            assert a == b
+
+    same({k: v for k, v in payload.items() if k != "undefined"}, data, "")
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(1, 5000), st.floats(0.01, 100))
+def test_B_is_zero_on_identical_chunks_at_any_subset_and_scale(max_points, k):
+    a, b = _dense_wall(range(0, 6)), _dense_wall(range(3, 9))
+    sims = [(k, np.eye(3), np.zeros(3)), (k, np.eye(3), np.zeros(3))]
+    assert geometry_consistency([a, b], sims, max_points=max_points)["B_all"] == 0.0

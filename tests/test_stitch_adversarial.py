@@ -112,7 +112,7 @@ def _wild(out: ChunkOutput, frames, rng) -> ChunkOutput:
     return ChunkOutput(out.frames, out.depth, out.intrinsics, cam, pts.astype(np.float32), out.conf, out.rgb)
 
 
-def test_pure_rotation(walk):
+def test_pure_rotation():
     seq = synthetic_sequence(60, (24, 32), seed=2, motion="rotate")
     outs, _ = simulate_chunk_outputs(seq, plan_chunks(60, 20, 10), seed=1, noise=NOISE)
     errs, flagged = {}, {}

@@ -44,7 +44,6 @@ from maskattn.errors import MaskAttnError
 from maskattn.recon.correspond import (MIN_POINTS, NOISE_FACTOR, conditioning, correspondences, index_of,
                                        robust_weights)
 from maskattn.recon.sim3 import apply_sim3, apply_to_poses, identity, umeyama
-from maskattn.recon.types import ChunkOutput
 
 __all__ = ["stitch", "StitchResult", "Transition", "METHODS", "robust_weights", "StitchWarning", "correspondences"]
 
