@@ -285,7 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ρ's ε = 0.05: absolute (the paper) or × the chunk's median depth")
     s.add_argument("--static-from", default="footprint", choices=("footprint", "instantaneous"),
                    help="the evaluation mask that defines static pixels for B_static / D_static")
-    s.add_argument("--show", type=int, nargs="+", metavar="FRAME", help="frames of reprojection.png (default: 3 spread)")
+    s.add_argument("--show", type=int, nargs="+", metavar="FRAME", help="frames of reprojection.png (none given: 3 spread over the run)")
     s.set_defaults(func=cmd_eval)
 
     s = sub.add_parser("compare", help="several evaluated runs side by side (markdown + JSON + PNG)")
