@@ -245,3 +245,14 @@ def test_graph_keeps_the_scale_from_a_true_start(walk):
     # a per-edge scale error of ≲ 0.1 %, a random walk of √19 edges ≲ 1 %
     assert drift < 0.01, drift
     assert report["residual_after"] <= report["residual_before"]
+
+
+def test_graph_leaves_an_exact_start_where_it_is(walk):
+    """Noise-free chunks started from their true Sim(3)s: the optimum already; the refinement must not move
+    (beyond what the chunks' float32 point maps resolve, ~1e-7 relative)."""
+    outs, truth = simulate_chunk_outputs(walk, plan_chunks(120, 20, 10), seed=11, scale_range=(0.3, 3.0))
+    true_sims = [compose(truth[0], invert(tr)) for tr in truth]
+    sims, report = refine_pose_graph(outs, true_sims)
+    for (s, R, t), (s0, R0, t0) in zip(sims, true_sims):
+        assert abs(s / s0 - 1) < 1e-6 and np.abs(R - R0).max() < 1e-6 and np.abs(t - t0).max() < 1e-5 * max(1, s0)
+    assert report["residual_before"] < 1e-6 and report["residual_after"] <= report["residual_before"] + 1e-12
