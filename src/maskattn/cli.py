@@ -213,7 +213,8 @@ def _provenance_table(runs: dict) -> str:
     for name, m in runs.items():
         p, st = m.get("provenance") or {}, m.get("stitch") or {}
         net = {True: "network", False: "simulator", None: "?"}[p.get("is_network")]
-        model = str(p.get("reconstructor")) + (f" ({p['checkpoint']})" if p.get("checkpoint") else "")
+        ckpt = p.get("checkpoint") or (p.get("reconstructor_identity") or {}).get("checkpoint")
+        model = str(p.get("reconstructor")) + (f" ({ckpt})" if ckpt else "")
         vals = (model, net, p.get("variant"), p.get("stitcher"), f"{p.get('chunk')}/{p.get('overlap')}/{p.get('stride')}",
                 ", ".join(map(str, st.get("flagged") or [])) or "none",
                 ", ".join(f"{k}→{v}" for k, v in (st.get("fallbacks") or {}).items()) or "none")

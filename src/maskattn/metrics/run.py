@@ -75,6 +75,21 @@ def provenance(summary: dict, run) -> dict:
     return p
 
 
+def _reconstructor_identity(run: Path):
+    """The reconstructor identity (class, checkpoint, parameters) saved with chunk 0, where chunk files carry
+    their provenance (``maskattn.recon.export.read_chunk_provenance``); None otherwise."""
+    from maskattn.recon import export
+
+    reader = getattr(export, "read_chunk_provenance", None)
+    if reader is None:
+        return None
+    try:
+        record = reader(run / "chunks" / "chunk_000.safetensors")
+    except MaskAttnError:
+        return None
+    return None if not record else record.get("reconstructor")
+
+
 def stitch_flags(summary: dict) -> dict:
     st = summary.get("stitch") or {}
     trans = st.get("transitions") or []
@@ -156,6 +171,9 @@ def evaluate_run(run, *, instantaneous=None, footprint=None, gt_poses=None, synt
     if not undefined:
         m.pop("undefined")
     m["provenance"] = provenance(summary, run)
+    identity = _reconstructor_identity(run)
+    if identity is not None:
+        m["provenance"]["reconstructor_identity"] = identity
     m["stitch"] = stitch_flags(summary)
     if write:
         _picture(run, m, outputs, frames, cam, fused, dist, tau, show_frames)
