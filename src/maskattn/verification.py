@@ -134,7 +134,6 @@ def verify(model: torch.nn.Module, inputs, masks, *, call=None, seeds: int = 2, 
             finally:
                 for h in hooks:
                     h.remove()
-            keymasks = [e.keymask for e in session._cache.values() if e.keymask is not None]
         plain_base = run(model, inputs)
         plain = [run(model, p) for p in perturbed]
     P, grid = session.patch_size, session.grid
