@@ -18,6 +18,9 @@ $(STAMP): pyproject.toml Makefile
 	$(PY) -m pip install -q --no-deps uniception==0.1.7
 	# DINOv2's own model code (PyPI), so UniCeption's DINOv2 encoder can be built offline in the tests.
 	$(PY) -m pip install -q --no-deps dinov2==0.0.1.dev2
+	# Depth Anything 3 (PyPI; its declared deps pull xformers / a CUDA torch): bare, plus what its model code imports.
+	$(PY) -m pip install -q --no-deps depth-anything-3==0.1.1
+	$(PY) -m pip install -q addict==2.4.0 omegaconf==2.3.1 antlr4-python3-runtime==4.9.3 hydra-core==1.3.8
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -424,6 +424,35 @@ class _Help(argparse.RawDescriptionHelpFormatter):
         return text
 
 
+def cmd_verify(args) -> int:
+    import torch
+
+    from maskattn import verify
+    from maskattn.testing.families import build
+
+    if args.model == "standin":
+        from maskattn.testing import TinyReconstructor
+
+        model, run, P = TinyReconstructor(seed=args.seed), (lambda m, x: m(x)), 14
+    else:
+        fam = build(args.model, seed=args.seed)  # MaskAttnError saying how to make the code importable
+        model, run, P = fam.model, fam.run, fam.patch_size
+    H, W = args.size
+    if H % P or W % P:
+        raise MaskAttnError(f"--size multiples of the patch size {P}", got=f"{H} {W}")
+    g = torch.Generator().manual_seed(args.seed)
+    images = torch.rand(1, args.frames, 3, H, W, generator=g)
+    masks = torch.zeros(1, args.frames, H, W, dtype=torch.bool)
+    for s in range(0, args.frames, 2):  # a dynamic patch block in every other frame; the odd frames stay static
+        y, x = int(torch.randint(0, H // P, (1,), generator=g)), int(torch.randint(0, W // P, (1,), generator=g))
+        masks[0, s, y * P:(y + 1) * P, x * P:min(W, (x + 2) * P)] = True
+    report = verify(model, images, masks, call=run, seeds=args.seeds)
+    print(report.summary)
+    print()
+    print(report)
+    return 0 if report.attention_exact and report.tokens_exact else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="maskattn", description=__doc__, formatter_class=_Help)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -535,13 +564,23 @@ def build_parser() -> argparse.ArgumentParser:
                    help="GLB in the run's OpenCV frame (default: the first camera's, y-up for glTF viewers)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing --colmap folder")
     s.set_defaults(func=cmd_export)
+
+    s = cmd("verify", "certify masking on a family's random-weight build: zero weight on masked keys, static "
+                      "tokens and outputs bit-identical (exit 1 if attention or tokens are not exact)")
+    s.add_argument("--model", required=True, choices=["standin", "vggt", "pi3", "da3", "mapanything"],
+                   help="the family to build small with random weights (GitHub-only code: see the README)")
+    s.add_argument("--frames", type=int, default=3, help="views per forward")
+    s.add_argument("--size", type=int, nargs=2, default=[56, 70], metavar=("H", "W"), help="image size")
+    s.add_argument("--seeds", type=int, default=2, help="noise draws for the masked pixels")
+    s.add_argument("--seed", type=int, default=0, help="weights and inputs")
+    s.set_defaults(func=cmd_verify)
     return p
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        args.func(args)
+        rc = args.func(args)
     except MaskAttnError as err:
         print(f"maskattn {args.command}: {err}", file=sys.stderr)
         return 2
@@ -550,7 +589,7 @@ def main(argv=None) -> int:
                                                                fix="check the path, its permissions and free space")),
               file=sys.stderr)
         return 2
-    return 0
+    return rc or 0
 
 
 if __name__ == "__main__":  # pragma: no cover
