@@ -54,7 +54,7 @@ def sdpa_case(B, H, N, D, f, prefix=0, S=1, seed=0):
     kept_idx = (~keymask[0]).nonzero().squeeze(1)
     x = torch.zeros(1)
     R = 10  # calls per round; a block is opened once per round (its set-up, ~0.1 ms, is spread over R calls)
-    sdpa = torch._C._nn.scaled_dot_product_attention  # the builtin, whatever maskattn's fast door does
+    sdpa = torch._C._nn.scaled_dot_product_attention  # the builtin itself
 
     def repeat(fn):
         def run():

@@ -286,9 +286,13 @@ def test_mapanything_target_size_uses_its_own_keys(wh, expected):
     assert fixed_mapping_size([(H, W)]) == expected
 
 
-def test_mapanything_target_size_matches_upstream_where_importable():
+def test_mapanything_target_size_matches_upstream_where_importable(monkeypatch):
+    import os
+
+    if os.environ.get("MASKATTN_MAPANYTHING_PATH"):
+        monkeypatch.syspath_prepend(os.environ["MASKATTN_MAPANYTHING_PATH"])
     image = pytest.importorskip("mapanything.utils.image", reason="MapAnything's code is not importable "
-                                "(set MASKATTN_MAPANYTHING_PATH / PYTHONPATH to a checkout)")
+                                "(set MASKATTN_MAPANYTHING_PATH to a checkout)")
     from maskattn.masking.adapters.mapanything import fixed_mapping_size
 
     for aspect in np.linspace(0.3, 3.5, 6401):

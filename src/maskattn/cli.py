@@ -547,7 +547,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_compare)
 
     s = cmd("view", "a run as a rerun recording (.rrd): clouds, cameras, images, depth, masks")
-    s.add_argument("run")
+    s.add_argument("run", help="a run folder written by `maskattn reconstruct`")
     s.add_argument("--rrd", required=True, help="write the recording here")
     s.add_argument("--spawn", action="store_true", help="then open it in the rerun viewer, where there is a display")
     s.add_argument("--gt", help="ground-truth TUM trajectory of the whole video")
@@ -556,7 +556,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_view)
 
     s = cmd("export", "a run as a GLB (cloud + camera frustums) and / or a COLMAP text model")
-    s.add_argument("run")
+    s.add_argument("run", help="a run folder written by `maskattn reconstruct`")
     s.add_argument("--glb", help="write a binary glTF here")
     s.add_argument("--colmap", help="write a COLMAP model here (images/ and sparse/0/*.txt)")
     s.add_argument("--max-points", type=int, default=1000000, help="COLMAP points3D: subsample to at most this many")

@@ -16,13 +16,12 @@ Example::
     >>> reset(); start()
     >>> grid = torch.zeros(2, 8, 3, 4)                    # a patch embedding's output: 2 frames of 3×4
     >>> seed(grid, 3, 4)
-    >>> tokens = grid.flatten(2).transpose(1, 2)          # (2, 12, 8)
-    >>> follow(torch.Tensor.flatten, (grid, 2), {}, grid.flatten(2))
-    >>> follow(torch.Tensor.transpose, (grid.flatten(2), 1, 2), {}, tokens)
-    >>> x = torch.cat([torch.zeros(2, 1, 8), tokens], dim=1)
-    >>> follow(torch.cat, ([torch.zeros(2, 1, 8), tokens], 1), {}, x)
-    >>> span_of(x)
-    Span(dim=1, start=1, period=13, count=1, h=3, w=4)
+    >>> flat = grid.flatten(2); follow(torch.Tensor.flatten, (grid, 2), {}, flat)
+    >>> tokens = flat.transpose(1, 2); follow(torch.Tensor.transpose, (flat, 1, 2), {}, tokens)   # (2, 12, 8)
+    >>> cls = torch.zeros(2, 1, 8)
+    >>> x = torch.cat([cls, tokens], dim=1); follow(torch.cat, ([cls, tokens], 1), {}, x)
+    >>> span_of(x)                                        # the patches of each row start after the cls token
+    Span(dim=1, start=1, period=12, count=1, h=3, w=4)
     >>> reset()
 """
 
