@@ -299,10 +299,23 @@ def _private_hub(dinov2: str):
     os.symlink(os.path.abspath(dinov2), os.path.join(hub, "facebookresearch_dinov2_main"))
     saved = torch.hub._hub_dir  # None unless someone called set_dir; get_dir() then reads $TORCH_HOME
     torch.hub.set_dir(hub)
+    # A `dinov2` imported from elsewhere (the PyPI package has no `dinov2.hub`) would shadow the checkout's
+    # while hubconf imports it: set such modules aside for the build and put them back afterwards.
+    root = os.path.realpath(dinov2)
+    foreign = {name: mod for name, mod in sys.modules.items()
+               if (name == "dinov2" or name.startswith("dinov2."))
+               and not os.path.realpath(getattr(mod, "__file__", None) or root).startswith(root)}
+    for name in foreign:
+        del sys.modules[name]
     try:
         yield
     finally:
         torch.hub._hub_dir = saved
+        for name in [n for n in sys.modules if n == "dinov2" or n.startswith("dinov2.")]:
+            if name in foreign or not foreign:
+                continue
+            del sys.modules[name]  # the checkout's copies go; the model keeps its own references
+        sys.modules.update(foreign)
 
 
 _MAPANYTHING_OVERRIDES = (
