@@ -126,6 +126,27 @@ def bench_standin(repeats):
     return {"frames": 16, "patches": "16x16", "dim": 384, "heads": 6, "masked": round(float(tok.float().mean()), 3), **res}
 
 
+def bench_heads(repeats):
+    """heads=True against heads=False on the stand-in with a pooled pose head and a convolutional dense head."""
+    torch.manual_seed(0)
+    model = TinyReconstructor(patch_size=14, dim=384, heads=6, depth=2, pose_head="pooled", dense_head="conv")
+    images = torch.rand(1, 16, 3, 224, 224)
+    g = torch.Generator().manual_seed(1)
+    tok = torch.rand(1, 16, 16, 16, generator=g) < 0.17
+    masks = tok.repeat_interleave(14, 2).repeat_interleave(14, 3)
+
+    def masked(heads):
+        def run():
+            with torch.no_grad(), mask_dynamic(model, masks, heads=heads):
+                model(images)
+        return run
+
+    res = interleaved({"heads=False": masked(False), "heads=True": masked(True)}, repeats=repeats)
+    for r in res.values():
+        r.pop("times", None)
+    return {"frames": 16, "masked": round(float(tok.float().mean()), 3), **res}
+
+
 def bench_hooks(repeats):
     """Per-call machinery cost on a tiny attention (2 rows × 6 keys): masked module − plain module, minus what the
     masked SDPA kernel itself costs more than the unmasked one (raw masked − raw SDPA). Both modules are timed in
@@ -191,7 +212,7 @@ def bench_memory(N=16384, H=1, D=64):
 def main(quick: bool = False) -> dict:
     repeats = 5 if quick else 15
     out = {"machine": machine(), "sdpa": bench_sdpa(repeats), "standin": bench_standin(max(3, repeats // 3)),
-           "hooks": bench_hooks(repeats), "memory": bench_memory()}
+           "hooks": bench_hooks(repeats), "heads": bench_heads(repeats), "memory": bench_memory()}
     return out
 
 

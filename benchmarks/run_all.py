@@ -42,6 +42,10 @@ def table(att: dict, pipe: dict) -> str:
               "| unmasked s | bias | compact | auto |", "|---|---|---|---|",
               f"| {st['unmasked']['median_s']:.3f} | {st['bias']['ratio']:.3f}× | {st['compact']['ratio']:.3f}× | "
               f"{st['auto']['ratio']:.3f}× |"]
+    hd = att["heads"]
+    lines += ["", f"### heads=True on the stand-in (pooled pose head, convolutional dense head; {hd['frames']} frames, "
+              f"{hd['masked']:.2f} of tokens masked)", "", "| heads=False s | heads=True ÷ heads=False |", "|---|---|",
+              f"| {hd['heads=False']['median_s']:.3f} | {hd['heads=True']['ratio']:.3f}× |"]
     h, mem = att["hooks"], att["memory"]
     bias_vs_raw = max(r["bias_vs_raw"] for r in att["sdpa"])
     noise = max(abs(r["unmasked SDPA again"]["ratio"] - 1) for r in att["sdpa"])

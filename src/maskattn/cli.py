@@ -267,7 +267,7 @@ def cmd_reconstruct(args) -> None:
     if args.model == "simulated":
         recon, gt = _simulated(args, src)
     elif args.model == "standin":
-        recon = StandinReconstructor()
+        recon = StandinReconstructor(heads=args.heads)
     else:
         try:
             from mapanything.models import MapAnything
@@ -276,7 +276,8 @@ def cmd_reconstruct(args) -> None:
                                 fix="install MapAnything from its repository and its weights; see README") from err
         from maskattn.recon.reconstructors import MapAnythingReconstructor
 
-        recon = MapAnythingReconstructor(MapAnything.from_pretrained(args.checkpoint).eval(), checkpoint=args.checkpoint)
+        recon = MapAnythingReconstructor(MapAnything.from_pretrained(args.checkpoint).eval(), checkpoint=args.checkpoint,
+                                         heads=args.heads)
     if args.gt:
         from maskattn.recon.export import read_tum
 
@@ -500,6 +501,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="mapanything: the real model; simulated: the chunk simulator on a `maskattn synth` folder (not a "
                    "model); standin: the random-weight stand-in network")
     s.add_argument("--checkpoint", default="facebook/map-anything", help="MapAnything checkpoint (model=mapanything)")
+    s.add_argument("--heads", action="store_true",
+                   help="also keep dynamic tokens out of the prediction heads (mask_dynamic(heads=True)): pooled poses "
+                   "and per-pixel outputs at static pixels see static content only; off = the paper's method "
+                   "(network models, gating variants)")
     s.add_argument("--synthetic", help="the `maskattn synth` folder (model=simulated; default: the frames' parent)")
     s.add_argument("--chunk", type=int, default=180, help="frames per chunk (after --stride)")
     s.add_argument("--overlap", type=int, default=90, help="frames each chunk shares with the previous one (>= 3)")

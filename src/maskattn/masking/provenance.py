@@ -21,7 +21,7 @@ Example::
     >>> cls = torch.zeros(2, 1, 8)
     >>> x = torch.cat([cls, tokens], dim=1); follow(torch.cat, ([cls, tokens], 1), {}, x)
     >>> span_of(x)                                        # the patches of each row start after the cls token
-    Span(dim=1, start=1, period=12, count=1, h=3, w=4)
+    Span(dim=1, start=1, period=0, count=1, h=3, w=4, order='current')
     >>> reset()
 """
 
@@ -57,6 +57,7 @@ class Span:
     count: int
     h: int
     w: int
+    order: str = "current"  # "input": rows in the order the model was given its views, even while it runs them reordered
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,7 @@ class Grid:
     dim: int
     h: int
     w: int
+    order: str = "current"
 
 
 def start() -> None:
@@ -94,6 +96,8 @@ def seed(t: torch.Tensor, h: int, w: int) -> None:
 
 
 def _put(t, span) -> None:
+    if isinstance(span, Span) and span.count == 1 and span.period:
+        span = replace(span, period=0)  # one frame per row: the period means nothing, and must not tell equal spans apart
     table = _table()
     if len(table) > 4096:  # drop the entries of tensors already freed
         for key in [k for k, (ref, _) in table.items() if ref() is None]:
@@ -187,19 +191,25 @@ def _carry(name, args, kwargs, a: torch.Tensor, s, o: torch.Tensor):
 
 
 def _getitem(args, s, ins, outs):
-    if not isinstance(s, Span):
+    if not isinstance(s, Span) or len(outs) != len(ins):
         return None
     idx = args[1] if len(args) > 1 else None
     idx = idx if isinstance(idx, tuple) else (idx,)
-    if any(not isinstance(i, slice) for i in idx) or len(idx) <= s.dim:
+    if idx.count(Ellipsis) == 1:  # x[..., a:b, :]: expand to one slice per axis
+        i = idx.index(Ellipsis)
+        idx = idx[:i] + (slice(None),) * (len(ins) - len(idx) + 1) + idx[i + 1:]
+    idx = idx + (slice(None),) * (len(ins) - len(idx))
+    if len(idx) != len(ins) or any(not isinstance(i, slice) for i in idx):
         return None
-    if any(i != slice(None) for i in idx[:s.dim]) or any(i != slice(None) for i in idx[s.dim + 1:]):
-        return None
+    if any(i != slice(None) for i in idx[:s.dim]):
+        return None  # rows selected: not followed
+    if any(i.step not in (None, 1) for i in idx[s.dim + 1:]):
+        return None  # channel axes may be sliced (the tokens stay), but not strided
     a, b, step = idx[s.dim].indices(ins[s.dim])
     last = s.start + (s.count - 1) * s.period + s.h * s.w
-    if step != 1 or s.start < a or last > b or len(outs) != len(ins):
+    if step != 1 or s.start < a or last > b:
         return None
-    return replace(s, start=s.start - a, period=s.period if s.count > 1 else outs[s.dim])
+    return replace(s, start=s.start - a)
 
 
 def _permute(name, args, kwargs, s, ndim, outs):
@@ -226,9 +236,12 @@ def _reshape(s, ins, outs):
     if isinstance(s, Grid):
         d = s.dim
         if outs[:d] == ins[:d] and len(outs) > d and outs[d] == s.h * s.w and outs[d + 1:] == ins[d + 2:]:
-            return Span(d, 0, s.h * s.w, 1, s.h, s.w)
+            return Span(d, 0, 0, 1, s.h, s.w, s.order)
         return None
     d = s.dim
+    if s.count == 1 and s.start == 0 and ins[d] == s.h * s.w and outs[:d] == ins[:d] and \
+            tuple(outs[d:d + 2]) == (s.h, s.w) and outs[d + 2:] == ins[d + 1:]:
+        return Grid(d, s.h, s.w, s.order)  # patch tokens laid back out as their h × w grid
     rows_in, n_in, ch_in = math.prod(ins[:d]), ins[d], math.prod(ins[d + 1:])
     for d2 in range(len(outs)):
         rows_out, n_out, ch_out = math.prod(outs[:d2]), outs[d2], math.prod(outs[d2 + 1:])

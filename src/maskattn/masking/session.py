@@ -36,6 +36,7 @@ import torch
 
 from maskattn.errors import LayoutError, MaskAttnError, UnmaskableAttentionError
 from maskattn.masking import backends, doors, hooks, images, provenance, state, watch
+from maskattn.masking import heads as heads_door
 from maskattn.masking.adapters import Site, plan_for
 from maskattn.masking.keymask import FULL_FRAME_POLICIES, KeyMask, build
 from maskattn.masking.layout import SpanLayout, TokenLayout
@@ -84,7 +85,8 @@ class MaskSession:
 
     def __init__(self, model: torch.nn.Module, masks, *, patch_size: int | None = None,
                  layout: TokenLayout | Mapping[str, TokenLayout] | None = None, backend: str = "auto",
-                 skip: Iterable[str] = (), full_frame: str = "unmask", audit: bool = False):
+                 skip: Iterable[str] = (), full_frame: str = "unmask", audit: bool = False,
+                 heads: bool | Iterable[str] = False):
         if not isinstance(model, torch.nn.Module):
             raise MaskAttnError("a torch.nn.Module", got=type(model).__name__)
         _refuse_compiled(model)
@@ -134,7 +136,9 @@ class MaskSession:
         self._tls = threading.local()
         self._attached: list = []
         self._entered = False
-        self._tracks = any(s.layout is None for s in self.sites)
+        self.heads = self._resolve_heads(heads)
+        self.stats_heads: dict = {}
+        self._tracks = bool(self.heads) or any(s.layout is None for s in self.sites)
         self.view_order = "not checked"
 
     # ---- set-up -------------------------------------------------------------------------------
@@ -156,6 +160,26 @@ class MaskSession:
             for key, value in layout.items():
                 if key == s.role or fnmatch.fnmatchcase(s.name, key):
                     s.layout = value
+
+    def _resolve_heads(self, heads) -> dict:
+        """{id(module): name} of the prediction heads whose patch-token inputs are neutralised (``heads=``)."""
+        if heads is False or heads is None:
+            return {}
+        if heads is True:
+            named = dict(self.plan.heads)
+            if not named:
+                raise MaskAttnError("heads=True for a model whose adapter names its prediction heads",
+                                    got=f"the {self.plan.adapter} adapter names none for {type(self.model).__name__}",
+                                    fix="pass heads=['depth_head', 'pose_head*', ...] (module-name patterns)")
+            return {id(m): n for n, m in named.items()}
+        if isinstance(heads, str) or not all(isinstance(p, str) for p in heads):
+            raise MaskAttnError("heads= True, False or a list of module-name patterns", got=repr(heads))
+        patterns = list(heads)
+        found = {id(m): n for n, m in self.model.named_modules() if n and any(fnmatch.fnmatchcase(n, p) for p in patterns)}
+        if not found:
+            raise MaskAttnError(f"heads={patterns} to match modules of {type(self.model).__name__}", got="no module",
+                                fix="use names as model.named_modules() gives them")
+        return found
 
     def _set_grid(self, P: int) -> None:
         grid = pixel_to_token(self.pixels, P)  # (B, S, h, w); checks H % P, W % P
@@ -181,6 +205,7 @@ class MaskSession:
             modules.update({i: m for i, (_, m) in self._convs.items()})
             modules.update({id(m): m for m, _ in self.plan.input_hooks})
             modules.update({id(m): m for m in self.plan.entries})
+            modules.update({i: m for m in self.model.modules() if (i := id(m)) in self.heads})
             for module in modules.values():
                 hooks.attach(module)
                 self._attached.append(module)
@@ -226,6 +251,10 @@ class MaskSession:
         for m, fn in self.plan.input_hooks:
             if m is module:
                 fn(args, kwargs, self)
+        head = self.heads.get(id(module))
+        if head is not None:
+            self._check_tokenized_for(head)
+            return heads_door.neutralise(self, head, args, kwargs)
         site = self._by_module.get(id(module))
         if site is None:
             return None
@@ -334,12 +363,19 @@ class MaskSession:
         self._cache.clear()
         self.view_order = f"followed the model's reordering ({where})"
 
+    def tokens_in_input_order(self) -> torch.Tensor:
+        """The token masks (B, S, h·w) in the order the model was given its views (``tokens`` follows its reordering)."""
+        return self._tokens_in_input_order if self._view_order is not None else self.tokens
+
     def _restore_view_order(self) -> None:
         if self._view_order is not None:
             self.tokens, self._view_order = self._tokens_in_input_order, None
             self._cache.clear()
 
     # ---- key masks ----------------------------------------------------------------------------
+    def _check_tokenized_for(self, name: str) -> None:
+        self._check_tokenized(Site(name, self.model, "pass"))
+
     def _check_tokenized(self, site: Site) -> None:
         if self.tokens is None or (self._require_consumer and getattr(self._tls, "consumer", None) is None
                                    and self.patch_size != 1):
@@ -528,6 +564,9 @@ class MaskSession:
                 lay, masked = "; ".join(r["layouts"]), f"{100 * r['masked_fraction']:6.1f}%"
             lines.append(f"{r['name']:{width}} {r['role']:7} {r['found']:9} {r['door']:16} {r['calls']:5d} {masked:>7}  {lay}")
         lines.append(f"patch size {self.patch_size} ({self.patch_source}); view order {self.view_order}")
+        if self.heads:
+            lines.append("heads=True: dynamic patch tokens replaced by their frame's static mean before "
+                         + ", ".join(f"{n} ({self.stats_heads.get(n, 0)} inputs)" for n in self.heads.values()))
         return "\n".join(lines)
 
 
@@ -560,7 +599,8 @@ def _refuse_compiled(model) -> None:
 
 def mask_dynamic(model: torch.nn.Module, masks, *, patch_size: int | None = None,
                  layout: TokenLayout | Mapping[str, TokenLayout] | None = None, backend: str = "auto",
-                 skip: Iterable[str] = (), full_frame: str = "unmask", audit: bool = False) -> MaskSession:
+                 skip: Iterable[str] = (), full_frame: str = "unmask", audit: bool = False,
+                 heads: bool | Iterable[str] = False) -> MaskSession:
     """Mask dynamic image tokens out of every attention call of ``model`` inside a ``with`` block.
 
     ``masks`` — bool (or 0/1, 0/255) tensor/array (S, H, W) or (B, S, H, W), True = dynamic, at the
@@ -571,7 +611,10 @@ def mask_dynamic(model: torch.nn.Module, masks, *, patch_size: int | None = None
     ``"auto"``. ``skip`` — module-name patterns to leave unmasked on purpose. ``full_frame`` — what to do
     where a row would have every key masked: ``"unmask"`` (leave that row's keys unmasked in that
     layer, warn) or ``"raise"``. ``audit`` — recompute attention weights to record the largest weight on
-    a masked key (slow; for proofs; see also ``maskattn.verify``).
+    a masked key (slow; for proofs; see also ``maskattn.verify``). ``heads`` — ``True`` (the heads the
+    adapter names) or module-name patterns: before those modules run, dynamic patch tokens in their inputs
+    are replaced by their frame's static mean, so pooled and convolutional outputs at static pixels see
+    static content only (``maskattn.masking.heads``); ``False`` is the paper's method.
 
     Example::
 
@@ -585,4 +628,4 @@ def mask_dynamic(model: torch.nn.Module, masks, *, patch_size: int | None = None
         0.0
     """
     return MaskSession(model, masks, patch_size=patch_size, layout=layout, backend=backend, skip=skip,
-                       full_frame=full_frame, audit=audit)
+                       full_frame=full_frame, audit=audit, heads=heads)

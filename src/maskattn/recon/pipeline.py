@@ -171,7 +171,8 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
     export.write_ply(out_dir / "fused.ply", fusion.points(), fusion.colors())
     export.write_tum(out_dir / "trajectory.txt", stitched.cam2world, stitched.frames / fps)
     export.write_poses(out_dir / "trajectory.safetensors", stitched.cam2world, stitched.frames)
-    summary = {"variant": variant, "suppression": suppression, "reconstructor": getattr(reconstructor, "name", "custom"),
+    summary = {"variant": variant, "suppression": suppression, "heads": bool(getattr(reconstructor, "heads", False)),
+               "reconstructor": getattr(reconstructor, "name", "custom"),
                "is_network": bool(getattr(reconstructor, "is_network", True)), "chunk": chunk, "overlap": overlap,
                "stride": stride, "num_frames": n, "num_chunks": len(chunks), "fps": fps,
                "chunks": [c.tolist() for c in chunks], "fused_points": len(fusion), "points_in": fusion.points_in,

@@ -68,10 +68,11 @@ class StandinReconstructor:
     is_network = True
     name = "standin"
 
-    def __init__(self, model=None):
+    def __init__(self, model=None, heads: bool = False):
         from maskattn.testing import TinyReconstructor
 
         self.model = TinyReconstructor() if model is None else model
+        self.heads = heads  # mask_dynamic(heads=...): recorded in every saved chunk
 
     def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
         from maskattn import mask_dynamic
@@ -86,7 +87,7 @@ class StandinReconstructor:
         with torch.no_grad():
             if suppression == "gating":
                 small = replay(masks, [Resize((h, w), "area")])
-                with mask_dynamic(self.model, torch.from_numpy(small)[None]):
+                with mask_dynamic(self.model, torch.from_numpy(small)[None], heads=self.heads):
                     out = self.model(x)
             else:
                 out = self.model(x)
@@ -138,9 +139,11 @@ class MapAnythingReconstructor:
     is_network = True
     name = "mapanything"
 
-    def __init__(self, model, resolution_set: int = 518, checkpoint: str | None = None, **infer_kwargs):
+    def __init__(self, model, resolution_set: int = 518, checkpoint: str | None = None, heads: bool = False,
+                 **infer_kwargs):
         self.model, self.resolution_set, self.infer_kwargs = model, resolution_set, infer_kwargs
         self.checkpoint = checkpoint  # recorded in every saved chunk, so resume never mixes checkpoints
+        self.heads = heads  # mask_dynamic(heads=...) for the gating variants; recorded in every saved chunk
 
     def provenance(self) -> dict:
         return {"model": f"{type(self.model).__module__}.{type(self.model).__qualname__}"}
@@ -173,7 +176,7 @@ class MapAnythingReconstructor:
         _check(images, masks, suppression)
         views = self._views(suppress(images, masks, suppression))
         if suppression == "gating":
-            with mask_dynamic(self.model, torch.from_numpy(mapanything_masks(masks, self.resolution_set))):
+            with mask_dynamic(self.model, torch.from_numpy(mapanything_masks(masks, self.resolution_set)), heads=self.heads):
                 preds = self.model.infer(views, **self.infer_kwargs)
         else:
             preds = self.model.infer(views, **self.infer_kwargs)

@@ -73,6 +73,30 @@ class _Block(nn.Module):
         return x + self.mlp(self.norm2(x))
 
 
+class PooledPoseHead(nn.Module):
+    """A pose from the average of a frame's patch tokens (as π³'s and MapAnything's pose heads pool): (B·S, hw, C) → (B·S, 7)."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.proj = nn.Linear(dim, 7)
+
+    def forward(self, patches: torch.Tensor) -> torch.Tensor:
+        return self.proj(patches.mean(dim=1))
+
+
+class ConvDenseHead(nn.Module):
+    """Per-pixel output from a 3×3 convolution over the token grid (as DPT heads mix neighbouring tokens)."""
+
+    def __init__(self, dim: int, patch_size: int):
+        super().__init__()
+        self.conv = nn.Conv2d(dim, patch_size * patch_size, kernel_size=3, padding=1)
+        self.patch_size = patch_size
+
+    def forward(self, patches: torch.Tensor, h: int, w: int) -> torch.Tensor:  # (B·S, hw, C) → (B·S, h·P, w·P)
+        grid = rearrange(patches, "n (h w) c -> n c h w", h=h, w=w)
+        return rearrange(self.conv(grid), "n (p q) h w -> n (h p) (w q)", p=self.patch_size)
+
+
 def _sincos_2d(h: int, w: int, dim: int) -> torch.Tensor:
     """Fixed 2-D sin/cos position embedding (h·w, dim): works at any grid size, no interpolation."""
     quarter = dim // 4
@@ -100,17 +124,25 @@ class TinyReconstructor(nn.Module):
     Keywords: ``patch_size`` (14), ``dim`` (64), ``depth`` (2 frame + global pairs), ``heads`` (4),
     ``n_special`` (5, like VGGT's camera + 4 registers), ``special`` ("prefix" or "suffix" per frame),
     ``global_tokens`` (0; appended once at the end of every global sequence, absent from frame layers),
-    ``cross_attention`` (True), ``n_queries`` (8), ``attention`` ("sdpa" or "manual"), ``seed`` (0).
+    ``cross_attention`` (True), ``n_queries`` (8), ``attention`` ("sdpa" or "manual"), ``seed`` (0),
+    ``pose_head`` ("token": from the first special token; "pooled": from the mean of the frame's patch tokens,
+    like π³'s and MapAnything's pose heads), ``dense_head`` ("linear": per patch; "conv": a 3×3 convolution
+    over the token grid, like a DPT head) — the pooled and convolutional heads read dynamic tokens' features
+    into static outputs unless ``mask_dynamic(..., heads=True)``.
     """
 
     def __init__(self, *, patch_size: int = 14, dim: int = 64, depth: int = 2, heads: int = 4,
                  n_special: int = 5, special: str = "prefix", global_tokens: int = 0,
-                 cross_attention: bool = True, n_queries: int = 8, attention: str = "sdpa", seed: int = 0):
+                 cross_attention: bool = True, n_queries: int = 8, attention: str = "sdpa", seed: int = 0,
+                 pose_head: str = "token", dense_head: str = "linear"):
         super().__init__()
         if special not in ("prefix", "suffix"):
             raise MaskAttnError('special="prefix" or "suffix"', got=repr(special))
         if attention not in ("sdpa", "manual"):
             raise MaskAttnError('attention="sdpa" or "manual"', got=repr(attention))
+        if pose_head not in ("token", "pooled") or dense_head not in ("linear", "conv"):
+            raise MaskAttnError('pose_head "token" or "pooled", dense_head "linear" or "conv"',
+                                got=f"{pose_head!r}, {dense_head!r}")
         if n_special < 1:
             raise MaskAttnError("n_special >= 1 (the first special token carries the pose)", got=str(n_special))
         self.patch_size, self.dim, self.n_special, self.special = patch_size, dim, n_special, special
@@ -126,8 +158,9 @@ class TinyReconstructor(nn.Module):
             self.cross = _Block(dim, heads, attention, cross=True) if cross_attention else None
             self.queries = nn.Parameter(torch.randn(n_queries, dim, generator=gen) * 0.5) if cross_attention else None
             self.norm = nn.LayerNorm(dim)
-            self.pose_head = nn.Linear(dim, 7)
-            self.depth_head = nn.Linear(dim, patch_size * patch_size)
+            self.pose_head = nn.Linear(dim, 7) if pose_head == "token" else PooledPoseHead(dim)
+            self.depth_head = nn.Linear(dim, patch_size * patch_size) if dense_head == "linear" else ConvDenseHead(dim, patch_size)
+        self.pooled_pose, self.conv_dense = pose_head == "pooled", dense_head == "conv"
         self.eval()
 
     def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -161,9 +194,12 @@ class TinyReconstructor(nn.Module):
         patches = x[:, k:] if self.special == "prefix" else x[:, : T - k]
         out["patch_tokens"] = rearrange(patches, "(b s) (h w) c -> b s h w c", b=B, h=h)
         out["special_tokens"] = spec_out.reshape(B, S, k, self.dim)
-        pose = self.pose_head(spec_out[:, 0]).reshape(B, S, 7)
+        pose = (self.pose_head(patches) if self.pooled_pose else self.pose_head(spec_out[:, 0])).reshape(B, S, 7)
         out["pose"] = torch.cat([pose[..., :3], F.normalize(pose[..., 3:], dim=-1)], dim=-1)
-        d = self.depth_head(patches)  # (B·S, h·w, P·P): per patch, sees only its own token
-        d = rearrange(d, "(b s) (h w) (p q) -> b s (h p) (w q)", b=B, h=h, p=P)
+        if self.conv_dense:  # mixes neighbouring tokens: a static pixel next to a dynamic token sees it
+            d = rearrange(self.depth_head(patches, h, w), "(b s) hh ww -> b s hh ww", b=B)
+        else:
+            d = self.depth_head(patches)  # (B·S, h·w, P·P): per patch, sees only its own token
+            d = rearrange(d, "(b s) (h w) (p q) -> b s (h p) (w q)", b=B, h=h, p=P)
         out["depth"] = F.softplus(d) + 0.1
         return out

@@ -60,6 +60,8 @@ class ModelPlan:
     image_order: str = "bs"
     # Further modules to hook (e.g. layers with a fused fast path, opened by the block's mode).
     entries: list[nn.Module] = field(default_factory=list)
+    # The family's prediction heads {name: module}, for heads=True (their patch-token inputs are neutralised).
+    heads: dict = field(default_factory=dict)
     # Context managers ``scope(session)`` held while the block is open (e.g. to follow a model's view reordering).
     scopes: list[Callable] = field(default_factory=list)
 
@@ -70,3 +72,8 @@ def accepts_keyword(module: nn.Module, name: str) -> bool:
         return name in inspect.signature(module.forward).parameters
     except (TypeError, ValueError):
         return False
+
+
+def heads_named(model: nn.Module, names) -> dict:
+    """{name: module} of the family's prediction heads among ``names`` that this model has."""
+    return {n: getattr(model, n) for n in names if isinstance(getattr(model, n, None), nn.Module)}

@@ -4,8 +4,8 @@ With three or more views, DA3's DINOv2 backbone picks a reference view before it
 block and moves it to the front (``reorder_by_reference`` in
 ``depth_anything_3.model.dinov2.vision_transformer``); every later block runs in that order and the
 returned features are put back. Masks that stayed in the input order would land on the wrong views
-there. While a DA3 block is open, that function — looked up by name from its module each call — is
-wrapped: the wrapper runs the original, asks the original for the permutation too (by reordering a
+there. While a DA3 block is open, that function (and ``restore_original_order``, whose outputs — the
+features the heads read — are back in the input order) is wrapped: the wrapper runs the original, asks the original for the permutation too (by reordering a
 tensor of view indices, so the rule is upstream's own), and tells the session, which masks every
 later call in the new order until the next forward. Everything else is the generic path: attention
 found by behaviour, layouts followed from the patch embedding (``provenance``).
@@ -15,18 +15,19 @@ from __future__ import annotations
 
 import importlib
 import threading
+from dataclasses import replace
 
 import torch
 
 from maskattn.masking import provenance, state
 from maskattn.masking.adapters import generic
-from maskattn.masking.adapters.base import ModelPlan
+from maskattn.masking.adapters.base import ModelPlan, heads_named
 
 _MODULE = "depth_anything_3.model.dinov2.vision_transformer"
-_NAME = "reorder_by_reference"
+_NAME, _RESTORE = "reorder_by_reference", "restore_original_order"
 _LOCK = threading.Lock()
 _USERS = 0
-_ORIGINAL = None
+_ORIGINAL = _ORIGINAL_RESTORE = None
 
 
 def matches(model) -> bool:
@@ -48,6 +49,14 @@ def _following(x, b_idx, *args, **kwargs):
     return out
 
 
+def _restoring(x, b_idx, *args, **kwargs):
+    out = _ORIGINAL_RESTORE(x, b_idx, *args, **kwargs)
+    span = provenance.span_of(x)
+    if span is not None and isinstance(out, torch.Tensor):
+        provenance.carry(out, replace(span, order="input"))  # these rows are back in the input's view order
+    return out
+
+
 class _Scope:
     """Installs the wrapper while any DA3 block is open (refcounted, process-wide, restored when the last closes)."""
 
@@ -55,23 +64,27 @@ class _Scope:
         self.session = session
 
     def __enter__(self):
-        global _USERS, _ORIGINAL
+        global _USERS, _ORIGINAL, _ORIGINAL_RESTORE
         with _LOCK:
             if _USERS == 0:
                 module = importlib.import_module(_MODULE)
-                _ORIGINAL = getattr(module, _NAME)
+                _ORIGINAL, _ORIGINAL_RESTORE = getattr(module, _NAME), getattr(module, _RESTORE)
                 setattr(module, _NAME, _following)
+                setattr(module, _RESTORE, _restoring)
             _USERS += 1
         return self
 
     def __exit__(self, *exc):
-        global _USERS, _ORIGINAL
+        global _USERS, _ORIGINAL, _ORIGINAL_RESTORE
         with _LOCK:
             _USERS -= 1
             if _USERS == 0:
-                setattr(importlib.import_module(_MODULE), _NAME, _ORIGINAL)
-                _ORIGINAL = None
+                module = importlib.import_module(_MODULE)
+                setattr(module, _NAME, _ORIGINAL)
+                setattr(module, _RESTORE, _ORIGINAL_RESTORE)
+                _ORIGINAL = _ORIGINAL_RESTORE = None
 
 
 def plan(model) -> ModelPlan:
-    return ModelPlan("da3", generic.sites_of(model), None, scopes=[_Scope])
+    # heads: the DualDPT depth head (cam_dec reads the camera tokens only: nothing to neutralise)
+    return ModelPlan("da3", generic.sites_of(model), None, scopes=[_Scope], heads=heads_named(model, ("head",)))

@@ -10,7 +10,7 @@ resolution MapAnything feeds the encoder: use ``maskattn.masking.mapanything_mas
 from __future__ import annotations
 
 from maskattn.masking.adapters import uniception
-from maskattn.masking.adapters.base import ModelPlan, Site
+from maskattn.masking.adapters.base import ModelPlan, Site, heads_named
 from maskattn.masking.adapters.generic import attention_modules
 
 
@@ -25,7 +25,8 @@ def plan(model) -> ModelPlan:
     # Any other attention module (e.g. in optional geometric-input encoders) is still masked or refused.
     others = [Site(n, m, "auto") for n, m in attention_modules(model) if id(m) not in known]
     return ModelPlan("mapanything", enc_sites + info_sites + others, patch,
-                     [(model.info_sharing, uniception.info_sharing_input_hook(info_sites))], image_order="sb")
+                     [(model.info_sharing, uniception.info_sharing_input_hook(info_sites))], image_order="sb",
+                     heads=heads_named(model, ("dpt_feature_head", "pose_head")))  # scale_head reads the scale token only
 
 
 # MapAnything's fixed-mapping resolutions per resolution set, keyed by the aspect ratio (W/H) *as its own table

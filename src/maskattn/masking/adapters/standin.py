@@ -34,4 +34,7 @@ def plan(model) -> ModelPlan:
                 fix="pass one mask per frame, at the images' resolution",
             )
 
-    return ModelPlan("standin", sites, model.patch_size, [(model, check_inputs)])
+    heads = {"depth_head": model.depth_head}  # the per-patch heads take the patch tokens
+    if model.pooled_pose:
+        heads["pose_head"] = model.pose_head
+    return ModelPlan("standin", sites, model.patch_size, [(model, check_inputs)], heads=heads)

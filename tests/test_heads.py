@@ -1,0 +1,113 @@
+"""Issue 12: ``heads=True`` keeps dynamic tokens out of the prediction heads, so pooled poses and convolutional
+per-pixel outputs at static pixels are bit-identical — on the stand-in's pooled / convolutional heads (with the
+twin: ``heads=False`` moves them) and on the real families whose heads take followed patch tokens."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from maskattn import MaskAttnError, mask_dynamic, verify
+from maskattn.testing import TinyReconstructor
+from maskattn.testing.families import availability, build
+from tests.conftest import perturb, random_masks
+
+P = 8
+
+
+def _case(seed, S=3, h=3, w=4):
+    rng = np.random.default_rng(seed)
+    images = torch.from_numpy(rng.random((1, S, 3, h * P, w * P), dtype=np.float32))
+    masks = random_masks(rng, 1, S, h * P, w * P, 0.3)
+    masks[0, 0, :P, :P] = True
+    masks[0, :, -P:, -P:] = False  # a static patch in every frame
+    return images, masks
+
+
+def _model(pose="pooled", dense="conv", **kw):
+    return TinyReconstructor(patch_size=P, dim=32, heads=2, depth=1, pose_head=pose, dense_head=dense, **kw)
+
+
+@given(st.integers(0, 2**31 - 1), st.sampled_from(["sdpa", "manual"]), st.booleans())
+def test_heads_true_makes_pooled_pose_and_conv_depth_exact(seed, attention, cross):
+    model = _model(attention=attention, cross_attention=cross)
+    images, masks = _case(seed)
+    report = verify(model, images, masks, heads=True, seeds=1)
+    assert report.exact, str(report)
+    moved = {o.name for o in verify(model, images, masks, seeds=1).outputs if not o.identical}
+    assert {"pose", "depth"} <= moved  # twin: the paper's method (heads=False) lets them see dynamic features
+
+
+def test_heads_value_is_the_frames_static_mean():
+    """The pooled pose with heads=True equals the pose computed from the static patch tokens' average alone."""
+    model = _model(dense="linear")
+    images, masks = _case(3)
+    seen = {}
+    with torch.no_grad(), mask_dynamic(model, masks, heads=True):
+        # registered after the block's own hook, so it sees the input as the head receives it
+        handle = model.pose_head.register_forward_pre_hook(lambda m, a: seen.setdefault("in", a[0].detach().clone()))
+        try:
+            out = model(images)
+        finally:
+            handle.remove()
+    from tests.conftest import token_grid
+
+    dyn = token_grid(masks, P).reshape(3, -1)
+    x = seen["in"]  # (B·S, hw, C) as the head saw it
+    for f in range(3):
+        static_mean = x[f][~dyn[f]].mean(0)
+        assert torch.allclose(x[f][dyn[f]], static_mean.expand_as(x[f][dyn[f]]), atol=1e-6)
+    assert torch.isfinite(out["pose"]).all()
+
+
+def test_heads_true_refuses_a_model_without_named_heads_and_bad_values():
+    timm = pytest.importorskip("timm")
+    vit = timm.create_model("vit_small_patch14_dinov2", pretrained=False, img_size=28, num_classes=0).eval()
+    with pytest.raises(MaskAttnError, match="heads="):
+        mask_dynamic(vit, torch.zeros(1, 28, 28, dtype=torch.bool), heads=True)
+    with pytest.raises(MaskAttnError, match="heads="):
+        mask_dynamic(_model(), torch.zeros(1, 2, 16, 16, dtype=torch.bool), heads="depth_head")
+    with pytest.raises(MaskAttnError, match="no module"):
+        mask_dynamic(_model(), torch.zeros(1, 2, 16, 16, dtype=torch.bool), heads=["nothing*"])
+
+
+def test_a_head_whose_patch_tokens_cannot_be_followed_is_refused():
+    class Opaque(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.inner = _model()
+            self.head = torch.nn.Linear(32, 1)
+
+        def forward(self, images):
+            tokens = self.inner(images)["patch_tokens"].flatten(1, 3).roll(1, dims=1)  # positions lost on purpose
+            return self.head(tokens)
+
+    model = Opaque()
+    images, masks = _case(1)
+    with pytest.raises(MaskAttnError, match="head head"):
+        with torch.no_grad(), mask_dynamic(model, masks, heads=["head"]):
+            model(images)
+
+
+AVAILABLE = availability()
+
+
+@pytest.mark.parametrize("name, exact", [("da3", ["depth", "depth_conf", "extrinsics", "intrinsics"]),
+                                         ("pi3", ["points", "local_points", "conf", "camera_poses"]),
+                                         ("vggt", ["pose_enc", "depth", "world_points"])])
+def test_heads_true_on_real_families(name, exact):
+    if AVAILABLE[name] is not None:
+        pytest.skip(AVAILABLE[name])
+    fam = build(name, seed=0)
+    H, W, S = 56, 70, 3
+    images = fam.example(frames=S, height=H, width=W)
+    masks = torch.zeros(1, S, H, W, dtype=torch.bool)
+    masks[0, 0, :14, :28] = True
+    with_heads = verify(fam.model, images, masks, call=fam.run, seeds=1, heads=True)
+    for out in exact:
+        check = next(o for o in with_heads.outputs if o.name == out)
+        assert check.identical, str(with_heads)
+    assert with_heads.attention_exact and with_heads.tokens_exact
