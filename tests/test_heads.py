@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from maskattn import MaskAttnError, mask_dynamic, verify
 from maskattn.testing import TinyReconstructor
 from maskattn.testing.families import availability, build
-from tests.conftest import perturb, random_masks
+from tests.conftest import random_masks
 
 P = 8
 
