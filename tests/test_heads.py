@@ -111,3 +111,20 @@ def test_heads_true_on_real_families(name, exact):
         check = next(o for o in with_heads.outputs if o.name == out)
         assert check.identical, str(with_heads)
     assert with_heads.attention_exact and with_heads.tokens_exact
+
+
+def test_reconstruct_heads_flag_reaches_the_model_and_the_summary(tmp_path):
+    import json
+
+    from maskattn.cli import main
+
+    assert main(["synth", "--out", str(tmp_path / "s"), "--frames", "12", "--size", "28", "28"]) == 0
+    prior = ["prior", "--instances", str(tmp_path / "s" / "instances"), "--hands", "hand",
+             "--onsets", str(tmp_path / "s" / "onsets.json"), "--out", str(tmp_path / "p")]
+    assert main(prior) == 0
+    run = ["reconstruct", "--frames", str(tmp_path / "s" / "frames"), "--masks", str(tmp_path / "p" / "cumulative"),
+           "--model", "standin", "--variant", "cumulative", "--chunk", "8", "--overlap", "4", "--stitch", "centers"]
+    assert main(run + ["--heads", "--out", str(tmp_path / "r1")]) == 0
+    assert json.loads((tmp_path / "r1" / "summary.json").read_text())["heads"] is True
+    assert main(run + ["--out", str(tmp_path / "r0")]) == 0  # twin: off by default
+    assert json.loads((tmp_path / "r0" / "summary.json").read_text())["heads"] is False

@@ -447,7 +447,7 @@ def cmd_verify(args) -> int:
     for s in range(0, args.frames, 2):  # a dynamic patch block in every other frame; the odd frames stay static
         y, x = int(torch.randint(0, H // P, (1,), generator=g)), int(torch.randint(0, W // P, (1,), generator=g))
         masks[0, s, y * P:(y + 1) * P, x * P:min(W, (x + 2) * P)] = True
-    report = verify(model, images, masks, call=run, seeds=args.seeds)
+    report = verify(model, images, masks, call=run, seeds=args.seeds, heads=args.heads)
     print(report.summary)
     print()
     print(report)
@@ -578,6 +578,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--size", type=int, nargs=2, default=[56, 70], metavar=("H", "W"), help="image size")
     s.add_argument("--seeds", type=int, default=2, help="noise draws for the masked pixels")
     s.add_argument("--seed", type=int, default=0, help="weights and inputs")
+    s.add_argument("--heads", action="store_true", help="verify with heads=True (dynamic tokens kept out of the heads)")
     s.set_defaults(func=cmd_verify)
     return p
 

@@ -35,17 +35,16 @@ from typing import Iterable, Mapping
 import torch
 
 from maskattn.errors import LayoutError, MaskAttnError, UnmaskableAttentionError
-from maskattn.masking import backends, doors, hooks, images, provenance, state, watch
+from maskattn.masking import backends, doors, hooks, images, provenance, report, state, watch
 from maskattn.masking import heads as heads_door
 from maskattn.masking.adapters import Site, plan_for
+from maskattn.masking.establish import PASS, establish
 from maskattn.masking.keymask import FULL_FRAME_POLICIES, KeyMask, build
-from maskattn.masking.layout import SpanLayout, TokenLayout
+from maskattn.masking.layout import TokenLayout
 from maskattn.tokens import as_bool_masks, pixel_to_token
 
 __all__ = ["mask_dynamic", "MaskSession"]
 
-MAX_SPECIAL_TOKENS = 64  # per frame; more "special tokens" than this means the call is not what it seems
-PASS = "pass"  # a call with no patch keys: nothing to mask
 
 
 @dataclass
@@ -393,7 +392,7 @@ class MaskSession:
         """The key mask of one call (None: the call has no patch keys and passes through unchanged)."""
         self._check_tokenized(site)
         stats = self.stats[site.name]
-        layout = site.layout if site.layout is not None else self._establish(site, rows, n_keys, record)
+        layout = site.layout if site.layout is not None else establish(self, site, rows, n_keys, record)
         if layout == PASS or site.role == PASS:
             self.last_entry[site.name] = None
             stats.calls += 1
@@ -414,33 +413,6 @@ class MaskSession:
         stats.unmasked_full_rows += entry.full_rows
         stats.layouts.add(entry.label)
         return entry
-
-    def _establish(self, site: Site, rows: int, n_keys: int, record: _Call | None):
-        """The layout of a call to an attention module no adapter described: proven on this call, or refused."""
-        B, S, hw = self.tokens.shape
-        frame, glob = rows == B * S, rows == B
-        for t in (record.inputs if record else []):
-            span = provenance.span_of(t)
-            if not isinstance(span, provenance.Span) or (span.h * span.w) != hw:
-                continue
-            if span.dim == 1 and tuple(t.shape[:2]) == (rows, n_keys) or span.dim == 0 and tuple(t.shape[:2]) == (n_keys, rows):
-                lay = _layout_from_span(span, rows, n_keys, B, S, hw)
-                if lay is not None:
-                    return lay
-        if frame and n_keys == hw or glob and n_keys == S * hw:
-            return TokenLayout()  # no token beside the patches: nothing to place
-        if (frame and n_keys < hw) or (glob and not frame and n_keys < S * hw) or not (frame or glob):
-            if self._require_consumer:
-                return PASS  # the grid is proven by the patch embedding: this call holds no frame of patches
-        extra = n_keys - (hw if frame else S * hw)
-        cands = [TokenLayout(prefix=extra), TokenLayout(suffix=extra)] if frame else \
-                [TokenLayout(prefix=p, global_end=extra - S * p) for p in range(0, extra // S + 1)][:4]
-        raise LayoutError(
-            f"{site.name}: where the image-patch tokens sit among this call's keys, established by following them "
-            "from the patch embedding",
-            got=f"{rows} rows × {n_keys} keys = {'one frame' if frame else f'{S} frames'} of {hw} patches + {extra} other "
-                f"tokens, and the patch tokens could not be followed to this call; candidates: " + ", ".join(map(str, cands)),
-            fix="pass layout=TokenLayout(...) (or {module pattern: TokenLayout}) naming where the special tokens sit")
 
     # ---- the masked calls ---------------------------------------------------------------------
     def sdpa(self, site: Site, func, call: dict, record: _Call):
@@ -519,72 +491,27 @@ class MaskSession:
             stats = self.stats[site.name]
             stats.max_masked_weight = top if stats.max_masked_weight is None else max(stats.max_masked_weight, top)
 
-    # ---- reporting ----------------------------------------------------------------------------
+    # ---- reporting (maskattn.masking.report) --------------------------------------------------
     def report(self) -> list[dict]:
-        """Per attention module: name, role, found (adapter / behaviour), door, calls, passed, layouts,
-        masked_fraction, backends, max_masked_weight, unmasked_full_rows."""
-        rows = []
-        for site in self.sites:
-            s = self.stats[site.name]
-            rows.append({"name": site.name, "role": s.role, "found": s.found, "door": s.door, "calls": s.calls,
-                         "passed": s.passed, "layouts": sorted(s.layouts), "backends": sorted(s.backends),
-                         "masked_fraction": (s.masked / s.keys) if s.keys else 0.0,
-                         "max_masked_weight": s.max_masked_weight, "unmasked_full_rows": s.unmasked_full_rows})
-        for site in self.plan.sites:
-            if self._skipped(site.name):
-                rows.append({"name": site.name, "role": site.role, "found": "adapter", "door": "skipped by user",
-                             "calls": 0, "passed": 0, "layouts": [], "backends": [], "masked_fraction": 0.0,
-                             "max_masked_weight": None, "unmasked_full_rows": 0})
-        return rows
+        """Per attention module: name, role, found (adapter / code / name / type / behaviour), door, calls,
+        passed, layouts, masked_fraction, backends, max_masked_weight, unmasked_full_rows."""
+        return report.rows(self)
 
     def max_masked_weight(self) -> float | None:
         """The largest attention weight seen on a masked key (needs ``audit=True``; None if none audited)."""
-        seen = [s.max_masked_weight for s in self.stats.values() if s.max_masked_weight is not None]
-        return max(seen) if seen else None
+        return report.max_masked_weight(self)
 
     def assert_covered(self) -> None:
         """Raise ``MaskAttnError`` if an attention module (not skipped) was never called in the block."""
-        missing = [site.name for site in self.sites if self.stats[site.name].calls == 0]
-        if missing:
-            raise MaskAttnError("every attention module of the model to be called and masked",
-                                got=f"no masked call of {missing}",
-                                fix="run the model inside the block; pass skip=[...] for modules you mean to leave")
+        report.assert_covered(self)
 
     def summary(self) -> str:
         """A readable table of ``report()``: full module names; skipped and never-called modules say so."""
-        rows = self.report()
-        width = max([len("module")] + [len(r["name"]) for r in rows])
-        lines = [f"{'module':{width}} {'role':7} {'found':9} {'door':16} {'calls':>5} {'masked':>7}  layout"]
-        for r in rows:
-            if r["door"] == "skipped by user":
-                lay, masked = "skipped on purpose (skip=)", "-"
-            elif r["calls"] == 0:
-                lay, masked = "NEVER CALLED in this block", "-"
-            else:
-                lay, masked = "; ".join(r["layouts"]), f"{100 * r['masked_fraction']:6.1f}%"
-            lines.append(f"{r['name']:{width}} {r['role']:7} {r['found']:9} {r['door']:16} {r['calls']:5d} {masked:>7}  {lay}")
-        lines.append(f"patch size {self.patch_size} ({self.patch_source}); view order {self.view_order}")
-        if self.heads:
-            lines.append("heads=True: dynamic patch tokens replaced by their frame's static mean before "
-                         + ", ".join(f"{n} ({self.stats_heads.get(n, 0)} inputs)" for n in self.heads.values()))
-        return "\n".join(lines)
+        return report.summary(self)
 
 
 def _tensor_inputs(values) -> list:
     return [v for v in values if isinstance(v, torch.Tensor) and v.ndim == 3]
-
-
-def _layout_from_span(span, rows, n_keys, B, S, hw):
-    if span.count == 1 and rows == B * S:
-        suffix = n_keys - span.start - hw
-        if suffix < 0 or span.start + suffix > MAX_SPECIAL_TOKENS:
-            return None
-        return TokenLayout(prefix=span.start, suffix=suffix)
-    if span.count == S and rows == B:
-        if span.start + S * span.period > n_keys + (span.period - hw) or span.period - hw > MAX_SPECIAL_TOKENS:
-            return None
-        return SpanLayout(start=span.start, period=span.period)
-    return None
 
 
 def _refuse_compiled(model) -> None:
