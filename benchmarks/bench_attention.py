@@ -100,14 +100,18 @@ def bench_sdpa(repeats):
     return rows
 
 
-def bench_standin(repeats):
+def _standin_case(**model_kw):
+    """The stand-in at 16 frames of 16×16 patches (dim 384, 6 heads), images and masks with ~17 % of tokens dynamic."""
     torch.manual_seed(0)
-    model = TinyReconstructor(patch_size=14, dim=384, heads=6, depth=2, global_tokens=1)
+    model = TinyReconstructor(patch_size=14, dim=384, heads=6, depth=2, **model_kw)
     images = torch.rand(1, 16, 3, 224, 224)
-    masks = torch.zeros(1, 16, 224, 224, dtype=torch.bool)
     g = torch.Generator().manual_seed(1)
     tok = torch.rand(1, 16, 16, 16, generator=g) < 0.17
-    masks = tok.repeat_interleave(14, 2).repeat_interleave(14, 3)
+    return model, images, tok.repeat_interleave(14, 2).repeat_interleave(14, 3), tok
+
+
+def bench_standin(repeats):
+    model, images, masks, tok = _standin_case(global_tokens=1)
 
     def masked(backend):
         def run():
@@ -128,12 +132,7 @@ def bench_standin(repeats):
 
 def bench_heads(repeats):
     """heads=True against heads=False on the stand-in with a pooled pose head and a convolutional dense head."""
-    torch.manual_seed(0)
-    model = TinyReconstructor(patch_size=14, dim=384, heads=6, depth=2, pose_head="pooled", dense_head="conv")
-    images = torch.rand(1, 16, 3, 224, 224)
-    g = torch.Generator().manual_seed(1)
-    tok = torch.rand(1, 16, 16, 16, generator=g) < 0.17
-    masks = tok.repeat_interleave(14, 2).repeat_interleave(14, 3)
+    model, images, masks, tok = _standin_case(pose_head="pooled", dense_head="conv")
 
     def masked(heads):
         def run():
