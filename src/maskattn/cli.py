@@ -24,6 +24,8 @@ from maskattn.errors import MaskAttnError
 
 __all__ = ["main"]
 
+_MAPANYTHING_HUB = "facebook/map-anything"
+
 
 def _progress(desc):
     try:
@@ -255,6 +257,38 @@ def _report_resume(summary, resumed_flag: bool) -> None:
             print(f"  chunk {x['chunk']}: {x['reason']}")
 
 
+def _da3(args):
+    """DA3 with random weights (--random-init) or a local state dict of its da3-small architecture (--checkpoint FILE)."""
+    from maskattn.recon.reconstructors import DA3Reconstructor
+    from maskattn.testing.families import build
+
+    ckpt = None if args.checkpoint == _MAPANYTHING_HUB else args.checkpoint
+    if not args.random_init and not ckpt:
+        raise MaskAttnError("--model da3 with --random-init (random weights, for trials) or --checkpoint FILE",
+                            got="neither", fix="pass --random-init, or --checkpoint a .safetensors / .pt state dict "
+                                               "of DA3's da3-small network")
+    model = build("da3", seed=args.seed).model
+    if ckpt:
+        path = Path(ckpt)
+        if not path.is_file():
+            raise MaskAttnError("--checkpoint naming a local state-dict file for --model da3", got=repr(ckpt),
+                                fix="download the weights first; this machine loads no hub ids for DA3")
+        if path.suffix == ".safetensors":
+            from safetensors.torch import load_file
+
+            state = load_file(str(path))
+        else:
+            import torch
+
+            state = torch.load(str(path), map_location="cpu", weights_only=True)
+        try:
+            model.load_state_dict(state.get("model", state) if isinstance(state, dict) else state)
+        except (RuntimeError, KeyError, TypeError) as err:
+            raise MaskAttnError("a state dict of DA3's da3-small network", got=str(err).splitlines()[0],
+                                fix="give the weights of the da3-small configuration") from err
+    return DA3Reconstructor(model.eval(), checkpoint=ckpt or "random-init", heads=args.heads)
+
+
 def cmd_reconstruct(args) -> None:
     from maskattn.recon.frames import FrameSource
     from maskattn.recon.pipeline import run_pipeline
@@ -268,6 +302,8 @@ def cmd_reconstruct(args) -> None:
         recon, gt = _simulated(args, src)
     elif args.model == "standin":
         recon = StandinReconstructor(heads=args.heads)
+    elif args.model == "da3":
+        recon = _da3(args)
     else:
         try:
             from mapanything.models import MapAnything
@@ -497,10 +533,13 @@ def build_parser() -> argparse.ArgumentParser:
                    "gaps) or a video file")
     s.add_argument("--masks", help="the prior for the variant: a folder of 0/255 PNGs naming the same frame numbers as "
                    "--frames, or a .safetensors stack (required unless --variant none)")
-    s.add_argument("--model", default="simulated", choices=("standin", "simulated", "mapanything"),
-                   help="mapanything: the real model; simulated: the chunk simulator on a `maskattn synth` folder (not a "
+    s.add_argument("--model", default="simulated", choices=("standin", "simulated", "mapanything", "da3"),
+                   help="mapanything / da3: real networks (da3: PyPI, --random-init or --checkpoint FILE); "
+                   "simulated: the chunk simulator on a `maskattn synth` folder (not a "
                    "model); standin: the random-weight stand-in network")
-    s.add_argument("--checkpoint", default="facebook/map-anything", help="MapAnything checkpoint (model=mapanything)")
+    s.add_argument("--checkpoint", default=_MAPANYTHING_HUB,
+                   help="MapAnything checkpoint (model=mapanything); a local state-dict file (model=da3)")
+    s.add_argument("--random-init", action="store_true", help="model=da3: random weights, offline (for trials and tests)")
     s.add_argument("--heads", action="store_true",
                    help="also keep dynamic tokens out of the prediction heads (mask_dynamic(heads=True)): pooled poses "
                    "and per-pixel outputs at static pixels see static content only; off = the paper's method "

@@ -186,3 +186,66 @@ class MapAnythingReconstructor:
                         .clip(0, 255).astype(np.uint8) for v in views])
         return ChunkOutput(frames, depth, get("intrinsics"), get("camera_poses").astype(np.float64), get("pts3d"),
                            get("conf"), rgb)
+
+
+class DA3Reconstructor:
+    """Depth Anything 3 (PyPI ``depth-anything-3``) on one chunk, masked with ``mask_dynamic`` for the gating variants.
+
+    ``model``: a built DA3 network (``maskattn.testing.families.build("da3").model`` for random weights, or one
+    with weights loaded by the caller). Frames go through the steps of DA3's input processor
+    (``upper_bound_resize`` to ``process_res``, then each side to the nearest multiple of 14, OpenCV cubic /
+    area, ImageNet normalisation); masks follow through ``maskattn.masking.adapters.da3.da3_masks``.
+    DA3 gives world-to-camera extrinsics: they are inverted to cam2world here. Depth and confidence are
+    resized back to the frames' resolution (nearest) and the intrinsics scaled with them, so the chunk's
+    outputs line up pixel for pixel with the frames and the prior, as the pipeline expects.
+    """
+
+    is_network = True
+    name = "da3"
+
+    def __init__(self, model, process_res: int = 504, checkpoint: str | None = None, heads: bool = False):
+        self.model, self.process_res, self.checkpoint, self.heads = model, process_res, checkpoint, heads
+
+    def provenance(self) -> dict:
+        return {"model": f"{type(self.model).__module__}.{type(self.model).__qualname__}"}
+
+    def _images(self, images: np.ndarray) -> np.ndarray:
+        from maskattn.masking.adapters.da3 import da3_steps
+
+        out = []
+        for im in images:
+            x = im
+            for step in da3_steps(im.shape[:2], self.process_res):
+                flag = cv2.INTER_CUBIC if step.interpolation == "bicubic" else cv2.INTER_AREA
+                x = cv2.resize(x, (step.size[1], step.size[0]), interpolation=flag)
+            out.append(x)
+        return np.stack(out)
+
+    def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
+        from maskattn import mask_dynamic
+        from maskattn.masking.adapters.da3 import da3_masks
+
+        _check(images, masks, suppression)
+        rgb = self._images(suppress(images, masks, suppression))
+        mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 1, 3, 1, 1)
+        std = torch.tensor([0.229, 0.224, 0.225]).view(1, 1, 3, 1, 1)
+        x = (torch.from_numpy(rgb).permute(0, 3, 1, 2).float().div(255).unsqueeze(0) - mean) / std
+        with torch.no_grad():
+            if suppression == "gating":
+                with mask_dynamic(self.model, torch.from_numpy(da3_masks(masks, self.process_res))[None], heads=self.heads):
+                    out = self.model(x)
+            else:
+                out = self.model(x)
+        S, H, W = images.shape[:3]
+        h, w = rgb.shape[1:3]
+        back = lambda a: np.stack([cv2.resize(f, (W, H), interpolation=cv2.INTER_NEAREST) for f in a])  # noqa: E731
+        depth = back(out["depth"][0].float().numpy())
+        conf = back(out["depth_conf"][0].float().numpy()) if "depth_conf" in out else np.ones_like(depth)
+        K = out["intrinsics"][0].double().numpy().copy()
+        K[:, 0] *= W / w
+        K[:, 1] *= H / h
+        w2c = np.tile(np.eye(4), (S, 1, 1))
+        w2c[:, :3, :4] = out["extrinsics"][0].double().numpy()
+        cam = np.linalg.inv(w2c)
+        pts = np.stack([backproject(d.astype(np.float64), k, c) for d, k, c in zip(depth, K, cam)]).astype(np.float32)
+        return ChunkOutput(frames, depth.astype(np.float32), K, cam, pts, conf.astype(np.float32), images)

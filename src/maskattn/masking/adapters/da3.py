@@ -88,3 +88,49 @@ class _Scope:
 def plan(model) -> ModelPlan:
     # heads: the DualDPT depth head (cam_dec reads the camera tokens only: nothing to neutralise)
     return ModelPlan("da3", generic.sites_of(model), None, scopes=[_Scope], heads=heads_named(model, ("head",)))
+
+
+def da3_steps(size_hw, process_res: int = 504, patch: int = 14):
+    """The mask steps that mirror DA3's ``InputProcessor`` with ``process_res_method="upper_bound_resize"``:
+    the longest side to ``process_res`` (cubic up, area down), then each side to its nearest multiple of
+    ``patch`` by a small resize (cubic if either side grows, else area) — replayed conservatively.
+
+    Example::
+
+        >>> [s.size for s in da3_steps((480, 640))]
+        [(378, 504), (378, 504)]
+    """
+    from maskattn.tokens import Resize
+
+    H, W = size_hw
+    steps = []
+    if max(H, W) != process_res:
+        scale = process_res / float(max(H, W))
+        h, w = max(1, int(round(H * scale))), max(1, int(round(W * scale)))
+        steps.append(Resize((h, w), "bicubic" if scale > 1.0 else "area"))
+        H, W = h, w
+
+    def nearest(x):
+        down = (x // patch) * patch
+        return down + patch if abs(down + patch - x) <= abs(x - down) else down
+
+    h, w = max(1, nearest(H)), max(1, nearest(W))
+    steps.append(Resize((h, w), "bicubic" if (w > W or h > H) else "area"))
+    return steps
+
+
+def da3_masks(masks, process_res: int = 504):
+    """Masks at the original frame resolution → at the resolution DA3's input processor gives its network (S, H', W').
+
+    Example::
+
+        >>> import numpy as np
+        >>> da3_masks(np.zeros((2, 480, 640), bool)).shape
+        (2, 378, 504)
+    """
+    import numpy as np
+
+    from maskattn.tokens import as_bool_masks, replay
+
+    frames = [as_bool_masks(m, name=f"mask {i}").numpy() for i, m in enumerate(masks)]
+    return np.stack([replay(f, da3_steps(f.shape, process_res)) for f in frames])
