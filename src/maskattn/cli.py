@@ -538,7 +538,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "simulated: the chunk simulator on a `maskattn synth` folder (not a "
                    "model); standin: the random-weight stand-in network")
     s.add_argument("--checkpoint", default=_MAPANYTHING_HUB,
-                   help="MapAnything checkpoint (model=mapanything); a local state-dict file (model=da3)")
+                   help="model=mapanything: its checkpoint (default: facebook/map-anything); model=da3: a local "
+                   "state-dict file")
     s.add_argument("--random-init", action="store_true", help="model=da3: random weights, offline (for trials and tests)")
     s.add_argument("--heads", action="store_true",
                    help="also keep dynamic tokens out of the prediction heads (mask_dynamic(heads=True)): pooled poses "
