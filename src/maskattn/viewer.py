@@ -17,13 +17,9 @@ What the recording holds (OpenCV world: x right, y down, z forward, in the units
 Example::
 
     >>> import tempfile, pathlib
-    >>> from maskattn.testing import synthetic_sequence
-    >>> from maskattn.recon.pipeline import run_pipeline
-    >>> from maskattn.recon.reconstructors import SimulatedReconstructor
-    >>> seq = synthetic_sequence(12, (16, 20), motion="walk")
+    >>> from maskattn.testing.example_run import example_run
     >>> d = pathlib.Path(tempfile.mkdtemp())
-    >>> _ = run_pipeline(SimulatedReconstructor(seq, noise=0), seq.rgb, chunk=8, overlap=4, variant="none",
-    ...                  out_dir=d, progress=False, plots=False)
+    >>> seq = example_run(d)
     >>> info = write_rrd(d / "run.rrd", d, gt=seq.cam2world)  # doctest: +SKIP
     >>> info["frames"], info["chunks"]  # doctest: +SKIP
     (12, 2)

@@ -18,7 +18,7 @@ from maskattn.masking import backends
 KWARG_DOORS = ("attn_mask", "key_padding_mask")
 
 
-def first_tensor(args, kwargs):
+def _first_tensor(args, kwargs):
     return next((a for a in list(args) + list(kwargs.values()) if isinstance(a, torch.Tensor)), None)
 
 
@@ -26,7 +26,7 @@ def open_door(session, site, args, kwargs, record):
     """New (args, kwargs) carrying the key mask through ``site``'s own keyword, or None when nothing is masked."""
     if site.door == "key_padding_mask":
         return _key_padding(session, site, args, kwargs, record)
-    x = first_tensor(args, kwargs)
+    x = _first_tensor(args, kwargs)
     if x is None or x.ndim != 3:
         raise LayoutError(f"{site.name}: hidden states (rows, tokens, channels) as its first input",
                           got="no such tensor" if x is None else f"shape {tuple(x.shape)}")

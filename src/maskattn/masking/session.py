@@ -67,9 +67,8 @@ class _Call:
     """One running forward of an attention module: its tensor inputs and what was seen inside."""
 
     site: Site
-    inputs: list
+    inputs: list  # only where the layout must be established on the call (else empty)
     seen: int = 0
-    softmax: int = 0
     entry: object = None
 
 
@@ -257,7 +256,7 @@ class MaskSession:
         site = self._by_module.get(id(module))
         if site is None:
             return None
-        record = _Call(site, _tensor_inputs(list(args) + list(kwargs.values())))
+        record = _Call(site, _tensor_inputs(list(args) + list(kwargs.values())) if site.layout is None else [])
         state.running().append((self, site, record))
         if site.door in doors.KWARG_DOORS:
             return doors.open_door(self, site, args, kwargs, record)

@@ -50,7 +50,6 @@ class Watcher(TorchFunctionMode):
                 return func(*args, **kwargs)
             session, site, record = where
             record.seen += 1
-            record.softmax += 1
             return session.softmax(site, func, args, kwargs, record)
         out = func(*args, **kwargs)
         if provenance.active():

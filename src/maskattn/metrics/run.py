@@ -9,13 +9,9 @@ beside the frames), and returns the metrics.
 Example::
 
     >>> import tempfile, pathlib
-    >>> from maskattn.testing import synthetic_sequence
-    >>> from maskattn.recon.reconstructors import SimulatedReconstructor
-    >>> from maskattn.recon.pipeline import run_pipeline
-    >>> seq = synthetic_sequence(20, (24, 32), motion="walk")
+    >>> from maskattn.testing.example_run import example_run
     >>> d = pathlib.Path(tempfile.mkdtemp())
-    >>> _ = run_pipeline(SimulatedReconstructor(seq, noise=0), seq.rgb, chunk=10, overlap=5, variant="none",
-    ...                  out_dir=d, stitch_method="dense", progress=False, plots=False)
+    >>> seq = example_run(d, frames=20, size=(24, 32), chunk=10, overlap=5, stitch_method="dense")
     >>> m = evaluate_run(d, gt_poses=seq.cam2world, synthetic=seq)
     >>> m["provenance"]["stitcher"], m["trajectory"]["ate_sim3"]["rmse"] < 1e-6, (d / "reprojection.png").exists()
     ('dense', True, True)

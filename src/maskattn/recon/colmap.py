@@ -11,13 +11,9 @@ per-chunk colours, so they match the intrinsics exactly; a run without colours w
 Example::
 
     >>> import tempfile, pathlib
-    >>> from maskattn.testing import synthetic_sequence
-    >>> from maskattn.recon.pipeline import run_pipeline
-    >>> from maskattn.recon.reconstructors import SimulatedReconstructor
-    >>> seq = synthetic_sequence(12, (16, 20), motion="walk")
+    >>> from maskattn.testing.example_run import example_run
     >>> d = pathlib.Path(tempfile.mkdtemp())
-    >>> _ = run_pipeline(SimulatedReconstructor(seq, noise=0), seq.rgb, chunk=8, overlap=4, variant="none",
-    ...                  out_dir=d / "run", progress=False, plots=False)
+    >>> _ = example_run(d / "run")
     >>> info = write_colmap(d / "colmap", d / "run")
     >>> info["images"], info["cameras"], sorted(p.name for p in (d / "colmap" / "sparse" / "0").iterdir())
     (12, 1, ['cameras.txt', 'images.txt', 'points3D.txt'])

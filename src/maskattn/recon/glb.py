@@ -9,13 +9,9 @@ about x (``y → −y``, ``z → −z``), so it opens in a glTF viewer as that c
 Example::
 
     >>> import tempfile, pathlib
-    >>> from maskattn.testing import synthetic_sequence
-    >>> from maskattn.recon.pipeline import run_pipeline
-    >>> from maskattn.recon.reconstructors import SimulatedReconstructor
-    >>> seq = synthetic_sequence(12, (16, 20), motion="walk")
+    >>> from maskattn.testing.example_run import example_run
     >>> d = pathlib.Path(tempfile.mkdtemp())
-    >>> _ = run_pipeline(SimulatedReconstructor(seq, noise=0), seq.rgb, chunk=8, overlap=4, variant="none",
-    ...                  out_dir=d, progress=False, plots=False)
+    >>> _ = example_run(d)
     >>> info = write_glb(d / "run.glb", d)  # doctest: +SKIP
     >>> len(info["cameras"]), info["points"] > 0  # doctest: +SKIP
     (12, True)

@@ -4,8 +4,9 @@ Nothing here is a real reconstructor: ``TinyReconstructor`` has random weights, 
 simulator returns ground truth distorted the way feed-forward models distort it.
 """
 
+from maskattn.testing.example_run import example_run
 from maskattn.testing.simulate import simulate_chunk_outputs
 from maskattn.testing.standin import TinyAttention, TinyReconstructor
 from maskattn.testing.synthetic import SyntheticSequence, synthetic_sequence
 
-__all__ = ["TinyReconstructor", "TinyAttention", "synthetic_sequence", "SyntheticSequence", "simulate_chunk_outputs"]
+__all__ = ["example_run", "TinyReconstructor", "TinyAttention", "synthetic_sequence", "SyntheticSequence", "simulate_chunk_outputs"]

@@ -1,0 +1,26 @@
+"""A tiny run folder to try the run-folder tools on: a synthetic walk, the chunk simulator, no noise.
+
+Example::
+
+    >>> import tempfile, pathlib
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> seq = example_run(d)
+    >>> seq.num_frames, (d / "fused.ply").exists(), (d / "summary.json").exists()
+    (12, True, True)
+"""
+
+from __future__ import annotations
+
+__all__ = ["example_run"]
+
+
+def example_run(out_dir, *, frames: int = 12, size=(16, 20), chunk: int = 8, overlap: int = 4, **pipeline_kw):
+    """Write ``maskattn reconstruct``'s outputs for a noise-free simulated walk into ``out_dir``; return the sequence."""
+    from maskattn.recon.pipeline import run_pipeline
+    from maskattn.recon.reconstructors import SimulatedReconstructor
+    from maskattn.testing.synthetic import synthetic_sequence
+
+    seq = synthetic_sequence(frames, tuple(size), motion="walk")
+    kw = {"variant": "none", "progress": False, "plots": False, **pipeline_kw}
+    run_pipeline(SimulatedReconstructor(seq, noise=0), seq.rgb, chunk=chunk, overlap=overlap, out_dir=out_dir, **kw)
+    return seq
