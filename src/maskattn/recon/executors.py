@@ -1,0 +1,187 @@
+"""Where chunk inference runs: in this process (``SequentialExecutor``) or as Ray tasks (``RayExecutor``).
+
+An executor maps ``fn(shared, job)`` over jobs and yields the results **in job order**. ``shared`` is
+sent once (Ray: one object in the object store, e.g. the reconstructor with its weights); jobs are
+pulled from their iterator only while fewer than ``window`` are in flight, so a long video never has
+more than a few chunks' frames and outputs in memory, on the driver or in the object store. Results
+come back to the driver, which writes every file itself: workers need no access to the run folder,
+and a run on a cluster writes the same files, byte for byte, as the sequential run.
+
+Example::
+
+    >>> ex = SequentialExecutor()
+    >>> list(ex.map(lambda shared, job: shared * job, 10, iter([1, 2, 3])))
+    [10, 20, 30]
+
+With Ray (``pip install 'maskattn[ray]'``)::
+
+    ex = RayExecutor()                              # a local Ray instance on this machine's CPUs
+    ex = RayExecutor(address="ray://head:10001")    # an existing cluster (or address="auto" on its nodes)
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+from typing import Any, Callable, Iterable, Iterator
+
+from maskattn.errors import MaskAttnError
+
+__all__ = ["SequentialExecutor", "RayExecutor", "executor_from", "EXECUTORS"]
+
+EXECUTORS = ("sequential", "ray")
+
+
+class SequentialExecutor:
+    """Run every job here, one after the other (the default)."""
+
+    name = "sequential"
+
+    def map(self, fn: Callable[[Any, Any], Any], shared: Any, jobs: Iterable) -> Iterator:
+        for job in jobs:
+            yield fn(shared, job)
+
+    def describe(self) -> dict:
+        return {"executor": self.name}
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _task(fn, shared, job, threads):
+    """What a Ray worker runs: ``fn`` with torch's thread count pinned to the CPUs the task holds."""
+    try:
+        import torch
+
+        torch.set_num_threads(max(1, int(threads)))
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+    return fn(shared, job)
+
+
+class RayExecutor:
+    """Run jobs as Ray tasks: a local instance (``address=None``), or an existing cluster.
+
+    ``cpus_per_task`` / ``gpus_per_task`` are the Ray resources each chunk asks for (``gpus_per_task``
+    ``None``: 1 when the shared reconstructor's model sits on a CUDA device, else 0); ``window``: the
+    most jobs in flight (default: twice the cluster's slots, at least 2); ``num_cpus``: the CPUs of a
+    *local* instance (default: all). A failed task is retried ``retries`` times, then its error is
+    raised here with the chunk it belongs to. The instance is shut down on ``close()`` only if this
+    executor started it.
+    """
+
+    name = "ray"
+
+    def __init__(self, address: str | None = None, *, cpus_per_task: float = 1, gpus_per_task: float | None = None,
+                 window: int | None = None, num_cpus: int | None = None, retries: int = 1):
+        try:
+            import ray
+        except ImportError as err:
+            raise MaskAttnError("the ray package for --executor ray", got="not importable",
+                                fix="pip install 'maskattn[ray]' (or run without --executor ray)") from err
+        if not cpus_per_task > 0:
+            raise MaskAttnError("cpus_per_task > 0 (the CPUs each chunk task holds)", got=repr(cpus_per_task))
+        if gpus_per_task is not None and gpus_per_task < 0:
+            raise MaskAttnError("gpus_per_task >= 0", got=repr(gpus_per_task))
+        if window is not None and window < 1:
+            raise MaskAttnError("window >= 1 (jobs in flight)", got=repr(window))
+        self._ray = ray
+        self.address, self.cpus_per_task, self.gpus_per_task = address, cpus_per_task, gpus_per_task
+        self.retries, self._window = int(retries), window
+        self._started = False
+        if not ray.is_initialized():
+            kwargs = {"include_dashboard": False, "log_to_driver": False, "logging_level": "ERROR"}
+            if address is None:
+                kwargs["num_cpus"] = num_cpus or os.cpu_count() or 1
+            else:
+                kwargs["address"] = address
+            try:
+                ray.init(**kwargs)
+            except (ConnectionError, RuntimeError, ValueError) as err:
+                raise MaskAttnError("a reachable Ray cluster" if address else "a local Ray instance",
+                                    got=f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}",
+                                    fix="check --address (ray://HOST:10001, or 'auto' on a cluster node), "
+                                        "or leave it out for a local instance") from err
+            self._started = True
+
+    def _slots(self, gpus: float) -> int:
+        res = self._ray.cluster_resources()
+        slots = int(res.get("CPU", 1) // self.cpus_per_task)
+        if gpus:
+            slots = min(slots, int(res.get("GPU", 0) // gpus))
+            if slots < 1:
+                raise MaskAttnError(f"a Ray cluster with GPUs ({gpus} per chunk task)", got=f"resources {res}",
+                                    fix="start Ray on GPU nodes, or pass --gpus-per-task 0 for a CPU model")
+        return max(1, slots)
+
+    @staticmethod
+    def _wants_gpu(shared) -> bool:
+        for obj in shared if isinstance(shared, (tuple, list)) else (shared,):
+            model = getattr(obj, "model", None)
+            params = getattr(model, "parameters", None)
+            if callable(params):
+                try:
+                    return next(params()).device.type == "cuda"
+                except StopIteration:
+                    return False
+        return False
+
+    def map(self, fn: Callable[[Any, Any], Any], shared: Any, jobs: Iterable) -> Iterator:
+        ray = self._ray
+        gpus = self.gpus_per_task if self.gpus_per_task is not None else (1.0 if self._wants_gpu(shared) else 0.0)
+        window = self._window or max(2, 2 * self._slots(gpus))
+        remote = ray.remote(_task).options(num_cpus=self.cpus_per_task, num_gpus=gpus, max_retries=self.retries)
+        shared_ref = ray.put(shared)
+        threads = max(1, int(self.cpus_per_task))
+        pending: deque = deque()
+        jobs = iter(jobs)
+        try:
+            for job in jobs:
+                pending.append(remote.remote(fn, shared_ref, job, threads))
+                if len(pending) >= window:
+                    yield self._get(pending.popleft())
+            while pending:
+                yield self._get(pending.popleft())
+        finally:
+            for ref in pending:  # an error or an abandoned iterator: nothing keeps running for it
+                ray.cancel(ref, force=True)
+
+    def _get(self, ref):
+        try:
+            return self._ray.get(ref)
+        except self._ray.exceptions.RayTaskError as err:
+            cause = err.as_instanceof_cause() if hasattr(err, "as_instanceof_cause") else err
+            if isinstance(cause, MaskAttnError):
+                raise MaskAttnError(cause.expected, got=cause.got, fix=cause.fix) from err
+            raise
+
+    def describe(self) -> dict:
+        res = self._ray.cluster_resources()
+        return {"executor": self.name, "address": self.address or "local", "cpus_per_task": self.cpus_per_task,
+                "gpus_per_task": self.gpus_per_task, "cluster": {k: res[k] for k in ("CPU", "GPU") if k in res}}
+
+    def close(self) -> None:
+        if self._started and self._ray.is_initialized():
+            self._ray.shutdown()
+        self._started = False
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def executor_from(name: str, **options):
+    """``"sequential"`` or ``"ray"`` (with ``RayExecutor``'s options) as an executor."""
+    if name == "sequential":
+        return SequentialExecutor()
+    if name == "ray":
+        return RayExecutor(**options)
+    raise MaskAttnError(f"an executor in {EXECUTORS}", got=repr(name))
