@@ -1,6 +1,7 @@
-"""``maskattn`` on the command line: synth, prior, reconstruct, eval, compare, view, export.
+"""``maskattn`` on the command line: synth, segment, prior, reconstruct, eval, compare, view, export.
 
     maskattn synth --out data/synth
+    maskattn segment --frames data/synth/frames --prompts prompts.json --out data/seg --model sam2 --random-init
     maskattn prior --instances data/synth/instances --hands hand --onsets data/synth/onsets.json --out data/prior
     maskattn reconstruct --frames data/synth/frames --masks data/prior/cumulative --model simulated --out runs/cum
     maskattn eval runs/cum --masks-instant data/prior/instantaneous --masks-footprint data/prior/footprint
@@ -490,6 +491,20 @@ def cmd_verify(args) -> int:
     return 0 if report.attention_exact and report.tokens_exact else 1
 
 
+def cmd_segment(args) -> None:
+    from maskattn.segment import segment_video
+
+    info = segment_video(args.frames, args.prompts, args.out, model=args.model, checkpoint=args.checkpoint,
+                         random_init=args.random_init, config=args.config, image_size=args.image_size, bpe=args.bpe,
+                         device=args.device, seed=args.seed, overwrite=args.overwrite)
+    out = Path(args.out)
+    hands = ",".join(str(h) for h in info["hands"]) or "<hand ids>"
+    print(f"segment ({args.model}{', random weights' if args.random_init else ''}): {info['frames']} frames of "
+          f"{info['size'][0]}×{info['size'][1]}, tracks {info['tracks']}, hands {info['hands']}; wrote {out}")
+    print(f"next: maskattn prior --instances {out / 'instances'} --hands {hands} --onsets {out / 'onsets.json'} "
+          f"--frames {args.frames} --out <prior folder>")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="maskattn", description=__doc__, formatter_class=_Help)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -620,6 +635,30 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="weights and inputs")
     s.add_argument("--heads", action="store_true", help="verify with heads=True (dynamic tokens kept out of the heads)")
     s.set_defaults(func=cmd_verify)
+
+    s = cmd("segment", "instance masks with persistent ids from SAM2 (points / boxes) or SAM3 (text), in the format "
+                       "`maskattn prior` reads")
+    s.add_argument("--frames", required=True, help="the video's frames folder (numbered from 0, without gaps) or a video file")
+    s.add_argument("--prompts", required=True, help='JSON {"objects": [{"id", "name", "hand", "onset", "prompts": [{"frame", '
+                   '"points", "labels", "box": [x, y, w, h]}]} | {"text", "frame", "hand", "onset"}]} in pixels '
+                   "(maskattn.segment.prompts)")
+    s.add_argument("--out", required=True, help="the folder to write instances/, names.json, onsets.json, segment.json into")
+    s.add_argument("--model", default="sam2", choices=("sam2", "sam3"),
+                   help="sam2: points / boxes per object, propagated; sam3: text prompts (needs a CUDA GPU)")
+    s.add_argument("--checkpoint", help="a local checkpoint: a SAM2 .pt of --config, or sam3.pt (default: none; give "
+                   "this or --random-init)")
+    s.add_argument("--random-init", action="store_true", help="random weights, offline (trials and tests: the calls, "
+                   "shapes, ids and files are real, the masks meaningless)")
+    s.add_argument("--config", default="sam2.1_hiera_t", help="model=sam2: the package's config the checkpoint was "
+                   "trained with (sam2.1_hiera_t / _s / _b+ / _l, sam2_hiera_*)")
+    s.add_argument("--image-size", type=int, help="model=sam2: the network's input size, a multiple of 32 (default: "
+                   "the config's 1024; smaller is quicker, for random-init trials)")
+    s.add_argument("--bpe", help="model=sam3: its text vocabulary bpe_simple_vocab_16e6.txt.gz (the wheel lacks it; "
+                   "default: the package's assets, or a byte-level one with --random-init)")
+    s.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the random weights (--random-init)")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out")
+    s.set_defaults(func=cmd_segment)
     return p
 
 

@@ -151,30 +151,44 @@ def write_object_folders(inst: InstanceMasks, folder, overwrite: bool = False, n
 
 
 def read_sam3(folder, names: dict | None = None) -> InstanceMasks:
-    """SAM3 per-frame outputs (``<frame>.npz`` / ``.safetensors`` with out_obj_ids, out_binary_masks) → InstanceMasks."""
+    """SAM3 per-frame outputs (``<frame>.npz`` / ``.safetensors`` with out_obj_ids, out_binary_masks) → InstanceMasks.
+
+    Only those two arrays are read: an ``np.savez(f, **outputs)`` of SAM3's ``outputs`` also holds
+    ``out_probs``, ``out_boxes_xywh`` and ``frame_stats`` (``None`` or a dict, stored as a pickled object
+    array, which is never unpickled here). A frame where SAM3 found nothing has ``out_binary_masks`` of
+    shape (0, H, W); the frame size is taken from it, so a video without any instance still reads.
+    """
     folder = Path(folder)
     files = _per_frame(folder, ["*.npz", "*.safetensors"], "SAM3 outputs")
     if not files:
         raise MaskAttnError("per-frame SAM3 outputs as .npz or .safetensors", got=f"none in {folder}")
-    masks = {}
+    masks, size = {}, None
+    keys = ("out_obj_ids", "out_binary_masks")
     for f, t in files:
         try:
             if f.suffix == ".npz":
-                with np.load(f) as z:
-                    data = {k: z[k] for k in z.files}
+                with np.load(f, allow_pickle=False) as z:
+                    data = {k: z[k] for k in keys if k in z.files}
+                    present = z.files
             else:
-                from safetensors.numpy import load_file
+                from safetensors import safe_open
 
-                data = load_file(str(f))
+                with safe_open(str(f), framework="numpy") as z:
+                    present = list(z.keys())
+                    data = {k: z.get_tensor(k) for k in keys if k in present}
         except Exception as err:
             raise MaskAttnError("a readable SAM3 output file", got=f"{f}: {err}") from err
-        if "out_obj_ids" not in data or "out_binary_masks" not in data:
-            raise MaskAttnError("arrays out_obj_ids and out_binary_masks", got=f"{f} with {sorted(data)}")
+        if len(data) != 2:
+            raise MaskAttnError("arrays out_obj_ids and out_binary_masks", got=f"{f} with {sorted(present)}")
         ids, bm = np.asarray(data["out_obj_ids"]).reshape(-1), np.asarray(data["out_binary_masks"])
         if bm.ndim != 3 or bm.shape[0] != ids.shape[0]:
             raise MaskAttnError("out_binary_masks (N, H, W) for N ids", got=f"{f}: ids {ids.shape}, masks {bm.shape}")
+        if size is None:
+            size = tuple(bm.shape[1:])
+        elif tuple(bm.shape[1:]) != size:
+            raise MaskAttnError(f"SAM3 outputs of one frame size {size}", got=f"{tuple(bm.shape[1:])} in {f}")
         masks[t] = {int(i): m for i, m in zip(ids, bm)}
-    return InstanceMasks(masks, names=names or {})
+    return InstanceMasks(masks, names=names or {}, num_frames=len(files), size=size)
 
 
 def write_sam3(inst: InstanceMasks, folder, overwrite: bool = False) -> None:

@@ -3,8 +3,9 @@
 Records: ``{track_id, name, box: [x, y, w, h], points: [[x, y], …], frame}`` in pixels (box and/or
 points). ``to_sam2_calls`` gives the keyword arguments of SAM2's
 ``predictor.add_new_points_or_box(inference_state, **kwargs)`` (box as x0, y0, x1, y1; points with
-positive labels); ``to_sam3_requests`` gives SAM3 video-predictor ``add_prompt`` requests (boxes as
-normalised x, y, w, h). Neither package is needed to build them.
+positive labels); ``to_sam3_requests`` gives SAM3 video-predictor ``add_prompt`` requests as sam3 0.1.4
+accepts them (a box with its name as text, normalised x, y, w, h; or points for one obj_id). Neither
+package is needed to build them; ``maskattn segment`` (``maskattn.segment``) runs them.
 
 Example::
 
@@ -80,16 +81,34 @@ def to_sam2_calls(records) -> list[dict]:
 
 
 def to_sam3_requests(records, size: tuple[int, int]) -> list[dict]:
-    """SAM3 video ``add_prompt`` requests: frame_index, obj_id, text, normalised xywh boxes, points and labels."""
+    """SAM3 video ``add_prompt`` requests (sam3 0.1.4's ``Sam3VideoPredictor.handle_request``), add ``session_id``.
+
+    SAM3 takes two kinds of prompt, never mixed in one request: a *semantic* one (``text`` and / or
+    ``bounding_boxes`` as normalised x, y, w, h with ``bounding_box_labels``), which resets the session
+    and finds every instance under ids SAM3 chooses (an ``obj_id`` would be ignored), and *points* for
+    one ``obj_id`` (normalised x, y with ``point_labels``; no text, no box). A record with a box gives
+    the first kind (its ``name`` as the text), one with points the second; a record with both is
+    refused. Send each semantic request in its own session (``maskattn.segment.sam3`` does).
+
+    >>> to_sam3_requests([{"track_id": 1, "name": "hand", "points": [[5, 6]]}], size=(10, 20))[0]
+    {'type': 'add_prompt', 'frame_index': 0, 'obj_id': 1, 'points': [[0.25, 0.6]], 'point_labels': [1]}
+    """
     H, W = size
     requests = []
-    for rec in validate_prompts(records, size):
-        req = {"type": "add_prompt", "frame_index": rec["frame"], "obj_id": rec["track_id"], "text": rec["name"]}
+    for i, rec in enumerate(validate_prompts(records, size)):
+        if "box" in rec and "points" in rec:
+            raise MaskAttnError(f"prompt record {i}: a box or points for SAM3, not both",
+                                got=f"both for track {rec['track_id']}",
+                                fix="SAM3 refuses points with a text / box prompt; split the record, or use SAM2 "
+                                    "(to_sam2_calls), which takes both")
+        req = {"type": "add_prompt", "frame_index": rec["frame"]}
         if "box" in rec:
             x, y, w, h = rec["box"]
+            req["text"] = rec["name"]
             req["bounding_boxes"] = [[x / W, y / H, w / W, h / H]]
             req["bounding_box_labels"] = [1]
-        if "points" in rec:
+        else:
+            req["obj_id"] = rec["track_id"]
             req["points"] = [[x / W, y / H] for x, y in rec["points"]]
             req["point_labels"] = [1] * len(rec["points"])
         requests.append(req)

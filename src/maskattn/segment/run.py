@@ -1,0 +1,93 @@
+"""``segment_video``: frames + prompts → the instance folder ``maskattn prior`` reads (SAM2 or SAM3).
+
+It checks the prompts against the video (frames, coordinates) and every option before any network is
+built, stages the frames as the JPEG folder both predictors load, runs the predictor, and writes
+``--out`` atomically (``maskattn.segment.output``).
+
+Example (needs ``sam2``; ``tests/test_segment.py`` runs it on a synthetic clip)::
+
+    info = segment_video("data/synth/frames", "prompts.json", "data/seg", model="sam2", random_init=True,
+                         image_size=256)
+    # then: maskattn prior --instances data/seg/instances --hands 1 --onsets data/seg/onsets.json ...
+"""
+
+from __future__ import annotations
+
+import hashlib
+import tempfile
+from pathlib import Path
+
+from maskattn.errors import MaskAttnError
+from maskattn.segment.frames import stage_jpegs, video_frames
+from maskattn.segment.output import write_segmentation
+from maskattn.segment.prompts import PromptSpec, read_prompts
+
+__all__ = ["segment_video", "MODELS"]
+
+MODELS = ("sam2", "sam3")
+
+
+def _check_out(out, overwrite: bool) -> Path:
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise MaskAttnError("--out as a folder", got=f"{out}, which is a file", fix="give --out a new folder")
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise MaskAttnError("--out a new or empty folder", got=f"{out} with files in it",
+                            fix="choose another --out, or pass --overwrite")
+    return out
+
+
+def segment_video(frames, prompts, out, model: str = "sam2", checkpoint=None, random_init: bool = False,
+                  config: str = "sam2.1_hiera_t", image_size: int | None = None, bpe=None, device: str | None = None,
+                  seed: int = 0, overwrite: bool = False) -> dict:
+    """Segment ``frames`` (folder or video) from ``prompts`` (a file or a ``PromptSpec``) into ``out``; returns segment.json."""
+    if model not in MODELS:
+        raise MaskAttnError(f"--model in {MODELS}", got=repr(model))
+    spec = prompts if isinstance(prompts, PromptSpec) else read_prompts(prompts)
+    where = "the prompts" if isinstance(prompts, PromptSpec) else str(prompts)
+    if model == "sam2" and spec.named:
+        raise MaskAttnError("--model sam2 with prompted objects only (id, name, prompts with points / boxes)",
+                            got=f"text objects {[o.text for o in spec.named]} in {where}",
+                            fix="use --model sam3 for text prompts, or give these objects points / boxes")
+    if model == "sam3" and spec.prompted:
+        raise MaskAttnError("--model sam3 with text objects only ({\"text\": …})",
+                            got=f"prompted objects with ids {[o.id for o in spec.prompted]} in {where}",
+                            fix="use --model sam2 for points / boxes, or give these objects a text")
+    out = _check_out(out, overwrite)
+    src = video_frames(frames)
+    T, size = len(src), tuple(src.size)
+    spec.check_frames(T, size, where)
+    if checkpoint is not None:
+        checkpoint = Path(checkpoint)
+    with tempfile.TemporaryDirectory(prefix="maskattn-segment-") as tmp:
+        if model == "sam2":
+            from maskattn.segment.sam2 import build_sam2, run_sam2
+
+            predictor = build_sam2(config, checkpoint=checkpoint, random_init=random_init, image_size=image_size,
+                                   device=device, seed=seed)
+            stage_jpegs(src, tmp)
+            masks = run_sam2(predictor, tmp, spec, T)
+            names = {o.id: o.name for o in spec.prompted}
+            hands = spec.hand_ids
+            onsets = {o.id: o.onset for o in spec.prompted if o.onset is not None}
+            table = [{"id": o.id, "name": o.name, "hand": o.hand, "prompt_frames": [p.frame for p in o.prompts]}
+                     for o in spec.prompted]
+        else:
+            from maskattn.segment.sam3 import build_sam3, run_sam3
+
+            if image_size is not None:
+                raise MaskAttnError("no --image-size with --model sam3 (its image size is fixed at 1008)", got=str(image_size))
+            predictor = build_sam3(checkpoint=checkpoint, random_init=random_init, bpe=bpe, seed=seed)
+            stage_jpegs(src, tmp)
+            masks, table = run_sam3(predictor, tmp, spec, T, first_id=1)
+            by_text = {o.text: o for o in spec.named}
+            names = {r["id"]: r["text"] for r in table}
+            hands = sorted(r["id"] for r in table if by_text[r["text"]].hand)
+            onsets = {r["id"]: by_text[r["text"]].onset for r in table if by_text[r["text"]].onset is not None}
+    info = {"model": model, "config": config if model == "sam2" else "sam3 (build_sam3_video_model)",
+            "image_size": image_size, "checkpoint": str(checkpoint) if checkpoint else None,
+            "random_init": bool(random_init), "seed": seed,
+            "prompts_sha256": None if isinstance(prompts, PromptSpec) else hashlib.sha256(Path(prompts).read_bytes()).hexdigest(),
+            "table": table}
+    write_segmentation(out, masks, names=names, hands=hands, onsets=onsets, info=info, size=size, overwrite=overwrite)
+    return {**info, "frames": T, "size": list(size), "hands": hands, "tracks": {str(k): v for k, v in sorted(names.items())}}

@@ -1,0 +1,137 @@
+"""SAM2's video predictor (PyPI ``sam2``) from points and boxes per object, propagated through the video.
+
+``build_sam2`` builds ``SAM2VideoPredictor`` from one of the package's own hydra configs
+(``sam2.1_hiera_t`` … ``sam2.1_hiera_l``, ``sam2_hiera_*``) with ``sam2.build_sam.build_sam2_video_predictor``:
+``checkpoint=`` loads a local ``.pt`` of that configuration, ``random_init=True`` keeps the random
+weights (offline trials and tests: every call, shape and id is the real one, the masks are
+meaningless). ``image_size=`` overrides the config's 1024 (the tests use 256 to be quick on a CPU).
+
+``run_sam2`` makes the calls SAM2's README shows: ``init_state(jpeg_folder)``, one
+``add_new_points_or_box(state, frame_idx, obj_id, points, labels, box)`` per prompt (pixels,
+``normalize_coords=True``; the box as x0, y0, x1, y1), then ``propagate_in_video`` forward from the
+earliest prompted frame and, when that is not frame 0, backward from it to frame 0, under
+``torch.inference_mode()`` and bfloat16 autocast (SAM2 keeps its memory features in bfloat16). Each
+frame gets every object's mask ``video_res_masks > 0`` at the frames' resolution, empty where SAM2
+sees no object.
+
+Example (needs ``sam2``; see ``tests/test_segment.py``)::
+
+    predictor = build_sam2("sam2.1_hiera_t", random_init=True, image_size=256)
+    masks = run_sam2(predictor, "frames_jpeg/", spec, num_frames=8)   # {frame: {track id: bool (H, W)}}
+"""
+
+from __future__ import annotations
+
+from contextlib import nullcontext
+
+import numpy as np
+
+from maskattn.errors import MaskAttnError
+
+__all__ = ["build_sam2", "run_sam2", "sam2_config", "SAM2_CONFIGS"]
+
+SAM2_CONFIGS = ("sam2.1_hiera_t", "sam2.1_hiera_s", "sam2.1_hiera_b+", "sam2.1_hiera_l",
+                "sam2_hiera_t", "sam2_hiera_s", "sam2_hiera_b+", "sam2_hiera_l")
+
+
+def _import():
+    try:
+        import sam2  # noqa: F401  (registers its hydra configs)
+        from sam2.build_sam import build_sam2_video_predictor
+    except ImportError as err:
+        raise MaskAttnError("the sam2 package for --model sam2", got=f"not importable ({err})",
+                            fix="pip install 'maskattn[segment]' (see the Makefile: sam2 1.1.0 without its "
+                                "dependencies, built with SAM2_BUILD_CUDA=0, plus iopath)") from err
+    return build_sam2_video_predictor
+
+
+def sam2_config(name: str) -> str:
+    """The package-relative config path of a short name: ``sam2.1_hiera_t`` → ``configs/sam2.1/sam2.1_hiera_t.yaml``."""
+    short = name.rsplit("/", 1)[-1].removesuffix(".yaml")
+    if short not in SAM2_CONFIGS:
+        raise MaskAttnError(f"--config among SAM2's configs {', '.join(SAM2_CONFIGS)}", got=repr(name),
+                            fix="name the configuration your checkpoint was trained with (sam2.1_hiera_large.pt: "
+                                "sam2.1_hiera_l)")
+    family = "sam2.1" if short.startswith("sam2.1") else "sam2"
+    return f"configs/{family}/{short}.yaml"
+
+
+def build_sam2(config: str = "sam2.1_hiera_t", checkpoint=None, random_init: bool = False,
+               image_size: int | None = None, device: str | None = None, seed: int = 0):
+    """SAM2's ``SAM2VideoPredictor`` from its own config, with a local checkpoint or random weights."""
+    import torch
+
+    build = _import()
+    if (checkpoint is None) == (not random_init):
+        raise MaskAttnError("--model sam2 with exactly one of --checkpoint FILE (a SAM2 .pt) and --random-init",
+                            got="both" if checkpoint else "neither",
+                            fix="pass --checkpoint sam2.1_hiera_tiny.pt (with --config sam2.1_hiera_t), or --random-init")
+    if image_size is not None and (image_size < 64 or image_size % 32):
+        raise MaskAttnError("--image-size a multiple of 32, at least 64 (SAM2's backbone strides)", got=repr(image_size))
+    if checkpoint is not None:
+        from pathlib import Path
+
+        if not Path(checkpoint).is_file():
+            raise MaskAttnError("--checkpoint naming a local SAM2 .pt file", got=repr(str(checkpoint)),
+                                fix="download it first (e.g. sam2.1_hiera_tiny.pt from the SAM2 release)")
+    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    overrides = [f"++model.image_size={image_size}"] if image_size else []
+    from hydra import initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.initialize import get_gh_backup, restore_gh_from_backup
+
+    backup = get_gh_backup()  # whatever else set up hydra keeps its state; SAM2's configs are composed from its module
+    GlobalHydra.instance().clear()
+    torch.manual_seed(seed)
+    try:
+        with initialize_config_module("sam2", version_base="1.2"):
+            predictor = build(sam2_config(config), ckpt_path=None if checkpoint is None else str(checkpoint),
+                              device=device, hydra_overrides_extra=overrides)
+    except (RuntimeError, KeyError) as err:  # a checkpoint of another configuration, or not a SAM2 checkpoint
+        raise MaskAttnError(f"a SAM2 checkpoint of the {config} configuration", got=str(err).splitlines()[0][:200],
+                            fix="pass the --config the checkpoint was trained with") from err
+    finally:
+        restore_gh_from_backup(backup)
+    return predictor
+
+
+def run_sam2(predictor, jpeg_folder, spec, num_frames: int) -> dict:
+    """``{frame: {track id: bool (H, W)}}`` for every frame and every prompted object of ``spec``."""
+    import torch
+
+    objects = spec.prompted
+    if spec.named:
+        raise MaskAttnError("--model sam2 with prompted objects only (id, name, prompts with points / boxes)",
+                            got=f"text prompts {[o.text for o in spec.named]}",
+                            fix="use --model sam3 for text prompts, or give these objects points / boxes")
+    if not objects:
+        raise MaskAttnError("at least one prompted object for --model sam2", got="none")
+    device = next(predictor.parameters()).device
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16) if device.type in ("cpu", "cuda") else nullcontext()
+    out: dict[int, dict[int, np.ndarray]] = {}
+    with torch.inference_mode(), autocast:
+        state = predictor.init_state(str(jpeg_folder), offload_video_to_cpu=device.type != "cuda")
+        if state["num_frames"] != num_frames:
+            raise MaskAttnError(f"SAM2 to load the {num_frames} staged frames", got=f"{state['num_frames']}")
+        for o in objects:
+            for p in o.prompts:
+                kwargs = {}
+                if p.points:
+                    kwargs["points"] = np.asarray(p.points, np.float32)
+                    kwargs["labels"] = np.asarray(p.labels, np.int32)
+                if p.box is not None:
+                    kwargs["box"] = np.asarray(p.box_xyxy, np.float32)
+                predictor.add_new_points_or_box(state, frame_idx=p.frame, obj_id=o.id, **kwargs)
+        start = min(p.frame for o in objects for p in o.prompts)
+        passes = [False] + ([True] if start > 0 else [])
+        for reverse in passes:
+            for t, obj_ids, logits in predictor.propagate_in_video(state, start_frame_idx=start, reverse=reverse):
+                if reverse and t == start:
+                    continue  # the forward pass gave it
+                m = (logits[:, 0] > 0).cpu().numpy()
+                out[int(t)] = {int(i): m[k] for k, i in enumerate(obj_ids)}
+        predictor.reset_state(state)
+    missing = [t for t in range(num_frames) if t not in out]
+    if missing:
+        raise MaskAttnError("a mask for every frame from SAM2's propagation", got=f"none for frames {missing[:5]}")
+    return out
