@@ -21,6 +21,10 @@ $(STAMP): pyproject.toml Makefile
 	# Depth Anything 3 (PyPI; its declared deps pull xformers / a CUDA torch): bare, plus what its model code imports.
 	$(PY) -m pip install -q --no-deps depth-anything-3==0.1.1
 	$(PY) -m pip install -q addict==2.4.0 omegaconf==2.3.1 antlr4-python3-runtime==4.9.3 hydra-core==1.3.8
+	# SAM2 and SAM3 for `maskattn segment` (PyPI; their declared deps pull a CUDA torch): bare, SAM2's sdist built
+	# without its CUDA extension against the torch above, plus what their code imports (hydra-core is above).
+	SAM2_BUILD_CUDA=0 $(PY) -m pip install -q --no-deps --no-build-isolation sam2==1.1.0
+	$(PY) -m pip install -q --no-deps sam3==0.1.4 iopath==0.1.10 portalocker==4.4.2 ftfy==6.3.1 wcwidth==0.9.6
 	touch $(STAMP)
 
 demo: $(STAMP)
