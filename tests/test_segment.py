@@ -180,18 +180,27 @@ def _faults(clip):
          "--config among SAM2's configs"),
         ("bad image size", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--random-init", "--image-size", "100"],
          "a multiple of 32"),
+        ("config for sam3", ["--frames", frames, "--prompts", write("t3.json", {"objects": [{"text": "cup"}]}), "--model", "sam3",
+                             "--random-init", "--config", "sam2.1_hiera_t"], "no --config with --model sam3"),
+        ("bpe for sam2", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--random-init", "--bpe", "x.gz"],
+         "--bpe only with --model sam3"),
+        ("cuda without a gpu", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--random-init", "--device", "cuda"],
+         "--device cuda on a machine with a CUDA GPU"),
     ]
 
 
 FAULTS = ["missing file", "bad json", "schema", "outside", "late frame", "text for sam2", "points for sam3", "no frames",
-          "no weights", "missing checkpoint", "bad config", "bad image size"]
+          "no weights", "missing checkpoint", "bad config", "bad image size", "config for sam3", "bpe for sam2",
+          "cuda without a gpu"]
 
 
 @pytest.mark.parametrize("row", FAULTS)
 def test_bad_segment_input_exits_2_with_a_message_and_writes_nothing(clip, tmp_path, capsys, row):
     name, argv, fragment = next(f for f in _faults(clip) if f[0] == row)
-    if name in ("no weights", "missing checkpoint", "bad config", "bad image size") and not HAVE_SAM2:
+    if name in ("no weights", "missing checkpoint", "bad config", "bad image size", "cuda without a gpu") and not HAVE_SAM2:
         pytest.skip("sam2 not installed: these refusals come from the SAM2 builder")
+    if name == "cuda without a gpu" and _has_cuda():
+        pytest.skip("a CUDA GPU is present")
     out = tmp_path / "seg"
     capsys.readouterr()
     assert main(["segment", *argv, "--out", str(out)]) == 2

@@ -649,8 +649,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "this or --random-init)")
     s.add_argument("--random-init", action="store_true", help="random weights, offline (trials and tests: the calls, "
                    "shapes, ids and files are real, the masks meaningless)")
-    s.add_argument("--config", default="sam2.1_hiera_t", help="model=sam2: the package's config the checkpoint was "
-                   "trained with (sam2.1_hiera_t / _s / _b+ / _l, sam2_hiera_*)")
+    s.add_argument("--config", help="model=sam2: the package's config the checkpoint was trained with "
+                   "(sam2.1_hiera_t / _s / _b+ / _l, sam2_hiera_*; default: sam2.1_hiera_t)")
     s.add_argument("--image-size", type=int, help="model=sam2: the network's input size, a multiple of 32 (default: "
                    "the config's 1024; smaller is quicker, for random-init trials)")
     s.add_argument("--bpe", help="model=sam3: its text vocabulary bpe_simple_vocab_16e6.txt.gz (the wheel lacks it; "

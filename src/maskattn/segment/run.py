@@ -38,7 +38,7 @@ def _check_out(out, overwrite: bool) -> Path:
 
 
 def segment_video(frames, prompts, out, model: str = "sam2", checkpoint=None, random_init: bool = False,
-                  config: str = "sam2.1_hiera_t", image_size: int | None = None, bpe=None, device: str | None = None,
+                  config: str | None = None, image_size: int | None = None, bpe=None, device: str | None = None,
                   seed: int = 0, overwrite: bool = False) -> dict:
     """Segment ``frames`` (folder or video) from ``prompts`` (a file or a ``PromptSpec``) into ``out``; returns segment.json."""
     if model not in MODELS:
@@ -53,6 +53,14 @@ def segment_video(frames, prompts, out, model: str = "sam2", checkpoint=None, ra
         raise MaskAttnError("--model sam3 with text objects only ({\"text\": …})",
                             got=f"prompted objects with ids {[o.id for o in spec.prompted]} in {where}",
                             fix="use --model sam2 for points / boxes, or give these objects a text")
+    if model == "sam3":
+        for flag, value in (("--config", config), ("--image-size", image_size), ("--device", device)):
+            if value is not None:
+                raise MaskAttnError(f"no {flag} with --model sam3 (one architecture, image size 1008, on CUDA)",
+                                    got=f"{flag} {value}", fix=f"leave out {flag}")
+    elif bpe is not None:
+        raise MaskAttnError("--bpe only with --model sam3 (SAM2 reads no text)", got=f"--bpe {bpe}", fix="leave out --bpe")
+    config = config or "sam2.1_hiera_t"
     out = _check_out(out, overwrite)
     src = video_frames(frames)
     T, size = len(src), tuple(src.size)
@@ -75,8 +83,6 @@ def segment_video(frames, prompts, out, model: str = "sam2", checkpoint=None, ra
         else:
             from maskattn.segment.sam3 import build_sam3, run_sam3
 
-            if image_size is not None:
-                raise MaskAttnError("no --image-size with --model sam3 (its image size is fixed at 1008)", got=str(image_size))
             predictor = build_sam3(checkpoint=checkpoint, random_init=random_init, bpe=bpe, seed=seed)
             stage_jpegs(src, tmp)
             masks, table = run_sam3(predictor, tmp, spec, T, first_id=1)

@@ -22,8 +22,6 @@ Example (needs ``sam2``; see ``tests/test_segment.py``)::
 
 from __future__ import annotations
 
-from contextlib import nullcontext
-
 import numpy as np
 
 from maskattn.errors import MaskAttnError
@@ -75,6 +73,14 @@ def build_sam2(config: str = "sam2.1_hiera_t", checkpoint=None, random_init: boo
             raise MaskAttnError("--checkpoint naming a local SAM2 .pt file", got=repr(str(checkpoint)),
                                 fix="download it first (e.g. sam2.1_hiera_tiny.pt from the SAM2 release)")
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except RuntimeError as err:
+        raise MaskAttnError("--device a torch device (cpu, cuda, cuda:1)", got=repr(device)) from err
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise MaskAttnError("--device cuda on a machine with a CUDA GPU", got="no CUDA device", fix="pass --device cpu")
+    if dev.type not in ("cpu", "cuda"):
+        raise MaskAttnError("--device cpu or cuda (SAM2 runs under bfloat16 autocast on these)", got=repr(device))
     overrides = [f"++model.image_size={image_size}"] if image_size else []
     from hydra import initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
@@ -107,7 +113,7 @@ def run_sam2(predictor, jpeg_folder, spec, num_frames: int) -> dict:
     if not objects:
         raise MaskAttnError("at least one prompted object for --model sam2", got="none")
     device = next(predictor.parameters()).device
-    autocast = torch.autocast(device.type, dtype=torch.bfloat16) if device.type in ("cpu", "cuda") else nullcontext()
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16)  # SAM2 keeps its memory features in bfloat16
     out: dict[int, dict[int, np.ndarray]] = {}
     with torch.inference_mode(), autocast:
         state = predictor.init_state(str(jpeg_folder), offload_video_to_cpu=device.type != "cuda")
