@@ -389,6 +389,19 @@ def test_to_sam3_requests_never_mix_points_with_a_semantic_prompt():
 
 
 @pytest.mark.skipif(importlib.util.find_spec("sam3") is None, reason="sam3 not installed: pip install 'maskattn[segment]'")
+def test_the_byte_level_vocabulary_is_read_by_sam3s_own_tokenizer(tmp_path):
+    """--random-init without --bpe: SAM3's SimpleTokenizer reads the file and gives ids its text encoder embeds."""
+    from sam3.model.tokenizer_ve import SimpleTokenizer
+
+    from maskattn.segment.sam3 import byte_level_bpe
+
+    tok = SimpleTokenizer(bpe_path=str(byte_level_bpe(tmp_path / "bpe.txt.gz")))
+    ids = tok(["left hand", "cup"])
+    assert ids.shape == (2, 77) and int(ids.max()) < 49408  # VETextEncoder's vocab_size
+    assert int((ids[1] != 0).sum()) == 2 + 3  # start, c, u, p</w>, end: one token per character
+
+
+@pytest.mark.skipif(importlib.util.find_spec("sam3") is None, reason="sam3 not installed: pip install 'maskattn[segment]'")
 def test_sam3_without_a_gpu_is_refused_with_the_reason(clip, tmp_path, capsys):
     if _has_cuda():
         pytest.skip("a CUDA GPU is present: the real SAM3 run below covers it")
