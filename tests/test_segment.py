@@ -148,6 +148,38 @@ def test_a_prompt_on_a_frame_the_video_lacks_is_refused():
     parse_prompts({"objects": [{"text": "cup", "frame": T - 1}]}).check_frames(T, (H, W))  # the twin
 
 
+def test_frames_from_a_video_file_are_staged_as_numbered_jpegs(tmp_path):
+    import cv2
+
+    from maskattn.segment.frames import stage_jpegs, video_frames
+
+    path = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (W, H))
+    if not writer.isOpened():
+        pytest.skip("this OpenCV build writes no MJPG video")
+    for t in range(3):
+        writer.write(np.full((H, W, 3), 40 * t, np.uint8))
+    writer.release()
+    src = video_frames(path)
+    stage_jpegs(src, tmp_path / "jpg")
+    names = sorted(p.name for p in (tmp_path / "jpg").iterdir())
+    assert names == ["00000.jpg", "00001.jpg", "00002.jpg"]
+    assert abs(int(cv2.imread(str(tmp_path / "jpg" / "00002.jpg"))[0, 0, 0]) - 80) <= 4  # frame 2, in order
+
+
+def test_frames_numbered_from_1_are_refused(tmp_path):
+    import cv2
+
+    from maskattn.segment.frames import video_frames
+
+    for t in (1, 2):
+        cv2.imwrite(str(tmp_path / f"{t:05d}.png"), np.zeros((H, W, 3), np.uint8))
+    with pytest.raises(MaskAttnError, match="numbered from 0"):
+        video_frames(tmp_path)
+    cv2.imwrite(str(tmp_path / "00000.png"), np.zeros((H, W, 3), np.uint8))
+    assert len(video_frames(tmp_path)) == 3  # the twin
+
+
 # ------------------------------------------------------------------ the CLI refuses before building anything
 def _faults(clip):
     d, synth, prompts = clip
@@ -360,6 +392,51 @@ def test_run_sam3_numbers_instances_of_every_text_persistently():
     add = rec.requests[1]
     assert add == {"type": "add_prompt", "session_id": "s1", "frame_index": 1, "text": "hand"}
     assert rec.requests[2]["propagation_direction"] == "both" and rec.requests[2]["start_frame_index"] == 1
+
+
+@pytest.mark.skipif(importlib.util.find_spec("sam3") is None, reason="sam3 not installed: pip install 'maskattn[segment]'")
+def test_run_sam3_through_sam3s_own_predictor_dispatch():
+    """The requests go through sam3 0.1.4's Sam3VideoPredictor.handle_request / handle_stream_request (the real
+    dispatch and its "both" propagation) to a model that records the calls; only its two GPU-logging helpers
+    are stubbed (they query CUDA in f-strings)."""
+    from sam3.model.sam3_video_predictor import Sam3VideoPredictor
+
+    from maskattn.segment.sam3 import run_sam3
+
+    calls = []
+
+    class Model:
+        def init_state(self, resource_path, async_loading_frames=False, video_loader_type="cv2"):
+            calls.append(("init_state", resource_path))
+            return {"num_frames": T}
+
+        def add_prompt(self, inference_state, frame_idx, text_str=None, points=None, point_labels=None,
+                       boxes_xywh=None, box_labels=None, obj_id=None):
+            calls.append(("add_prompt", frame_idx, text_str, points, boxes_xywh, obj_id))
+            return frame_idx, _sam3_outputs([], np.zeros((0, H, W)))
+
+        def propagate_in_video(self, inference_state, start_frame_idx, max_frame_num_to_track, reverse):
+            calls.append(("propagate", start_frame_idx, reverse))
+            frames = range(start_frame_idx, -1, -1) if reverse else range(start_frame_idx, T)
+            for t in frames:
+                yield t, _sam3_outputs([5], np.full((1, H, W), t % 2))
+
+    class Predictor(Sam3VideoPredictor):
+        def __init__(self):
+            self.model, self.async_loading_frames, self.video_loader_type = Model(), False, "cv2"
+
+        def _get_session_stats(self):
+            return ""
+
+        def _get_torch_and_gpu_properties(self):
+            return ""
+
+    spec = parse_prompts({"objects": [{"text": "hand", "hand": True, "frame": 2}]})
+    masks, table = run_sam3(Predictor(), "jpegs", spec, T, first_id=7)
+    assert calls[0] == ("init_state", "jpegs") and calls[1] == ("add_prompt", 2, "hand", None, None, None)
+    assert calls[2:] == [("propagate", 2, False), ("propagate", 2, True)]
+    assert table == [{"id": 7, "text": "hand", "sam3_obj_id": 5}]
+    assert all(sorted(masks[t]) == [7] and masks[t][7].all() == bool(t % 2) for t in range(T))
 
 
 def test_sam3_request_keys_are_the_ones_its_predictor_reads():
