@@ -352,6 +352,17 @@ def test_read_sam3_reads_outputs_saved_as_sam3_returns_them(tmp_path):
     assert np.array_equal(inst.get(0, 2), frames[0]["out_binary_masks"][1]) and inst.masks[1] == {}
 
 
+def test_read_sam3_reads_safetensors_with_the_other_arrays_beside(tmp_path):
+    from safetensors.numpy import save_file
+
+    rng = np.random.default_rng(1)
+    frames = [_sam3_outputs([3], rng.random((1, H, W)) > 0.5), _sam3_outputs([], np.zeros((0, H, W)))]
+    for t, o in enumerate(frames):
+        save_file({k: np.ascontiguousarray(v) for k, v in o.items() if v is not None}, str(tmp_path / f"{t}.safetensors"))
+    inst = read_sam3(tmp_path)
+    assert inst.num_frames == 2 and inst.track_ids == [3] and np.array_equal(inst.get(0, 3), frames[0]["out_binary_masks"][0])
+
+
 def test_read_sam3_keeps_the_size_of_a_video_where_sam3_found_nothing(tmp_path):
     for t in range(2):
         np.savez(tmp_path / f"{t:05d}.npz", out_obj_ids=np.zeros(0, np.int64), out_binary_masks=np.zeros((0, H, W), bool))
