@@ -115,6 +115,7 @@ BAD = [
      "onset as a frame number"),
     ("hand string", {"objects": [{"text": "hand", "hand": "yes"}]}, "hand as true or false"),
     ("text empty", {"objects": [{"text": " "}]}, "text as a non-empty string"),
+    ("text twice", {"objects": [{"text": "cup"}, {"text": "Cup ", "onset": 3}]}, "a unique text per named object"),
     ("text with prompts", {"objects": [{"text": "cup", "prompts": []}]}, "named (SAM3 text) object with fields"),
     ("unknown field", {"objects": [{"id": 1, "name": "a", "colour": 1, "prompts": [{"frame": 0, "box": [0, 0, 1, 1]}]}]},
      "prompted object with fields"),

@@ -185,7 +185,7 @@ def parse_prompts(data, where: str = "prompts") -> PromptSpec:
         raise _bad(where, 'only the key "objects"', f"{sorted(set(data) - {'objects'})}")
     if not data["objects"]:
         raise _bad(where, "at least one object", "an empty list")
-    objects, ids = [], {}
+    objects, ids, texts = [], {}, {}
     for k, raw in enumerate(data["objects"]):
         at = f"{where}, object {k}"
         if not isinstance(raw, dict):
@@ -205,6 +205,11 @@ def parse_prompts(data, where: str = "prompts") -> PromptSpec:
             if not isinstance(text, str) or not text.strip():
                 raise _bad(at, "text as a non-empty string", text)
             frame = _int(raw.get("frame", 0), at, "frame", 0)
+            key = " ".join(text.lower().split())
+            if key in texts:
+                raise _bad(at, "a unique text per named object", f"{text!r} also given by object {texts[key]}",
+                           fix="give each text once (SAM3 finds every instance of it)")
+            texts[key] = k
             objects.append(SegmentObject(name=text.strip(), hand=hand, onset=onset, text=text.strip(), frame=frame))
             continue
         unknown = set(raw) - _PROMPTED
