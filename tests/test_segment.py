@@ -209,6 +209,8 @@ def _faults(clip):
         ("no weights", ["--frames", frames, "--prompts", str(d / "prompts.json")], "exactly one of --checkpoint"),
         ("missing checkpoint", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--checkpoint", str(d / "x.pt")],
          "a local SAM2 .pt"),
+        ("garbage checkpoint", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--checkpoint", write("g.pt", "not a checkpoint")],
+         "a SAM2 checkpoint of the sam2.1_hiera_t configuration"),
         ("bad config", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--random-init", "--config", "hiera_xl"],
          "--config among SAM2's configs"),
         ("bad image size", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--random-init", "--image-size", "100"],
@@ -223,14 +225,14 @@ def _faults(clip):
 
 
 FAULTS = ["missing file", "bad json", "schema", "outside", "late frame", "text for sam2", "points for sam3", "no frames",
-          "no weights", "missing checkpoint", "bad config", "bad image size", "config for sam3", "bpe for sam2",
+          "no weights", "missing checkpoint", "garbage checkpoint", "bad config", "bad image size", "config for sam3", "bpe for sam2",
           "cuda without a gpu"]
 
 
 @pytest.mark.parametrize("row", FAULTS)
 def test_bad_segment_input_exits_2_with_a_message_and_writes_nothing(clip, tmp_path, capsys, row):
     name, argv, fragment = next(f for f in _faults(clip) if f[0] == row)
-    if name in ("no weights", "missing checkpoint", "bad config", "bad image size", "cuda without a gpu") and not HAVE_SAM2:
+    if name in ("no weights", "missing checkpoint", "garbage checkpoint", "bad config", "bad image size", "cuda without a gpu") and not HAVE_SAM2:
         pytest.skip("sam2 not installed: these refusals come from the SAM2 builder")
     if name == "cuda without a gpu" and _has_cuda():
         pytest.skip("a CUDA GPU is present")
@@ -569,3 +571,21 @@ def test_readme_walkthrough_runs_as_written(tmp_path, monkeypatch):
     run = Path("runs/kitchen")
     summary = json.loads((run / "summary.json").read_text())
     assert summary["reconstructor"] == "da3" and (run / "fused.ply").is_file() and (run / "metrics.json").is_file()
+
+
+@needs_sam2
+def test_sam2_checkpoint_loads_into_its_config_and_is_refused_by_another(tmp_path):
+    """--checkpoint: SAM2's own loader (a {"model": state dict} .pt) into the --config it names; another config refuses."""
+    import torch
+
+    from maskattn.segment.sam2 import build_sam2
+
+    a = build_sam2("sam2.1_hiera_t", random_init=True, image_size=128, seed=1)
+    torch.save({"model": a.state_dict()}, tmp_path / "t.pt")
+    b = build_sam2("sam2.1_hiera_t", checkpoint=tmp_path / "t.pt", image_size=128, seed=2)
+    fresh = build_sam2("sam2.1_hiera_t", random_init=True, image_size=128, seed=2)
+    key = "image_encoder.trunk.patch_embed.proj.weight"
+    assert torch.equal(b.state_dict()[key], a.state_dict()[key])
+    assert not torch.equal(fresh.state_dict()[key], a.state_dict()[key])  # the twin: seed 2 alone gives other weights
+    with pytest.raises(MaskAttnError, match="a SAM2 checkpoint of the sam2.1_hiera_s configuration"):
+        build_sam2("sam2.1_hiera_s", checkpoint=tmp_path / "t.pt", image_size=128)

@@ -22,6 +22,8 @@ Example (needs ``sam2``; see ``tests/test_segment.py``)::
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 
 from maskattn.errors import MaskAttnError
@@ -93,7 +95,8 @@ def build_sam2(config: str = "sam2.1_hiera_t", checkpoint=None, random_init: boo
         with initialize_config_module("sam2", version_base="1.2"):
             predictor = build(sam2_config(config), ckpt_path=None if checkpoint is None else str(checkpoint),
                               device=device, hydra_overrides_extra=overrides)
-    except (RuntimeError, KeyError) as err:  # a checkpoint of another configuration, or not a SAM2 checkpoint
+    except (RuntimeError, KeyError, ValueError, EOFError, pickle.UnpicklingError) as err:
+        # a checkpoint of another configuration, or not a SAM2 checkpoint at all
         raise MaskAttnError(f"a SAM2 checkpoint of the {config} configuration", got=str(err).splitlines()[0][:200],
                             fix="pass the --config the checkpoint was trained with") from err
     finally:

@@ -27,6 +27,7 @@ Example (needs ``sam3`` and a GPU)::
 from __future__ import annotations
 
 import gzip
+import pickle
 import tempfile
 from pathlib import Path
 
@@ -88,7 +89,7 @@ def build_sam3(checkpoint=None, random_init: bool = False, bpe=None, seed: int =
     try:
         model = build(checkpoint_path=None if checkpoint is None else str(checkpoint), load_from_HF=False,
                       bpe_path=str(bpe), device="cuda").eval()
-    except (RuntimeError, KeyError) as err:
+    except (RuntimeError, KeyError, ValueError, EOFError, pickle.UnpicklingError) as err:
         raise MaskAttnError("a SAM3 checkpoint (sam3.pt)", got=str(err).splitlines()[0][:200]) from err
 
     class _Predictor(Predictor):
