@@ -289,6 +289,21 @@ def _da3(args):
     return DA3Reconstructor(model.eval(), checkpoint=ckpt or "random-init", heads=args.heads)
 
 
+def _network(args, src):
+    """VGGT / π³ (upstream checkouts): the small random-weight build (--random-init) or the full-size one with a local
+    state dict (--checkpoint FILE); MaskAttnError naming MASKATTN_VGGT_PATH / MASKATTN_PI3_PATH when not importable."""
+    from maskattn.recon.networks import network_reconstructor, nominal_intrinsics
+
+    ckpt = None if args.checkpoint == _MAPANYTHING_HUB else args.checkpoint
+    if args.random_init == bool(ckpt):
+        raise MaskAttnError(f"--model {args.model} with either --random-init (random weights, for trials) or "
+                            "--checkpoint FILE", got="both" if ckpt else "neither",
+                            fix=f"pass --random-init, or --checkpoint the released {args.model} weights (.safetensors / .pt)")
+    # random weights predict no usable camera: a nominal pinhole of the frames stands in (recorded in the chunks)
+    return network_reconstructor(args.model, checkpoint=ckpt, seed=args.seed, heads=args.heads,
+                                 input_size=args.input_size, intrinsics=None if ckpt else nominal_intrinsics(src.size))
+
+
 def cmd_reconstruct(args) -> None:
     from maskattn.recon.frames import FrameSource
     from maskattn.recon.pipeline import run_pipeline
@@ -296,6 +311,9 @@ def cmd_reconstruct(args) -> None:
 
     _check_fps(args.fps)
     _check_out(args.out)
+    if args.input_size is not None and args.model not in ("vggt", "pi3"):
+        raise MaskAttnError("--input-size only with --model vggt or pi3", got=f"--model {args.model}",
+                            fix="drop --input-size")
     src = FrameSource(args.frames)
     gt = None
     if args.model == "simulated":
@@ -304,6 +322,8 @@ def cmd_reconstruct(args) -> None:
         recon = StandinReconstructor(heads=args.heads)
     elif args.model == "da3":
         recon = _da3(args)
+    elif args.model in ("vggt", "pi3"):
+        recon = _network(args, src)
     else:
         try:
             from mapanything.models import MapAnything
@@ -533,14 +553,19 @@ def build_parser() -> argparse.ArgumentParser:
                    "gaps) or a video file")
     s.add_argument("--masks", help="the prior for the variant: a folder of 0/255 PNGs naming the same frame numbers as "
                    "--frames, or a .safetensors stack (required unless --variant none)")
-    s.add_argument("--model", default="simulated", choices=("standin", "simulated", "mapanything", "da3"),
-                   help="mapanything / da3: real networks (da3: PyPI, --random-init or --checkpoint FILE); "
+    s.add_argument("--model", default="simulated", choices=("standin", "simulated", "mapanything", "da3", "vggt", "pi3"),
+                   help="mapanything / da3 / vggt / pi3: real networks (da3: PyPI; vggt, pi3: the upstream checkouts "
+                   "named by MASKATTN_VGGT_PATH / MASKATTN_PI3_PATH; each with --random-init or --checkpoint FILE); "
                    "simulated: the chunk simulator on a `maskattn synth` folder (not a "
                    "model); standin: the random-weight stand-in network")
     s.add_argument("--checkpoint", default=_MAPANYTHING_HUB,
                    help="model=mapanything: its checkpoint (default: facebook/map-anything); model=da3: a local "
-                   "state-dict file")
-    s.add_argument("--random-init", action="store_true", help="model=da3: random weights, offline (for trials and tests)")
+                   "state-dict file; model=vggt / pi3: a local state dict of the full-size released model")
+    s.add_argument("--random-init", action="store_true", help="model=da3 / vggt / pi3: random weights, offline (for trials "
+                   "and tests; vggt and pi3 are built small, and a nominal pinhole (focal = frame width) stands in for "
+                   "the camera they cannot predict)")
+    s.add_argument("--input-size", type=int, help="model=vggt: the input width (default 518, upstream's); model=pi3: "
+                   "the input pixel limit (default 255000, upstream's); smaller runs faster")
     s.add_argument("--heads", action="store_true",
                    help="also keep dynamic tokens out of the prediction heads (mask_dynamic(heads=True)): pooled poses "
                    "and per-pixel outputs at static pixels see static content only; off = the paper's method "

@@ -249,3 +249,9 @@ class DA3Reconstructor:
         cam = np.linalg.inv(w2c)
         pts = np.stack([backproject(d.astype(np.float64), k, c) for d, k, c in zip(depth, K, cam)]).astype(np.float32)
         return ChunkOutput(frames, depth.astype(np.float32), K, cam, pts, conf.astype(np.float32), images)
+
+
+# VGGT and π³ live in their own module (recon/networks.py); re-exported here beside the others.
+from maskattn.recon.networks import Pi3Reconstructor, VGGTReconstructor  # noqa: E402
+
+__all__ += ["VGGTReconstructor", "Pi3Reconstructor"]
