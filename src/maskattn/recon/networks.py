@@ -462,11 +462,12 @@ def network_reconstructor(family: str, *, checkpoint: str | None = None, seed: i
     """A ``VGGTReconstructor`` or ``Pi3Reconstructor`` built from upstream's code.
 
     ``checkpoint=None``: the small random-weight build of ``maskattn.testing.families.build`` (for trials
-    and tests; its geometry is meaningless) and ``checkpoint="random-init"`` recorded. Otherwise the full-size upstream architecture (``VGGT()``,
-    ``Pi3()``) with that local state dict. ``input_size``: VGGT's ``target_size`` (518) or π³'s
-    ``pixel_limit`` (255000); ``intrinsics``: a K of the frames used instead of the network's
-    (random weights predict no usable camera: pass ``nominal_intrinsics(frame_size)`` for trials). Raises ``MaskAttnError`` naming the environment variable to set when the
-    upstream code is not importable.
+    and tests; its geometry is meaningless), recorded as ``checkpoint="random-init"``. Otherwise the
+    full-size upstream architecture (``VGGT()``, ``Pi3()``) with that local state dict.
+    ``input_size``: VGGT's ``target_size`` (518) or π³'s ``pixel_limit`` (255000). ``intrinsics``: a K
+    of the frames used instead of the network's (random weights predict no usable camera: pass
+    ``nominal_intrinsics(frame_size)`` for trials). Raises ``MaskAttnError`` naming the environment
+    variable to set when the upstream code is not importable.
     """
     from maskattn.testing.families import _import, build
 
