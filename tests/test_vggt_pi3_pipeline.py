@@ -216,7 +216,6 @@ def test_vggt_mask_replay_matches_load_and_preprocess_images(tmp_path, mode, siz
         assert any(geo.pad)
 
 
-@needs("vggt")
 def test_the_replay_check_can_fail():
     """The twin of the check above: a naive nearest-neighbour replay misses pixels the bicubic resize reaches."""
     from maskattn.recon.networks import vggt_geometry
@@ -328,7 +327,6 @@ def test_vggt_reconstructor_gives_the_known_cameras_and_depth_at_the_frames_reso
                        atol=1e-4)
 
 
-@needs("vggt")
 def test_vggt_crop_rows_come_back_invalid():
     from maskattn.recon.networks import vggt_geometry
 

@@ -476,8 +476,8 @@ def network_reconstructor(family: str, *, checkpoint: str | None = None, seed: i
     if checkpoint is None:
         model = build(family, seed=seed).model
     else:
-        _, (mod,) = _import(family, "vggt.models.vggt" if family == "vggt" else "pi3.models.pi3")
         state = _read_state(family, checkpoint)  # before the full-size build, which takes a while
+        _, (mod,) = _import(family, "vggt.models.vggt" if family == "vggt" else "pi3.models.pi3")
         with torch.random.fork_rng():
             torch.manual_seed(seed)
             model = mod.VGGT() if family == "vggt" else mod.Pi3()
