@@ -339,6 +339,19 @@ def test_vggt_crop_rows_come_back_invalid():
     assert np.allclose(K, [[20, 0, 14], [0, 20, 35], [0, 0, 1]])  # the crop's centre is the frame's centre
 
 
+def test_vggt_padding_is_cut_off_on_the_way_back():
+    from maskattn.recon.networks import vggt_geometry
+
+    geo = vggt_geometry((28, 70), "pad", target_size=56)  # resized 28×56, padded 14 + 14 rows to 56×56
+    assert geo.resized == (28, 56) and geo.network == (56, 56) and geo.pad == (14, 14, 0, 0)
+    net = np.full((1, 56, 56), -1.0)
+    net[0, 14:42] = np.arange(28)[:, None]  # the image rows, numbered
+    back = geo.to_frames(net)[0]
+    assert (back >= 0).all() and np.array_equal(back[:, 0], np.arange(28))
+    K = geo.intrinsics_to_frames(np.array([[[40.0, 0, 28], [0, 40, 28], [0, 0, 1]]]))[0]
+    assert np.allclose(K, [[50, 0, 35], [0, 40, 14], [0, 0, 1]])  # the padded square's centre is the frame's centre
+
+
 class _FakePi3(torch.nn.Module):
     """Returns π³'s outputs for known cameras and pinhole local points (``points`` = poses · local, as upstream)."""
 
