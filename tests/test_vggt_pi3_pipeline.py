@@ -421,3 +421,34 @@ def test_pi3_cam2world_is_what_its_own_forward_applies():
     assert ident["checkpoint"] == "random-init" and "sha256" in ident["params"]["intrinsics"]
     with pytest.raises(MaskAttnError, match="intrinsics=K"):  # random weights: their local points follow no camera
         Pi3Reconstructor(recon.model, pixel_limit=10000)(np.arange(4), seq.rgb, None)
+
+
+@pytest.mark.parametrize("family", _families())
+def test_checkpoint_loads_a_state_dict_and_is_recorded(tmp_path, monkeypatch, family):
+    """The --checkpoint path: upstream's constructor (here swapped for the small build, the full size is ~1 B
+    parameters) gets the file's weights; another architecture's state dict is refused, not half-loaded."""
+    import copy
+
+    from safetensors.torch import save_file
+
+    from maskattn.recon.networks import network_reconstructor
+    from maskattn.recon.provenance import reconstructor_identity
+    from maskattn.testing.families import _import, build
+
+    _, (mod,) = _import(family, "vggt.models.vggt" if family == "vggt" else "pi3.models.pi3")
+    trained = build(family, seed=5).model
+    fresh = copy.deepcopy(trained)
+    with torch.no_grad():
+        for p in fresh.parameters():
+            p.add_(1.0)
+    monkeypatch.setattr(mod, "VGGT" if family == "vggt" else "Pi3", lambda: copy.deepcopy(fresh))
+    path = tmp_path / "weights.safetensors"
+    save_file({k: v.contiguous() for k, v in trained.state_dict().items()}, str(path))
+    recon = network_reconstructor(family, checkpoint=str(path))
+    got, want = recon.model.state_dict(), trained.state_dict()
+    assert got.keys() == want.keys() and all(torch.equal(got[k], want[k]) for k in want)
+    assert not all(torch.equal(fresh.state_dict()[k], want[k]) for k in want)  # the load did something
+    assert reconstructor_identity(recon)["checkpoint"] == str(path)
+    torch.save({"blocks.0.weight": torch.zeros(2)}, str(tmp_path / "other.pt"))  # another model's keys
+    with pytest.raises(MaskAttnError, match="state dict of the released"):
+        network_reconstructor(family, checkpoint=str(tmp_path / "other.pt"))
