@@ -44,13 +44,21 @@ def establish(session, site, rows: int, n_keys: int, record):
         fix="pass layout=TokenLayout(...) (or {module pattern: TokenLayout}) naming where the special tokens sit")
 
 
+def _rows_label(span):
+    """The label of the rows axis of a (rows, N, …) or (N, rows, …) span."""
+    return span.axes[0] if span.axes else None
+
+
 def _layout_from_span(span, rows, n_keys, B, S, hw):
+    label = _rows_label(span)
     if span.count == 1 and rows == B * S:
         suffix = n_keys - span.start - hw
         if suffix < 0 or span.start + suffix > MAX_SPECIAL_TOKENS:
             return None
-        return TokenLayout(prefix=span.start, suffix=suffix)
-    if span.count == S and rows == B:
+        if label not in ("bs", "sb", "s", "b", "1"):
+            return None  # rows that are not the B·S frames (one view's rows, channels)
+        return TokenLayout(prefix=span.start, suffix=suffix, batch_order="sb" if label == "sb" else "bs")
+    if span.count == S and rows == B and span.view == 0 and label in ("b", "1"):
         if span.start + S * span.period > n_keys + (span.period - hw) or span.period - hw > MAX_SPECIAL_TOKENS:
             return None
         return SpanLayout(start=span.start, period=span.period)

@@ -11,13 +11,17 @@ value a plain average over the frame's tokens then returns (so a global average 
 static-only average), and it is a feature the head has seen, unlike zeros. Every output of such a
 head — poses, and per-pixel outputs everywhere — is then a function of static content only.
 
-A head input that holds patch tokens maskattn cannot place is refused (``MaskAttnError`` naming the
-head), never left as it was. ``heads=False`` (the default) is the paper's method.
+Inputs are walked through lists, tuples, dicts and dataclasses (UniCeption's ``PredictionHeadLayeredInput``
+holding MapAnything's four view-major feature grids). Which frame each row of a tensor holds is read from
+its span (``provenance``: the axis labels and view index proven along the way), never from its shape
+or its position in a list. A head input computed from patch tokens in a way maskattn does not follow
+(``provenance.lost``), or a head with no followed input at all, is refused (``MaskAttnError`` naming
+the head and the input), never left as it was. ``heads=False`` (the default) is the paper's method.
 """
 
 from __future__ import annotations
 
-import math
+import dataclasses
 
 import torch
 
@@ -26,28 +30,77 @@ from maskattn.masking import provenance
 
 
 def neutralise(session, name: str, args, kwargs):
-    """(args, kwargs) with every followed patch-token tensor's dynamic tokens replaced; raises if none was found."""
-    count = [0]
+    """(args, kwargs) with every followed patch-token tensor's dynamic tokens replaced; raises if one cannot be.
 
-    def walk(x, view=None, depth=0):
+    Example::
+
+        >>> import torch
+        >>> from maskattn import mask_dynamic
+        >>> from maskattn.testing import TinyReconstructor
+        >>> model = TinyReconstructor(pose_head="pooled")
+        >>> masks = torch.zeros(1, 2, 28, 28, dtype=torch.bool); masks[0, 0, :14] = True
+        >>> with torch.no_grad(), mask_dynamic(model, masks, heads=True) as session:
+        ...     _ = model(torch.rand(1, 2, 3, 28, 28))
+        >>> sorted(session.stats_heads)                   # heads whose inputs were rewritten (tensors per forward)
+        ['depth_head', 'pose_head']
+    """
+    count, lost = [0], []
+
+    def walk(x, path, depth):
         if isinstance(x, torch.Tensor):
             span = provenance.span_of(x)
             if span is None:
+                if provenance.lost(x):
+                    lost.append(path)
                 return x
-            out = _replace(session, name, x, span, view)
+            out = _replace(session, name, path, x, span)
             count[0] += 1
             provenance.carry(out, span)
             return out
-        if depth < 3 and isinstance(x, (list, tuple)):
-            per_view = len(x) == session.frames and session.frames > 1
-            items = [walk(y, i if per_view else view, depth + 1) for i, y in enumerate(x)]
-            return type(x)(items) if isinstance(x, tuple) else items
-        if depth < 3 and isinstance(x, dict):
-            return {k: walk(v, view, depth + 1) for k, v in x.items()}
+        if depth > 8:
+            return x
+        if isinstance(x, (list, tuple)):
+            items = [walk(y, f"{path}[{i}]", depth + 1) for i, y in enumerate(x)]
+            if all(a is b for a, b in zip(items, x)):
+                return x
+            if isinstance(x, list):
+                return items
+            return type(x)(*items) if hasattr(x, "_fields") else type(x)(items)
+        if isinstance(x, dict):
+            items = {k: walk(v, f"{path}[{k!r}]", depth + 1) for k, v in x.items()}
+            return x if all(items[k] is x[k] for k in x) else type(x)(items) if type(x) is not dict else items
+        if dataclasses.is_dataclass(x) and not isinstance(x, type):
+            changed = {}
+            for f in dataclasses.fields(x):
+                value = getattr(x, f.name, None)
+                new = walk(value, f"{path}.{f.name}", depth + 1)
+                if new is not value:
+                    changed[f.name] = new
+            if not changed:
+                return x
+            try:
+                return dataclasses.replace(x, **changed)
+            except (TypeError, ValueError) as err:
+                raise MaskAttnError(f"heads=True: the input {path} of head {name} rebuilt with its patch tokens replaced",
+                                    got=f"{type(x).__name__} refuses dataclasses.replace ({err})",
+                                    fix="leave heads=False for this model, or report it") from None
+        if hasattr(x, "__dict__") and not isinstance(x, (torch.nn.Module, type)) and not callable(x):
+            for k, v in vars(x).items():
+                if isinstance(v, torch.Tensor) and (provenance.span_of(v) is not None or provenance.lost(v)):
+                    raise MaskAttnError(f"heads=True: patch tokens of head {name}'s inputs in lists, tuples, dicts or dataclasses",
+                                        got=f"{path}.{k} inside a {type(x).__name__}, which maskattn cannot rebuild",
+                                        fix="leave heads=False for this model, or report it")
         return x
 
-    new_args = tuple(walk(a) for a in args)
-    new_kwargs = {k: walk(v) for k, v in kwargs.items()}
+    with provenance.paused():  # the replacement's own ops are not the model's: nothing to follow in them
+        new_args = tuple(walk(a, f"input {i}", 0) for i, a in enumerate(args))
+        new_kwargs = {k: walk(v, k, 0) for k, v in kwargs.items()}
+    if lost:
+        raise MaskAttnError(
+            f"heads=True: every input of head {name} that was computed from patch tokens followed from the patch embedding",
+            got=f"{', '.join(lost[:4])} computed from them by an op maskattn does not follow (where its dynamic tokens "
+                "sit is unknown, so they would reach the head)",
+            fix="leave heads=False for this model, or report the model (maskattn.masking.provenance needs a rule)")
     if count[0] == 0:
         raise MaskAttnError(
             f"heads=True: patch tokens that maskattn can follow from the patch embedding among the inputs of head {name}",
@@ -57,57 +110,83 @@ def neutralise(session, name: str, args, kwargs):
     return new_args, new_kwargs
 
 
-def _replace(session, name, t: torch.Tensor, span, view) -> torch.Tensor:
+def _replace(session, name, path, t: torch.Tensor, span) -> torch.Tensor:
+    """``t`` with each dynamic patch token replaced by the mean of its frame's static patch tokens, per channel."""
     tokens = session.tokens_in_input_order() if span.order == "input" else session.tokens
     B, S, hw = tokens.shape
-    if isinstance(span, provenance.Grid):
-        d = span.dim
-        lead, trail = t.shape[:d], t.shape[d + 2:]
-        if trail:  # (rows…, h, w, C…): tokens first, channels after
-            flat = t.flatten(d, d + 1)
-            return _replace(session, name, flat, provenance.Span(d, 0, 0, 1, span.h, span.w, span.order), view).reshape(t.shape)
-        # (rows, C…, h, w): channels before the grid
-        rows = lead[0]
-        x = t.reshape(rows, math.prod(lead[1:]), hw).transpose(1, 2)  # (rows, hw, C)
-        y = _mean_fill(x, _dynamic(tokens, name, rows, view))
-        return y.transpose(1, 2).reshape(t.shape)
-    if span.count != 1:  # a global sequence (B, …, S frames …, C)
-        rows = math.prod(t.shape[:span.dim])
-        if rows != B or span.count != S:
-            raise _cannot(name, t, span)
-        out = t.reshape(rows, t.shape[span.dim], -1).clone()
-        for s in range(S):
-            a = span.start + s * span.period
-            out[:, a:a + hw] = _mean_fill(out[:, a:a + hw], tokens[:, s])
-        return out.reshape(t.shape)
-    rows = math.prod(t.shape[:span.dim])
-    x = t.reshape(rows, t.shape[span.dim], -1)
-    out = x.clone()
-    a = span.start
-    out[:, a:a + hw] = _mean_fill(x[:, a:a + hw], _dynamic(tokens, name, rows, view))
-    return out.reshape(t.shape)
+    k = 2 if isinstance(span, provenance.Grid) else 1
+    d = span.dim
+    if k == 2:  # lay the grid out as one token axis
+        flat = t.flatten(d, d + 1)
+        sub = provenance.Span(d, 0, 0, 1, span.h, span.w, span.order, span.axes, span.view)
+        return _replace(session, name, path, flat, sub).reshape(t.shape)
+    b_idx, s_idx = _frame_index(session, name, path, t, span)
+    out = t.clone()
+    for f in range(span.count):
+        a = span.start + f * span.period
+        frame = s_idx + f if s_idx is not None else None
+        dyn = tokens[b_idx, frame if frame is not None else span.view + f]  # (rows…, hw) broadcast over t's other axes
+        dyn = _place(dyn, t.ndim, d)
+        piece = t.narrow(d, a, hw)
+        out.narrow(d, a, hw).copy_(_mean_fill(piece, dyn.to(t.device), d))
+    return out
 
 
-def _dynamic(tokens, name, rows, view) -> torch.Tensor:
-    B, S, hw = tokens.shape
-    if rows == B * S:
-        return tokens.reshape(B * S, hw)
-    if view is not None and rows == B:
-        return tokens[:, view]
-    raise MaskAttnError(f"heads=True: the head {name}'s patch tokens in rows of B·S = {B * S} frames (or B = {B} per view)",
-                        got=f"{rows} rows", fix="leave heads=False for this model, or report it")
+def _frame_index(session, name, path, t, span):
+    """Index tensors (b, s), broadcastable over ``t``'s non-token axes, of the frame each row holds (s None: ``span.view``)."""
+    B, S, hw = session.tokens.shape
+    others = [i for i in range(t.ndim) if i != span.dim]
+    shape = [t.shape[i] for i in others]
+    b = s = None
+    for j, (label, n) in enumerate(zip(span.axes, shape)):
+        view = [1] * len(shape)
+        view[j] = n
+        r = torch.arange(n).view(view)
+        want = {"b": B, "s": S, "bs": B * S, "sb": B * S, "1": 1}.get(label)
+        if label == "c":
+            continue
+        if want != n or (label in ("b", "bs", "sb") and b is not None) or (label in ("s", "bs", "sb") and s is not None):
+            raise _cannot(name, path, t, span)
+        if label == "b":
+            b = r
+        elif label == "s":
+            s = r
+        elif label == "bs":
+            b, s = r // S, r % S
+        elif label == "sb":
+            s, b = r // B, r % B
+    if b is None:
+        if B != 1:
+            raise _cannot(name, path, t, span)
+        b = torch.zeros([1] * len(shape), dtype=torch.long)
+    if s is None:
+        if span.view is None and S != 1:
+            raise _cannot(name, path, t, span)
+        if span.view is None:
+            s = torch.zeros([1] * len(shape), dtype=torch.long)
+    elif span.count != 1:
+        raise _cannot(name, path, t, span)
+    if span.view is not None and span.view + span.count > S:
+        raise _cannot(name, path, t, span)
+    return b, s
 
 
-def _cannot(name, t, span):
-    return MaskAttnError(f"heads=True: the patch tokens of head {name}'s input placed on the masks",
-                         got=f"shape {tuple(t.shape)} with tokens {span}", fix="leave heads=False for this model")
+def _place(dyn, ndim, d):
+    """(others…, hw) → the token axis moved to ``d`` among ``ndim`` axes."""
+    return dyn.movedim(-1, d) if dyn.ndim == ndim else dyn
 
 
-def _mean_fill(x: torch.Tensor, dyn: torch.Tensor) -> torch.Tensor:
-    """x (rows, hw, C); dyn (rows, hw) bool → dynamic rows replaced by the mean of the static ones (0 if none)."""
-    dyn = dyn.to(x.device)
-    static = (~dyn).to(torch.float32).unsqueeze(-1)
-    n = static.sum(1, keepdim=True)
-    mean = (x.float() * static).sum(1, keepdim=True) / n.clamp_min(1)
-    mean = torch.where(n > 0, mean, torch.zeros_like(mean)).to(x.dtype)
-    return torch.where(dyn.unsqueeze(-1), mean.expand_as(x), x)
+def _cannot(name, path, t, span):
+    return MaskAttnError(f"heads=True: the patch tokens of head {name}'s input {path} placed on the masks' frames",
+                         got=f"shape {tuple(t.shape)} with tokens {span}", fix="leave heads=False for this model, or report it")
+
+
+def _mean_fill(x: torch.Tensor, dyn: torch.Tensor, d: int) -> torch.Tensor:
+    """x with token axis ``d``; dyn bool broadcastable to x → dynamic tokens replaced by the mean of the static ones
+    along ``d`` (0 where a frame has none). Dynamic values never enter the sum (``where``, not a product), so the
+    mean is bit-identical whatever they are."""
+    static = ~dyn
+    n = static.sum(d, keepdim=True)
+    total = torch.where(static, x.float(), torch.zeros((), dtype=torch.float32, device=x.device)).sum(d, keepdim=True)
+    mean = torch.where(n > 0, total / n.clamp_min(1), torch.zeros((), dtype=torch.float32, device=x.device)).to(x.dtype)
+    return torch.where(dyn, mean, x)

@@ -218,7 +218,7 @@ class MaskSession:
             self._close()
             raise
         if self._tracks:
-            provenance.start()
+            provenance.start(self.batch, self.frames)
         return self
 
     def __exit__(self, *exc) -> None:
@@ -295,7 +295,7 @@ class MaskSession:
             self._by_module[id(module)] = site
             self.stats[name] = _SiteStats("auto", "intercept", found="behaviour")
             self._tracks = True
-            provenance.start()
+            provenance.start(self.batch, self.frames)
             hooks.attach(module)
             self._attached.append(module)
         return self, site, _Call(site, inputs)
@@ -343,7 +343,7 @@ class MaskSession:
                     "(after its resize/crop/pad; see maskattn.tokens.replay)")
         self._tls.consumer = id(conv)
         if self._tracks:
-            provenance.seed(out, h, w)
+            provenance.seed(out, h, w, self.plan.image_order)
         frames = getattr(self._tls, "frames", None)
         if frames is not None:
             self._tls.frames = None  # checked once per forward
