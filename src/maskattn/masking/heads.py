@@ -139,22 +139,24 @@ def _frame_index(session, name, path, t, span):
     shape = [t.shape[i] for i in others]
     b = s = None
     for j, (label, n) in enumerate(zip(span.axes, shape)):
+        if label == "c":
+            continue
         view = [1] * len(shape)
         view[j] = n
         r = torch.arange(n).view(view)
-        want = {"b": B, "s": S, "bs": B * S, "sb": B * S, "1": 1}.get(label)
-        if label == "c":
-            continue
-        if want != n or (label in ("b", "bs", "sb") and b is not None) or (label in ("s", "bs", "sb") and s is not None):
+        first = span.view if label in ("s", "sb") and span.view is not None else 0  # a run of views cut from the rows
+        want = {"b": B, "s": S - first, "bs": B * S, "sb": B * (S - first), "1": 1}.get(label)
+        fits = n == want or (label in ("s", "sb") and span.view is not None and 0 < n <= want and n % (B if label == "sb" else 1) == 0)
+        if not fits or (label in ("b", "bs", "sb") and b is not None) or (label in ("s", "bs", "sb") and s is not None):
             raise _cannot(name, path, t, span)
         if label == "b":
             b = r
         elif label == "s":
-            s = r
+            s = r + first
         elif label == "bs":
             b, s = r // S, r % S
         elif label == "sb":
-            s, b = r // B, r % B
+            s, b = r // B + first, r % B
     if b is None:
         if B != 1:
             raise _cannot(name, path, t, span)
@@ -166,7 +168,7 @@ def _frame_index(session, name, path, t, span):
             s = torch.zeros([1] * len(shape), dtype=torch.long)
     elif span.count != 1:
         raise _cannot(name, path, t, span)
-    if span.view is not None and span.view + span.count > S:
+    if s is None and span.view is not None and span.view + span.count > S:
         raise _cannot(name, path, t, span)
     return b, s
 

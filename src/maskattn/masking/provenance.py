@@ -76,7 +76,8 @@ class Span:
     """Patch tokens of frame k at ``start + k·period + [0, h·w)`` along ``dim`` (``count`` frames per row).
 
     ``axes``: a label for every other axis, in order ("bs", "sb", "b", "s", "1", "c"); ``view``: where no
-    axis enumerates views, the view of the (first) frame along ``dim``."""
+    axis enumerates views, the view of the (first) frame along ``dim``; where an "s" / "sb" axis does, the view
+    its first element holds (a run of whole views cut from the rows; None: all S views)."""
 
     dim: int
     start: int
@@ -446,8 +447,6 @@ def _carry(name, args, kwargs, a: torch.Tensor, s, o: torch.Tensor):
 
 
 def _getitem(args, s, ins, outs):
-    if not isinstance(s, Span):
-        return None
     idx = args[1] if len(args) > 1 else None
     idx = idx if isinstance(idx, tuple) else (idx,)
     if any(i is None for i in idx) or idx.count(Ellipsis) > 1:
@@ -458,20 +457,33 @@ def _getitem(args, s, ins, outs):
     idx = idx + (slice(None),) * (len(ins) - len(idx))
     if len(idx) != len(ins) or any(not isinstance(i, (slice, int)) or isinstance(i, bool) for i in idx):
         return None
-    axes, dim = [], s.dim
+    axes, dim, view, k = [], s.dim, None, _k(s)  # view: set where whole views are cut from the rows
     for d, i in enumerate(idx):
-        if d == s.dim:
+        if s.dim <= d < s.dim + k:
             continue
         label = s.axes[_axis_of(s, d)]
         if isinstance(i, int):
             if label not in ("c", "1"):
-                return None  # rows selected: not followed
+                return None  # one row picked: not followed
             if d < s.dim:
                 dim -= 1
             continue
-        if i != slice(None) and (label != "c" or i.step not in (None, 1)):
-            return None  # channel axes may be sliced (the tokens stay), rows not, nothing strided
+        a, b, step = i.indices(ins[d])
+        if (a, b, step) != (0, ins[d], 1):
+            if step != 1:
+                return None  # nothing strided
+            if label in ("s", "sb") and s.view is None and view is None and getattr(s, "count", 1) == 1:
+                B = _frames()[0] if label == "sb" else 1
+                if not B or a % B or b % B or b <= a:
+                    return None
+                view = a // B  # a run of whole views (a mini-batch of view-major rows): views view, view + 1, …
+            elif label != "c":
+                return None  # channel axes may be sliced (the tokens stay), rows only by whole views
         axes.append(label)
+    if k == 2:  # a grid: only whole grids are followed
+        whole = all(isinstance(i, slice) and i.indices(ins[d]) == (0, ins[d], 1)
+                    for d, i in zip(range(s.dim, s.dim + 2), idx[s.dim:s.dim + 2]))
+        return replace(s, dim=dim, axes=tuple(axes), view=s.view if view is None else view) if whole else None
     i = idx[s.dim]
     if isinstance(i, int):
         i %= ins[s.dim]
@@ -482,7 +494,7 @@ def _getitem(args, s, ins, outs):
     new = _token_range(s, a, b)
     if new is None or new is _CLEAN:
         return new
-    return replace(new, dim=dim, axes=tuple(axes))
+    return replace(new, dim=dim, axes=tuple(axes), view=new.view if view is None else view)
 
 
 def _permute(name, args, kwargs, s, ndim, outs):
