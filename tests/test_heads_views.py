@@ -178,6 +178,21 @@ def _run(fam, **kw):
     return run
 
 
+def _infer(fam):
+    def run(model, images):
+        with torch.no_grad(), contextlib.redirect_stdout(io.StringIO()):  # infer prints its mini-batch size on CPU
+            return model.infer(fam.inputs(images))
+    return run
+
+
+def test_mapanything_infer_with_heads_true_is_exact(mapanything):
+    """The README's usage: ``model.infer`` (amp, mini-batched heads, post-processing) with camera poses and intrinsics."""
+    images, masks = _mapanything_case(1)
+    report = verify(mapanything.model, images, masks, call=_infer(mapanything), seeds=1, heads=True)
+    assert report.exact, str(report)
+    assert {"[0].camera_poses", "[0].intrinsics", "[0].depth_z"} <= {o.name for o in report.outputs}
+
+
 @pytest.mark.parametrize("B, kw", [(1, {}), (2, {"memory_efficient_inference": True, "minibatch_size": 2})])
 def test_mapanything_heads_true_is_exact(mapanything, B, kw):
     images, masks = _mapanything_case(B)

@@ -244,6 +244,8 @@ class MaskSession:
     def before(self, module, args, kwargs):
         if module is self.model:  # a new forward: the images it was given, to check the order tokenized
             self._restore_view_order()
+            if self._tracks:
+                provenance.start(self.batch, self.frames)  # this block's B and S (a nested block may have set others)
             H, W = self.pixel_hw
             self._tls.frames = images.frames_of(images.find_images((args, kwargs), H, W), self.batch, self.frames)
         for m, fn in self.plan.input_hooks:
