@@ -193,8 +193,10 @@ def test_mapanything_infer_with_heads_true_is_exact(mapanything):
     assert {"[0].camera_poses", "[0].intrinsics", "[0].depth_z"} <= {o.name for o in report.outputs}
 
 
-@pytest.mark.parametrize("B, kw", [(1, {}), (2, {"memory_efficient_inference": True, "minibatch_size": 2})])
+@pytest.mark.parametrize("B, kw", [(1, {}), (2, {"memory_efficient_inference": True, "minibatch_size": 1}),
+                                   (2, {"memory_efficient_inference": True, "minibatch_size": 5})])
 def test_mapanything_heads_true_is_exact(mapanything, B, kw):
+    """Whole, and with the heads run on mini-batches of view-major rows that cut views apart (rows 0–4, then 5)."""
     images, masks = _mapanything_case(B)
     report = verify(mapanything.model, images, masks, call=_run(mapanything, **kw), seeds=1, heads=True)
     assert report.exact, str(report)
@@ -203,11 +205,3 @@ def test_mapanything_heads_true_is_exact(mapanything, B, kw):
     if B == 1:  # twin: the paper's method moves the pose and the per-pixel outputs of the view with dynamic pixels
         plain = verify(mapanything.model, images, masks, call=_run(mapanything, **kw), seeds=1)
         assert {f"[0].{k}" for k in POSE + PIXELS} <= set(plain.not_exact())
-
-
-def test_mapanything_one_view_major_row_per_minibatch_is_refused(mapanything):
-    """With B = 2 a mini-batch of one row holds one (view, batch) pair, which no span describes: refused, not run."""
-    images, masks = _mapanything_case(2)
-    with pytest.raises(MaskAttnError, match="dpt_feature_head"):
-        verify(mapanything.model, images, masks, seeds=1, heads=True,
-               call=_run(mapanything, memory_efficient_inference=True, minibatch_size=1))

@@ -118,7 +118,7 @@ def _replace(session, name, path, t: torch.Tensor, span) -> torch.Tensor:
     d = span.dim
     if k == 2:  # lay the grid out as one token axis
         flat = t.flatten(d, d + 1)
-        sub = provenance.Span(d, 0, 0, 1, span.h, span.w, span.order, span.axes, span.view)
+        sub = provenance.Span(d, 0, 0, 1, span.h, span.w, span.order, span.axes, span.view, span.row0)
         return _replace(session, name, path, flat, sub).reshape(t.shape)
     b_idx, s_idx = _frame_index(session, name, path, t, span)
     out = t.clone()
@@ -143,20 +143,20 @@ def _frame_index(session, name, path, t, span):
             continue
         view = [1] * len(shape)
         view[j] = n
-        r = torch.arange(n).view(view)
-        first = span.view if label in ("s", "sb") and span.view is not None else 0  # a run of views cut from the rows
-        want = {"b": B, "s": S - first, "bs": B * S, "sb": B * (S - first), "1": 1}.get(label)
-        fits = n == want or (label in ("s", "sb") and span.view is not None and 0 < n <= want and n % (B if label == "sb" else 1) == 0)
+        r0 = span.row0 if label in provenance.ROWS and span.row0 is not None else 0  # rows cut from this axis
+        r = torch.arange(n).view(view) + r0
+        full = {"b": B, "s": S, "bs": B * S, "sb": B * S, "1": 1}.get(label)
+        fits = n == full if span.row0 is None or label == "1" else 0 < n and r0 + n <= full
         if not fits or (label in ("b", "bs", "sb") and b is not None) or (label in ("s", "bs", "sb") and s is not None):
             raise _cannot(name, path, t, span)
         if label == "b":
             b = r
         elif label == "s":
-            s = r + first
+            s = r
         elif label == "bs":
             b, s = r // S, r % S
         elif label == "sb":
-            s, b = r // B + first, r % B
+            s, b = r // B, r % B
     if b is None:
         if B != 1:
             raise _cannot(name, path, t, span)

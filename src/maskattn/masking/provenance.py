@@ -10,7 +10,8 @@ again (``torch.stack``, ``torch.cat``). While a block needs it, every op of the 
 along ``dim``" — from inputs to outputs for the ops it understands. Every other axis of the tensor
 carries a label (``axes``) saying which frames it enumerates: ``"bs"`` (b·S + s), ``"sb"`` (s·B + b),
 ``"b"``, ``"s"``, ``"1"`` (a single-element axis) or ``"c"`` (channels); a tensor that holds one view
-(or, along ``dim``, consecutive views) says which in ``view``. A rule only fires when the shapes prove
+(or, along ``dim``, consecutive views) says which in ``view``; rows cut from the frame axis (a
+mini-batch) say where they start in ``row0``. A rule only fires when the shapes prove
 it (``B`` and ``S`` come from the masks); any other op drops the span and marks its output *lost*
 (computed from patch tokens in a way not followed — ``roll``, ``flip``, ``gather``, sorting, a
 reduction over tokens, indexing with tensors, …), and so does every op fed a lost tensor. A slice that
@@ -28,7 +29,7 @@ Example::
     >>> cls = torch.zeros(2, 1, 8)
     >>> x = torch.cat([cls, tokens], dim=1); follow(torch.cat, ([cls, tokens], 1), {}, x)
     >>> span_of(x)                                        # the patches of each row start after the cls token
-    Span(dim=1, start=1, period=0, count=1, h=3, w=4, order='current', axes=('s', 'c'), view=None)
+    Span(dim=1, start=1, period=0, count=1, h=3, w=4, order='current', axes=('s', 'c'), view=None, row0=None)
     >>> views = x.chunk(2, dim=0); follow(torch.Tensor.chunk, (x, 2, 0), {}, views)
     >>> span_of(views[1]).view                            # the second row is view 1
     1
@@ -76,8 +77,8 @@ class Span:
     """Patch tokens of frame k at ``start + k·period + [0, h·w)`` along ``dim`` (``count`` frames per row).
 
     ``axes``: a label for every other axis, in order ("bs", "sb", "b", "s", "1", "c"); ``view``: where no
-    axis enumerates views, the view of the (first) frame along ``dim``; where an "s" / "sb" axis does, the view
-    its first element holds (a run of whole views cut from the rows; None: all S views)."""
+    axis enumerates views, the view of the (first) frame along ``dim``; ``row0``: where rows were cut from the
+    one frame axis (a mini-batch), the index its first element has in the full axis."""
 
     dim: int
     start: int
@@ -88,11 +89,12 @@ class Span:
     order: str = "current"  # "input": rows in the order the model was given its views, even while it runs them reordered
     axes: tuple = ()
     view: int | None = None
+    row0: int | None = None
 
 
 @dataclass(frozen=True)
 class Grid:
-    """A (…, h, w, …) grid of patch tokens at dims ``dim``, ``dim + 1``; ``axes`` / ``view`` as for ``Span``."""
+    """A (…, h, w, …) grid of patch tokens at dims ``dim``, ``dim + 1``; ``axes`` / ``view`` / ``row0`` as for ``Span``."""
 
     dim: int
     h: int
@@ -100,6 +102,7 @@ class Grid:
     order: str = "current"
     axes: tuple = ()
     view: int | None = None
+    row0: int | None = None
 
 
 def _k(span) -> int:
@@ -300,7 +303,7 @@ def _cat_views(spans, axis, out) -> bool:
     B, S = _frames()
     label = spans[0].axes[axis]
     rest = {replace(s, view=None) for s in spans}
-    if S is None or len(rest) != 1 or len(spans) != S or [s.view for s in spans] != list(range(S)):
+    if S is None or spans[0].row0 is not None or len(rest) != 1 or len(spans) != S or [s.view for s in spans] != list(range(S)):
         return False
     if label not in ("b", "1"):
         return False
@@ -349,7 +352,7 @@ def _follow_stack(args, kwargs, out) -> bool:
     if any(s is None for s in spans) or len({type(s) for s in spans}) != 1:
         return False
     s0 = spans[0]
-    if dim > s0.dim and dim < s0.dim + _k(s0):
+    if (dim > s0.dim and dim < s0.dim + _k(s0)) or s0.row0 is not None:
         return False
     axis = dim if dim <= s0.dim else dim - _k(s0)
     shift = 1 if dim <= s0.dim else 0
@@ -378,6 +381,8 @@ def _follow_pieces(name, args, kwargs, a, s, outs) -> bool:
         return False
     axis = _axis_of(s, dim)
     new = []
+    if s.row0 is not None and axis is not None and s.axes[axis] != "c":
+        return False  # rows already cut: not cut again
     if axis is None:  # cut along the token axis: each piece is a slice
         if not isinstance(s, Span) or drop:
             return False
@@ -457,7 +462,7 @@ def _getitem(args, s, ins, outs):
     idx = idx + (slice(None),) * (len(ins) - len(idx))
     if len(idx) != len(ins) or any(not isinstance(i, (slice, int)) or isinstance(i, bool) for i in idx):
         return None
-    axes, dim, view, k = [], s.dim, None, _k(s)  # view: set where whole views are cut from the rows
+    axes, dim, row0, k = [], s.dim, None, _k(s)  # row0: set where rows are cut from the one frame axis
     for d, i in enumerate(idx):
         if s.dim <= d < s.dim + k:
             continue
@@ -472,18 +477,16 @@ def _getitem(args, s, ins, outs):
         if (a, b, step) != (0, ins[d], 1):
             if step != 1:
                 return None  # nothing strided
-            if label in ("s", "sb") and s.view is None and view is None and getattr(s, "count", 1) == 1:
-                B = _frames()[0] if label == "sb" else 1
-                if not B or a % B or b % B or b <= a:
-                    return None
-                view = a // B  # a run of whole views (a mini-batch of view-major rows): views view, view + 1, …
+            frame_axes = [x for x in s.axes if x not in ("c", "1")]
+            if label in ROWS and frame_axes == [label] and s.row0 is None and row0 is None and b > a:
+                row0 = a  # a mini-batch of rows: row r here is row a + r of the full frame axis
             elif label != "c":
-                return None  # channel axes may be sliced (the tokens stay), rows only by whole views
+                return None  # channel axes may be sliced (the tokens stay), rows only as one run of one frame axis
         axes.append(label)
     if k == 2:  # a grid: only whole grids are followed
         whole = all(isinstance(i, slice) and i.indices(ins[d]) == (0, ins[d], 1)
                     for d, i in zip(range(s.dim, s.dim + 2), idx[s.dim:s.dim + 2]))
-        return replace(s, dim=dim, axes=tuple(axes), view=s.view if view is None else view) if whole else None
+        return replace(s, dim=dim, axes=tuple(axes), row0=s.row0 if row0 is None else row0) if whole else None
     i = idx[s.dim]
     if isinstance(i, int):
         i %= ins[s.dim]
@@ -494,7 +497,7 @@ def _getitem(args, s, ins, outs):
     new = _token_range(s, a, b)
     if new is None or new is _CLEAN:
         return new
-    return replace(new, dim=dim, axes=tuple(axes), view=new.view if view is None else view)
+    return replace(new, dim=dim, axes=tuple(axes), row0=s.row0 if row0 is None else row0)
 
 
 def _permute(name, args, kwargs, s, ndim, outs):
@@ -577,6 +580,8 @@ def _group(atoms, sizes):
 
 def _reshape(s, ins, outs):
     k, d, hw = _k(s), s.dim, s.h * s.w
+    if s.row0 is not None:
+        return None  # rows cut from the frame axis are not reshaped further
     before, after = _atoms(s.axes[:d], ins[:d]), _atoms(s.axes[d:], ins[d + k:])
     if before is None or after is None:
         return None
