@@ -14,8 +14,9 @@ carries a label (``axes``) saying which frames it enumerates: ``"bs"`` (b·S + s
 mini-batch) say where they start in ``row0``. A rule only fires when the shapes prove
 it (``B`` and ``S`` come from the masks); any other op drops the span and marks its output *lost*
 (computed from patch tokens in a way not followed — ``roll``, ``flip``, ``gather``, sorting, a
-reduction over tokens, indexing with tensors, …), and so does every op fed a lost tensor. A slice that
-keeps special tokens only is neither. So a layout read from a span is established on the call in
+reduction over tokens, indexing with tensors, …), and so does every op whose token-carrying inputs are
+all lost (one followed input is enough to place the output's tokens). A slice that keeps special
+tokens only is neither. So a layout read from a span is established on the call in
 front of it, never assumed; where the span is lost, the caller refuses.
 
 Example::

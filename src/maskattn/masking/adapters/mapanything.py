@@ -5,6 +5,11 @@ info-sharing transformer gets the encoder's per-view cls *after* each view's pat
 token at the end of global sequences (read from its input on each call). Masks must be at the
 resolution MapAnything feeds the encoder: use ``maskattn.masking.mapanything_masks`` to replay
 ``load_images``' resize + centre crop on masks at the original resolution.
+
+``heads=True`` rewrites the inputs of ``dpt_feature_head`` and ``pose_head``: per-view grids split from
+the info-sharing sequence, re-joined view-major by ``torch.cat(views, dim=0)`` and handed over in
+UniCeption's ``PredictionHeadLayeredInput`` / ``PredictionHeadInput`` (whole, or in ``infer``'s
+mini-batches of rows); ``provenance`` proves which view and batch element each row holds.
 """
 
 from __future__ import annotations
