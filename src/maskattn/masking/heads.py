@@ -57,8 +57,9 @@ def neutralise(session, name: str, args, kwargs):
             count[0] += 1
             provenance.carry(out, span)
             return out
-        if depth > 8:
-            return x
+        if depth > 8 and (isinstance(x, (list, tuple, dict)) or dataclasses.is_dataclass(x)):
+            raise MaskAttnError(f"heads=True: the inputs of head {name} nested at most 8 containers deep",
+                                got=f"{path} deeper", fix="leave heads=False for this model, or report it")
         if isinstance(x, (list, tuple)):
             items = [walk(y, f"{path}[{i}]", depth + 1) for i, y in enumerate(x)]
             if all(a is b for a, b in zip(items, x)):
