@@ -128,3 +128,24 @@ def test_reconstruct_heads_flag_reaches_the_model_and_the_summary(tmp_path):
     assert json.loads((tmp_path / "r1" / "summary.json").read_text())["heads"] is True
     assert main(run + ["--out", str(tmp_path / "r0")]) == 0  # twin: off by default
     assert json.loads((tmp_path / "r0" / "summary.json").read_text())["heads"] is False
+
+
+def test_cli_verify_heads_fails_when_an_output_moved(monkeypatch, capsys):
+    """`maskattn verify --heads` exits 1 when an output at static pixels moved, though attention and tokens are exact;
+    without --heads (the paper's method, heads read dynamic tokens) the same report passes."""
+    import maskattn
+    from maskattn.cli import main
+
+    class Report:
+        attention_exact = tokens_exact = True
+        exact = False
+        summary = "moved: pose"
+
+        def __str__(self):
+            return "table"
+
+    monkeypatch.setattr(maskattn, "verify", lambda *a, **k: Report())
+    assert main(["verify", "--model", "standin", "--heads"]) == 1
+    assert main(["verify", "--model", "standin"]) == 0
+    Report.exact = True
+    assert main(["verify", "--model", "standin", "--heads"]) == 0

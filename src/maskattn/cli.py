@@ -508,6 +508,8 @@ def cmd_verify(args) -> int:
     print(report.summary)
     print()
     print(report)
+    if args.heads:  # with the heads kept clean, every output at static pixels must hold too
+        return 0 if report.exact else 1
     return 0 if report.attention_exact and report.tokens_exact else 1
 
 
@@ -651,7 +653,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_export)
 
     s = cmd("verify", "certify masking on a family's random-weight build: zero weight on masked keys, static "
-                      "tokens and outputs bit-identical (exit 1 if attention or tokens are not exact)")
+                      "tokens and outputs bit-identical (exit 1 if attention or tokens are not exact; with --heads, "
+                      "also if any output at static pixels moved)")
     s.add_argument("--model", required=True, choices=["standin", "vggt", "pi3", "da3", "mapanything"],
                    help="the family to build small with random weights (GitHub-only code: see the README)")
     s.add_argument("--frames", type=int, default=3, help="views per forward")
