@@ -45,7 +45,8 @@ def main(argv=None) -> dict:
     from maskattn.prior.sheet import contact_sheet
     from maskattn.recon.export import write_json
     from maskattn.recon.pipeline import run_pipeline
-    from maskattn.recon.reconstructors import VARIANTS, SimulatedReconstructor
+    from maskattn.recon.reconstructors import VARIANTS
+    from maskattn.testing import SimulatedReconstructor
     from maskattn.testing import synthetic_sequence
     from maskattn.testing.synthetic_io import write_synthetic
 

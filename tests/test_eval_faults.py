@@ -15,7 +15,7 @@ from maskattn.cli import main
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     from maskattn.recon.pipeline import run_pipeline
-    from maskattn.recon.reconstructors import SimulatedReconstructor
+    from maskattn.testing import SimulatedReconstructor
     from maskattn.testing import synthetic_sequence
     from maskattn.testing.synthetic_io import write_synthetic
 

@@ -13,7 +13,7 @@ import pytest
 from maskattn.errors import MaskAttnError
 from maskattn.recon.export import read_ply, read_poses
 from maskattn.recon.pipeline import load_run, run_pipeline
-from maskattn.recon.reconstructors import SimulatedReconstructor
+from maskattn.testing import SimulatedReconstructor
 from maskattn.testing import synthetic_sequence
 
 

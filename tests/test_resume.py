@@ -13,7 +13,7 @@ import pytest
 from maskattn.cli import main
 from maskattn.recon.export import read_chunk_provenance, save_chunk
 from maskattn.recon.pipeline import run_pipeline
-from maskattn.recon.reconstructors import SimulatedReconstructor
+from maskattn.testing import SimulatedReconstructor
 from maskattn.testing import synthetic_sequence
 
 N = 16
@@ -129,7 +129,7 @@ def test_cli_rerun_with_another_variant_recomputes_and_says_why(tmp_path, capsys
 def test_changed_weights_of_a_small_network_recompute(tmp_path):
     import torch
 
-    from maskattn.recon.reconstructors import StandinReconstructor
+    from maskattn.testing import StandinReconstructor
 
     frames = synthetic_sequence(N, (28, 28), motion="walk").rgb
     a = StandinReconstructor()

@@ -11,7 +11,7 @@ from rerun.chunk import RrdReader  # noqa: E402
 from maskattn.cli import main  # noqa: E402
 from maskattn.recon.export import read_ply, read_poses  # noqa: E402
 from maskattn.recon.pipeline import load_run, run_pipeline  # noqa: E402
-from maskattn.recon.reconstructors import SimulatedReconstructor  # noqa: E402
+from maskattn.testing import SimulatedReconstructor  # noqa: E402
 from maskattn.recon.sim3 import apply_sim3  # noqa: E402
 from maskattn.testing import synthetic_sequence  # noqa: E402
 

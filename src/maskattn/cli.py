@@ -211,7 +211,7 @@ def _masks_from(path, n):
 
 
 def _simulated(args, src):
-    from maskattn.recon.reconstructors import SimulatedReconstructor
+    from maskattn.testing import SimulatedReconstructor
     from maskattn.testing.synthetic_io import read_synthetic
 
     synth = Path(args.synthetic) if args.synthetic else Path(args.frames).parent
@@ -292,7 +292,7 @@ def _da3(args):
 def cmd_reconstruct(args) -> None:
     from maskattn.recon.frames import FrameSource
     from maskattn.recon.pipeline import run_pipeline
-    from maskattn.recon.reconstructors import StandinReconstructor
+    from maskattn.testing import StandinReconstructor
 
     _check_fps(args.fps)
     _check_out(args.out)

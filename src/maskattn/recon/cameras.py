@@ -7,7 +7,7 @@ Example::
     >>> import tempfile
     >>> from maskattn.testing import synthetic_sequence
     >>> from maskattn.recon.pipeline import run_pipeline
-    >>> from maskattn.recon.reconstructors import SimulatedReconstructor
+    >>> from maskattn.testing import SimulatedReconstructor
     >>> seq = synthetic_sequence(12, (16, 20), motion="walk")
     >>> d = tempfile.mkdtemp()
     >>> _ = run_pipeline(SimulatedReconstructor(seq, noise=0), seq.rgb, chunk=8, overlap=4, variant="none",

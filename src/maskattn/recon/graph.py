@@ -50,7 +50,8 @@ def _skew(v):
 
 
 def _median_depth(out) -> float:
-    d = out.depth[out.valid()]
+    depth = out.depth  # read once (a lazy chunk handle reads its file on each access)
+    d = depth[np.isfinite(depth) & (depth > 0)]
     return float(np.median(d)) if d.size else 1.0
 
 
@@ -61,11 +62,12 @@ def graph_edges(outputs, dynamic=None, max_points: int = 5000, loops=()):
         for j in range(i + 1, len(outputs)):
             frames = np.intersect1d(outputs[i].frames, outputs[j].frames)
             if len(frames) >= 3:
-                Pi, Pj, w, _ = correspondences(outputs[i], outputs[j], frames, dynamic, max_points, seed=7 * i + j)
+                Pi, Pj, w, _ = correspondences(outputs[i].select(frames), outputs[j].select(frames), frames, dynamic,
+                                               max_points, seed=7 * i + j)
                 if len(Pi) >= 3:
                     edges.append((i, j, Pi, Pj, w))
     for i, j, sim_ij in loops:
-        out = outputs[j]
+        out = outputs[j].load()
         pts = out.points[out.valid()]
         pick = np.random.default_rng(i * 1000 + j).choice(len(pts), min(len(pts), max_points), replace=False)
         Pj = pts[pick].astype(float)

@@ -4,7 +4,7 @@ Example::
 
     >>> import tempfile
     >>> from maskattn.testing import synthetic_sequence
-    >>> from maskattn.recon.reconstructors import SimulatedReconstructor
+    >>> from maskattn.testing import SimulatedReconstructor
     >>> seq = synthetic_sequence(20, (24, 32), motion="walk")
     >>> res = run_pipeline(SimulatedReconstructor(seq, noise=0), seq.rgb, chunk=10, overlap=5, variant="none",
     ...                    out_dir=tempfile.mkdtemp(), stitch_method="centers", gt=seq.cam2world, progress=False)
@@ -26,7 +26,8 @@ from maskattn.recon import export
 from maskattn.recon.chunks import check_plan, plan_chunks
 from maskattn.recon.fusion import fuse_chunks
 from maskattn.recon.reconstructors import VARIANTS
-from maskattn.recon.stitch import METHODS, stitch
+from maskattn.recon.stitch import METHODS
+from maskattn.recon.stitching import stitch
 
 __all__ = ["run_pipeline", "reconstruct_chunks", "check_stitchable", "RunResult", "load_run"]
 

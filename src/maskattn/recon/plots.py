@@ -14,7 +14,7 @@ Example::
     >>> import tempfile, pathlib
     >>> from maskattn.testing import synthetic_sequence, simulate_chunk_outputs
     >>> from maskattn.recon.chunks import plan_chunks
-    >>> from maskattn.recon.stitch import stitch
+    >>> from maskattn.recon.stitching import stitch
     >>> seq = synthetic_sequence(24, (24, 32), motion="walk")
     >>> outs, _ = simulate_chunk_outputs(seq, plan_chunks(24, 12, 6))
     >>> res = stitch(outs, method="centers")

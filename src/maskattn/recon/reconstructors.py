@@ -8,12 +8,13 @@ variant names to a suppression and the prior mode whose masks go with it. A reco
 attributes, its ``checkpoint``, ``heads`` and ``provenance()`` identify it in every saved chunk
 (``maskattn.recon.provenance``), so a rerun reuses a chunk only if it was made the same way.
 
-- ``StandinReconstructor``: maskattn's random-weight stand-in — a real network, meaningless geometry;
-- ``SimulatedReconstructor``: the chunk simulator on a synthetic sequence — ground truth in a random
-  Sim(3) frame plus noise; it is not a network, so suppression does not change its output (the prior
-  still acts where the pipeline uses it: dense stitching and fusion);
 - ``MapAnythingReconstructor``: ``model.infer`` on MapAnything (cam2world OpenCV poses, pts3d, conf,
-  intrinsics), needs the ``mapanything`` package.
+  intrinsics), needs the ``mapanything`` package;
+- ``DA3Reconstructor``: Depth Anything 3 (PyPI ``depth-anything-3``).
+
+Things to test with live beside what they wrap, in ``maskattn.testing`` (``recon`` never imports it):
+``StandinReconstructor`` (the random-weight stand-in network) and ``SimulatedReconstructor`` (the chunk
+simulator on a synthetic sequence).
 
 Example::
 
@@ -28,10 +29,10 @@ import numpy as np
 import torch
 
 from maskattn.errors import MaskAttnError
-from maskattn.geometry import backproject, matrix_from_quat
+from maskattn.geometry import backproject
 from maskattn.recon.types import ChunkOutput
 
-__all__ = ["VARIANTS", "StandinReconstructor", "SimulatedReconstructor", "MapAnythingReconstructor", "suppress"]
+__all__ = ["VARIANTS", "MapAnythingReconstructor", "DA3Reconstructor", "suppress", "check_inputs"]
 
 # variant -> (suppression, prior mode of its masks)
 VARIANTS = {"none": ("none", None), "blackout": ("blackout", "cumulative"), "dynamic": ("gating", "dynamic"),
@@ -39,7 +40,8 @@ VARIANTS = {"none": ("none", None), "blackout": ("blackout", "cumulative"), "dyn
 SUPPRESSIONS = ("none", "blackout", "gating")
 
 
-def _check(images, masks, suppression):
+def check_inputs(images, masks, suppression) -> None:
+    """Refuse an unknown suppression, or a gating / blackout call without masks of the frames' shape."""
     if suppression not in SUPPRESSIONS:
         raise MaskAttnError(f"suppression in {SUPPRESSIONS}", got=repr(suppression))
     if suppression != "none":
@@ -57,75 +59,6 @@ def suppress(images: np.ndarray, masks, suppression: str) -> np.ndarray:
         out[np.asarray(masks, bool)] = 0
         return out
     return images
-
-
-class StandinReconstructor:
-    """``TinyReconstructor`` as a chunk reconstructor (frames resized to a multiple of its patch size).
-
-    Its pose head gives (t, quaternion); intrinsics are a fixed pinhole with focal 0.8·W.
-    """
-
-    is_network = True
-    name = "standin"
-
-    def __init__(self, model=None, heads: bool = False):
-        from maskattn.testing import TinyReconstructor
-
-        self.model = TinyReconstructor() if model is None else model
-        self.heads = heads  # mask_dynamic(heads=...): recorded in every saved chunk
-
-    def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
-        from maskattn import mask_dynamic
-        from maskattn.tokens import Resize, replay
-
-        _check(images, masks, suppression)
-        S, H, W = images.shape[:3]
-        P = self.model.patch_size
-        h, w = max(P, H // P * P), max(P, W // P * P)
-        x = np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in suppress(images, masks, suppression)])
-        x = torch.from_numpy(x).permute(0, 3, 1, 2).float().div(255).unsqueeze(0)
-        with torch.no_grad():
-            if suppression == "gating":
-                small = replay(masks, [Resize((h, w), "area")])
-                with mask_dynamic(self.model, torch.from_numpy(small)[None], heads=self.heads):
-                    out = self.model(x)
-            else:
-                out = self.model(x)
-        depth = np.stack([cv2.resize(d, (W, H), interpolation=cv2.INTER_NEAREST) for d in out["depth"][0].numpy()])
-        pose = out["pose"][0].double().numpy()
-        cam = np.tile(np.eye(4), (S, 1, 1))
-        cam[:, :3, :3], cam[:, :3, 3] = matrix_from_quat(pose[:, 3:]), pose[:, :3]
-        K = np.array([[0.8 * W, 0, W / 2], [0, 0.8 * W, H / 2], [0, 0, 1.0]])
-        pts = np.stack([backproject(d, K, c) for d, c in zip(depth, cam)]).astype(np.float32)
-        return ChunkOutput(frames, depth.astype(np.float32), np.repeat(K[None], S, 0), cam, pts,
-                           np.ones_like(depth, np.float32), images)
-
-
-class SimulatedReconstructor:
-    """The chunk simulator as a reconstructor; each chunk gets its own random Sim(3) frame (seeded by its frames)."""
-
-    is_network = False
-    name = "simulated"
-
-    def __init__(self, seq, *, noise: float = 0.5, outlier_fraction: float = 0.0, seed: int = 0):
-        self.seq, self.noise, self.outlier_fraction, self.seed = seq, noise, outlier_fraction, seed
-        self._digest = None
-
-    def provenance(self) -> dict:
-        from maskattn.recon.provenance import array_digest
-
-        if self._digest is None:  # the ground truth the simulator perturbs (frames alone do not fix it)
-            self._digest = array_digest(self.seq.cam2world, self.seq.depth, self.seq.intrinsics)
-        return {"sequence_sha256": self._digest}
-
-    def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
-        from maskattn.testing import simulate_chunk_outputs
-
-        _check(images, masks, suppression)
-        seed = self.seed * 100003 + int(frames[0]) * 31 + len(frames)
-        (out,), _ = simulate_chunk_outputs(self.seq, [frames], noise=self.noise,
-                                           outlier_fraction=self.outlier_fraction, seed=seed)
-        return out
 
 
 class MapAnythingReconstructor:
@@ -173,7 +106,7 @@ class MapAnythingReconstructor:
         from maskattn import mask_dynamic
         from maskattn.masking import mapanything_masks
 
-        _check(images, masks, suppression)
+        check_inputs(images, masks, suppression)
         views = self._views(suppress(images, masks, suppression))
         if suppression == "gating":
             with mask_dynamic(self.model, torch.from_numpy(mapanything_masks(masks, self.resolution_set)), heads=self.heads):
@@ -225,7 +158,7 @@ class DA3Reconstructor:
         from maskattn import mask_dynamic
         from maskattn.masking.adapters.da3 import da3_masks
 
-        _check(images, masks, suppression)
+        check_inputs(images, masks, suppression)
         rgb = self._images(suppress(images, masks, suppression))
         mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 1, 3, 1, 1)
         std = torch.tensor([0.229, 0.224, 0.225]).view(1, 1, 3, 1, 1)

@@ -8,7 +8,9 @@
   IRLS (Huber or Cauchy) whose threshold is a fraction of the scene's viewing distance — never an
   absolute unit. It stays correct where the centres are degenerate (pure rotation, standstill).
 - ``graph``: ``dense`` to start, then one Sim(3) per chunk refined jointly over every pair of chunks that
-  share frames (plus user-given loop constraints) by Levenberg–Marquardt with a robust kernel.
+  share frames (plus user-given loop constraints) by Levenberg–Marquardt with a robust kernel
+  (``maskattn.recon.graph``). The public entry for all three, ``maskattn.recon.stitch`` (the function),
+  lives in ``maskattn.recon.stitching``, so this module and the pose graph never import each other.
 
 Nothing fails silently. Each transition reports its scale, the overlap-centre RMSE before and after
 alignment (eq. 19), and two noise-aware conditioning tests (``maskattn.recon.correspond.conditioning``):
@@ -28,7 +30,7 @@ Example::
     >>> from maskattn.recon.chunks import plan_chunks
     >>> seq = synthetic_sequence(24, (24, 32), motion="walk")
     >>> outs, _ = simulate_chunk_outputs(seq, plan_chunks(24, 12, 6))
-    >>> res = stitch(outs, method="centers")
+    >>> res = stitch_sequential(outs, method="centers")
     >>> res.cam2world.shape, res.transitions[0].rmse_after < 1e-6
     ((24, 4, 4), True)
 """
@@ -45,7 +47,7 @@ from maskattn.recon.correspond import (MIN_POINTS, NOISE_FACTOR, conditioning, c
                                        robust_weights)
 from maskattn.recon.sim3 import apply_sim3, apply_to_poses, identity, umeyama
 
-__all__ = ["stitch", "StitchResult", "Transition", "METHODS", "robust_weights", "StitchWarning", "correspondences"]
+__all__ = ["stitch_sequential", "StitchResult", "Transition", "METHODS", "robust_weights", "StitchWarning", "correspondences"]
 
 METHODS = ("centers", "dense", "graph")
 
@@ -146,16 +148,14 @@ def _dense_sim3(X, Y, w, centres_Y, frame_of, frames, robust, iters, delta):
     return sim, float(np.median(r)), view
 
 
-def stitch(outputs, method: str = "centers", *, dynamic=None, robust: str = "huber", iters: int = 5,
-           delta: float = 0.05, max_points: int = 20000, loops=(), graph_iters: int = 20,
-           noise_factor: float = NOISE_FACTOR, min_points: int = MIN_POINTS, fallback: bool = True) -> StitchResult:
-    """Align chunk outputs into one global frame (chunk 0 is the origin and the scale).
+def stitch_sequential(outputs, method: str = "centers", *, dynamic=None, robust: str = "huber", iters: int = 5,
+                      delta: float = 0.05, max_points: int = 20000, noise_factor: float = NOISE_FACTOR,
+                      min_points: int = MIN_POINTS, fallback: bool = True) -> StitchResult:
+    """Chunk by chunk onto the stitched trajectory: ``centers`` or ``dense`` (``graph`` = ``dense`` here, the pose
+    graph's start; ``maskattn.recon.stitching.stitch`` then refines it). The arguments are ``stitch``'s.
 
-    ``dynamic``: optional prior (N, H, W) bool indexed by original frame (or a callable frame → mask);
-    dense and graph use only pixels it calls static. ``loops``: extra constraints for ``graph`` as
-    ``(i, j, (s, R, t))`` = the Sim(3) mapping chunk j's frame into chunk i's. ``noise_factor`` /
-    ``min_points``: the conditioning test (module docstring); ``fallback=False`` keeps the requested
-    evidence even where it is doubtful (still warned and flagged).
+    ``outputs``: ``ChunkOutput``s or lazy chunk handles (``maskattn.recon.chunkfile.ChunkHandle``): each
+    transition reads only the overlap frames of its two chunks (``select``), and the poses of the new one.
     """
     if method not in METHODS:
         raise MaskAttnError(f"method in {METHODS}", got=repr(method))
@@ -165,8 +165,8 @@ def stitch(outputs, method: str = "centers", *, dynamic=None, robust: str = "hub
     poses: dict[int, np.ndarray] = {int(f): p for f, p in zip(outputs[0].frames, outputs[0].cam2world)}
     transitions = []
     for c in range(1, len(outputs)):
-        prev, cur = outputs[c - 1], outputs[c]
-        frames = np.intersect1d(prev.frames, cur.frames)
+        frames = np.intersect1d(outputs[c - 1].frames, outputs[c].frames)
+        prev, cur = outputs[c - 1].select(frames), outputs[c].select(frames)  # only the overlap is read
         X = cur.cam2world[index_of(cur, frames), :3, 3]
         Y = np.stack([poses[int(f)][:3, 3] for f in frames])
         valid = prev.valid()[index_of(prev, frames)]
@@ -205,29 +205,12 @@ def stitch(outputs, method: str = "centers", *, dynamic=None, robust: str = "hub
         if flags:
             action = {"centers": "used the overlap camera centres", "dense": "used the dense correspondences"}[used]
             warnings.warn(f"stitch transition {c - 1}->{c} is doubtful: {'; '.join(flags)}; {action}"
-                          + ("" if used == _primary(method) else " instead (fallback)"), StitchWarning, stacklevel=2)
+                          + ("" if used == _primary(method) else " instead (fallback)"), StitchWarning, stacklevel=3)
         sims.append(sim)
         transitions.append(Transition(c, len(frames), float(sim[0]), _rmse(X, Y), _rmse(apply_sim3(sim, X), Y),
                                       cen.doubtful, cen.reason, cen.singular_values, n_points, point_res,
                                       den_doubtful, den_reason, used, flags))
-        for f, p in zip(cur.frames, apply_to_poses(sim, cur.cam2world)):
+        for f, p in zip(outputs[c].frames, apply_to_poses(sim, outputs[c].cam2world)):
             poses.setdefault(int(f), p)
-    extra = {}
-    if method == "graph":
-        from maskattn.recon.graph import refine_pose_graph
-
-        sims, extra = refine_pose_graph(outputs, sims, dynamic=dynamic, robust=robust, delta=delta,
-                                        max_points=max_points // 4, loops=loops, iters=graph_iters,
-                                        min_points=min_points, noise_factor=noise_factor)
-        poses = {}
-        for out, sim in zip(outputs, sims):
-            for f, p in zip(out.frames, apply_to_poses(sim, out.cam2world)):
-                poses.setdefault(int(f), p)
-        for tr in transitions:
-            cur, prev = outputs[tr.chunk], outputs[tr.chunk - 1]
-            frames = np.intersect1d(prev.frames, cur.frames)
-            a = apply_sim3(sims[tr.chunk - 1], prev.cam2world[index_of(prev, frames), :3, 3])
-            b = apply_sim3(sims[tr.chunk], cur.cam2world[index_of(cur, frames), :3, 3])
-            tr.rmse_after, tr.scale = _rmse(a, b), float(sims[tr.chunk][0])
     frames = np.array(sorted(poses))
-    return StitchResult(frames, np.stack([poses[f] for f in frames]), sims, transitions, method, extra)
+    return StitchResult(frames, np.stack([poses[f] for f in frames]), sims, transitions, method)

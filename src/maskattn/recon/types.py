@@ -49,6 +49,26 @@ class ChunkOutput:
                                     fix="give every per-frame output for every frame of the chunk")
         self.cam2world = check_poses(self.cam2world, "chunk cam2world poses")
 
+    def select(self, frames) -> "ChunkOutput":
+        """This chunk restricted to some of its ``frames`` (original indices, sorted), e.g. an overlap.
+
+        >>> import numpy as np
+        >>> out = ChunkOutput([4, 5, 6], np.ones((3, 2, 2)), np.tile(np.eye(3), (3, 1, 1)), np.tile(np.eye(4), (3, 1, 1)),
+        ...                   np.zeros((3, 2, 2, 3)), np.ones((3, 2, 2)))
+        >>> out.select([5, 6]).frames.tolist()
+        [5, 6]
+        """
+        frames = np.asarray(frames, np.int64)
+        i = np.searchsorted(self.frames, frames)
+        if np.any(i >= len(self.frames)) or not np.array_equal(self.frames[np.minimum(i, len(self.frames) - 1)], frames):
+            raise MaskAttnError(f"frames of this chunk ({self.frames[0]}..{self.frames[-1]})", got=str(frames[:8].tolist()))
+        return ChunkOutput(frames, self.depth[i], self.intrinsics[i], self.cam2world[i], self.points[i], self.conf[i],
+                           None if self.rgb is None else self.rgb[i])
+
+    def load(self) -> "ChunkOutput":
+        """Itself (a lazy chunk handle reads its file here: code that takes either calls ``load``)."""
+        return self
+
     @property
     def size(self) -> tuple[int, int]:
         return tuple(self.depth.shape[-2:])

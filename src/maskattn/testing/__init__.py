@@ -5,8 +5,9 @@ simulator returns ground truth distorted the way feed-forward models distort it.
 """
 
 from maskattn.testing.example_run import example_run
-from maskattn.testing.simulate import simulate_chunk_outputs
-from maskattn.testing.standin import TinyAttention, TinyReconstructor
+from maskattn.testing.simulate import SimulatedReconstructor, simulate_chunk_outputs
+from maskattn.testing.standin import StandinReconstructor, TinyAttention, TinyReconstructor
 from maskattn.testing.synthetic import SyntheticSequence, synthetic_sequence
 
-__all__ = ["example_run", "TinyReconstructor", "TinyAttention", "synthetic_sequence", "SyntheticSequence", "simulate_chunk_outputs"]
+__all__ = ["example_run", "TinyReconstructor", "TinyAttention", "StandinReconstructor", "synthetic_sequence",
+           "SyntheticSequence", "simulate_chunk_outputs", "SimulatedReconstructor"]

@@ -23,7 +23,7 @@ from maskattn.errors import MaskAttnError
 from maskattn.geometry import backproject, rotation_about
 from maskattn.recon.types import ChunkOutput
 
-__all__ = ["simulate_chunk_outputs", "random_rotation"]
+__all__ = ["simulate_chunk_outputs", "random_rotation", "SimulatedReconstructor"]
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -81,3 +81,59 @@ def simulate_chunk_outputs(seq, chunks, *, noise: float = 0.0, outlier_fraction:
                                    seq.rgb[frames]))
         truth.append((s, R, t))
     return outputs, truth
+
+
+class SimulatedReconstructor:
+    """The chunk simulator as a reconstructor; each chunk gets its own random Sim(3) frame (seeded by its frames).
+
+    It is not a network, so suppression does not change its output (the prior still acts where the
+    pipeline uses it: dense stitching and fusion). ``seq``: a ``SyntheticSequence`` or a lazily read synth
+    folder (``maskattn.testing.synthetic_io.open_synthetic``): only the chunk's frames are read per call.
+
+    >>> from maskattn.testing import synthetic_sequence
+    >>> seq = synthetic_sequence(6, (8, 10))
+    >>> SimulatedReconstructor(seq, noise=0)(np.arange(3), seq.rgb[:3], None).frames.tolist()
+    [0, 1, 2]
+    """
+
+    is_network = False
+    name = "simulated"
+
+    def __init__(self, seq, *, noise: float = 0.5, outlier_fraction: float = 0.0, seed: int = 0):
+        self.seq, self.noise, self.outlier_fraction, self.seed = seq, noise, outlier_fraction, seed
+        self._digest = None
+
+    def provenance(self) -> dict:
+        if self._digest is None:  # the ground truth the simulator perturbs (frames alone do not fix it)
+            self._digest = _sequence_digest(self.seq)
+        return {"sequence_sha256": self._digest}
+
+    def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
+        from maskattn.recon.reconstructors import check_inputs
+
+        check_inputs(images, masks, suppression)
+        seed = self.seed * 100003 + int(frames[0]) * 31 + len(frames)
+        (out,), _ = simulate_chunk_outputs(self.seq, [frames], noise=self.noise,
+                                           outlier_fraction=self.outlier_fraction, seed=seed)
+        return out
+
+
+def _sequence_digest(seq) -> str:
+    """``array_digest(seq.cam2world, seq.depth, seq.intrinsics)``, reading a lazy depth stack frame block by block."""
+    import hashlib
+
+    from maskattn.recon.provenance import array_digest
+
+    if isinstance(seq.depth, np.ndarray):
+        return array_digest(seq.cam2world, seq.depth, seq.intrinsics)
+    h = hashlib.sha256()
+    for a in (seq.cam2world, seq.depth, seq.intrinsics):
+        if isinstance(a, np.ndarray):
+            a = np.ascontiguousarray(a)
+            h.update(f"{a.dtype.str}{a.shape}".encode())
+            h.update(a.tobytes())
+            continue
+        h.update(f"{a.dtype.str}{tuple(a.shape)}".encode())
+        for i in range(0, a.shape[0], 64):
+            h.update(np.ascontiguousarray(a[i:i + 64]).tobytes())
+    return h.hexdigest()

@@ -27,7 +27,7 @@ from torch import nn
 
 from maskattn.errors import MaskAttnError
 
-__all__ = ["TinyReconstructor", "TinyAttention"]
+__all__ = ["TinyReconstructor", "TinyAttention", "StandinReconstructor"]
 
 
 class TinyAttention(nn.Module):
@@ -203,3 +203,55 @@ class TinyReconstructor(nn.Module):
             d = rearrange(d, "(b s) (h w) (p q) -> b s (h p) (w q)", b=B, h=h, p=P)
         out["depth"] = F.softplus(d) + 0.1
         return out
+
+
+class StandinReconstructor:
+    """``TinyReconstructor`` as a chunk reconstructor (frames resized to a multiple of its patch size).
+
+    Its pose head gives (t, quaternion); intrinsics are a fixed pinhole with focal 0.8·W; points are the
+    backprojection of its depth.
+
+    >>> import numpy as np
+    >>> out = StandinReconstructor()(np.arange(2), np.zeros((2, 28, 28, 3), np.uint8), None)
+    >>> out.points.shape, out.conf.dtype
+    ((2, 28, 28, 3), dtype('float32'))
+    """
+
+    is_network = True
+    name = "standin"
+
+    def __init__(self, model=None, heads: bool = False):
+        self.model = TinyReconstructor() if model is None else model
+        self.heads = heads  # mask_dynamic(heads=...): recorded in every saved chunk
+
+    def __call__(self, frames, images, masks, suppression="none"):
+        import cv2
+        import numpy as np
+
+        from maskattn import mask_dynamic
+        from maskattn.geometry import backproject, matrix_from_quat
+        from maskattn.recon.reconstructors import check_inputs, suppress
+        from maskattn.recon.types import ChunkOutput
+        from maskattn.tokens import Resize, replay
+
+        check_inputs(images, masks, suppression)
+        S, H, W = images.shape[:3]
+        P = self.model.patch_size
+        h, w = max(P, H // P * P), max(P, W // P * P)
+        x = np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in suppress(images, masks, suppression)])
+        x = torch.from_numpy(x).permute(0, 3, 1, 2).float().div(255).unsqueeze(0)
+        with torch.no_grad():
+            if suppression == "gating":
+                small = replay(masks, [Resize((h, w), "area")])
+                with mask_dynamic(self.model, torch.from_numpy(small)[None], heads=self.heads):
+                    out = self.model(x)
+            else:
+                out = self.model(x)
+        depth = np.stack([cv2.resize(d, (W, H), interpolation=cv2.INTER_NEAREST) for d in out["depth"][0].numpy()])
+        pose = out["pose"][0].double().numpy()
+        cam = np.tile(np.eye(4), (S, 1, 1))
+        cam[:, :3, :3], cam[:, :3, 3] = matrix_from_quat(pose[:, 3:]), pose[:, :3]
+        K = np.array([[0.8 * W, 0, W / 2], [0, 0.8 * W, H / 2], [0, 0, 1.0]])
+        pts = np.stack([backproject(d, K, c) for d, c in zip(depth, cam)]).astype(np.float32)
+        return ChunkOutput(frames, depth.astype(np.float32), np.repeat(K[None], S, 0), cam, pts,
+                           np.ones_like(depth, np.float32), images)

@@ -1,0 +1,64 @@
+"""``stitch``: the one entry to every stitching method, so the chain and the pose graph never import each other.
+
+``centers`` and ``dense`` align chunk by chunk (``maskattn.recon.stitch.stitch_sequential``); ``graph``
+starts from ``dense`` and refines one Sim(3) per chunk jointly (``maskattn.recon.graph``), then recomputes
+the poses and each transition's scale and overlap-centre RMSE from the refined Sim(3)s.
+
+Example::
+
+    >>> from maskattn.testing import synthetic_sequence, simulate_chunk_outputs
+    >>> from maskattn.recon.chunks import plan_chunks
+    >>> seq = synthetic_sequence(24, (24, 32), motion="walk")
+    >>> outs, _ = simulate_chunk_outputs(seq, plan_chunks(24, 12, 6))
+    >>> res = stitch(outs, method="centers")
+    >>> res.cam2world.shape, res.transitions[0].rmse_after < 1e-6
+    ((24, 4, 4), True)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from maskattn.recon.correspond import MIN_POINTS, NOISE_FACTOR, index_of
+from maskattn.recon.graph import refine_pose_graph
+from maskattn.recon.sim3 import apply_sim3, apply_to_poses
+from maskattn.recon.stitch import METHODS, StitchResult, stitch_sequential
+
+__all__ = ["stitch", "METHODS"]
+
+
+def stitch(outputs, method: str = "centers", *, dynamic=None, robust: str = "huber", iters: int = 5,
+           delta: float = 0.05, max_points: int = 20000, loops=(), graph_iters: int = 20,
+           noise_factor: float = NOISE_FACTOR, min_points: int = MIN_POINTS, fallback: bool = True) -> StitchResult:
+    """Align chunk outputs into one global frame (chunk 0 is the origin and the scale).
+
+    ``outputs``: ``ChunkOutput``s, or lazy chunk handles (only overlap frames, poses and, for ``graph``, each
+    chunk's depth are read). ``dynamic``: optional prior (N, H, W) bool indexed by original frame (or a
+    callable frame → mask, or a lazy ``MaskSource``); dense and graph use only pixels it calls static.
+    ``loops``: extra constraints for ``graph`` as ``(i, j, (s, R, t))`` = the Sim(3) mapping chunk j's frame
+    into chunk i's. ``noise_factor`` / ``min_points``: the conditioning test (``maskattn.recon.stitch``);
+    ``fallback=False`` keeps the requested evidence even where it is doubtful (still warned and flagged).
+    """
+    res = stitch_sequential(outputs, method, dynamic=dynamic, robust=robust, iters=iters, delta=delta,
+                            max_points=max_points, noise_factor=noise_factor, min_points=min_points, fallback=fallback)
+    if method != "graph":
+        return res
+    sims, extra = refine_pose_graph(outputs, res.sims, dynamic=dynamic, robust=robust, delta=delta,
+                                    max_points=max_points // 4, loops=loops, iters=graph_iters,
+                                    min_points=min_points, noise_factor=noise_factor)
+    poses: dict[int, np.ndarray] = {}
+    for out, sim in zip(outputs, sims):
+        for f, p in zip(out.frames, apply_to_poses(sim, out.cam2world)):
+            poses.setdefault(int(f), p)
+    for tr in res.transitions:
+        cur, prev = outputs[tr.chunk], outputs[tr.chunk - 1]
+        frames = np.intersect1d(prev.frames, cur.frames)
+        a = apply_sim3(sims[tr.chunk - 1], prev.cam2world[index_of(prev, frames), :3, 3])
+        b = apply_sim3(sims[tr.chunk], cur.cam2world[index_of(cur, frames), :3, 3])
+        tr.rmse_after, tr.scale = _rmse(a, b), float(sims[tr.chunk][0])
+    frames = np.array(sorted(poses))
+    return StitchResult(frames, np.stack([poses[f] for f in frames]), sims, res.transitions, method, extra)
+
+
+def _rmse(a, b) -> float:
+    return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1))))
