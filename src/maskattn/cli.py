@@ -212,7 +212,7 @@ def _masks_from(path, n):
 
 def _simulated(args, src):
     from maskattn.testing import SimulatedReconstructor
-    from maskattn.testing.synthetic_io import read_synthetic
+    from maskattn.testing.synthetic_io import open_synthetic
 
     synth = Path(args.synthetic) if args.synthetic else Path(args.frames).parent
     if not (synth / "depth.safetensors").exists():
@@ -220,8 +220,9 @@ def _simulated(args, src):
                             "ground truth, it is not a model", got=f"{args.frames}, with no synth folder at {synth}",
                             fix="for a real video pass --model mapanything (or --model standin, random weights, "
                                 "for a smoke test); for synthetic data pass --synthetic DIR")
-    seq = read_synthetic(synth)
-    if len(src) != seq.num_frames or not np.array_equal(src[0], seq.rgb[0]) or not np.array_equal(src[len(src) - 1], seq.rgb[-1]):
+    seq = open_synthetic(synth)  # read per chunk: memory O(chunk), however long the clip
+    last = seq.num_frames - 1
+    if len(src) != seq.num_frames or not np.array_equal(src[0], seq.rgb[0]) or not np.array_equal(src[len(src) - 1], seq.rgb[last]):
         raise MaskAttnError("--frames to be the frames of the --synthetic folder the simulator replays",
                             got=f"{len(src)} frames in {args.frames} that differ from the {seq.num_frames} of {synth}",
                             fix="pass that folder's frames/ (or --model mapanything for a real video)")
@@ -232,10 +233,16 @@ def _paired_masks(args, src):
     from maskattn.frameindex import same_numbers
     from maskattn.prior.io import prior_png_numbers
 
+    from maskattn.recon.masksource import MaskSource
+
     p = Path(args.masks)
     if not p.exists():
         raise MaskAttnError("--masks as a folder of mask PNGs or a .safetensors stack", got=f"{p} does not exist")
-    masks = _masks_from(p, len(src))
+    if p.suffix != ".safetensors" and not p.is_dir():
+        raise MaskAttnError("--masks as a folder of mask PNGs or a .safetensors stack", got=str(p))
+    masks = MaskSource(p)  # read per chunk, never the whole video at once
+    if len(masks) != len(src):
+        raise MaskAttnError(f"{len(src)} masks, one per frame", got=f"{len(masks)} in {p}")
     if p.is_dir() and src.files:  # both name their frames: they must name the same ones
         same_numbers(src.numbers, prior_png_numbers(p), "frames", "masks")
     if masks.shape[1:] != tuple(src.size):

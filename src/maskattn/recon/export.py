@@ -98,33 +98,27 @@ def read_poses(path):
 
 
 _PROVENANCE = "maskattn.provenance"
-_FIELDS = ("frames", "depth", "intrinsics", "cam2world", "points", "conf")
 
 
-def save_chunk(path, out: ChunkOutput, provenance: dict | None = None) -> None:
-    """One chunk's raw outputs as safetensors (so a long run can resume), with what made it in the metadata.
+def save_chunk(path, out: ChunkOutput, provenance: dict | None = None, images=None) -> None:
+    """One chunk's raw outputs, compactly (``maskattn.recon.chunkfile``: depth, camera, confidence; points
+    rebuilt on load where they are depth's backprojection), so a long run can resume.
 
     ``provenance`` (``maskattn.recon.provenance.chunk_provenance``) is stored as JSON under the
-    ``maskattn.provenance`` metadata key; ``read_chunk_provenance`` gives it back.
+    ``maskattn.provenance`` metadata key; ``read_chunk_provenance`` gives it back. ``images``: the chunk's
+    input frames when they are files the loader can read again (colours equal to them are then not stored).
     """
-    from safetensors.numpy import save_file
+    from maskattn.recon.chunkfile import write_chunk
 
-    tensors = {k: np.ascontiguousarray(getattr(out, k)) for k in _FIELDS}
-    if out.rgb is not None:
-        tensors["rgb"] = np.ascontiguousarray(out.rgb)
-    metadata = None if provenance is None else {_PROVENANCE: json.dumps(provenance, sort_keys=True)}
-    with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata=metadata)
+    write_chunk(path, out.load(), provenance, images)
 
 
-def load_chunk(path) -> ChunkOutput:
-    from safetensors.numpy import load_file
+def load_chunk(path, frames=None) -> ChunkOutput:
+    """A chunk file (this format or the earlier one, which stored points) as a ``ChunkOutput``; ``frames``: the
+    run's ``FrameSource``, for colours that were not stored (without it those chunks have none)."""
+    from maskattn.recon.chunkfile import ChunkHandle
 
-    try:
-        d = load_file(str(path))
-        return ChunkOutput(**{k: d[k] for k in _FIELDS}, rgb=d.get("rgb"))
-    except Exception as err:
-        raise MaskAttnError("a readable chunk file", got=f"{path}: {err}", fix="delete it to recompute that chunk") from err
+    return ChunkHandle(path, frames).load()
 
 
 def read_chunk_provenance(path) -> dict | None:

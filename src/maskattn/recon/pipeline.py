@@ -1,5 +1,11 @@
 """The whole of Module B on a video: chunks → reconstructor per chunk (under a variant) → stitch → fuse → files.
 
+Streaming, so memory is O(chunk) however long the video: each chunk's frames and prior slice are read
+(``FrameSource``, ``MaskSource`` or arrays), it is reconstructed, saved (``maskattn.recon.chunkfile``) and
+released; stitching then reads only the overlap frames of neighbouring chunks (and, for ``graph``, each
+chunk's depth once), fusion reads one chunk at a time, and the run keeps a ``ChunkHandle`` per chunk.
+Every later stage reads the saved chunks, so a fresh run and a resumed one compute from the same values.
+
 Example::
 
     >>> import tempfile
@@ -23,17 +29,22 @@ import numpy as np
 
 from maskattn.errors import MaskAttnError
 from maskattn.recon import export
+from maskattn.recon.chunkfile import CHUNK_FORMAT, ChunkHandle
 from maskattn.recon.chunks import check_plan, plan_chunks
-from maskattn.recon.fusion import fuse_chunks
+from maskattn.recon.fusion import VoxelFusion
+from maskattn.recon.sim3 import apply_sim3
 from maskattn.recon.reconstructors import VARIANTS
 from maskattn.recon.stitch import METHODS
 from maskattn.recon.stitching import stitch
 
-__all__ = ["run_pipeline", "reconstruct_chunks", "check_stitchable", "RunResult", "load_run"]
+__all__ = ["run_pipeline", "reconstruct_chunks", "check_stitchable", "RunResult", "load_run", "fuse_streaming"]
 
 
 @dataclass
 class RunResult:
+    """What ``run_pipeline`` made: ``outputs`` one lazy ``ChunkHandle`` per chunk (``.load()`` reads one),
+    ``stitched`` the ``StitchResult``, ``fusion`` the ``VoxelFusion``, ``out_dir`` and ``summary``."""
+
     outputs: list
     stitched: object
     fusion: object
@@ -57,6 +68,13 @@ def _frames(source, idx):
     return np.asarray(source)[idx]
 
 
+def _file_frames(source):
+    """The ``FrameSource`` when frames come from files a later reader can open again, else None."""
+    from maskattn.recon.frames import FrameSource
+
+    return source if isinstance(source, FrameSource) else None
+
+
 def check_stitchable(chunks, method: str, dynamic=None) -> None:
     """Every precondition of ``stitch`` that the plan and the prior decide, checked before any chunk runs.
 
@@ -70,7 +88,7 @@ def check_stitchable(chunks, method: str, dynamic=None) -> None:
         return
     for c in range(1, len(chunks)):
         shared = np.intersect1d(chunks[c - 1], chunks[c])
-        static = int((~np.asarray(dynamic)[shared]).sum())
+        static = int((~np.asarray(dynamic[shared], bool)).sum())  # a MaskSource reads just these frames
         if static < 3:
             raise MaskAttnError(f"static pixels in the overlap of chunks {c - 1} and {c} for stitch={method!r}",
                                 got=f"{static} static pixels in frames {shared[0]}..{shared[-1]} (the prior masks them all)",
@@ -81,31 +99,36 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
                        resume: bool = True, progress: bool = True, variant: str | None = None, report=None) -> list:
     """Run ``reconstructor`` on each chunk; with ``out_dir``, save each chunk's raw outputs with their provenance.
 
+    Without ``out_dir`` the outputs are returned in memory. With it, each chunk is saved and released at once
+    and a lazy ``ChunkHandle`` per chunk is returned (memory O(chunk)); ``masks`` may then be a ``MaskSource``.
     On resume a saved chunk is reused only when its provenance (reconstructor identity and parameters,
     variant, suppression, frame indices, digests of the chunk's frames and mask slices) matches this call
-    in full; otherwise it is recomputed. ``report``: an optional dict that receives
-    ``{"reused": n, "recomputed": [{"chunk": c, "reason": …}]}``.
+    in full and its file has this version's format; otherwise it is recomputed. ``report``: an optional
+    dict that receives ``{"reused": n, "recomputed": [{"chunk": c, "reason": …}]}``.
     """
     from maskattn.recon.provenance import chunk_provenance, compare, reconstructor_identity
 
     outputs, reused, recomputed = [], 0, []
     identity = reconstructor_identity(reconstructor) if out_dir is not None else None
+    files = _file_frames(source)
     wrap = _progress(progress, "chunks") or (lambda it: it)
     for c, idx in enumerate(wrap(chunks)):
         idx = np.asarray(idx)
         path = None if out_dir is None else Path(out_dir) / "chunks" / f"chunk_{c:03d}.safetensors"
         images = _frames(source, idx)
-        m = None if masks is None else np.asarray(masks)[idx]
+        m = None if masks is None else np.asarray(masks[idx], bool)
         wanted = None if path is None else chunk_provenance(reconstructor, idx, images, m, suppression, variant, identity)
         if path is not None and resume and path.exists():
             try:
-                diffs = compare(export.read_chunk_provenance(path), wanted)
+                saved = ChunkHandle(path, files)
+                diffs = compare(saved.provenance, wanted)
+                if saved.format != CHUNK_FORMAT:
+                    diffs.append(f"chunk file format {saved.format} (points stored) → {CHUNK_FORMAT} (compact)")
             except MaskAttnError as err:
                 diffs = [f"unreadable ({err.got})"]
             if not diffs:
-                out = export.load_chunk(path)
-                if np.array_equal(out.frames, idx):
-                    outputs.append(out)
+                if np.array_equal(saved.frames, idx):
+                    outputs.append(saved)
                     reused += 1
                     continue
                 diffs = ["frames stored in the file differ"]
@@ -114,23 +137,55 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
             recomputed.append({"chunk": c, "reason": "not saved yet"})
         out = reconstructor(idx, images, m, suppression)
         if path is not None:
-            export.save_chunk(path, out, wanted)
+            export.save_chunk(path, out, wanted, images if files is not None else None)
+            out = ChunkHandle(path, files)  # every later stage reads what was saved: fresh run = resumed run
         outputs.append(out)
+        del images, m
     if report is not None:
         report.update({"reused": reused, "recomputed": recomputed})
     return outputs
 
 
+def fuse_streaming(outputs, sims, *, voxel: float | None = None, conf_quantile: float = 0.1, dynamic=None,
+                   progress=None) -> VoxelFusion:
+    """``maskattn.recon.fusion.fuse_chunks`` reading one chunk at a time (``outputs``: ``ChunkOutput``s or
+    ``ChunkHandle``s; ``dynamic``: an array or a ``MaskSource``, read per chunk): the same points, voxels and
+    colours, in memory one chunk plus the voxel grid."""
+    if len(outputs) != len(sims):
+        raise MaskAttnError("one Sim(3) per chunk", got=f"{len(sims)} for {len(outputs)} chunks")
+    if voxel is None:
+        depth = outputs[0].depth
+        voxel = float(np.median(depth[np.isfinite(depth) & (depth > 0)])) / 200.0
+    fusion = VoxelFusion(voxel)
+    items = list(zip(outputs, sims))
+    for handle, sim in (items if progress is None else progress(items)):
+        out = handle.load()
+        keep = out.valid()
+        if conf_quantile > 0:
+            keep &= out.conf >= np.quantile(out.conf[keep], conf_quantile) if keep.any() else keep
+        if dynamic is not None:
+            keep &= ~np.asarray(dynamic[out.frames], bool)
+        _fuse_chunk(fusion, apply_sim3(sim, out.points[keep].astype(float)), None if out.rgb is None else out.rgb[keep])
+        del out, keep
+    return fusion
+
+
+def _fuse_chunk(fusion: VoxelFusion, points, colors) -> None:
+    """The one place a chunk's points enter the voxel grid."""
+    fusion.add(points, colors)
+
+
 def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int = 1, variant: str = "cumulative",
                  masks=None, stitch_method: str = "dense", out_dir, gt=None, fps: float = 30.0, voxel=None,
                  conf_quantile: float = 0.1, resume: bool = True, progress: bool = True, plots: bool = True) -> RunResult:
-    """Reconstruct a whole sequence and write the run folder.
+    """Reconstruct a whole sequence and write the run folder, in memory O(chunk) (module docstring).
 
-    ``source``: frames (N, H, W, 3) uint8 or a ``FrameSource``; ``masks``: the prior (N, H, W) bool that goes
-    with ``variant`` (required unless ``"none"``; the baseline uses no prior anywhere); ``gt``: optional
-    ground-truth cam2world (N, 4, 4) for ATE / RPE in the summary; ``voxel`` / ``conf_quantile``: see
-    ``fuse_chunks``. Writes ``chunks/``, ``trajectory.txt`` (TUM), ``trajectory.safetensors``, ``fused.ply``,
-    ``summary.json`` and, with matplotlib, ``overlaps.png`` and ``trajectory.png``.
+    ``source``: frames (N, H, W, 3) uint8 or a ``FrameSource``; ``masks``: the prior (N, H, W) bool or a
+    ``MaskSource`` that goes with ``variant`` (required unless ``"none"``; the baseline uses no prior
+    anywhere); ``gt``: optional ground-truth cam2world (N, 4, 4) for ATE / RPE in the summary; ``voxel`` /
+    ``conf_quantile``: see ``fuse_chunks``. Writes ``chunks/``, ``trajectory.txt`` (TUM),
+    ``trajectory.safetensors``, ``fused.ply``, ``summary.json`` and, with matplotlib, ``overlaps.png`` and
+    ``trajectory.png``.
     """
     if variant not in VARIANTS:
         raise MaskAttnError(f"variant in {tuple(VARIANTS)}", got=repr(variant))
@@ -147,13 +202,15 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
     if voxel is not None and not voxel > 0:
         raise MaskAttnError("a positive voxel size in the units of chunk 0", got=repr(voxel),
                             fix="leave it out for 1/200 of the first chunk's median depth")
-    prior = None if suppression == "none" else np.asarray(masks, bool)
+    prior = None if suppression == "none" else (masks if hasattr(masks, "check") else np.asarray(masks, bool))
     if isinstance(fps, bool) or not isinstance(fps, (int, float, np.integer, np.floating)) or not np.isfinite(fps) or fps <= 0:
         raise MaskAttnError("fps > 0 (TUM timestamps are frame / fps)", got=repr(fps), fix="pass the video's frame rate, e.g. --fps 30")
     if gt is not None and len(gt) < n:
         raise MaskAttnError(f"a ground-truth pose for each of the {n} frames", got=f"{len(gt)} poses",
                             fix="give the ground truth of this very video (or leave --gt out)")
     chunks = plan_chunks(n, chunk, overlap, stride)
+    if prior is not None and hasattr(prior, "check"):
+        prior.check()  # one size for every mask, from the headers
     check_stitchable(chunks, stitch_method, prior)  # before any chunk runs, and before anything is written
     if hasattr(source, "check"):
         source.check()  # one resolution for every frame (stitching needs it), from the headers
@@ -166,12 +223,13 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
     t1 = time.perf_counter()
     stitched = stitch(outputs, method=stitch_method, dynamic=prior)
     t2 = time.perf_counter()
-    fusion = fuse_chunks(outputs, stitched.sims, voxel=voxel, conf_quantile=conf_quantile, dynamic=prior,
-                         progress=_progress(progress, "fusion"))
+    fusion = fuse_streaming(outputs, stitched.sims, voxel=voxel, conf_quantile=conf_quantile, dynamic=prior,
+                            progress=_progress(progress, "fusion"))
     t3 = time.perf_counter()
     export.write_ply(out_dir / "fused.ply", fusion.points(), fusion.colors())
     export.write_tum(out_dir / "trajectory.txt", stitched.cam2world, stitched.frames / fps)
     export.write_poses(out_dir / "trajectory.safetensors", stitched.cam2world, stitched.frames)
+    files = _file_frames(source)
     summary = {"variant": variant, "suppression": suppression, "heads": bool(getattr(reconstructor, "heads", False)),
                "reconstructor": getattr(reconstructor, "name", "custom"),
                "is_network": bool(getattr(reconstructor, "is_network", True)), "chunk": chunk, "overlap": overlap,
@@ -179,7 +237,10 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
                "chunks": [c.tolist() for c in chunks], "fused_points": len(fusion), "points_in": fusion.points_in,
                "voxel": fusion.voxel, "conf_quantile": conf_quantile,
                "seconds": {"reconstruct": t1 - t0, "stitch": t2 - t1, "fuse": t3 - t2},
-               "stitch": stitched.summary(), "resume": resumed}
+               "stitch": stitched.summary(), "resume": resumed,
+               "frames": None if files is None else str(files.path.resolve()),
+               "chunk_bytes": int(sum((out_dir / "chunks" / f"chunk_{c:03d}.safetensors").stat().st_size
+                                      for c in range(len(chunks))))}
     if plots:
         try:
             from maskattn.recon.plots import plot_overlaps, plot_trajectory
@@ -192,15 +253,31 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
     return RunResult(outputs, stitched, fusion, out_dir, summary)
 
 
-def load_run(run_dir):
-    """(chunk outputs, chunk → global Sim(3)s, summary) of a run folder written by ``run_pipeline``."""
+def load_run(run_dir, lazy: bool = False):
+    """(chunk outputs, chunk → global Sim(3)s, summary) of a run folder written by ``run_pipeline``.
+
+    ``lazy``: ``ChunkHandle``s instead of loaded ``ChunkOutput``s. Colours that were not stored are read from
+    the frames folder the summary names; where it is gone those chunks load without colours (with a warning).
+    """
     import json
+    import warnings
 
     run_dir = Path(run_dir)
     path = run_dir / "summary.json"
     if not path.exists():
         raise MaskAttnError("a run folder with summary.json (from `maskattn reconstruct`)", got=str(run_dir))
     summary = json.loads(path.read_text())
-    outputs = [export.load_chunk(run_dir / "chunks" / f"chunk_{c:03d}.safetensors") for c in range(summary["num_chunks"])]
+    frames = None
+    if summary.get("frames"):
+        from maskattn.recon.frames import FrameSource
+
+        try:
+            frames = FrameSource(summary["frames"])
+        except MaskAttnError:
+            frames = None
+    handles = [ChunkHandle(run_dir / "chunks" / f"chunk_{c:03d}.safetensors", frames) for c in range(summary["num_chunks"])]
+    if frames is None and any(h.stored["rgb"] == "frames" for h in handles):
+        warnings.warn(f"the chunk colours of {run_dir} are read from its frames at {summary.get('frames')}, which "
+                      "cannot be opened: the chunks load without colours", UserWarning, stacklevel=2)
     sims = [(s["s"], np.asarray(s["R"]), np.asarray(s["t"])) for s in summary["stitch"]["sims"]]
-    return outputs, sims, summary
+    return (handles if lazy else [h.load() for h in handles]), sims, summary

@@ -19,6 +19,9 @@ Example::
     >>> write_synthetic(synthetic_sequence(4, (16, 24)), d)
     >>> read_synthetic(d).rgb.shape
     (4, 16, 24, 3)
+    >>> lazy = open_synthetic(d)          # what the chunk simulator needs, read per frame
+    >>> lazy.num_frames, lazy.depth.shape, lazy.rgb[np.array([1, 2])].shape
+    (4, (4, 16, 24), (2, 16, 24, 3))
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import numpy as np
 from maskattn.atomic import atomic_dir
 from maskattn.errors import MaskAttnError
 
-__all__ = ["write_synthetic", "read_synthetic"]
+__all__ = ["write_synthetic", "read_synthetic", "open_synthetic", "LazySynthetic"]
 
 
 def write_synthetic(seq, folder, overwrite: bool = False) -> None:
@@ -90,3 +93,75 @@ def read_synthetic(folder):
                              set(json.loads((folder / "hands.json").read_text())), names, windows,
                              d["static"].astype(bool), meta["fps"], meta.get("motion", "mixed"),
                              {k: tuple(v) for k, v in meta.get("segments", {}).items()})
+
+
+class _Rows:
+    """Index a per-frame reader like an array: an int gives one frame, an index array or slice a stack."""
+
+    def __init__(self, n: int, one, many, shape, dtype):
+        self._n, self._one, self._many, self.shape, self.dtype = n, one, many, tuple(shape), np.dtype(dtype)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i):
+        if isinstance(i, (int, np.integer)):
+            i = int(i) + (self._n if i < 0 else 0)
+            return self._one(i)
+        idx = np.arange(self._n)[i] if isinstance(i, slice) else np.asarray(i, np.int64).reshape(-1)
+        return self._many(idx)
+
+
+class LazySynthetic:
+    """A ``maskattn synth`` folder read on demand: ``rgb`` and ``depth`` per frame (``[f]``, ``[frames]``),
+    ``cam2world``, ``intrinsics`` and ``num_frames`` at once — what ``SimulatedReconstructor`` needs, in memory
+    O(chunk) however long the clip (``read_synthetic`` loads all of it, instances included)."""
+
+    def __init__(self, folder):
+        from safetensors import safe_open
+
+        from maskattn.recon.export import read_tum
+        from maskattn.recon.frames import FrameSource
+
+        folder = Path(folder)
+        if not (folder / "depth.safetensors").exists():
+            raise MaskAttnError("a folder written by `maskattn synth` (with depth.safetensors)", got=str(folder))
+        self.folder = folder
+        meta = json.loads((folder / "intrinsics.json").read_text())
+        self.intrinsics = np.asarray(meta["K"])
+        self.fps = meta["fps"]
+        _, self.cam2world = read_tum(folder / "trajectory_gt.txt")
+        src = FrameSource(folder / "frames")
+        self._depth_path = str(folder / "depth.safetensors")
+        with safe_open(self._depth_path, framework="numpy") as f:
+            sl = f.get_slice("depth")
+            shape, dtype = tuple(sl.get_shape()), {"F32": np.float32, "F64": np.float64, "F16": np.float16}[sl.get_dtype()]
+        counts = {"frames": len(src), "depth maps": shape[0], "ground-truth poses": len(self.cam2world)}
+        if len(set(counts.values())) > 1 or src.numbers[0] != 0:
+            raise MaskAttnError("a synth folder with one frame, depth map and pose per frame, frames numbered from 0",
+                                got=", ".join(f"{v} {k}" for k, v in counts.items()) + f" (first frame {src.numbers[0]})",
+                                fix="rewrite the folder with `maskattn synth --overwrite`; RGB would be misaligned "
+                                    "against depth and poses")
+        n = shape[0]
+        self.rgb = _Rows(n, src.__getitem__, src.stack, (n, *src.size, 3), np.uint8)
+        self.depth = _Rows(n, lambda i: self._depth(np.array([i]))[0], self._depth, shape, dtype)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.depth)
+
+    def _depth(self, idx: np.ndarray) -> np.ndarray:
+        from safetensors import safe_open
+
+        if len(idx) == 0:
+            return np.zeros((0, *self.depth.shape[1:]), self.depth.dtype)
+        if idx.min() < 0 or idx.max() >= len(self.depth):
+            raise MaskAttnError(f"frame indices in 0..{len(self.depth) - 1}", got=f"{int(idx.min())}..{int(idx.max())}")
+        lo, hi = int(idx.min()), int(idx.max()) + 1
+        with safe_open(self._depth_path, framework="numpy") as f:
+            return f.get_slice("depth")[lo:hi][idx - lo]
+
+
+def open_synthetic(folder) -> LazySynthetic:
+    """A synth folder for the chunk simulator, read per frame (``LazySynthetic``)."""
+    return LazySynthetic(folder)

@@ -1,0 +1,240 @@
+"""One chunk's raw outputs on disk, compact, and read lazily: only what cannot be derived is stored.
+
+A chunk file (safetensors, format 2) keeps ``frames``, ``depth``, ``intrinsics``, ``cam2world`` and
+``conf`` exactly as the reconstructor gave them (no rounding: the metrics stay what they were). Derived
+outputs are not stored:
+
+- ``points`` are rebuilt on load as the backprojection of depth through intrinsics and pose
+  (``rebuild_points``). Before leaving them out, ``encode`` checks that this holds for *this* chunk: at
+  every valid pixel the rebuilt point lies within 1e-5 of its ray length of the stored one (float32
+  rounding is ~1e-7). A reconstructor whose points are not its depth's backprojection (a separate point
+  head) keeps its points in the file (``"maskattn.points": "stored"``).
+- ``rgb``, when it is the chunk's input frames and those are read from files (``FrameSource``), is read
+  back from the frames (``"maskattn.rgb": "frames"``); the frames' digest must equal the one recorded in
+  the chunk's provenance, else loading refuses. Colours a reconstructor made itself (resized, cropped)
+  are stored.
+
+So a chunk of float32 depth and confidence costs 8 bytes per pixel (plus 3 where colours are stored,
+plus 12 where points are); the format of earlier versions stored points, depth and colours (23 B/px).
+Files of that format (no ``maskattn.chunk_format`` key) still load; resume recomputes them rather than
+mixing them with new ones.
+
+Example::
+
+    >>> import numpy as np, tempfile, pathlib
+    >>> from maskattn.testing import synthetic_sequence, simulate_chunk_outputs
+    >>> seq = synthetic_sequence(6, (8, 10))
+    >>> (out,), _ = simulate_chunk_outputs(seq, [range(6)], noise=0.5)
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "c.safetensors"
+    >>> write_chunk(p, out)
+    >>> h = ChunkHandle(p)
+    >>> h.frames.tolist(), h.stored["points"], h.select([4, 5]).points.shape
+    ([0, 1, 2, 3, 4, 5], 'depth', (2, 8, 10, 3))
+    >>> bool(np.allclose(h.load().points[out.valid()], out.points[out.valid()], rtol=0, atol=1e-5))
+    True
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from maskattn.atomic import atomic_path
+from maskattn.errors import MaskAttnError
+from maskattn.geometry import backproject
+from maskattn.recon.types import ChunkOutput
+
+__all__ = ["CHUNK_FORMAT", "POINTS_TOL", "rebuild_points", "encode", "write_chunk", "ChunkHandle", "chunk_format",
+           "PROVENANCE_KEY"]
+
+CHUNK_FORMAT = 2
+POINTS_TOL = 1e-5  # rebuilt vs given point, as a fraction of the ray length
+PROVENANCE_KEY = "maskattn.provenance"
+_FORMAT_KEY = "maskattn.chunk_format"
+_POINTS_KEY = "maskattn.points"
+_RGB_KEY = "maskattn.rgb"
+_SMALL = ("frames", "intrinsics", "cam2world")
+
+
+def rebuild_points(depth: np.ndarray, intrinsics: np.ndarray, cam2world: np.ndarray) -> np.ndarray:
+    """(S, H, W, 3) float32: each frame's depth backprojected (in float64) through its intrinsics and pose."""
+    out = np.empty(depth.shape + (3,), np.float32)
+    for i in range(len(depth)):
+        with np.errstate(invalid="ignore"):  # inf depth at invalid pixels gives inf / nan points there, unused
+            out[i] = backproject(np.asarray(depth[i], np.float64), np.asarray(intrinsics[i], np.float64), cam2world[i])
+    return out
+
+
+def _points_derivable(out: ChunkOutput) -> bool:
+    """Do the chunk's points equal the backprojection of its depth, at every valid pixel, within ``POINTS_TOL``?"""
+    valid = out.valid()
+    for i in range(len(out.frames)):
+        v = valid[i]
+        if not v.any():
+            continue
+        rebuilt = rebuild_points(out.depth[i:i + 1], out.intrinsics[i:i + 1], out.cam2world[i:i + 1])[0][v].astype(np.float64)
+        given = np.asarray(out.points[i][v], np.float64)
+        ray = np.linalg.norm(rebuilt - out.cam2world[i, :3, 3], axis=1)
+        if not np.all(np.linalg.norm(rebuilt - given, axis=1) <= POINTS_TOL * ray):
+            return False
+    return True
+
+
+def encode(out: ChunkOutput, images=None) -> tuple[dict, dict]:
+    """(tensors, metadata) of the compact file. ``images``: the chunk's input frames when they can be read back
+    from files later (then colours equal to them are not stored)."""
+    tensors = {k: np.ascontiguousarray(getattr(out, k)) for k in ("frames", "depth", "intrinsics", "cam2world", "conf")}
+    meta = {_FORMAT_KEY: str(CHUNK_FORMAT)}
+    if _points_derivable(out):
+        meta[_POINTS_KEY] = "depth"
+    else:
+        meta[_POINTS_KEY] = "stored"
+        tensors["points"] = np.ascontiguousarray(out.points)
+    if out.rgb is None:
+        meta[_RGB_KEY] = "none"
+    elif images is not None and np.shape(images) == out.rgb.shape and np.array_equal(images, out.rgb):
+        meta[_RGB_KEY] = "frames"
+    else:
+        meta[_RGB_KEY] = "stored"
+        tensors["rgb"] = np.ascontiguousarray(out.rgb)
+    return tensors, meta
+
+
+def write_chunk(path, out: ChunkOutput, provenance: dict | None = None, images=None) -> None:
+    """Write ``out`` compactly (atomically), with its provenance as JSON in the metadata (see ``encode``)."""
+    from safetensors.numpy import save_file
+
+    tensors, meta = encode(out, images)
+    if provenance is not None:
+        meta[PROVENANCE_KEY] = json.dumps(provenance, sort_keys=True)
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=meta)
+
+
+def chunk_format(meta: dict) -> int:
+    """The format of a chunk file from its metadata: 1 = points and colours stored (before issue 15)."""
+    return int(meta.get(_FORMAT_KEY, 1))
+
+
+def _unreadable(path, err):
+    return MaskAttnError("a readable chunk file", got=f"{path}: {err}", fix="delete it to recompute that chunk")
+
+
+class ChunkHandle:
+    """A saved chunk, read on demand: ``frames``, ``cam2world``, ``intrinsics`` and ``size`` at once (small);
+    ``depth``, ``conf``, ``points``, ``rgb`` on each access; ``select(frames)`` reads only those frames;
+    ``load()`` the whole ``ChunkOutput``. Nothing large is kept, so a run holds one handle per chunk at no cost.
+
+    ``frames_source``: where colours stored as ``"frames"`` are read from (a ``FrameSource``); without it
+    such a chunk has no colours (``rgb`` None).
+    """
+
+    def __init__(self, path, frames_source=None):
+        from safetensors import safe_open
+
+        self.path, self.frames_source = Path(path), frames_source
+        try:
+            with safe_open(str(self.path), framework="numpy") as f:
+                self.meta = dict(f.metadata() or {})
+                self._keys = set(f.keys())
+                small = {k: f.get_tensor(k) for k in _SMALL}
+                shape = f.get_slice("depth").get_shape()
+        except Exception as err:
+            raise _unreadable(self.path, err) from err
+        self.format = chunk_format(self.meta)
+        self.stored = {"points": "stored" if self.format == 1 or self.meta.get(_POINTS_KEY) == "stored" else "depth",
+                       "rgb": ("stored" if "rgb" in self._keys else "none") if self.format == 1 else self.meta.get(_RGB_KEY, "none")}
+        if self.stored["points"] == "stored" and "points" not in self._keys:
+            raise _unreadable(self.path, "points recorded as stored but absent")
+        self.frames = np.asarray(small["frames"], np.int64)
+        self.cam2world, self.intrinsics = np.asarray(small["cam2world"], float), small["intrinsics"]
+        self.size = tuple(int(v) for v in shape[-2:])
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    @property
+    def provenance(self) -> dict | None:
+        text = self.meta.get(PROVENANCE_KEY)
+        return None if text is None else json.loads(text)
+
+    def _read(self, key, rows=None):
+        from safetensors import safe_open
+
+        try:
+            with safe_open(str(self.path), framework="numpy") as f:
+                if rows is None:
+                    return f.get_tensor(key)
+                lo, hi = int(rows.min()), int(rows.max()) + 1  # overlaps are contiguous: one range, then pick
+                return f.get_slice(key)[lo:hi][rows - lo]
+        except Exception as err:
+            raise _unreadable(self.path, err) from err
+
+    def _rows(self, frames):
+        frames = np.asarray(frames, np.int64)
+        i = np.searchsorted(self.frames, frames)
+        if np.any(i >= len(self.frames)) or not np.array_equal(self.frames[np.minimum(i, len(self.frames) - 1)], frames):
+            raise MaskAttnError(f"frames of chunk {self.path.name} ({self.frames[0]}..{self.frames[-1]})",
+                                got=str(frames[:8].tolist()))
+        return i
+
+    def _output(self, rows=None, colours: bool = True) -> ChunkOutput:
+        sel = slice(None) if rows is None else rows
+        depth = self._read("depth", rows)
+        K, cam = self.intrinsics[sel], self.cam2world[sel]
+        points = self._read("points", rows) if self.stored["points"] == "stored" else rebuild_points(depth, K, cam)
+        return ChunkOutput(self.frames[sel], depth, K, cam, points, self._read("conf", rows),
+                           self._rgb(rows) if colours else None)
+
+    def _rgb(self, rows=None):
+        kind = self.stored["rgb"]
+        if kind == "stored":
+            return self._read("rgb", rows)
+        if kind == "none" or self.frames_source is None:
+            return None
+        from maskattn.recon.provenance import array_digest
+
+        idx = self.frames if rows is None else self.frames[rows]
+        rgb = _stack(self.frames_source, self.frames)
+        want = (self.provenance or {}).get("images_sha256")
+        if want is None or array_digest(rgb) != want:
+            raise MaskAttnError(f"the frames chunk {self.path.name} was reconstructed from (its colours are read from them)",
+                                got=f"frames {int(idx[0])}..{int(idx[-1])} that differ from those recorded in its provenance",
+                                fix="give the run's own frames, or rerun `maskattn reconstruct` on these")
+        return rgb if rows is None else rgb[rows]
+
+    def select(self, frames, colours: bool = False) -> ChunkOutput:
+        """The chunk restricted to ``frames`` (sorted original indices), reading only those rows (without colours
+        unless ``colours``: stitching needs none)."""
+        return self._output(self._rows(frames), colours)
+
+    def load(self) -> ChunkOutput:
+        return self._output()
+
+    @property
+    def depth(self) -> np.ndarray:
+        return self._read("depth")
+
+    @property
+    def conf(self) -> np.ndarray:
+        return self._read("conf")
+
+    @property
+    def points(self) -> np.ndarray:
+        return self.load().points
+
+    @property
+    def rgb(self):
+        return self._rgb()
+
+    def valid(self) -> np.ndarray:
+        depth = self.depth
+        return np.isfinite(depth) & (depth > 0)
+
+
+def _stack(source, idx) -> np.ndarray:
+    if hasattr(source, "stack"):
+        return source.stack(idx)
+    return np.asarray(source[np.asarray(idx)])
