@@ -13,8 +13,7 @@ import pytest
 from maskattn.cli import main
 from maskattn.recon.export import read_chunk_provenance, save_chunk
 from maskattn.recon.pipeline import run_pipeline
-from maskattn.testing import SimulatedReconstructor
-from maskattn.testing import synthetic_sequence
+from maskattn.testing import SimulatedReconstructor, synthetic_sequence
 
 N = 16
 

@@ -1,0 +1,131 @@
+"""Streaming Module B (issue 15): memory O(chunk), the same results as holding everything in memory.
+
+The reference is the in-memory path: every chunk's outputs computed by the reconstructor and kept in a
+list (``reconstruct_chunks`` without ``out_dir``), stitched and fused by ``fuse_chunks`` — what
+``run_pipeline`` did before. The streamed run reads everything back from its chunk files. With a
+reconstructor whose outputs the compact chunk file keeps exactly (points = the backprojection of its
+depth, colours = its frames), the two must agree bit for bit; the simulator's points are computed from
+float64 depth, so there they differ by float32 rounding — the twin that shows the comparison is exact.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from maskattn.errors import MaskAttnError
+from maskattn.prior.io import write_prior_pngs, write_prior_safetensors
+from maskattn.recon.chunkfile import ChunkHandle, rebuild_points
+from maskattn.recon.chunks import plan_chunks
+from maskattn.recon.fusion import fuse_chunks
+from maskattn.recon.masksource import MaskSource
+from maskattn.recon.pipeline import reconstruct_chunks, run_pipeline
+from maskattn.recon.stitching import stitch
+from maskattn.recon.types import ChunkOutput
+from maskattn.testing import SimulatedReconstructor, synthetic_sequence
+
+N = 30
+
+
+class Canonical(SimulatedReconstructor):
+    """The simulator with points = float32 backprojection of its float32 depth (as a network's depth head gives)."""
+
+    def __call__(self, frames, images, masks, suppression="none"):
+        o = super().__call__(frames, images, masks, suppression)
+        return ChunkOutput(o.frames, o.depth, o.intrinsics, o.cam2world, rebuild_points(o.depth, o.intrinsics, o.cam2world),
+                           o.conf, images)
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return synthetic_sequence(N, (20, 28), motion="walk", seed=1)
+
+
+def _reference(recon, seq, masks, method, conf_quantile=0.1):
+    chunks = plan_chunks(N, 12, 6)
+    outs = reconstruct_chunks(recon, seq.rgb, chunks, suppression="gating", masks=masks, progress=False)
+    st = stitch(outs, method=method, dynamic=masks)
+    return st, fuse_chunks(outs, st.sims, conf_quantile=conf_quantile, dynamic=masks)
+
+
+def _streamed(recon, seq, masks, method, out, conf_quantile=0.1):
+    return run_pipeline(recon, seq.rgb, chunk=12, overlap=6, variant="cumulative", masks=masks, stitch_method=method,
+                        out_dir=out, progress=False, plots=False, conf_quantile=conf_quantile)
+
+
+def _same(res, st, fused) -> bool:
+    return (np.array_equal(res.stitched.frames, st.frames) and np.array_equal(res.stitched.cam2world, st.cam2world)
+            and all(a[0] == b[0] and np.array_equal(a[1], b[1]) and np.array_equal(a[2], b[2])
+                    for a, b in zip(res.stitched.sims, st.sims))
+            and np.array_equal(res.fusion.points(), fused.points()) and np.array_equal(res.fusion.colors(), fused.colors())
+            and res.fusion.points_in == fused.points_in)
+
+
+@pytest.mark.parametrize("method", ["centers", "dense", "graph"])
+def test_streamed_run_is_bit_identical_to_the_in_memory_path(seq, tmp_path, method):
+    masks = ~seq.static
+    st, fused = _reference(Canonical(seq, noise=0.5), seq, masks, method)
+    res = _streamed(Canonical(seq, noise=0.5), seq, masks, method, tmp_path / "run")
+    assert _same(res, st, fused)
+    assert res.summary["stitch"] == st.summary()
+    assert all(isinstance(o, ChunkHandle) for o in res.outputs)  # the run holds handles, not outputs
+
+
+def test_twin_the_simulators_float64_points_differ_in_the_last_bits(seq, tmp_path):
+    masks = ~seq.static
+    st, fused = _reference(SimulatedReconstructor(seq, noise=0.5), seq, masks, "dense")
+    res = _streamed(SimulatedReconstructor(seq, noise=0.5), seq, masks, "dense", tmp_path / "run")
+    assert not _same(res, st, fused)  # the comparison sees float32 rounding of rebuilt points...
+    assert np.allclose(res.stitched.cam2world, st.cam2world, rtol=0, atol=1e-6)  # ...and nothing more
+
+
+@pytest.mark.parametrize("kind", ["png", "safetensors"])
+def test_a_prior_read_frame_by_frame_gives_the_same_run(seq, tmp_path, kind):
+    masks = ~seq.static
+    path = tmp_path / ("prior" if kind == "png" else "prior.safetensors")
+    (write_prior_pngs if kind == "png" else write_prior_safetensors)(masks, path)
+    lazy = MaskSource(path)
+    with pytest.raises(MaskAttnError, match="read frame by frame"):
+        np.asarray(lazy)  # nothing may load the whole video's masks: the run below never did
+    res = _streamed(Canonical(seq, noise=0.5), seq, lazy, "graph", tmp_path / "lazy")
+    st, fused = _reference(Canonical(seq, noise=0.5), seq, masks, "graph")
+    assert _same(res, st, fused)
+
+
+class Recording(ChunkHandle):
+    """A chunk handle that records which frames each read asked for."""
+
+    log: list = []
+
+    def _read(self, key, rows=None):
+        Recording.log.append((self.path.name, key, None if rows is None else self.frames[rows].tolist()))
+        return super()._read(key, rows)
+
+
+def test_stitching_reads_only_the_overlap_frames(seq, tmp_path):
+    masks = ~seq.static
+    res = _streamed(Canonical(seq, noise=0.5), seq, masks, "dense", tmp_path / "run")
+    handles = [Recording(o.path) for o in res.outputs]
+    Recording.log = []
+    again = stitch(handles, method="dense", dynamic=masks)
+    assert np.array_equal(again.cam2world, res.stitched.cam2world)
+    chunks = [h.frames for h in handles]
+    overlaps = {tuple(np.intersect1d(a, b).tolist()) for a, b in zip(chunks, chunks[1:])}
+    assert Recording.log and all(rows is not None and tuple(rows) in overlaps for _, _, rows in Recording.log)
+    # twin: the whole-chunk accessors are what a non-streaming stitcher would read
+    Recording.log = []
+    _ = handles[0].depth
+    assert Recording.log == [(handles[0].path.name, "depth", None)]
+
+
+def test_lazy_synthetic_folder_gives_the_same_simulator(seq, tmp_path):
+    from maskattn.testing.synthetic_io import open_synthetic, read_synthetic, write_synthetic
+
+    write_synthetic(seq, tmp_path / "s")
+    full, lazy = SimulatedReconstructor(read_synthetic(tmp_path / "s")), SimulatedReconstructor(open_synthetic(tmp_path / "s"))
+    assert lazy.provenance() == full.provenance()  # resume keeps recognising chunks made from either
+    idx = np.arange(6, 18)
+    a, b = full(idx, seq.rgb[idx], None), lazy(idx, seq.rgb[idx], None)
+    assert all(np.array_equal(getattr(a, k), getattr(b, k)) for k in ("depth", "cam2world", "points", "conf", "rgb"))
+    other = SimulatedReconstructor(synthetic_sequence(N, (20, 28), motion="walk", seed=2))
+    assert other.provenance() != lazy.provenance()  # twin: another clip has another digest
