@@ -14,6 +14,7 @@ sys.path.insert(0, str(HERE))
 
 import bench_attention  # noqa: E402
 import bench_pipeline  # noqa: E402
+import bench_streaming  # noqa: E402
 
 TABLE_START, TABLE_END = "<!-- results:start -->", "<!-- results:end -->"
 
@@ -90,7 +91,8 @@ def table(att: dict, pipe: dict) -> str:
 def main() -> None:
     quick = "--quick" in sys.argv
     att, pipe = bench_attention.main(quick), bench_pipeline.main(quick)
-    (HERE / "results.json").write_text(json.dumps({"attention": att, "pipeline": pipe}, indent=1))
+    old = json.loads((HERE / "results.json").read_text()) if (HERE / "results.json").exists() else {}
+    (HERE / "results.json").write_text(json.dumps({**old, "attention": att, "pipeline": pipe}, indent=1))
     md = table(att, pipe)
     readme = HERE / "README.md"
     text = readme.read_text() if readme.exists() else ""
@@ -101,6 +103,11 @@ def main() -> None:
         text += f"\n{TABLE_START}\n{md}\n{TABLE_END}\n"
     readme.write_text(text)
     print(md)
+    # long videos (300 vs 1200 frames; the paper-scale row: python benchmarks/bench_streaming.py --paper)
+    streaming = bench_streaming.main(quick)
+    kept = [r for r in old.get("streaming", {}).get("rows", []) if tuple(r["size"]) == bench_streaming.PAPER[1]]
+    streaming["rows"] += kept  # a paper-scale row measured earlier stays, with its own date in results.json
+    bench_streaming.write(streaming)
 
 
 if __name__ == "__main__":
