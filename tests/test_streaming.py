@@ -10,6 +10,8 @@ float64 depth, so there they differ by float32 rounding — the twin that shows 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -129,3 +131,28 @@ def test_lazy_synthetic_folder_gives_the_same_simulator(seq, tmp_path):
     assert all(np.array_equal(getattr(a, k), getattr(b, k)) for k in ("depth", "cam2world", "points", "conf", "rgb"))
     other = SimulatedReconstructor(synthetic_sequence(N, (20, 28), motion="walk", seed=2))
     assert other.provenance() != lazy.provenance()  # twin: another clip has another digest
+
+
+def test_mask_source_reads_what_the_whole_stack_readers_read(tmp_path):
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from maskattn.prior.io import read_prior_pngs, read_prior_safetensors
+
+    @settings(max_examples=15, deadline=None)
+    @given(st.integers(1, 6), st.integers(1, 5), st.integers(1, 7), st.integers(0, 2**31 - 1), st.data())
+    def check(T, H, W, seed, data):
+        import tempfile
+
+        m = np.random.default_rng(seed).random((T, H, W)) < 0.3
+        d = Path(tempfile.mkdtemp(dir=tmp_path))
+        write_prior_pngs(m, d / "png")
+        write_prior_safetensors(m, d / "m.safetensors")
+        idx = np.array(sorted(data.draw(st.sets(st.integers(0, T - 1), min_size=1))))
+        for lazy, whole in ((MaskSource(d / "png"), read_prior_pngs(d / "png")),
+                            (MaskSource(d / "m.safetensors"), read_prior_safetensors(d / "m.safetensors"))):
+            assert lazy.shape == whole.shape and lazy[idx].dtype == bool
+            assert np.array_equal(lazy[idx], whole[idx]) and np.array_equal(lazy[int(idx[0])], whole[idx[0]])
+            assert np.array_equal(lazy[idx], m[idx])  # and both are the masks written
+
+    check()

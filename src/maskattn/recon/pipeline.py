@@ -165,8 +165,11 @@ def fuse_streaming(outputs, sims, *, voxel: float | None = None, conf_quantile: 
             keep &= out.conf >= np.quantile(out.conf[keep], conf_quantile) if keep.any() else keep
         if dynamic is not None:
             keep &= ~np.asarray(dynamic[out.frames], bool)
-        _fuse_chunk(fusion, apply_sim3(sim, out.points[keep].astype(float)), None if out.rgb is None else out.rgb[keep])
-        del out, keep
+        points = apply_sim3(sim, out.points[keep].astype(float))
+        colors = None if out.rgb is None else out.rgb[keep]
+        del out, keep  # the chunk's maps go before the grid grows
+        _fuse_chunk(fusion, points, colors)
+        del points, colors
     return fusion
 
 

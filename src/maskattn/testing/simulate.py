@@ -72,12 +72,13 @@ def simulate_chunk_outputs(seq, chunks, *, noise: float = 0.0, outlier_fraction:
             chunk_pose[:3, :3] = R @ pose[:3, :3]
             chunk_pose[:3, 3] = s * R @ pose[:3, 3] + t
             poses.append(chunk_pose)
-            depths.append(s * depth)
-            points.append(backproject(s * depth, K, chunk_pose))
+            # cast per frame (the same values as casting the stack): a chunk never holds float64 maps
+            depths.append((s * depth).astype(np.float32))
+            points.append(backproject(s * depth, K, chunk_pose).astype(np.float32))
         S = len(frames)
         conf = 1.0 + 0.1 * rng.random((S,) + seq.depth.shape[1:])
-        outputs.append(ChunkOutput(frames, np.stack(depths).astype(np.float32), np.repeat(K[None], S, 0),
-                                   np.stack(poses), np.stack(points).astype(np.float32), conf.astype(np.float32),
+        outputs.append(ChunkOutput(frames, np.stack(depths), np.repeat(K[None], S, 0),
+                                   np.stack(poses), np.stack(points), conf.astype(np.float32),
                                    seq.rgb[frames]))
         truth.append((s, R, t))
     return outputs, truth
