@@ -267,7 +267,7 @@ def _report_resume(summary, resumed_flag: bool) -> None:
 def _da3(args):
     """DA3 with random weights (--random-init) or a local state dict of its da3-small architecture (--checkpoint FILE)."""
     from maskattn.recon.reconstructors import DA3Reconstructor
-    from maskattn.testing.families import build
+    from maskattn.families import build
 
     ckpt = None if args.checkpoint == _MAPANYTHING_HUB else args.checkpoint
     if not args.random_init and not ckpt:
@@ -472,7 +472,7 @@ def cmd_verify(args) -> int:
     import torch
 
     from maskattn import verify
-    from maskattn.testing.families import build
+    from maskattn.families import build
 
     if args.model == "standin":
         from maskattn.testing import TinyReconstructor

@@ -127,7 +127,7 @@ class MapAnythingReconstructor:
 class DA3Reconstructor:
     """Depth Anything 3 (PyPI ``depth-anything-3``) on one chunk, masked with ``mask_dynamic`` for the gating variants.
 
-    ``model``: a built DA3 network (``maskattn.testing.families.build("da3").model`` for random weights, or one
+    ``model``: a built DA3 network (``maskattn.families.build("da3").model`` for random weights, or one
     with weights loaded by the caller). Frames go through the steps of DA3's input processor
     (``upper_bound_resize`` to ``process_res``, then each side to the nearest multiple of 14, OpenCV cubic /
     area, ImageNet normalisation); masks follow through ``maskattn.masking.adapters.da3.da3_masks``.
