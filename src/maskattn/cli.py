@@ -212,8 +212,8 @@ def _masks_from(path, n):
 
 
 def _simulated(args, src):
-    from maskattn.recon.reconstructors import SimulatedReconstructor
-    from maskattn.testing.synthetic_io import read_synthetic
+    from maskattn.testing import SimulatedReconstructor
+    from maskattn.testing.synthetic_io import open_synthetic
 
     synth = Path(args.synthetic) if args.synthetic else Path(args.frames).parent
     if not (synth / "depth.safetensors").exists():
@@ -221,8 +221,9 @@ def _simulated(args, src):
                             "ground truth, it is not a model", got=f"{args.frames}, with no synth folder at {synth}",
                             fix="for a real video pass --model mapanything (or --model standin, random weights, "
                                 "for a smoke test); for synthetic data pass --synthetic DIR")
-    seq = read_synthetic(synth)
-    if len(src) != seq.num_frames or not np.array_equal(src[0], seq.rgb[0]) or not np.array_equal(src[len(src) - 1], seq.rgb[-1]):
+    seq = open_synthetic(synth)  # read per chunk: memory O(chunk), however long the clip
+    last = seq.num_frames - 1
+    if len(src) != seq.num_frames or not np.array_equal(src[0], seq.rgb[0]) or not np.array_equal(src[len(src) - 1], seq.rgb[last]):
         raise MaskAttnError("--frames to be the frames of the --synthetic folder the simulator replays",
                             got=f"{len(src)} frames in {args.frames} that differ from the {seq.num_frames} of {synth}",
                             fix="pass that folder's frames/ (or --model mapanything for a real video)")
@@ -233,10 +234,16 @@ def _paired_masks(args, src):
     from maskattn.frameindex import same_numbers
     from maskattn.prior.io import prior_png_numbers
 
+    from maskattn.recon.masksource import MaskSource
+
     p = Path(args.masks)
     if not p.exists():
         raise MaskAttnError("--masks as a folder of mask PNGs or a .safetensors stack", got=f"{p} does not exist")
-    masks = _masks_from(p, len(src))
+    if p.suffix != ".safetensors" and not p.is_dir():
+        raise MaskAttnError("--masks as a folder of mask PNGs or a .safetensors stack", got=str(p))
+    masks = MaskSource(p)  # read per chunk, never the whole video at once
+    if len(masks) != len(src):
+        raise MaskAttnError(f"{len(src)} masks, one per frame", got=f"{len(masks)} in {p}")
     if p.is_dir() and src.files:  # both name their frames: they must name the same ones
         same_numbers(src.numbers, prior_png_numbers(p), "frames", "masks")
     if masks.shape[1:] != tuple(src.size):
@@ -261,7 +268,7 @@ def _report_resume(summary, resumed_flag: bool) -> None:
 def _da3(args):
     """DA3 with random weights (--random-init) or a local state dict of its da3-small architecture (--checkpoint FILE)."""
     from maskattn.recon.reconstructors import DA3Reconstructor
-    from maskattn.testing.families import build
+    from maskattn.families import build
 
     ckpt = None if args.checkpoint == _MAPANYTHING_HUB else args.checkpoint
     if not args.random_init and not ckpt:
@@ -308,7 +315,7 @@ def _network(args, src):
 def cmd_reconstruct(args) -> None:
     from maskattn.recon.frames import FrameSource
     from maskattn.recon.pipeline import run_pipeline
-    from maskattn.recon.reconstructors import StandinReconstructor
+    from maskattn.testing import StandinReconstructor
 
     _check_fps(args.fps)
     _check_out(args.out)
@@ -486,7 +493,7 @@ def cmd_verify(args) -> int:
     import torch
 
     from maskattn import verify
-    from maskattn.testing.families import build
+    from maskattn.families import build
 
     if args.model == "standin":
         from maskattn.testing import TinyReconstructor
