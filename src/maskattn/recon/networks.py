@@ -23,7 +23,7 @@ Example::
     (434, 574)
 
 The networks come from their upstream checkouts (``MASKATTN_VGGT_PATH``, ``MASKATTN_PI3_PATH``; see
-``maskattn.testing.families``); ``network_reconstructor`` builds either, small with random weights or
+``maskattn.families``); ``network_reconstructor`` builds either, small with random weights or
 at full size from a local checkpoint.
 """
 
@@ -195,7 +195,7 @@ def vggt_cameras(pose_enc, size_hw) -> tuple[np.ndarray, np.ndarray]:
     (its ``unproject_depth_map_to_point_map`` uses u = 0 … W−1); maskattn puts pixel centres at +0.5, so
     the principal point moves by half a pixel and both unprojections give the same points.
     """
-    from maskattn.testing.families import _import
+    from maskattn.families import _import
 
     _, (pe,) = _import("vggt", "vggt.utils.pose_enc")
     enc = torch.as_tensor(pose_enc).float()
@@ -287,7 +287,7 @@ def _per_frame(K: np.ndarray, S: int) -> np.ndarray:
 def _forward(family: str, model, x, masks, heads: bool):
     """``model(x)`` under ``torch.no_grad``, inside ``mask_dynamic`` when masks are given, with the checkout on sys.path."""
     from maskattn import mask_dynamic
-    from maskattn.testing.families import _checkout, _on_path
+    from maskattn.families import _checkout, _on_path
 
     with torch.no_grad(), _on_path(_checkout(family)):  # upstream code may import lazily
         if masks is None:
@@ -303,7 +303,7 @@ def _model_name(model) -> dict:
 class VGGTReconstructor:
     """VGGT (github.com/facebookresearch/vggt) on one chunk, masked with ``mask_dynamic`` for the gating variants.
 
-    ``model``: a ``vggt.models.vggt.VGGT`` (``maskattn.testing.families.build("vggt").model`` for a small
+    ``model``: a ``vggt.models.vggt.VGGT`` (``maskattn.families.build("vggt").model`` for a small
     random-weight one). Frames go through ``load_and_preprocess_images``' steps (``vggt_geometry``:
     ``mode`` crop or pad, width ``target_size``), masks through the same geometry. Poses: upstream's
     world-to-camera extrinsics inverted to OpenCV cam2world (``vggt_cameras``). Depth and its confidence
@@ -356,7 +356,7 @@ class VGGTReconstructor:
 class Pi3Reconstructor:
     """π³ (github.com/yyfz/Pi3) on one chunk, masked with ``mask_dynamic`` for the gating variants.
 
-    ``model``: a ``pi3.models.pi3.Pi3`` (``maskattn.testing.families.build("pi3").model`` for a small
+    ``model``: a ``pi3.models.pi3.Pi3`` (``maskattn.families.build("pi3").model`` for a small
     random-weight one). Frames go through ``load_images_as_tensor``' steps (``pi3_geometry``: about
     ``pixel_limit`` pixels, sides multiples of 14, Lanczos), masks through the same geometry.
 
@@ -461,7 +461,7 @@ def network_reconstructor(family: str, *, checkpoint: str | None = None, seed: i
                           input_size: int | None = None, intrinsics=None):
     """A ``VGGTReconstructor`` or ``Pi3Reconstructor`` built from upstream's code.
 
-    ``checkpoint=None``: the small random-weight build of ``maskattn.testing.families.build`` (for trials
+    ``checkpoint=None``: the small random-weight build of ``maskattn.families.build`` (for trials
     and tests; its geometry is meaningless), recorded as ``checkpoint="random-init"``. Otherwise the
     full-size upstream architecture (``VGGT()``, ``Pi3()``) with that local state dict.
     ``input_size``: VGGT's ``target_size`` (518) or π³'s ``pixel_limit`` (255000). ``intrinsics``: a K
@@ -469,7 +469,7 @@ def network_reconstructor(family: str, *, checkpoint: str | None = None, seed: i
     ``nominal_intrinsics(frame_size)`` for trials). Raises ``MaskAttnError`` naming the environment
     variable to set when the upstream code is not importable.
     """
-    from maskattn.testing.families import _import, build
+    from maskattn.families import _import, build
 
     if family not in ("vggt", "pi3"):
         raise MaskAttnError("family 'vggt' or 'pi3'", got=repr(family))
