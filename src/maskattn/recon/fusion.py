@@ -1,138 +1,420 @@
-"""The fused static map: chunk points mapped by their Sim(3), filtered, voxel-subsampled while streaming.
+"""The fused static map: chunk points mapped by their Sim(3), filtered, voxel-averaged while streaming.
 
 Points are accumulated chunk by chunk into a voxel grid (one averaged point and colour per occupied
 voxel), so memory is bounded by the occupied volume, not by the number of frames — the paper's 40
-chunks × 180 frames at 518×392 (1.5 G points) fit easily.
-
-Example::
+chunks × 180 frames at 518×392 (1.5 G points) fit easily. ``fuse_chunks`` does it for a list of chunk
+outputs; a streaming pipeline feeds a ``VoxelFusion`` one chunk at a time and reads ``result()``:
 
     >>> import numpy as np
-    >>> fused = VoxelFusion(voxel=1.0)
-    >>> fused.add(np.array([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2], [5.0, 5.0, 5.0]]), np.zeros((3, 3), np.uint8))
-    >>> len(fused), fused.points().round(2).tolist()
+    >>> fusion = VoxelFusion(voxel=1.0)
+    >>> fusion.add(np.array([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2], [5.0, 5.0, 5.0]]), np.zeros((3, 3), np.uint8))
+    >>> cloud = fusion.result()
+    >>> len(cloud), cloud.points().round(2).tolist()
     (2, [[0.15, 0.15, 0.15], [5.0, 5.0, 5.0]])
+
+Exact by construction: a point's place inside its voxel is kept as an integer number of 2⁻³² voxel
+(its coordinate rounded to that grid, the rounding that already decides its voxel) and every sum is an
+integer sum, so the result does not depend on how the points are split into ``add`` calls, in what
+order they come, or how they are grouped inside — feeding chunks one at a time gives the very bits that
+``fuse_chunks`` gives on all of them.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 from maskattn.errors import MaskAttnError
 from maskattn.recon.sim3 import apply_sim3
 
-__all__ = ["VoxelFusion", "fuse_chunks"]
+__all__ = ["FusedCloud", "VoxelFusion", "default_voxel", "fuse_chunks"]
 
-_BITS = 21
+_BITS = 21  # bits per axis of a packed voxel key: voxel indices within ±2**20 of the origin
 _OFFSET = 1 << (_BITS - 1)
+_FRAC = 32  # a point's place inside its voxel, in whole units of 2**-32 voxel (sums exact to 2**31 points a voxel)
+_BIAS = float(1 << (_FRAC + _BITS - 1))  # added in float64: rounds to whole units, and makes every value positive
+_TOP = float(1 << (_FRAC + _BITS))
+_LOW = (1 << _FRAC) - 1
+_AXIS = (1 << _BITS) - 1
+_SUB = 1 << 15  # points reduced at once: their temporaries stay in the CPU's cache
+_SLAB = 1 << 16  # voxel entries merged at once, for the same reason
+_BUDGET = 1 << 22  # voxel entries that may wait beside the merged ones before they are merged
+
+
+@dataclass(frozen=True, eq=False)
+class FusedCloud:
+    """One averaged point and colour per occupied voxel, voxels in the order of their (x, y, z) indices.
+
+    ``points()`` (M, 3) float64, ``colors()`` (M, 3) uint8 (black where no colours were given), ``counts``
+    (M,) how many points each voxel averaged, ``points_in`` every point fused, ``voxel`` the voxel size.
+    """
+
+    voxel: float
+    points_in: int
+    counts: np.ndarray
+    _points: np.ndarray
+    _colors: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.counts)
+
+    def points(self) -> np.ndarray:
+        return self._points
+
+    def colors(self) -> np.ndarray:
+        return self._colors
 
 
 class VoxelFusion:
-    """A streaming voxel accumulator: ``add`` points (N, 3) with colours (N, 3) uint8; read ``points()``, ``colors()``.
+    """A streaming voxel accumulator: ``add`` one chunk's points at a time, then read ``result()``.
 
-    Each ``add`` first sums runs of consecutive points that fall in the same voxel (points from a depth map
-    arrive in pixel order, and neighbouring pixels share voxels: this shrinks the work without any sort),
-    then sorts what is left, reduces it to one sum per voxel, and merges those into the sorted voxels kept so
-    far: ``searchsorted`` finds the voxels already there (their sums grow in place) and the new ones are
-    interleaved in one pass.
+    ``voxel``: voxel size in the points' units; ``conf_quantile``: in each ``add``, drop the points whose
+    confidence is below this quantile of that call's ``conf`` (so call ``add`` once per chunk, as
+    ``fuse_chunks`` does); 0 keeps every point.
+
+    Each call quantizes its points, sums runs of consecutive points that share a voxel (a depth map's
+    neighbouring pixels do: this shrinks the work without any sort), sorts what is left once, on keys
+    packed with the point's index into one int64, and sums per voxel. Those per-call sums wait beside
+    the voxels merged so far and are merged into them when they outgrow them, so the work per point stays
+    constant and memory stays below twice the occupied voxels.
     """
 
-    def __init__(self, voxel: float):
-        if not voxel > 0:
-            raise MaskAttnError("a positive voxel size", got=repr(voxel))
+    def __init__(self, voxel: float, *, conf_quantile: float = 0.0):
+        if isinstance(voxel, bool) or not isinstance(voxel, (int, float, np.integer, np.floating)) or not voxel > 0 \
+                or not np.isfinite(voxel):
+            raise MaskAttnError("a positive voxel size (finite)", got=repr(voxel))
+        if isinstance(conf_quantile, bool) or not isinstance(conf_quantile, (int, float, np.integer, np.floating)) \
+                or not 0 <= conf_quantile < 1:
+            raise MaskAttnError("conf_quantile in [0, 1): the share of each chunk's least confident points to drop",
+                                got=repr(conf_quantile), fix="e.g. 0.1, or 0 to keep every point")
         self.voxel = float(voxel)
-        self._keys = np.zeros(0, np.int64)
-        self._data = np.zeros((7, 0))  # rows: sum x, y, z, sum r, g, b, count (one column per voxel)
+        self.conf_quantile = float(conf_quantile)
+        self._scale = (1.0 / self.voxel) * float(1 << _FRAC)  # exactly 2**32 × (1/voxel): the same voxels as p·(1/voxel)
+        # merged voxels (sorted packed keys and their sums (7, M) int64); blocks reduced since, each sorted,
+        # waiting in one arena; all in arrays that are reused, since fresh memory is slow to touch
+        self._store, self._spare, self._arena = _Table(), _Table(), _Table(_BUDGET + _SUB)
+        self._blocks: list[int] = [0]  # where each waiting block starts in the arena
+        self._buf = np.empty((3, _SUB))  # workspace, reused by every batch
+        self._fixed = np.empty((3, _SUB), np.int64)
+        self._frac = np.empty((3, _SUB), np.int64)
+        self._key = np.empty(_SUB, np.int64)
+        self._step = np.empty(_SUB, np.int64)
+        self._gid = np.empty(_SUB, np.intp)
+        self._rg = np.empty(_SUB, np.int64)
+        self._colored: bool | None = None
         self.points_in = 0
 
     def __len__(self) -> int:
-        return len(self._keys)
+        """Occupied voxels so far."""
+        self._merge()
+        return self._store.n
 
-    def _encode(self, pts: np.ndarray) -> np.ndarray:
-        q = pts * (1.0 / self.voxel)
-        q += _OFFSET  # positive, so truncation is floor
-        if q.size and (q.min() < 0 or q.max() >= (1 << _BITS)):
+    def add(self, points, colors=None, conf=None, *, drop=None) -> None:
+        """Fuse one chunk's points (N, 3) in the global frame.
+
+        ``colors`` (N, 3) uint8 or None (then every call must omit them); ``conf`` (N,) the points'
+        confidence, required when ``conf_quantile`` > 0: points below its quantile are dropped; ``drop``
+        (N,) bool, points to leave out after the quantile is taken (the dynamic prior at their pixels).
+        """
+        pts = np.asarray(points)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise MaskAttnError("points of shape (N, 3)", got=f"shape {pts.shape}")
+        if not (np.issubdtype(pts.dtype, np.floating) or np.issubdtype(pts.dtype, np.integer)):
+            raise MaskAttnError("real point coordinates", got=f"dtype {pts.dtype}")
+        n = len(pts)
+        cols = self._check_colors(colors, n)
+        keep = None
+        if self.conf_quantile > 0:
+            if conf is None:
+                raise MaskAttnError(f"each point's confidence, to drop those below the {self.conf_quantile} quantile",
+                                    got="conf=None", fix="pass conf=..., or build the VoxelFusion with conf_quantile=0")
+            c = np.asarray(conf)
+            if c.shape != (n,):
+                raise MaskAttnError(f"conf of shape ({n},), one per point", got=f"shape {c.shape}")
+            if n:
+                keep = c >= np.quantile(c, self.conf_quantile)
+        if drop is not None:
+            d = np.asarray(drop)
+            if d.shape != (n,) or d.dtype != bool:
+                raise MaskAttnError(f"drop: a bool array of shape ({n},)", got=f"{d.dtype} of shape {d.shape}")
+            keep = ~d if keep is None else keep & ~d
+        if keep is not None:
+            pts = pts[keep]
+            cols = None if cols is None else cols[keep]
+        self._add(pts, cols)
+
+    def add_chunk(self, out, sim, dynamic=None) -> None:
+        """Fuse one ``ChunkOutput``'s valid points mapped by ``sim`` = (s, R, t): exactly what ``fuse_chunks``
+        does for each chunk. ``dynamic``: this chunk's own prior rows (S, H, W) bool, or None."""
+        keep = out.valid()
+        if self.conf_quantile > 0:
+            keep &= out.conf >= np.quantile(out.conf[keep], self.conf_quantile) if keep.any() else keep
+        if dynamic is not None:
+            d = np.asarray(dynamic)
+            if d.shape != keep.shape:
+                raise MaskAttnError(f"the chunk's prior rows of shape {keep.shape}", got=f"shape {d.shape}",
+                                    fix="pass prior[out.frames], the rows of this chunk's frames")
+            keep &= ~_as_bool(d)
+        self._add(apply_sim3(sim, out.points[keep].astype(float)), None if out.rgb is None else out.rgb[keep])
+
+    def result(self) -> FusedCloud:
+        """The fused cloud so far (adding more afterwards is fine)."""
+        self._merge()
+        n = self._store.n
+        keys, sums = self._store.keys[:n], self._store.sums[:, :n]
+        count = sums[6]
+        pts, cols = np.empty((n, 3)), np.empty((n, 3), np.uint8)
+        q, tmp = np.empty(n, np.int64), np.empty(n)
+        for i in range(3):  # point = (voxel index + mean fraction) · voxel; colour = rounded mean
+            np.right_shift(keys, (2 - i) * _BITS, out=q)
+            q &= _AXIS
+            q -= _OFFSET
+            np.divide(sums[i], count, out=tmp)
+            tmp /= float(1 << _FRAC)
+            tmp += q
+            tmp *= self.voxel
+            pts[:, i] = tmp
+            np.divide(sums[3 + i], count, out=tmp)
+            np.round(tmp, out=tmp)
+            np.clip(tmp, 0, 255, out=tmp)
+            cols[:, i] = tmp
+        return FusedCloud(self.voxel, self.points_in, count.copy(), pts, cols)
+
+    # -- internals ---------------------------------------------------------------------------------------
+
+    def _check_colors(self, colors, n):
+        colored = colors is not None
+        if self._colored is not None and colored != self._colored and n:
+            raise MaskAttnError("colours in every add or in none (uncoloured points would average in as black)",
+                                got="colours " + ("now, none before" if colored else "before, none now"))
+        if not colored:
+            if n:
+                self._colored = False
+            return None
+        cols = np.asarray(colors)
+        if cols.shape != (n, 3):
+            raise MaskAttnError(f"colours of shape ({n}, 3)", got=f"shape {cols.shape}")
+        if cols.dtype != np.uint8:
+            if not np.issubdtype(cols.dtype, np.integer) or (n and (cols.min() < 0 or cols.max() > 255)):
+                raise MaskAttnError("uint8 colours (0–255)", got=f"dtype {cols.dtype}", fix="pass rgb as uint8")
+            cols = cols.astype(np.uint8)
+        if n:
+            self._colored = True
+        return cols
+
+    def _add(self, pts, cols) -> None:
+        for k in range(0, len(pts), _SUB):
+            self._arena.append(*self._reduce(pts[k:k + _SUB], None if cols is None else cols[k:k + _SUB]))
+            self._blocks.append(self._arena.n)
+            if self._arena.n > max(self._store.n, _BUDGET):
+                self._merge()
+        self.points_in += len(pts)
+
+    def _reduce(self, pts, cols):
+        """Up to ``_SUB`` points → (sorted unique packed keys (u,), sums (7, u) int64: fractions x y z, colours, count)."""
+        m = len(pts)
+        buf = self._buf[:, :m]
+        np.multiply(pts.T, self._scale, out=buf, dtype=np.float64)
+        buf += _BIAS
+        lo, hi = buf.min(axis=1), buf.max(axis=1)
+        if not ((lo >= 0).all() and (hi < _TOP).all()):  # NaN fails both comparisons
+            if not np.isfinite(pts).all():
+                raise MaskAttnError("finite points to fuse", got="NaN or inf coordinates")
             raise MaskAttnError(f"points within ±{_OFFSET * self.voxel:.3g} of the origin at voxel {self.voxel}",
                                 got="points outside that range", fix="use a larger voxel or drop far outliers")
-        q = q.astype(np.int64)
-        keys = q[:, 0] << (2 * _BITS)
-        keys |= q[:, 1] << _BITS
-        keys |= q[:, 2]
-        return keys
+        fixed = self._fixed[:, :m]
+        np.copyto(fixed, buf, casting="unsafe")  # exact: whole numbers below 2**53
+        frac = self._frac[:, :m]
+        np.bitwise_and(fixed, _LOW, out=frac)
+        fixed >>= _FRAC
+        qlo = lo.astype(np.int64) >> _FRAC
+        fixed -= qlo[:, None]
+        span = (hi.astype(np.int64) >> _FRAC) - qlo
+        key, shifts = _pack(fixed, span, self._key[:m])
+        order, starts = _sort_groups(key, sum(shifts) + _bits(span[0]))
+        u = len(starts)
+        # each point's voxel number, for bincount: float64 sums of whole numbers below 2**53 are exact
+        # (a batch sums at most 2**15 fractions below 2**32 each, and colours r + g·2**24 below 2**32)
+        step = self._step[:m]
+        step[:] = 0
+        step[starts[1:]] = 1
+        gid = self._gid[:m]
+        gid[order] = np.cumsum(step)
+        sums = np.empty((7, u), np.int64)
+        for i in range(3):
+            sums[i] = np.bincount(gid, frac[i], u)
+        if cols is not None:
+            rg = self._rg[:m]
+            np.left_shift(cols[:, 1], 24, out=rg, dtype=np.int64)
+            rg |= cols[:, 0]
+            packed = np.bincount(gid, rg, u).astype(np.int64)
+            sums[3] = packed & ((1 << 24) - 1)
+            sums[4] = packed >> 24
+            sums[5] = np.bincount(gid, cols[:, 2], u)
+        else:
+            sums[3:6] = 0
+        sums[6] = np.diff(np.append(starts, m))
+        return _global_keys(key[order[starts]], shifts, qlo), sums
 
-    def add(self, pts: np.ndarray, colors: np.ndarray | None = None) -> None:
-        pts = np.asarray(pts).reshape(-1, 3)
-        n = len(pts)
-        if n == 0:
+    def _merge(self) -> None:
+        """Merge the waiting blocks into the merged voxels, slab by slab of the key range (each slab in cache)."""
+        if self._arena.n == 0:
             return
-        if not np.isfinite(pts).all():
-            raise MaskAttnError("finite points to fuse", got="NaN or inf coordinates")
-        keys = self._encode(pts)
-        # per-add partial sums in float32 (points are float32 model outputs; a voxel's partial sum stays
-        # far inside float32 precision), accumulated across adds in float64
-        data = np.empty((6, n), np.float32)
-        data[:3] = pts.T
-        data[3:6] = 0 if colors is None else np.asarray(colors).reshape(-1, 3).T
-        count = None
-        runs = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])  # consecutive points in one voxel
-        if len(runs) < 0.9 * n:
-            keys, data, count = keys[runs], np.add.reduceat(data, runs, axis=1), np.diff(np.r_[runs, n])
-        order = np.argsort(keys)
-        keys = keys[order]
-        starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
-        new = np.empty((7, len(starts)))
-        new[:6] = np.add.reduceat(data[:, order], starts, axis=1)
-        new[6] = np.diff(np.r_[starts, len(keys)]) if count is None else np.add.reduceat(count[order], starts)
-        self._merge(keys[starts], new)
-        self.points_in += n
+        store, arena = self._store, self._arena
+        blocks = [(arena.keys[a:b], arena.sums[:, a:b]) for a, b in zip(self._blocks[:-1], self._blocks[1:])]
+        if store.n:
+            blocks.insert(0, (store.keys[:store.n], store.sums[:, :store.n]))
+        total = store.n + arena.n
+        nslab = -(-total // _SLAB)
+        if nslab > 1:  # slab edges from a sample of every block's keys
+            step = max(1, total // (16 * nslab))
+            sample = np.sort(np.concatenate([k[::step] for k, _ in blocks]))
+            edges = sample[(np.arange(1, nslab) * len(sample)) // nslab]
+            cuts = [np.concatenate(([0], np.searchsorted(k, edges), [len(k)])) for k, _ in blocks]
+        else:
+            cuts = [np.array([0, len(k)]) for k, _ in blocks]
+        out = self._spare
+        out.reserve(total)
+        pos = 0
+        for j in range(nslab):
+            parts = [(k[c[j]:c[j + 1]], s[:, c[j]:c[j + 1]]) for (k, s), c in zip(blocks, cuts) if c[j + 1] > c[j]]
+            if not parts:
+                continue
+            if len(parts) == 1:
+                keys, sums = parts[0]
+                u = len(keys)
+                out.keys[pos:pos + u] = keys
+                out.sums[:, pos:pos + u] = sums
+                pos += u
+                continue
+            keys = np.concatenate([k for k, _ in parts])
+            sums = np.concatenate([s for _, s in parts], axis=1)
+            local = keys - keys.min()  # order-preserving
+            order, starts = _sort_groups(local, _bits(local.max()))
+            u = len(starts)
+            np.take(keys, order[starts], out=out.keys[pos:pos + u])
+            for i in range(7):
+                np.add.reduceat(sums[i][order], starts, out=out.sums[i, pos:pos + u])  # int64: exact
+            pos += u
+        out.n = pos
+        self._store, self._spare = out, store
+        store.n, arena.n, self._blocks = 0, 0, [0]
+        if self.points_in >= 1 << (63 - _FRAC) and out.sums[6, :pos].max() >= 1 << (63 - _FRAC):
+            raise MaskAttnError(f"fewer than 2**{63 - _FRAC} points in any one voxel (its int64 sums would overflow)",
+                                got=f"{out.sums[6, :pos].max()}", fix="use a smaller voxel")
 
-    def _merge(self, new_keys: np.ndarray, new: np.ndarray) -> None:
-        if not len(self._keys):
-            self._keys, self._data = new_keys, new
-            return
-        pos = np.searchsorted(self._keys, new_keys)
-        hit = pos < len(self._keys)
-        hit[hit] = self._keys[pos[hit]] == new_keys[hit]
-        self._data[:, pos[hit]] += new[:, hit]
-        miss = np.flatnonzero(~hit)
-        if miss.size:
-            # both sides are sorted: the i-th new voxel lands at its searchsorted position + i
-            total = len(self._keys) + miss.size
-            is_new = np.zeros(total, bool)
-            is_new[pos[miss] + np.arange(miss.size)] = True
-            keys = np.empty(total, np.int64)
-            keys[is_new], keys[~is_new] = new_keys[miss], self._keys
-            data = np.empty((7, total))
-            data[:, is_new], data[:, ~is_new] = new[:, miss], self._data
-            self._keys, self._data = keys, data
 
-    def points(self) -> np.ndarray:
-        return (self._data[:3] / self._data[6]).T
+class _Table:
+    """Voxel keys (n,) and their sums (7, n) int64, in arrays that grow by doubling and are reused."""
 
-    def colors(self) -> np.ndarray:
-        return np.clip(np.round(self._data[3:6] / self._data[6]), 0, 255).astype(np.uint8).T
+    def __init__(self, capacity: int = 0):  # np.empty only reserves: untouched pages cost nothing
+        self.keys, self.sums, self.n = np.empty(capacity, np.int64), np.empty((7, capacity), np.int64), 0
+
+    def reserve(self, n):
+        if n > len(self.keys):
+            cap = max(n, 2 * len(self.keys), 1 << 12)
+            keys, sums = np.empty(cap, np.int64), np.empty((7, cap), np.int64)
+            keys[:self.n], sums[:, :self.n] = self.keys[:self.n], self.sums[:, :self.n]
+            self.keys, self.sums = keys, sums
+
+    def append(self, keys, sums):
+        u = len(keys)
+        self.reserve(self.n + u)
+        self.keys[self.n:self.n + u], self.sums[:, self.n:self.n + u] = keys, sums
+        self.n += u
+
+
+_INDEX = np.arange(max(_SUB, _SLAB) * 2, dtype=np.int64)
+
+
+def _index(n):
+    return _INDEX[:n] if n <= len(_INDEX) else np.arange(n, dtype=np.int64)
+
+
+def _bits(span) -> int:
+    return int(span).bit_length()
+
+
+def _pack(q, span, out):
+    """(3, n) non-negative voxel indices → (n,) int64 keys in (x, y, z) order, packed as tightly as ``span`` allows."""
+    by, bz = _bits(span[1]), _bits(span[2])
+    np.left_shift(q[0], by + bz, out=out)
+    out |= q[1] << bz
+    out |= q[2]
+    return out, (by, bz)
+
+
+def _global_keys(key, shifts, lo):
+    by, bz = shifts
+    x = (key >> (by + bz)) + lo[0]
+    y = ((key >> bz) & ((1 << by) - 1)) + lo[1]
+    z = (key & ((1 << bz) - 1)) + lo[2]
+    x <<= 2 * _BITS
+    y <<= _BITS
+    x |= y
+    x |= z
+    return x
+
+
+def _sort_groups(key, key_bits):
+    """The permutation that sorts ``key`` and where each run of equal keys starts in it.
+
+    Keys and indices share one int64 where they fit (``np.sort`` of plain integers is far quicker than
+    ``argsort``); otherwise a stable argsort."""
+    n = len(key)
+    ib = max(int(n - 1).bit_length(), 1)
+    if key_bits + ib <= 63:
+        c = key << ib
+        c |= _index(n)
+        c.sort()
+        order = c & ((1 << ib) - 1)
+        c >>= ib
+        sk = c
+    else:
+        order = np.argsort(key, kind="stable")
+        sk = key[order]
+    starts = np.flatnonzero(np.concatenate(([True], sk[1:] != sk[:-1])))
+    return order, starts
+
+
+def _as_bool(mask):
+    if mask.dtype == bool:
+        return mask
+    if np.issubdtype(mask.dtype, np.integer) and mask.size and (mask.min() < 0 or mask.max() > 1):
+        raise MaskAttnError("a bool dynamic prior (or 0/1)", got=f"{mask.dtype} values {mask.min()}…{mask.max()}")
+    if not np.issubdtype(mask.dtype, np.integer) and mask.dtype != bool:
+        raise MaskAttnError("a bool dynamic prior", got=f"dtype {mask.dtype}")
+    return mask.astype(bool)
+
+
+def default_voxel(first) -> float:
+    """``fuse_chunks``' default voxel size: 1/200 of the first chunk's median valid depth."""
+    valid = first.valid()
+    if not valid.any():
+        raise MaskAttnError("a first chunk with some valid depth, to size the voxels", got="no valid depth",
+                            fix="pass voxel=... explicitly")
+    return float(np.median(first.depth[valid])) / 200.0
 
 
 def fuse_chunks(outputs, sims, *, voxel: float | None = None, conf_quantile: float = 0.1, dynamic=None,
-                progress=None) -> VoxelFusion:
+                progress=None) -> FusedCloud:
     """Fuse every chunk's confident points in the global frame.
 
-    ``voxel``: voxel size in global units (default 1/200 of the first chunk's median depth);
-    ``conf_quantile``: drop each chunk's least confident points below this quantile; ``dynamic``:
-    an optional prior (N, H, W) — points on pixels it marks are dropped.
+    ``voxel``: voxel size in global units (default ``default_voxel(outputs[0])``: 1/200 of the first
+    chunk's median depth); ``conf_quantile``: drop each chunk's least confident valid points below this
+    quantile; ``dynamic``: an optional prior (N, H, W) over the whole video — points on pixels it marks
+    are dropped. The same as ``VoxelFusion.add_chunk`` on each chunk in turn.
     """
     if len(outputs) != len(sims):
         raise MaskAttnError("one Sim(3) per chunk", got=f"{len(sims)} for {len(outputs)} chunks")
     if voxel is None:
-        first = outputs[0]
-        voxel = float(np.median(first.depth[first.valid()])) / 200.0
-    fusion = VoxelFusion(voxel)
+        if not len(outputs):
+            raise MaskAttnError("at least one chunk to size the voxels from", got="none", fix="pass voxel=...")
+        voxel = default_voxel(outputs[0])
+    fusion = VoxelFusion(voxel, conf_quantile=conf_quantile)
+    prior = None if dynamic is None else np.asarray(dynamic)
     items = list(zip(outputs, sims))
     for out, sim in (items if progress is None else progress(items)):
-        keep = out.valid()
-        if conf_quantile > 0:
-            keep &= out.conf >= np.quantile(out.conf[keep], conf_quantile) if keep.any() else keep
-        if dynamic is not None:
-            keep &= ~np.asarray(dynamic)[out.frames]
-        pts = apply_sim3(sim, out.points[keep].astype(float))
-        fusion.add(pts, None if out.rgb is None else out.rgb[keep])
-    return fusion
+        fusion.add_chunk(out, sim, None if prior is None else prior[out.frames])
+    return fusion.result()
