@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_fusion import bench as bench_fusion  # noqa: E402  (fusion, with Open3D as the anchor)
 from common import machine, once  # noqa: E402
 
 from maskattn.geometry import backproject, look_at  # noqa: E402
 from maskattn.prior import dynamic_prior  # noqa: E402
 from maskattn.recon import ChunkOutput, plan_chunks, stitch  # noqa: E402
-from maskattn.recon.fusion import VoxelFusion  # noqa: E402
 from maskattn.testing import synthetic_sequence  # noqa: E402
 
 
@@ -60,40 +60,6 @@ def bench_stitch():
     two = _chunks(C=2, hw=(37, 37))  # 90 overlap frames × 37×37 points
     dense = once(lambda: stitch(two, method="dense", iters=5, max_points=10 ** 9), repeats=3)
     return {"centers_40_chunks_s": centres, "dense_per_transition_s": dense, "dense_points": 90 * 37 * 37}
-
-
-def _depth_map_points(n):
-    """~n points back-projected from synthetic depth maps, in pixel order — what ``fuse_chunks`` feeds the fusion."""
-    seq = synthetic_sequence(24, (392, 518), seed=0, motion="walk")
-    pts = np.concatenate([backproject(seq.depth[t].astype(float), seq.intrinsics, seq.cam2world[t]).reshape(-1, 3)
-                          for t in range(24)])
-    reps = -(-n // len(pts))
-    return np.concatenate([pts] * reps)[:n]
-
-
-def bench_fusion(n=10_000_000):
-    """``n`` coloured points fed in 10 parts: from depth maps in pixel order at 2 cm voxels (what fusion gets
-    in the pipeline: 24 synthetic frames at 518×392, repeated), uniform in a 10 m cube at 5 cm voxels in random
-    order (nearly every voxel new: the worst case), and a surface-like map in random order (walls of a 10 m room
-    with 1 cm noise at 2 cm voxels)."""
-    rng = np.random.default_rng(0)
-    cols = rng.integers(0, 255, size=(n, 3), dtype=np.uint8)
-    uniform = rng.uniform(-5, 5, size=(n, 3))
-    wall = rng.integers(0, 4, n)
-    u, h = rng.uniform(-5, 5, n), rng.uniform(0, 3, n)
-    surface = np.stack([np.where(wall < 2, u, np.where(wall == 2, -5.0, 5.0)), h,
-                        np.where(wall < 2, np.where(wall == 0, -5.0, 5.0), u)], 1) + rng.normal(0, 0.01, (n, 3))
-
-    def run(pts, voxel):
-        def go():
-            f = VoxelFusion(voxel)
-            for k in range(0, n, n // 10):
-                f.add(pts[k:k + n // 10], cols[k:k + n // 10])
-        return go
-
-    return {"points": n, "points_per_s": n / once(run(uniform, 0.05), repeats=2),
-            "surface_points_per_s": n / once(run(surface, 0.02), repeats=2),
-            "depth_map_points_per_s": n / once(run(_depth_map_points(n), 0.02), repeats=2)}
 
 
 def bench_synthetic():

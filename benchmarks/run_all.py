@@ -57,6 +57,10 @@ def table(att: dict, pipe: dict) -> str:
     centres, dense = p["stitch"]["centers_40_chunks_s"], p["stitch"]["dense_per_transition_s"]
     fusion, synth = p["fusion"]["points_per_s"], p["synthetic"]["seconds"]
     fusion_surface, fusion_depth = p["fusion"]["surface_points_per_s"], p["fusion"]["depth_map_points_per_s"]
+
+    def o3d(name):  # Open3D's voxel down-sampling of the same points, where bench_fusion measured it
+        r = p["fusion"].get("inputs", {}).get(name, {})
+        return f"; Open3D {r['open3d_points_per_s'] / 1e6:.2f} M/s in the same run" if "open3d_points_per_s" in r else ""
     rows = [
         ("bias path ≤ 1.02× PyTorch's own masked SDPA", f"worst {bias_vs_raw:.3f}× (A/A control: ±{100 * noise:.1f}%)",
          verdict(bias_vs_raw <= 1.02, f"{100 * (bias_vs_raw - 1):+.1f}%")),
@@ -74,11 +78,11 @@ def table(att: dict, pipe: dict) -> str:
          verdict(fps >= 100, "filter off")),
         ("stitch 40 chunks by centres < 0.2 s", f"{centres:.3f} s", verdict(centres < 0.2, "")),
         ("dense Sim(3), 90 × 37×37 points, 5 IRLS < 0.3 s per transition", f"{dense:.3f} s", verdict(dense < 0.3, "")),
-        ("fusion ≥ 10 M points/s (depth-map points in pixel order, as in the pipeline)", f"{fusion_depth / 1e6:.2f} M/s",
-         verdict(fusion_depth >= 1e7, f"{fusion_depth / 1e7:.2f}× of the target")),
-        ("fusion ≥ 10 M points/s (surface-like map, random order)", f"{fusion_surface / 1e6:.2f} M/s",
+        ("fusion ≥ 10 M points/s (depth-map points in pixel order, as in the pipeline)",
+         f"{fusion_depth / 1e6:.2f} M/s{o3d('depth_map')}", verdict(fusion_depth >= 1e7, f"{fusion_depth / 1e7:.2f}× of the target")),
+        ("fusion ≥ 10 M points/s (surface-like map, random order)", f"{fusion_surface / 1e6:.2f} M/s{o3d('surface')}",
          verdict(fusion_surface >= 1e7, f"{fusion_surface / 1e7:.2f}× of the target")),
-        ("fusion ≥ 10 M points/s (uniform points, nearly every voxel new)", f"{fusion / 1e6:.2f} M/s",
+        ("fusion ≥ 10 M points/s (uniform points, nearly every voxel new)", f"{fusion / 1e6:.2f} M/s{o3d('uniform')}",
          verdict(fusion >= 1e7, f"{fusion / 1e7:.2f}× of the target")),
         ("synthetic: 120 frames at 128² in a few seconds", f"{synth:.2f} s", verdict(synth < 5, "")),
     ]
