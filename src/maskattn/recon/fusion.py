@@ -93,7 +93,7 @@ class VoxelFusion:
         self._scale = (1.0 / self.voxel) * float(1 << _FRAC)  # exactly 2**32 × (1/voxel): the same voxels as p·(1/voxel)
         # merged voxels (sorted packed keys and their sums (7, M) int64); blocks reduced since, each sorted,
         # waiting in one arena; all in arrays that are reused, since fresh memory is slow to touch
-        self._store, self._spare, self._arena = _Table(), _Table(), _Table(_BUDGET + _SUB)
+        self._store, self._arena, self._work = _Table(), _Table(_BUDGET + _SUB), _Table()
         self._blocks: list[int] = [0]  # where each waiting block starts in the arena
         self._buf = np.empty((3, _SUB))  # workspace, reused by every batch
         self._fixed = np.empty((3, _SUB), np.int64)
@@ -258,14 +258,19 @@ class VoxelFusion:
         return _global_keys(key[order[starts]], shifts, qlo), sums
 
     def _merge(self) -> None:
-        """Merge the waiting blocks into the merged voxels, slab by slab of the key range (each slab in cache)."""
+        """Merge the waiting blocks into the merged voxels, in place, slab by slab of the key range.
+
+        Fresh memory is slow to touch, so the merged voxels keep one buffer: slab j's result is written at
+        its store start plus the waiting entries of the slabs before it (never past what slab j + 1 read
+        from), last slab first, then the gaps are closed."""
         if self._arena.n == 0:
             return
-        store, arena = self._store, self._arena
-        blocks = [(arena.keys[a:b], arena.sums[:, a:b]) for a, b in zip(self._blocks[:-1], self._blocks[1:])]
-        if store.n:
-            blocks.insert(0, (store.keys[:store.n], store.sums[:, :store.n]))
-        total = store.n + arena.n
+        store, arena, ws = self._store, self._arena, self._work
+        old = store.n
+        store.reserve(old + arena.n)
+        blocks = [(store.keys[:old], store.sums[:, :old])] if old else []
+        blocks += [(arena.keys[a:b], arena.sums[:, a:b]) for a, b in zip(self._blocks[:-1], self._blocks[1:])]
+        total = old + arena.n
         nslab = -(-total // _SLAB)
         if nslab > 1:  # slab edges from a sample of every block's keys
             step = max(1, total // (16 * nslab))
@@ -274,35 +279,48 @@ class VoxelFusion:
             cuts = [np.concatenate(([0], np.searchsorted(k, edges), [len(k)])) for k, _ in blocks]
         else:
             cuts = [np.array([0, len(k)]) for k, _ in blocks]
-        out = self._spare
-        out.reserve(total)
-        pos = 0
-        for j in range(nslab):
+        cuts = np.stack(cuts)  # (blocks, nslab + 1)
+        sizes = np.diff(cuts, axis=1)
+        # where slab j may write: its store entries' start plus every waiting entry of the slabs before it
+        at = np.concatenate(([0], np.cumsum(sizes.sum(0))[:-1]))
+        wrote = np.zeros(nslab, np.int64)
+        for j in range(nslab - 1, -1, -1):
             parts = [(k[c[j]:c[j + 1]], s[:, c[j]:c[j + 1]]) for (k, s), c in zip(blocks, cuts) if c[j + 1] > c[j]]
             if not parts:
                 continue
+            p = at[j]
             if len(parts) == 1:
                 keys, sums = parts[0]
                 u = len(keys)
-                out.keys[pos:pos + u] = keys
-                out.sums[:, pos:pos + u] = sums
-                pos += u
+                store.keys[p:p + u] = keys
+                store.sums[:, p:p + u] = sums
+                wrote[j] = u
                 continue
-            keys = np.concatenate([k for k, _ in parts])
-            sums = np.concatenate([s for _, s in parts], axis=1)
+            n = sum(len(k) for k, _ in parts)
+            ws.reserve(n)  # copies into reused memory: the slab's inputs are all read before any write
+            keys, sums, row = ws.keys[:n], ws.sums[:, :n], ws.row[:n]
+            np.concatenate([k for k, _ in parts], out=keys)
+            np.concatenate([s for _, s in parts], axis=1, out=sums)
             local = keys - keys.min()  # order-preserving
             order, starts = _sort_groups(local, _bits(local.max()))
             u = len(starts)
-            np.take(keys, order[starts], out=out.keys[pos:pos + u])
+            np.take(keys, order[starts], out=store.keys[p:p + u])
             for i in range(7):
-                np.add.reduceat(sums[i][order], starts, out=out.sums[i, pos:pos + u])  # int64: exact
+                np.take(sums[i], order, out=row)
+                np.add.reduceat(row, starts, out=store.sums[i, p:p + u])  # int64: exact
+            wrote[j] = u
+        pos = 0
+        for j in range(nslab):  # close the gaps, front to back (each move goes left)
+            u = int(wrote[j])
+            if u and at[j] != pos:
+                store.keys[pos:pos + u] = store.keys[at[j]:at[j] + u]
+                store.sums[:, pos:pos + u] = store.sums[:, at[j]:at[j] + u]
             pos += u
-        out.n = pos
-        self._store, self._spare = out, store
-        store.n, arena.n, self._blocks = 0, 0, [0]
-        if self.points_in >= 1 << (63 - _FRAC) and out.sums[6, :pos].max() >= 1 << (63 - _FRAC):
+        store.n = pos
+        arena.n, self._blocks = 0, [0]
+        if self.points_in >= 1 << (63 - _FRAC) and store.sums[6, :pos].max() >= 1 << (63 - _FRAC):
             raise MaskAttnError(f"fewer than 2**{63 - _FRAC} points in any one voxel (its int64 sums would overflow)",
-                                got=f"{out.sums[6, :pos].max()}", fix="use a smaller voxel")
+                                got=f"{store.sums[6, :pos].max()}", fix="use a smaller voxel")
 
 
 class _Table:
@@ -310,13 +328,14 @@ class _Table:
 
     def __init__(self, capacity: int = 0):  # np.empty only reserves: untouched pages cost nothing
         self.keys, self.sums, self.n = np.empty(capacity, np.int64), np.empty((7, capacity), np.int64), 0
+        self.row = np.empty(capacity, np.int64)  # scratch, for the merge's workspace
 
     def reserve(self, n):
         if n > len(self.keys):
             cap = max(n, 2 * len(self.keys), 1 << 12)
             keys, sums = np.empty(cap, np.int64), np.empty((7, cap), np.int64)
             keys[:self.n], sums[:, :self.n] = self.keys[:self.n], self.sums[:, :self.n]
-            self.keys, self.sums = keys, sums
+            self.keys, self.sums, self.row = keys, sums, np.empty(cap, np.int64)
 
     def append(self, keys, sums):
         u = len(keys)
