@@ -251,3 +251,21 @@ def test_a_0_1_integer_prior_drops_the_same_points_as_a_bool_one():
     assert (~prior.astype(np.uint8)).astype(bool).all()  # what the old `keep &= ~dynamic` saw: nothing dropped
     with pytest.raises(MaskAttnError, match="bool dynamic prior"):
         fuse_chunks(outs, sims, voxel=0.3, dynamic=prior.astype(np.uint8) * 255)
+
+
+def test_a_refused_add_leaves_nothing_of_itself_behind():
+    """The bad point sits in a later batch than the first (batches of 5): nothing before it is fused either."""
+    rng = np.random.default_rng(0)
+    good, bad = rng.normal(size=(20, 3)), rng.normal(size=(20, 3))
+    bad[12] = np.nan
+    with blocks(True):
+        fusion = VoxelFusion(0.5)
+        fusion.add(good)
+        with pytest.raises(MaskAttnError, match="finite"):
+            fusion.add(bad)
+        far = rng.normal(size=(20, 3))
+        far[17, 1] = 1e6
+        with pytest.raises(MaskAttnError, match="within"):
+            fusion.add(far)
+        cloud = fusion.result()
+    assert cloud.points_in == 20 and same(cloud, reference(0.5, [(good, None)]))

@@ -73,11 +73,11 @@ class VoxelFusion:
     confidence is below this quantile of that call's ``conf`` (so call ``add`` once per chunk, as
     ``fuse_chunks`` does); 0 keeps every point.
 
-    Each call quantizes its points, sums runs of consecutive points that share a voxel (a depth map's
-    neighbouring pixels do: this shrinks the work without any sort), sorts what is left once, on keys
-    packed with the point's index into one int64, and sums per voxel. Those per-call sums wait beside
-    the voxels merged so far and are merged into them when they outgrow them, so the work per point stays
-    constant and memory stays below twice the occupied voxels.
+    Each call quantizes its points in batches of 32 k (their temporaries stay in the CPU's cache), sorts
+    each batch once on voxel keys packed with the point's index into one int64, and sums per voxel.
+    Those per-batch sums wait in one arena and are merged into the sorted merged voxels (in place, slab
+    by slab of the key range) once they outnumber them, or 4 M entries: the work per point stays bounded
+    and memory stays a small multiple of the occupied voxels (64 bytes each) plus the waiting entries.
     """
 
     def __init__(self, voxel: float, *, conf_quantile: float = 0.0):
@@ -156,7 +156,8 @@ class VoxelFusion:
                 raise MaskAttnError(f"the chunk's prior rows of shape {keep.shape}", got=f"shape {d.shape}",
                                     fix="pass prior[out.frames], the rows of this chunk's frames")
             keep &= ~_as_bool(d)
-        self._add(apply_sim3(sim, out.points[keep].astype(float)), None if out.rgb is None else out.rgb[keep])
+        pts = apply_sim3(sim, out.points[keep].astype(float))
+        self._add(pts, self._check_colors(None if out.rgb is None else out.rgb[keep], len(pts)))
 
     def result(self) -> FusedCloud:
         """The fused cloud so far (adding more afterwards is fine)."""
@@ -204,12 +205,26 @@ class VoxelFusion:
         return cols
 
     def _add(self, pts, cols) -> None:
+        if not len(pts):
+            return
+        # refuse before anything is fused, so a refused add leaves no part of itself behind (the float ops
+        # below are monotone: the extremes of the points are the extremes of their quantized values)
+        lo = np.multiply(pts.min(axis=0), self._scale, dtype=np.float64) + _BIAS
+        hi = np.multiply(pts.max(axis=0), self._scale, dtype=np.float64) + _BIAS
+        if not ((lo >= 0).all() and (hi < _TOP).all()):  # NaN fails both comparisons
+            self._refuse(pts)
         for k in range(0, len(pts), _SUB):
             self._arena.append(*self._reduce(pts[k:k + _SUB], None if cols is None else cols[k:k + _SUB]))
             self._blocks.append(self._arena.n)
             if self._arena.n > max(self._store.n, _BUDGET):
                 self._merge()
         self.points_in += len(pts)
+
+    def _refuse(self, pts):
+        if not np.isfinite(pts).all():
+            raise MaskAttnError("finite points to fuse", got="NaN or inf coordinates")
+        raise MaskAttnError(f"points within ±{_OFFSET * self.voxel:.3g} of the origin at voxel {self.voxel}",
+                            got="points outside that range", fix="use a larger voxel or drop far outliers")
 
     def _reduce(self, pts, cols):
         """Up to ``_SUB`` points → (sorted unique packed keys (u,), sums (7, u) int64: fractions x y z, colours, count)."""
@@ -218,11 +233,8 @@ class VoxelFusion:
         np.multiply(pts.T, self._scale, out=buf, dtype=np.float64)
         buf += _BIAS
         lo, hi = buf.min(axis=1), buf.max(axis=1)
-        if not ((lo >= 0).all() and (hi < _TOP).all()):  # NaN fails both comparisons
-            if not np.isfinite(pts).all():
-                raise MaskAttnError("finite points to fuse", got="NaN or inf coordinates")
-            raise MaskAttnError(f"points within ±{_OFFSET * self.voxel:.3g} of the origin at voxel {self.voxel}",
-                                got="points outside that range", fix="use a larger voxel or drop far outliers")
+        if not ((lo >= 0).all() and (hi < _TOP).all()):  # checked in _add already: a safety net
+            self._refuse(pts)
         fixed = self._fixed[:, :m]
         np.copyto(fixed, buf, casting="unsafe")  # exact: whole numbers below 2**53
         frac = self._frac[:, :m]
