@@ -9,7 +9,7 @@ at 5 cm voxels in random order (nearly every voxel new: the worst case). maskatt
 them in 10 ``add`` calls (streaming, as the pipeline feeds it) and then ``result()``; Open3D's
 ``PointCloud.voxel_down_sample`` (the legacy, single-threaded one; also averaging points and colours per
 voxel) gets them all at once, its conversion from numpy timed apart and not counted. Both run in turn in
-each round, on one thread (OMP_NUM_THREADS=1); medians over rounds.
+each round, on one thread (OMP_NUM_THREADS=1); medians over 2 rounds.
 
 Open3D is a benchmark-only dependency (``pip install maskattn[bench]``); without it the Open3D columns
 say so. ``--write`` puts the table into benchmarks/README.md (between the fusion markers) and the numbers
@@ -75,7 +75,7 @@ def bench(n=10_000_000, rounds=3):
     except ImportError as err:  # benchmark-only dependency
         o3d, why = None, f"Open3D not installed ({err.__class__.__name__}: {err}); pip install 'maskattn[bench]'"
     data, cols = inputs(n)
-    out = {"points": n, "rounds": rounds, "machine": machine(),
+    out = {"points": n, "rounds": rounds, "machine": machine(), "load_before": os.getloadavg()[0],
            "open3d": None if o3d is None else o3d.__version__, "inputs": {}}
     if o3d is None:
         out["open3d_note"] = why
@@ -106,6 +106,7 @@ def bench(n=10_000_000, rounds=3):
             row["vs_open3d"] = statistics.median(b / a for a, b in zip(ours, theirs))
         out["inputs"][name] = row
         print(name, {k: v for k, v in row.items() if not k.endswith("seconds")}, flush=True)
+    out["load_after"] = os.getloadavg()[0]
     # the keys the results table reads
     out["depth_map_points_per_s"] = out["inputs"]["depth_map"]["points_per_s"]
     out["surface_points_per_s"] = out["inputs"]["surface"]["points_per_s"]
@@ -122,7 +123,9 @@ def table(res) -> str:
     o3d = f"Open3D {res['open3d']}" if res["open3d"] else "Open3D: not installed"
     lines = [f"Machine: {m['machine']}, {os.cpu_count()} CPU threads (one used: OMP_NUM_THREADS=1), Python {m['python']}, "
              f"torch {m['torch']}, numpy {m['numpy']}, {o3d}; {res['points'] / 1e6:g} M points per input, "
-             f"median of {res['rounds']} rounds; run {m['date']}.", "",
+             f"median of {res['rounds']} rounds; run {m['date']}, 1-minute load average "
+             f"{res.get('load_before', float('nan')):.1f} before and {res.get('load_after', float('nan')):.1f} after "
+             "(a shared machine: absolute numbers move with the load, the ratio to Open3D in the same round much less).", "",
              "| input | voxels | maskattn M points/s | Open3D M points/s | maskattn ÷ Open3D throughput | ≥ 10 M/s | ≥ Open3D |",
              "|---|---|---|---|---|---|---|"]
     for name, r in res["inputs"].items():
@@ -162,7 +165,7 @@ def write(res) -> None:
 
 
 def main(quick: bool = False) -> dict:
-    return bench(2_000_000 if quick else 10_000_000, rounds=2 if quick else 3)
+    return bench(2_000_000 if quick else 10_000_000, rounds=2)
 
 
 if __name__ == "__main__":
