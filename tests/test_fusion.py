@@ -57,11 +57,11 @@ def same(cloud, ref) -> bool:
 
 @contextmanager
 def blocks(tiny: bool):
-    """tiny: batches of 5 points, merges by slabs of 8 entries after 12 waiting — every merge path on small inputs."""
+    """tiny: batches of 5 points, merges by slabs of 8 entries after 12 waiting or 4 blocks — every merge path."""
     if not tiny:
         yield
         return
-    with mock.patch.multiple(fusion_module, _SUB=5, _SLAB=8, _BUDGET=12):
+    with mock.patch.multiple(fusion_module, _SUB=5, _SLAB=8, _BUDGET=12, _MAX_BLOCKS=4):
         yield
 
 

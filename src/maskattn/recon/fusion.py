@@ -40,6 +40,7 @@ _AXIS = (1 << _BITS) - 1
 _SUB = 1 << 15  # points reduced at once: their temporaries stay in the CPU's cache
 _SLAB = 1 << 16  # voxel entries merged at once, for the same reason
 _BUDGET = 1 << 22  # voxel entries that may wait beside the merged ones before they are merged
+_MAX_BLOCKS = 1 << 10  # waiting blocks before a merge: bounds the merge's per-slab loop (and its sums' range)
 
 
 @dataclass(frozen=True, eq=False)
@@ -209,14 +210,15 @@ class VoxelFusion:
             return
         # refuse before anything is fused, so a refused add leaves no part of itself behind (the float ops
         # below are monotone: the extremes of the points are the extremes of their quantized values)
-        lo = np.multiply(pts.min(axis=0), self._scale, dtype=np.float64) + _BIAS
-        hi = np.multiply(pts.max(axis=0), self._scale, dtype=np.float64) + _BIAS
-        if not ((lo >= 0).all() and (hi < _TOP).all()):  # NaN fails both comparisons
+        # (every axis has the same limits: the extremes over all coordinates will do, and reduce fastest)
+        lo = np.multiply(pts.min(), self._scale, dtype=np.float64) + _BIAS
+        hi = np.multiply(pts.max(), self._scale, dtype=np.float64) + _BIAS
+        if not (lo >= 0 and hi < _TOP):  # NaN fails both comparisons
             self._refuse(pts)
         for k in range(0, len(pts), _SUB):
             self._arena.append(*self._reduce(pts[k:k + _SUB], None if cols is None else cols[k:k + _SUB]))
             self._blocks.append(self._arena.n)
-            if self._arena.n > max(self._store.n, _BUDGET):
+            if self._arena.n > max(self._store.n, _BUDGET) or len(self._blocks) > _MAX_BLOCKS:
                 self._merge()
         self.points_in += len(pts)
 
@@ -310,16 +312,26 @@ class VoxelFusion:
                 continue
             n = sum(len(k) for k, _ in parts)
             ws.reserve(n)  # copies into reused memory: the slab's inputs are all read before any write
-            keys, sums, row = ws.keys[:n], ws.sums[:, :n], ws.row[:n]
+            keys, sums, gid = ws.keys[:n], ws.sums[:, :n], ws.row[:n]
             np.concatenate([k for k, _ in parts], out=keys)
             np.concatenate([s for _, s in parts], axis=1, out=sums)
             local = keys - keys.min()  # order-preserving
             order, starts = _sort_groups(local, _bits(local.max()))
             u = len(starts)
             np.take(keys, order[starts], out=store.keys[p:p + u])
-            for i in range(7):
-                np.take(sums[i], order, out=row)
-                np.add.reduceat(row, starts, out=store.sums[i, p:p + u])  # int64: exact
+            gid[order] = np.repeat(_index(u), np.diff(np.append(starts, n)))
+            # bincount sums in float64, exact below 2**53: a voxel's colour sums and count stay below
+            # 255 · 2**31 (checked below); its fraction sums go in two halves, each group having at most one
+            # entry per block (at most _MAX_BLOCKS + 1: a low half sums below 2**53, a high half to at most the count)
+            for i in range(3):
+                lo_sum = np.bincount(gid, sums[i] & _LOW, u)
+                hi_sum = np.bincount(gid, sums[i] >> _FRAC, u)
+                out = store.sums[i, p:p + u]
+                np.copyto(out, hi_sum, casting="unsafe")
+                out <<= _FRAC
+                out += lo_sum.astype(np.int64)
+            for i in range(3, 7):
+                np.copyto(store.sums[i, p:p + u], np.bincount(gid, sums[i], u), casting="unsafe")
             wrote[j] = u
         pos = 0
         for j in range(nslab):  # close the gaps, front to back (each move goes left)
