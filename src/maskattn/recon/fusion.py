@@ -94,7 +94,8 @@ class VoxelFusion:
         self._scale = (1.0 / self.voxel) * float(1 << _FRAC)  # exactly 2**32 × (1/voxel): the same voxels as p·(1/voxel)
         # merged voxels (sorted packed keys and their sums (7, M) int64); blocks reduced since, each sorted,
         # waiting in one arena; all in arrays that are reused, since fresh memory is slow to touch
-        self._store, self._arena, self._work = _Table(), _Table(_BUDGET + _SUB), _Table()
+        # capacities only reserve address space: pages are touched as entries are written
+        self._store, self._arena, self._work = _Table(2 * _BUDGET + _SUB), _Table(_BUDGET + _SUB), _Table()
         self._blocks: list[int] = [0]  # where each waiting block starts in the arena
         self._buf = np.empty((3, _SUB))  # workspace, reused by every batch
         self._fixed = np.empty((3, _SUB), np.int64)
@@ -315,8 +316,7 @@ class VoxelFusion:
             keys, sums, gid = ws.keys[:n], ws.sums[:, :n], ws.row[:n]
             np.concatenate([k for k, _ in parts], out=keys)
             np.concatenate([s for _, s in parts], axis=1, out=sums)
-            local = keys - keys.min()  # order-preserving
-            order, starts = _sort_groups(local, _bits(local.max()))
+            order, starts = _sort_groups(*_compact(keys))
             u = len(starts)
             np.take(keys, order[starts], out=store.keys[p:p + u])
             gid[order] = np.repeat(_index(u), np.diff(np.append(starts, n)))
@@ -386,6 +386,20 @@ def _pack(q, span, out):
     out |= q[1] << bz
     out |= q[2]
     return out, (by, bz)
+
+
+def _compact(keys):
+    """Packed keys → order-preserving keys as narrow as the slab allows, and their width in bits."""
+    local = keys - keys.min()
+    bits = _bits(local.max())
+    if bits + _bits(len(keys)) <= 63:
+        return local, bits
+    q = np.stack([keys >> (2 * _BITS), (keys >> _BITS) & _AXIS, keys & _AXIS])
+    lo = q.min(axis=1)
+    q -= lo[:, None]
+    span = q.max(axis=1)
+    key, (by, bz) = _pack(q, span, np.empty(len(keys), np.int64))
+    return key, by + bz + _bits(span[0])
 
 
 def _global_keys(key, shifts, lo):
