@@ -79,6 +79,8 @@ def clouds(draw_seed, n, spread):
        st.booleans())
 def test_streaming_fusion_equals_the_dict_reference_bit_for_bit(seed, n, spread, voxel, cuts, coloured, tiny, peek):
     pts, cols = clouds(seed, n, spread * voxel)  # spread 9e5 voxels: keys too wide for the packed sort
+    if seed % 2:  # in voxel order, as a depth map's neighbouring pixels come: runs of points in one voxel
+        pts, cols = pts[np.argsort(pts[:, 0])], cols[np.argsort(pts[:, 0])]
     cols = cols if coloured else None
     edges = sorted({0, n, *[c % (n + 1) for c in cuts]})
     parts = [(pts[a:b], None if cols is None else cols[a:b]) for a, b in zip(edges[:-1], edges[1:])]

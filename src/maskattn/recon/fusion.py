@@ -101,7 +101,6 @@ class VoxelFusion:
         self._fixed = np.empty((3, _SUB), np.int64)
         self._frac = np.empty((3, _SUB), np.int64)
         self._key = np.empty(_SUB, np.int64)
-        self._step = np.empty(_SUB, np.int64)
         self._gid = np.empty(_SUB, np.intp)
         self._rg = np.empty(_SUB, np.int64)
         self._colored: bool | None = None
@@ -247,15 +246,28 @@ class VoxelFusion:
         fixed -= qlo[:, None]
         span = (hi.astype(np.int64) >> _FRAC) - qlo
         key, shifts = _pack(fixed, span, self._key[:m])
-        order, starts = _sort_groups(key, sum(shifts) + _bits(span[0]))
-        u = len(starts)
+        key_bits = sum(shifts) + _bits(span[0])
         # each point's voxel number, for bincount: float64 sums of whole numbers below 2**53 are exact
         # (a batch sums at most 2**15 fractions below 2**32 each, and colours r + g·2**24 below 2**32)
-        step = self._step[:m]
-        step[:] = 0
-        step[starts[1:]] = 1
         gid = self._gid[:m]
-        gid[order] = np.cumsum(step)
+        change = key[1:] != key[:-1]
+        heads = np.flatnonzero(np.concatenate(([True], change)))
+        if len(heads) < 0.8 * m:  # runs of points in one voxel (a depth map's neighbouring pixels): sort runs only
+            run_key = key[heads]
+            order, starts = _sort_groups(run_key, key_bits)
+            u = len(starts)
+            of_run = np.empty(len(run_key), np.intp)
+            of_run[order] = np.repeat(_index(u), np.diff(np.append(starts, len(run_key))))
+            gid[0] = of_run[0]
+            np.take(of_run, np.cumsum(change), out=gid[1:])
+            unique = run_key[order[starts]]
+            counts = np.bincount(gid, None, u)
+        else:
+            order, starts = _sort_groups(key, key_bits)
+            u = len(starts)
+            counts = np.diff(np.append(starts, m))
+            gid[order] = np.repeat(_index(u), counts)
+            unique = key[order[starts]]
         sums = np.empty((7, u), np.int64)
         for i in range(3):
             sums[i] = np.bincount(gid, frac[i], u)
@@ -269,8 +281,8 @@ class VoxelFusion:
             sums[5] = np.bincount(gid, cols[:, 2], u)
         else:
             sums[3:6] = 0
-        sums[6] = np.diff(np.append(starts, m))
-        return _global_keys(key[order[starts]], shifts, qlo), sums
+        sums[6] = counts
+        return _global_keys(unique, shifts, qlo), sums
 
     def _merge(self) -> None:
         """Merge the waiting blocks into the merged voxels, in place, slab by slab of the key range.
