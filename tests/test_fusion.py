@@ -271,3 +271,16 @@ def test_a_refused_add_leaves_nothing_of_itself_behind():
             fusion.add(far)
         cloud = fusion.result()
     assert cloud.points_in == 20 and same(cloud, reference(0.5, [(good, None)]))
+
+
+def test_the_accumulator_reads_like_its_result():
+    """``points()`` / ``colors()`` on the VoxelFusion itself (what callers of the former API read) are result()'s,
+    and stay current after more points come."""
+    pts, cols = clouds(5, 120, 4.0)
+    fusion = VoxelFusion(0.7)
+    fusion.add(pts[:60], cols[:60])
+    assert same(fusion.result(), reference(0.7, [(pts[:60], cols[:60])]))
+    fusion.add(pts[60:], cols[60:])
+    ref = reference(0.7, [(pts, cols)])
+    assert np.array_equal(fusion.points(), ref[0]) and np.array_equal(fusion.colors(), ref[1])
+    assert len(fusion) == len(ref[2]) and fusion.points_in == 120

@@ -104,6 +104,7 @@ class VoxelFusion:
         self._gid = np.empty(_SUB, np.intp)
         self._rg = np.empty(_SUB, np.int64)
         self._colored: bool | None = None
+        self._result: FusedCloud | None = None  # the last result(), while no point came since
         self.points_in = 0
 
     def __len__(self) -> int:
@@ -160,8 +161,18 @@ class VoxelFusion:
         pts = apply_sim3(sim, out.points[keep].astype(float))
         self._add(pts, self._check_colors(None if out.rgb is None else out.rgb[keep], len(pts)))
 
+    def points(self) -> np.ndarray:
+        """``result().points()``: kept for callers that read the accumulator itself."""
+        return self.result().points()
+
+    def colors(self) -> np.ndarray:
+        """``result().colors()``."""
+        return self.result().colors()
+
     def result(self) -> FusedCloud:
         """The fused cloud so far (adding more afterwards is fine)."""
+        if self._result is not None and self._result.points_in == self.points_in:
+            return self._result
         self._merge()
         n = self._store.n
         keys, sums = self._store.keys[:n], self._store.sums[:, :n]
@@ -181,7 +192,8 @@ class VoxelFusion:
             np.round(tmp, out=tmp)
             np.clip(tmp, 0, 255, out=tmp)
             cols[:, i] = tmp
-        return FusedCloud(self.voxel, self.points_in, count.copy(), pts, cols)
+        self._result = FusedCloud(self.voxel, self.points_in, count.copy(), pts, cols)
+        return self._result
 
     # -- internals ---------------------------------------------------------------------------------------
 
