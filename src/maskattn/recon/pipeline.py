@@ -31,8 +31,7 @@ from maskattn.errors import MaskAttnError
 from maskattn.recon import export
 from maskattn.recon.chunkfile import CHUNK_FORMAT, ChunkHandle
 from maskattn.recon.chunks import check_plan, plan_chunks
-from maskattn.recon.fusion import VoxelFusion
-from maskattn.recon.sim3 import apply_sim3
+from maskattn.recon.fusion import VoxelFusion, default_voxel
 from maskattn.recon.reconstructors import VARIANTS
 from maskattn.recon.stitch import METHODS
 from maskattn.recon.stitching import stitch
@@ -147,35 +146,23 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
 
 
 def fuse_streaming(outputs, sims, *, voxel: float | None = None, conf_quantile: float = 0.1, dynamic=None,
-                   progress=None) -> VoxelFusion:
+                   progress=None):
     """``maskattn.recon.fusion.fuse_chunks`` reading one chunk at a time (``outputs``: ``ChunkOutput``s or
     ``ChunkHandle``s; ``dynamic``: an array or a ``MaskSource``, read per chunk): the same points, voxels and
-    colours, in memory one chunk plus the voxel grid."""
+    colours, in memory one chunk plus the voxel grid. Returns the ``FusedCloud``."""
     if len(outputs) != len(sims):
         raise MaskAttnError("one Sim(3) per chunk", got=f"{len(sims)} for {len(outputs)} chunks")
-    if voxel is None:
-        depth = outputs[0].depth
-        voxel = float(np.median(depth[np.isfinite(depth) & (depth > 0)])) / 200.0
-    fusion = VoxelFusion(voxel)
+    if not len(outputs):
+        raise MaskAttnError("at least one chunk to fuse", got="none")
+    fusion = None
     items = list(zip(outputs, sims))
     for handle, sim in (items if progress is None else progress(items)):
         out = handle.load()
-        keep = out.valid()
-        if conf_quantile > 0:
-            keep &= out.conf >= np.quantile(out.conf[keep], conf_quantile) if keep.any() else keep
-        if dynamic is not None:
-            keep &= ~np.asarray(dynamic[out.frames], bool)
-        points = apply_sim3(sim, out.points[keep].astype(float))
-        colors = None if out.rgb is None else out.rgb[keep]
-        del out, keep  # the chunk's maps go before the grid grows
-        _fuse_chunk(fusion, points, colors)
-        del points, colors
-    return fusion
-
-
-def _fuse_chunk(fusion: VoxelFusion, points, colors) -> None:
-    """The one place a chunk's points enter the voxel grid."""
-    fusion.add(points, colors)
+        if fusion is None:
+            fusion = VoxelFusion(default_voxel(out) if voxel is None else voxel, conf_quantile=conf_quantile)
+        fusion.add_chunk(out, sim, dynamic=None if dynamic is None else np.asarray(dynamic[out.frames], bool))
+        del out  # the chunk's maps go before the next one is read
+    return fusion.result()
 
 
 def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int = 1, variant: str = "cumulative",
