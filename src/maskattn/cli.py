@@ -312,7 +312,97 @@ def _network(args, src):
                                  input_size=args.input_size, intrinsics=None if ckpt else nominal_intrinsics(src.size))
 
 
-def cmd_reconstruct(args) -> None:
+def _executor(args):
+    from maskattn.recon.executors import executor_from
+
+    if args.executor != "ray":
+        given = [f for f, v in (("--address", args.address), ("--cpus-per-task", args.cpus_per_task),
+                                ("--gpus-per-task", args.gpus_per_task)) if v is not None]
+        if given:
+            raise MaskAttnError(f"{', '.join(given)} only with --executor ray", got=f"--executor {args.executor}",
+                                fix="add --executor ray, or drop them")
+        return executor_from("sequential")
+    return executor_from("ray", address=args.address, cpus_per_task=1 if args.cpus_per_task is None else args.cpus_per_task,
+                         gpus_per_task=args.gpus_per_task)
+
+
+def _manifest_runs(args) -> list:
+    """The runs of ``--manifest``: each entry's options over the command line's, all checked before any runs."""
+    parser = args.parser
+    if args.frames or args.out != "-":
+        raise MaskAttnError("--frames and --out inside the manifest's runs, not on the command line with --manifest",
+                            got=f"--frames {args.frames} --out {args.out}", fix="give each run its frames and out")
+    data = _read_json(args.manifest, "--manifest")
+    runs = data.get("runs") if isinstance(data, dict) else data
+    if not isinstance(runs, list) or not runs or not all(isinstance(r, dict) for r in runs):
+        raise MaskAttnError('a manifest {"runs": [{"frames": DIR, "out": DIR, …}, …]} (or the list itself) with at '
+                            "least one run", got=f"{type(runs).__name__} in {args.manifest}",
+                            fix="one object per video, its keys the options of `maskattn reconstruct`")
+    actions = {a.dest: a for a in parser._actions if a.option_strings}
+    out, seen = [], {}
+    for i, entry in enumerate(runs):
+        run = argparse.Namespace(**vars(args))
+        run.manifest = None
+        for key, value in entry.items():
+            dest = str(key).lstrip("-").replace("-", "_")
+            action = actions.get(dest)
+            if action is None or dest in ("manifest", "executor", "address", "cpus_per_task", "gpus_per_task", "help"):
+                raise MaskAttnError(f"run {i} of {args.manifest}: options of `maskattn reconstruct` as keys",
+                                    got=repr(key), fix="see `maskattn reconstruct --help`; the executor is set once, "
+                                                       "on the command line")
+            if action.nargs == 0:
+                if not isinstance(value, bool):
+                    raise MaskAttnError(f"run {i}: {key} true or false", got=repr(value))
+                setattr(run, dest, value)
+                continue
+            try:
+                value = action.type(value) if action.type is not None and value is not None else value
+            except (TypeError, ValueError) as err:
+                raise MaskAttnError(f"run {i}: {key} as {getattr(action.type, '__name__', 'a value')}",
+                                    got=repr(value)) from err
+            if action.choices is not None and value not in action.choices:
+                raise MaskAttnError(f"run {i}: {key} in {tuple(action.choices)}", got=repr(value))
+            setattr(run, dest, value if value is None or action.type is not None else str(value))
+        if not run.frames or not run.out or run.out == "-":
+            raise MaskAttnError(f"run {i} of {args.manifest} with frames and out", got=json.dumps(entry)[:200])
+        where = Path(run.out).resolve()
+        if where in seen:
+            raise MaskAttnError("one out folder per run", got=f"runs {seen[where]} and {i} both write {run.out}")
+        seen[where] = i
+        _check_out(run.out)
+        if not Path(run.frames).exists():
+            raise MaskAttnError(f"run {i}: frames that exist", got=str(run.frames))
+        out.append(run)
+    return out
+
+
+def cmd_reconstruct(args) -> int | None:
+    if args.manifest:
+        runs = _manifest_runs(args)
+    elif not args.frames or args.out == "-":
+        raise MaskAttnError("--frames and --out (or --manifest FILE for many videos)",
+                            got=f"--frames {args.frames} --out {args.out}")
+    else:
+        runs = [args]
+    failed = []
+    with _executor(args) as executor:
+        for i, run in enumerate(runs):
+            if len(runs) > 1:
+                print(f"[{i + 1}/{len(runs)}] {run.frames} → {run.out}")
+            try:
+                _reconstruct_one(run, executor)
+            except MaskAttnError as err:
+                if len(runs) == 1:
+                    raise
+                print(f"maskattn reconstruct: run {i} ({run.out}): {err}", file=sys.stderr)
+                failed.append(i)
+    if failed:
+        print(f"{len(failed)} of {len(runs)} runs failed: {failed}", file=sys.stderr)
+        return 2
+    return None
+
+
+def _reconstruct_one(args, executor) -> None:
     from maskattn.recon.frames import FrameSource
     from maskattn.recon.pipeline import run_pipeline
     from maskattn.testing import StandinReconstructor
@@ -352,7 +442,8 @@ def cmd_reconstruct(args) -> None:
     masks = _paired_masks(args, src) if args.masks else None
     res = run_pipeline(recon, src, chunk=args.chunk, overlap=args.overlap, stride=args.stride, variant=args.variant,
                        masks=masks, stitch_method=args.stitch, out_dir=args.out, gt=gt, fps=args.fps,
-                       resume=not args.no_resume, voxel=args.voxel, conf_quantile=args.conf_quantile)
+                       resume=not args.no_resume, voxel=args.voxel, conf_quantile=args.conf_quantile,
+                       executor=executor)
     if gt is not None:
         from maskattn.metrics import ate
         from maskattn.recon.export import write_json
@@ -571,8 +662,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_prior)
 
     s = cmd("reconstruct", "chunked reconstruction under the masks, stitching, fusion")
-    s.add_argument("--frames", required=True, help="a folder of frames (indexed by the number their names end in, without "
-                   "gaps) or a video file")
+    s.add_argument("--frames", help="a folder of frames (indexed by the number their names end in, without "
+                   "gaps) or a video file (required unless --manifest)")
     s.add_argument("--masks", help="the prior for the variant: a folder of 0/255 PNGs naming the same frame numbers as "
                    "--frames, or a .safetensors stack (required unless --variant none)")
     s.add_argument("--model", default="simulated", choices=("standin", "simulated", "mapanything", "da3", "vggt", "pi3"),
@@ -613,8 +704,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fusion drops each chunk's least confident points below this quantile (0 keeps all)")
     s.add_argument("--voxel", type=float,
                    help="fusion voxel size in the units of chunk 0 (default: 1/200 of its median depth)")
-    s.add_argument("--out", required=True, help="the run folder")
-    s.set_defaults(func=cmd_reconstruct)
+    s.add_argument("--out", default="-", help="the run folder (required unless --manifest)")
+    s.add_argument("--manifest", help='many videos in one call: JSON {"runs": [{"frames": DIR, "out": DIR, "masks": …, '
+                   '<any option above>: …}, …]}; each run\'s keys override the command line\'s options; all runs are '
+                   "checked before the first starts, one executor serves them all")
+    s.add_argument("--executor", default="sequential", choices=("sequential", "ray"),
+                   help="where chunk inference runs: here, or as Ray tasks (pip install 'maskattn[ray]'); the run "
+                   "folder is the same either way")
+    s.add_argument("--address", help="executor=ray: an existing cluster (ray://HEAD:10001, or auto on a node of it); "
+                   "default: a local Ray instance on this machine's CPUs")
+    s.add_argument("--cpus-per-task", type=float, help="executor=ray: CPUs each chunk task holds (default 1)")
+    s.add_argument("--gpus-per-task", type=float, help="executor=ray: GPUs each chunk task holds (default: 1 if the "
+                   "model is on a CUDA device, else 0)")
+    s.set_defaults(func=cmd_reconstruct, parser=s)
 
     s = cmd("eval", "the paper's metrics for one run (Tables 2 and 3), ATE / RPE, fused map vs truth")
     s.add_argument("run", help="a run folder written by `maskattn reconstruct`")

@@ -95,8 +95,16 @@ def check_stitchable(chunks, method: str, dynamic=None) -> None:
                                 fix="check the prior on those frames, or stitch on camera centres (--stitch centers)")
 
 
+def _infer(shared, job):
+    """One chunk's inference, wherever the executor runs it: ``(c, provenance, output, images or None)``."""
+    reconstructor, suppression = shared
+    c, idx, images, m, wanted, echo = job
+    return c, wanted, reconstructor(idx, images, m, suppression), (images if echo else None)
+
+
 def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", masks=None, out_dir=None,
-                       resume: bool = True, progress: bool = True, variant: str | None = None, report=None) -> list:
+                       resume: bool = True, progress: bool = True, variant: str | None = None, report=None,
+                       executor=None) -> list:
     """Run ``reconstructor`` on each chunk; with ``out_dir``, save each chunk's raw outputs with their provenance.
 
     Without ``out_dir`` the outputs are returned in memory. With it, each chunk is saved and released at once
@@ -104,43 +112,72 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
     On resume a saved chunk is reused only when its provenance (reconstructor identity and parameters,
     variant, suppression, frame indices, digests of the chunk's frames and mask slices) matches this call
     in full and its file has this version's format; otherwise it is recomputed. ``report``: an optional
-    dict that receives ``{"reused": n, "recomputed": [{"chunk": c, "reason": …}]}``.
+    dict that receives ``{"reused": n, "recomputed": [{"chunk": c, "reason": …}]}``. ``executor``: where the
+    chunks that must be computed run (``maskattn.recon.executors``; default here, one after the other);
+    this process reads every chunk's frames and masks, decides reuse and writes every file, so the run
+    folder is the same whichever executor computed it.
     """
+    from maskattn.recon.executors import SequentialExecutor
     from maskattn.recon.provenance import chunk_provenance, compare, reconstructor_identity
 
-    outputs, reused, recomputed = [], 0, []
+    executor = SequentialExecutor() if executor is None else executor
+    reused, recomputed, decided = 0, [], {}
     identity = reconstructor_identity(reconstructor) if out_dir is not None else None
     files = _file_frames(source)
+    echo = files is not None and isinstance(executor, SequentialExecutor)  # the frames are at hand: no re-read
+
+    def path_of(c):
+        return None if out_dir is None else Path(out_dir) / "chunks" / f"chunk_{c:03d}.safetensors"
+
+    def jobs():  # lazy: the executor pulls a chunk's frames only when it has room for it
+        nonlocal reused
+        for c, idx in enumerate(chunks):
+            idx = np.asarray(idx)
+            path = path_of(c)
+            images = _frames(source, idx)
+            m = None if masks is None else np.asarray(masks[idx], bool)
+            wanted = None if path is None else chunk_provenance(reconstructor, idx, images, m, suppression, variant, identity)
+            if path is not None and resume and path.exists():
+                try:
+                    saved = ChunkHandle(path, files)
+                    diffs = compare(saved.provenance, wanted)
+                    if saved.format != CHUNK_FORMAT:
+                        diffs.append(f"chunk file format {saved.format} (points stored) → {CHUNK_FORMAT} (compact)")
+                except MaskAttnError as err:
+                    diffs = [f"unreadable ({err.got})"]
+                if not diffs:
+                    if np.array_equal(saved.frames, idx):
+                        decided[c] = saved
+                        reused += 1
+                        continue
+                    diffs = ["frames stored in the file differ"]
+                recomputed.append({"chunk": c, "reason": "; ".join(diffs[:4]) + (f"; +{len(diffs) - 4} more" if len(diffs) > 4 else "")})
+            elif path is not None and resume:
+                recomputed.append({"chunk": c, "reason": "not saved yet"})
+            yield c, idx, images, m, wanted, echo
+            del images, m
+
+    results = executor.map(_infer, (reconstructor, suppression), jobs())
+    outputs, pending = [], None
     wrap = _progress(progress, "chunks") or (lambda it: it)
-    for c, idx in enumerate(wrap(chunks)):
-        idx = np.asarray(idx)
-        path = None if out_dir is None else Path(out_dir) / "chunks" / f"chunk_{c:03d}.safetensors"
-        images = _frames(source, idx)
-        m = None if masks is None else np.asarray(masks[idx], bool)
-        wanted = None if path is None else chunk_provenance(reconstructor, idx, images, m, suppression, variant, identity)
-        if path is not None and resume and path.exists():
-            try:
-                saved = ChunkHandle(path, files)
-                diffs = compare(saved.provenance, wanted)
-                if saved.format != CHUNK_FORMAT:
-                    diffs.append(f"chunk file format {saved.format} (points stored) → {CHUNK_FORMAT} (compact)")
-            except MaskAttnError as err:
-                diffs = [f"unreadable ({err.got})"]
-            if not diffs:
-                if np.array_equal(saved.frames, idx):
-                    outputs.append(saved)
-                    reused += 1
-                    continue
-                diffs = ["frames stored in the file differ"]
-            recomputed.append({"chunk": c, "reason": "; ".join(diffs[:4]) + (f"; +{len(diffs) - 4} more" if len(diffs) > 4 else "")})
-        elif path is not None and resume:
-            recomputed.append({"chunk": c, "reason": "not saved yet"})
-        out = reconstructor(idx, images, m, suppression)
+    for c in wrap(range(len(chunks))):
+        if c not in decided and pending is None:
+            pending = next(results, None)  # the generator decides every chunk before the one it yields
+        if c in decided:
+            outputs.append(decided.pop(c))
+            continue
+        done, wanted, out, images = pending
+        pending = None
+        if done != c:  # pragma: no cover - an executor that broke the job order
+            raise MaskAttnError(f"chunk {c} from the executor", got=f"chunk {done}", fix="report this as a bug")
+        path = path_of(c)
         if path is not None:
+            if files is not None and images is None:
+                images = _frames(source, np.asarray(chunks[c]))
             export.save_chunk(path, out, wanted, images if files is not None else None)
             out = ChunkHandle(path, files)  # every later stage reads what was saved: fresh run = resumed run
         outputs.append(out)
-        del images, m
+        del images
     if report is not None:
         report.update({"reused": reused, "recomputed": recomputed})
     return outputs
@@ -180,7 +217,8 @@ def _fuse_chunk(fusion: VoxelFusion, points, colors) -> None:
 
 def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int = 1, variant: str = "cumulative",
                  masks=None, stitch_method: str = "dense", out_dir, gt=None, fps: float = 30.0, voxel=None,
-                 conf_quantile: float = 0.1, resume: bool = True, progress: bool = True, plots: bool = True) -> RunResult:
+                 conf_quantile: float = 0.1, resume: bool = True, progress: bool = True, plots: bool = True,
+                 executor=None) -> RunResult:
     """Reconstruct a whole sequence and write the run folder, in memory O(chunk) (module docstring).
 
     ``source``: frames (N, H, W, 3) uint8 or a ``FrameSource``; ``masks``: the prior (N, H, W) bool or a
@@ -188,7 +226,8 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
     anywhere); ``gt``: optional ground-truth cam2world (N, 4, 4) for ATE / RPE in the summary; ``voxel`` /
     ``conf_quantile``: see ``fuse_chunks``. Writes ``chunks/``, ``trajectory.txt`` (TUM),
     ``trajectory.safetensors``, ``fused.ply``, ``summary.json`` and, with matplotlib, ``overlaps.png`` and
-    ``trajectory.png``.
+    ``trajectory.png``. ``executor``: where chunk inference runs (``reconstruct_chunks``; e.g. a
+    ``RayExecutor``); the files are the same whichever runs it.
     """
     if variant not in VARIANTS:
         raise MaskAttnError(f"variant in {tuple(VARIANTS)}", got=repr(variant))
@@ -222,7 +261,8 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
     t0 = time.perf_counter()
     resumed: dict = {}
     outputs = reconstruct_chunks(reconstructor, source, chunks, suppression=suppression, masks=prior,
-                                 out_dir=out_dir, resume=resume, progress=progress, variant=variant, report=resumed)
+                                 out_dir=out_dir, resume=resume, progress=progress, variant=variant, report=resumed,
+                                 executor=executor)
     t1 = time.perf_counter()
     stitched = stitch(outputs, method=stitch_method, dynamic=prior)
     t2 = time.perf_counter()
@@ -241,6 +281,7 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
                "voxel": fusion.voxel, "conf_quantile": conf_quantile,
                "seconds": {"reconstruct": t1 - t0, "stitch": t2 - t1, "fuse": t3 - t2},
                "stitch": stitched.summary(), "resume": resumed,
+               "executor": (executor.describe() if executor is not None else {"executor": "sequential"}),
                "frames": None if files is None else str(files.path.resolve()),
                "chunk_bytes": int(sum((out_dir / "chunks" / f"chunk_{c:03d}.safetensors").stat().st_size
                                       for c in range(len(chunks))))}
