@@ -422,12 +422,23 @@ def _reconstruct_one(args, executor) -> None:
         recon = _da3(args)
     elif args.model in ("vggt", "pi3"):
         recon = _network(args, src)
+    elif args.random_init:  # MapAnything's own code built small from its hydra configs, random weights
+        from maskattn.recon.reconstructors import MapAnythingReconstructor
+        from maskattn.testing.families import build
+
+        if args.checkpoint != _MAPANYTHING_HUB:
+            raise MaskAttnError("--model mapanything with either --random-init or --checkpoint", got="both",
+                                fix="drop one of them")
+        recon = MapAnythingReconstructor(build("mapanything", seed=args.seed).model.eval(), checkpoint="random-init",
+                                         heads=args.heads)
     else:
         try:
             from mapanything.models import MapAnything
         except ImportError as err:
             raise MaskAttnError("the mapanything package for --model mapanything", got="not importable",
-                                fix="install MapAnything from its repository and its weights; see README") from err
+                                fix="install MapAnything from its repository and its weights (see README), or "
+                                    "--random-init with MASKATTN_MAPANYTHING_PATH / MASKATTN_DINOV2_PATH naming "
+                                    "checkouts, for a trial") from err
         from maskattn.recon.reconstructors import MapAnythingReconstructor
 
         recon = MapAnythingReconstructor(MapAnything.from_pretrained(args.checkpoint).eval(), checkpoint=args.checkpoint,
@@ -674,8 +685,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--checkpoint", default=_MAPANYTHING_HUB,
                    help="model=mapanything: its checkpoint (default: facebook/map-anything); model=da3: a local "
                    "state-dict file; model=vggt / pi3: a local state dict of the full-size released model")
-    s.add_argument("--random-init", action="store_true", help="model=da3 / vggt / pi3: random weights, offline (for trials "
-                   "and tests; vggt and pi3 are built small, and a nominal pinhole (focal = frame width) stands in for "
+    s.add_argument("--random-init", action="store_true", help="model=da3 / vggt / pi3 / mapanything: random weights, offline (for trials "
+                   "and tests; vggt, pi3 and mapanything are built small; for vggt and pi3 a nominal pinhole (focal = frame width) stands in for "
                    "the camera they cannot predict)")
     s.add_argument("--input-size", type=int, help="model=vggt: the input width (default 518, upstream's); model=pi3: "
                    "the input pixel limit (default 255000, upstream's); smaller runs faster")

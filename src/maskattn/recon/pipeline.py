@@ -99,7 +99,15 @@ def _infer(shared, job):
     """One chunk's inference, wherever the executor runs it: ``(c, provenance, output, images or None)``."""
     reconstructor, suppression = shared
     c, idx, images, m, wanted, echo = job
-    return c, wanted, reconstructor(idx, images, m, suppression), (images if echo else None)
+    out = reconstructor(idx, images, m, suppression)
+    if tuple(out.size) != tuple(images.shape[1:3]) or not np.array_equal(out.frames, idx):
+        raise MaskAttnError(f"chunk {c}'s outputs for its frames {int(idx[0])}..{int(idx[-1])} at their resolution "
+                            f"{tuple(images.shape[1:3])} (stitching, fusion and the prior work per frame pixel)",
+                            got=f"{getattr(reconstructor, 'name', type(reconstructor).__name__)} returned frames "
+                                f"{int(out.frames[0])}..{int(out.frames[-1])} at {tuple(out.size)}",
+                            fix="bring the network's outputs back to the frames' pixels (resize, and undo its crop / "
+                                "padding, as DA3Reconstructor or VGGTReconstructor do)")
+    return c, wanted, out, (images if echo else None)
 
 
 def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", masks=None, out_dir=None,

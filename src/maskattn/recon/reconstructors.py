@@ -66,7 +66,9 @@ class MapAnythingReconstructor:
 
     ``model``: a loaded ``mapanything.models.MapAnything``. Frames are resized + centre-cropped exactly as
     ``load_images(resize_mode="fixed_mapping")`` does; masks follow through ``mapanything_masks``.
-    Outputs (depth, pts3d, conf, intrinsics, camera_poses) come back at that resolution.
+    Outputs (depth, pts3d, conf, camera_poses) come back at the frames' resolution (nearest; pixels the
+    crop removed are invalid, depth 0), intrinsics moved by the crop, scaled, and their principal point
+    shifted by half a pixel (MapAnything's rays put pixel centres at u = 0 … W−1, maskattn at +0.5).
     """
 
     is_network = True
@@ -81,22 +83,47 @@ class MapAnythingReconstructor:
     def provenance(self) -> dict:
         return {"model": f"{type(self.model).__module__}.{type(self.model).__qualname__}"}
 
-    def _views(self, images):
-        from PIL import Image
-
+    def _geometry(self, images):
+        """(target (W, H), resized (W, H), (left, top)) of ``load_images``' resize-to-cover and centre crop."""
         from maskattn.masking.adapters.mapanything import fixed_mapping_size
 
         target = fixed_mapping_size([im.shape[:2] for im in images], self.resolution_set)
+        H, W = images.shape[1:3]
+        scale = max(target[0] / W, target[1] / H) + 1e-8
+        size = (int(W * scale), int(H * scale))
+        return target, size, ((size[0] - target[0]) // 2, (size[1] - target[1]) // 2)
+
+    def _to_frames(self, a, images, fill=0.0):
+        """(S, h, w, …) outputs at the network's resolution → (S, H, W, …) at the frames'."""
+        target, (w1, h1), (left, top) = self._geometry(images)
+        canvas = np.full((a.shape[0], h1, w1) + a.shape[3:], fill, a.dtype)
+        canvas[:, top:top + target[1], left:left + target[0]] = a
+        H, W = images.shape[1:3]
+        rows = np.minimum(((np.arange(H) + 0.5) * h1 / H).astype(int), h1 - 1)
+        cols = np.minimum(((np.arange(W) + 0.5) * w1 / W).astype(int), w1 - 1)
+        return np.ascontiguousarray(canvas[:, rows][:, :, cols])
+
+    def _intrinsics_to_frames(self, K, images):
+        _, (w1, h1), (left, top) = self._geometry(images)
+        H, W = images.shape[1:3]
+        K = np.array(K, dtype=np.float64, copy=True)
+        K[:, 0, 2] += 0.5 + left
+        K[:, 1, 2] += 0.5 + top
+        K[:, 0] *= W / w1
+        K[:, 1] *= H / h1
+        return K
+
+    def _views(self, images):
+        from PIL import Image
+
+        target, size, (left, top) = self._geometry(images)
         mean = torch.tensor([0.485, 0.456, 0.406]).view(3, 1, 1)
         std = torch.tensor([0.229, 0.224, 0.225]).view(3, 1, 1)
+        scale = max(target[0] / images.shape[2], target[1] / images.shape[1]) + 1e-8  # upstream's, for the filter
         views = []
         for im in images:
             pil = Image.fromarray(im)
-            W, H = pil.size
-            scale = max(target[0] / W, target[1] / H) + 1e-8
-            size = (int(W * scale), int(H * scale))
             pil = pil.resize(size, Image.LANCZOS if scale < 1 else Image.BICUBIC)
-            left, top = (size[0] - target[0]) // 2, (size[1] - target[1]) // 2
             pil = pil.crop((left, top, left + target[0], top + target[1]))
             img = (torch.from_numpy(np.asarray(pil)).permute(2, 0, 1).float() / 255 - mean) / std
             views.append({"img": img[None], "data_norm_type": ["dinov2"]})
@@ -114,11 +141,9 @@ class MapAnythingReconstructor:
         else:
             preds = self.model.infer(views, **self.infer_kwargs)
         get = lambda key: np.stack([p[key][0].float().cpu().numpy() for p in preds])  # noqa: E731
-        depth = get("depth_z")[..., 0]
-        rgb = np.stack([((v["img"][0].permute(1, 2, 0).numpy() * [0.229, 0.224, 0.225] + [0.485, 0.456, 0.406]) * 255)
-                        .clip(0, 255).astype(np.uint8) for v in views])
-        return ChunkOutput(frames, depth, get("intrinsics"), get("camera_poses").astype(np.float64), get("pts3d"),
-                           get("conf"), rgb)
+        back = lambda a: self._to_frames(a, images)  # noqa: E731
+        return ChunkOutput(frames, back(get("depth_z")[..., 0]), self._intrinsics_to_frames(get("intrinsics"), images),
+                           get("camera_poses").astype(np.float64), back(get("pts3d")), back(get("conf")), images)
 
 
 class DA3Reconstructor:
