@@ -14,6 +14,7 @@ sys.path.insert(0, str(HERE))
 
 import bench_attention  # noqa: E402
 import bench_pipeline  # noqa: E402
+import bench_ray  # noqa: E402
 import bench_streaming  # noqa: E402
 
 TABLE_START, TABLE_END = "<!-- results:start -->", "<!-- results:end -->"
@@ -112,6 +113,12 @@ def main() -> None:
     kept = [r for r in old.get("streaming", {}).get("rows", []) if tuple(r["size"]) == bench_streaming.PAPER[1]]
     streaming["rows"] += kept  # a paper-scale row measured earlier stays, with its own date in results.json
     bench_streaming.write(streaming)
+    try:  # the Ray executor beside the sequential run (needs the ray extra)
+        import ray  # noqa: F401
+    except ImportError:
+        print("ray not installed: the Ray row is not rerun")
+    else:
+        bench_ray.write(bench_ray.run())
 
 
 if __name__ == "__main__":

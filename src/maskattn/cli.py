@@ -424,7 +424,7 @@ def _reconstruct_one(args, executor) -> None:
         recon = _network(args, src)
     elif args.random_init:  # MapAnything's own code built small from its hydra configs, random weights
         from maskattn.recon.reconstructors import MapAnythingReconstructor
-        from maskattn.testing.families import build
+        from maskattn.families import build
 
         if args.checkpoint != _MAPANYTHING_HUB:
             raise MaskAttnError("--model mapanything with either --random-init or --checkpoint", got="both",
