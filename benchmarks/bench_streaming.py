@@ -6,9 +6,9 @@
 
 Each run is `maskattn reconstruct --model simulated --chunk 180 --overlap 90 --stitch dense` with the
 cumulative prior (read per chunk from its PNG folder), in a child process whose peak RSS comes from
-``os.wait4`` (the kernel's high-water mark of that process alone). The synthetic clip and its prior are
+its own ``VmHWM`` (the kernel's high-water mark of that address space alone; ``ru_maxrss`` from ``os.wait4`` would also count the forking parent). The synthetic clip and its prior are
 made first, in other processes, and cached in ``--workdir``. Also reported: the peak RSS up to the end of
-stitching (``MASKATTN_BENCH_STAGES``: the run prints ``ru_maxrss`` after each stage), so what the fused
+stitching (``MASKATTN_BENCH_STAGES``: the run prints its VmHWM after each stage), so what the fused
 voxel grid — the output map, which grows with the scene the camera has seen — adds is shown apart;
 chunk bytes per pixel and the run folder's size on disk.
 
@@ -34,17 +34,24 @@ PAPER = (3565, (392, 518))
 
 _CLI = "import sys; from maskattn.cli import main; sys.exit(main(sys.argv[1:]))"
 _STAGES = """
-import os, resource, sys
+import atexit, resource, sys
 import maskattn.recon.pipeline as P
+def _hwm():  # this process's own peak RSS in KiB: VmHWM belongs to the address space exec gave it, whereas
+    try:     # ru_maxrss also counts what the forking parent held at exec (a big benchmark parent skews it)
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("VmHWM:"))
+    except (OSError, StopIteration):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 def _probe(name):
     f = getattr(P, name)
     def wrap(*a, **k):
         r = f(*a, **k)
-        print("STAGE", name, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, flush=True)
+        print("STAGE", name, _hwm(), flush=True)
         return r
     setattr(P, name, wrap)
 for n in ("reconstruct_chunks", "stitch", "fuse_streaming"):
     _probe(n)
+atexit.register(lambda: print("PEAK", _hwm(), flush=True))
 from maskattn.cli import main
 sys.exit(main(sys.argv[1:]))
 """
@@ -78,7 +85,9 @@ def _child_rss(code: str, args: list[str]) -> dict:
     wall = time.perf_counter() - t
     if p.returncode:
         raise RuntimeError(f"{args[:1]} failed with exit code {p.returncode}")
-    return {"wall_s": wall, "peak_rss_bytes": usage.ru_maxrss * 1024, "stdout": out}
+    peak = [int(line.split()[1]) for line in out.splitlines() if line.startswith("PEAK ")]
+    # the child's own VmHWM where it printed one; wait4's ru_maxrss would include the parent's RSS at exec
+    return {"wall_s": wall, "peak_rss_bytes": (peak[-1] if peak else usage.ru_maxrss) * 1024, "stdout": out}
 
 
 def _clip(work: Path, frames: int, size) -> Path:
@@ -131,7 +140,7 @@ def table(res: dict) -> str:
     lines = [f"Machine: {m['machine']}, {m['cpus']} CPU threads, Python {m['python']}, torch {m['torch']}, "
              f"numpy {m['numpy']}; run {m['date']}.", "",
              "`maskattn reconstruct --model simulated --chunk 180 --overlap 90 --stitch dense`, cumulative prior read "
-             "per chunk; peak RSS of the reconstruct process alone (`os.wait4`).", "",
+             "per chunk; peak RSS of the reconstruct process alone (its own VmHWM).", "",
              "| frames | size | chunks | peak RSS | RSS up to stitching | fused points | wall | chunk B/px | run on disk | ATE |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
