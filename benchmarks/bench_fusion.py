@@ -31,7 +31,7 @@ import numpy as np  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-from common import machine  # noqa: E402
+from common import machine, put_block  # noqa: E402
 
 from maskattn.geometry import backproject  # noqa: E402
 from maskattn.recon.fusion import VoxelFusion  # noqa: E402
@@ -148,19 +148,14 @@ def write(res) -> None:
     md = table(res)
     readme = HERE / "README.md"
     text = readme.read_text()
-    if START in text:
-        head, rest = text.split(START, 1)
-        text = head + START + "\n" + md + "\n" + END + rest.split(END, 1)[1]
-    else:
-        text += f"\n{START}\n{md}\n{END}\n"
+    text = put_block(text, START, END, md)
     results = HERE / "results.json"
     if results.exists():  # the results table's fusion rows come from here
         saved = json.loads(results.read_text())
         saved["pipeline"]["fusion"] = res
         results.write_text(json.dumps(saved, indent=1))
         block = run_all.table(saved["attention"], saved["pipeline"])
-        head, rest = text.split(run_all.TABLE_START, 1)
-        text = head + run_all.TABLE_START + "\n" + block + "\n" + run_all.TABLE_END + rest.split(run_all.TABLE_END, 1)[1]
+        text = put_block(text, run_all.TABLE_START, run_all.TABLE_END, block)
     readme.write_text(text)
 
 

@@ -21,6 +21,9 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
+sys.path.insert(0, str(HERE))
+from common import put_block  # noqa: E402
+
 START, END = "<!-- ray:start -->", "<!-- ray:end -->"
 _CLI = "import sys; from maskattn.cli import main; sys.exit(main(sys.argv[1:]))"
 
@@ -84,11 +87,7 @@ def write(r: dict) -> None:
     res_path.write_text(json.dumps(results, indent=1, default=str) + "\n")
     readme = HERE / "README.md"
     text = readme.read_text()
-    block = f"{START}\n{table(r)}\n{END}"
-    if START in text:
-        text = text[:text.index(START)] + block + text[text.index(END) + len(END):]
-    else:
-        text = text.rstrip("\n") + "\n\n" + block + "\n"
+    text = put_block(text, START, END, table(r))
     readme.write_text(text)
 
 

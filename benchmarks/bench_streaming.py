@@ -28,6 +28,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
+from common import put_block  # noqa: E402
 
 START, END = "<!-- streaming:start -->", "<!-- streaming:end -->"
 PAPER = (3565, (392, 518))
@@ -182,11 +183,7 @@ def write(res: dict) -> None:
     readme = HERE / "README.md"
     text = readme.read_text()
     md = table(res)
-    if START in text:
-        head, rest = text.split(START, 1)
-        text = head + START + "\n" + md + "\n" + END + rest.split(END, 1)[1]
-    else:
-        text += f"\n### Long videos in bounded memory (`bench_streaming.py`)\n\n{START}\n{md}\n{END}\n"
+    text = put_block(text, START, END, md, "### Long videos in bounded memory (`bench_streaming.py`)\n\n")
     readme.write_text(text)
     print(md)
 

@@ -50,3 +50,12 @@ def once(fn, repeats: int = 5) -> float:
         fn()
         out.append(time.perf_counter() - t)
     return statistics.median(out)
+
+
+def put_block(text: str, start: str, end: str, md: str, heading: str = "") -> str:
+    """``text`` with what lies between the markers ``start`` and ``end`` replaced by ``md`` (appended, after
+    ``heading``, where the markers are not there yet): each benchmark rewrites its own table only."""
+    if start in text:
+        head, rest = text.split(start, 1)
+        return head + start + "\n" + md + "\n" + end + rest.split(end, 1)[1]
+    return text.rstrip("\n") + "\n\n" + heading + f"{start}\n{md}\n{end}\n"

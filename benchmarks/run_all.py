@@ -12,6 +12,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
+from common import put_block  # noqa: E402
 import bench_attention  # noqa: E402
 import bench_pipeline  # noqa: E402
 import bench_ray  # noqa: E402
@@ -101,11 +102,7 @@ def main() -> None:
     md = table(att, pipe)
     readme = HERE / "README.md"
     text = readme.read_text() if readme.exists() else ""
-    if TABLE_START in text:
-        head, rest = text.split(TABLE_START, 1)
-        text = head + TABLE_START + "\n" + md + "\n" + TABLE_END + rest.split(TABLE_END, 1)[1]
-    else:
-        text += f"\n{TABLE_START}\n{md}\n{TABLE_END}\n"
+    text = put_block(text, TABLE_START, TABLE_END, md)
     readme.write_text(text)
     print(md)
     # long videos (300 vs 1200 frames; the paper-scale row: python benchmarks/bench_streaming.py --paper)
