@@ -29,6 +29,19 @@ __all__ = ["FrameSource", "IMAGE_SUFFIXES"]
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
+def header_sizes(files, what: str = "a readable image"):
+    """(index, path, (H, W)) of each image file from its header alone (Pillow), unreadable ones refused."""
+    from PIL import Image
+
+    for i, f in enumerate(files):
+        try:
+            with Image.open(f) as im:
+                size = (im.height, im.width)
+        except Exception as err:
+            raise MaskAttnError(what, got=f"{f}: {err}") from err
+        yield i, f, size
+
+
 class FrameSource:
     """Random access to the frames of a folder (ordered by frame number) or a video (``cv2.VideoCapture``).
 
@@ -83,15 +96,10 @@ class FrameSource:
         if self._video is not None:
             return
         try:
-            from PIL import Image
+            import PIL  # noqa: F401
         except ImportError:  # pragma: no cover - without Pillow each frame is still checked when read
             return
-        for i, f in enumerate(self.files):
-            try:
-                with Image.open(f) as im:
-                    size = (im.height, im.width)
-            except Exception as err:
-                raise MaskAttnError("a readable image", got=f"{f}: {err}") from err
+        for i, f, size in header_sizes(self.files):
             if size != tuple(self.size):
                 raise MaskAttnError(f"every frame of size {self.size}", got=f"{size} at frame {i} ({f.name})",
                                     fix="resize all frames to one resolution (chunks are stitched at one resolution)")

@@ -108,13 +108,8 @@ class MaskSource:
         """Refuse, before any work, PNGs not all of the first one's size (headers only)."""
         if self.files is None:
             return
-        from PIL import Image
+        from maskattn.recon.frames import header_sizes
 
-        for f in self.files:
-            try:
-                with Image.open(f) as im:
-                    size = (im.height, im.width)
-            except Exception as err:
-                raise MaskAttnError("a readable PNG", got=f"{f}: {err}") from err
+        for _, f, size in header_sizes(self.files, "a readable PNG"):
             if size != tuple(self.size):
                 raise MaskAttnError("mask PNGs of one size", got=f"{size} at {f.name}, {self.size} at the first")

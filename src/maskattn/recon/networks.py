@@ -330,9 +330,9 @@ class VGGTReconstructor:
         return vggt_geometry(size_hw, self.mode, self.target_size)
 
     def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
-        from maskattn.recon.reconstructors import _check, suppress
+        from maskattn.recon.reconstructors import check_inputs, suppress
 
-        _check(images, masks, suppression)
+        check_inputs(images, masks, suppression)
         geo = self.geometry(images.shape[1:3])
         x = geo.images(suppress(images, masks, suppression))[None]
         out = _forward("vggt", self.model, x, geo.masks(masks) if suppression == "gating" else None, self.heads)
@@ -416,9 +416,9 @@ class Pi3Reconstructor:
         return geo.intrinsics_to_frames(K)
 
     def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
-        from maskattn.recon.reconstructors import _check, suppress
+        from maskattn.recon.reconstructors import check_inputs, suppress
 
-        _check(images, masks, suppression)
+        check_inputs(images, masks, suppression)
         geo = self.geometry(images.shape[1:3])
         x = geo.images(suppress(images, masks, suppression))[None]
         out = _forward("pi3", self.model, x, geo.masks(masks) if suppression == "gating" else None, self.heads)

@@ -52,9 +52,6 @@ def check_inputs(images, masks, suppression) -> None:
             raise MaskAttnError("one mask per frame at the frames' resolution", got=f"masks {np.shape(masks)} for frames {np.shape(images)}")
 
 
-_check = check_inputs  # the name other reconstructor modules imported before it was made public
-
-
 def suppress(images: np.ndarray, masks, suppression: str) -> np.ndarray:
     """The pixel side of a variant: ``blackout`` blanks masked pixels; the others pass images through."""
     if suppression == "blackout":
