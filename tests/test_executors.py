@@ -77,3 +77,17 @@ def test_ray_bad_options_refused():
     for kwargs in ({"cpus_per_task": 0}, {"gpus_per_task": -1}, {"window": 0}):
         with pytest.raises(MaskAttnError):
             RayExecutor(**kwargs)
+
+
+def test_ray_already_connected_refuses_another_address(ray_executor):
+    """With Ray initialised in this process, an address or a CPU count would be ignored: refused instead;
+    without them the existing connection is used (the twin)."""
+    with pytest.raises(MaskAttnError, match="not connected to Ray yet"):
+        RayExecutor(address="ray://elsewhere:10001")
+    with pytest.raises(MaskAttnError, match="not connected to Ray yet"):
+        RayExecutor(num_cpus=1)
+    with RayExecutor() as again:
+        assert list(again.map(_scaled, 2, [1, 2])) == [2, 4]
+    import ray
+
+    assert ray.is_initialized()  # closing an executor that did not start Ray leaves it running

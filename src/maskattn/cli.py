@@ -719,7 +719,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fusion voxel size in the units of chunk 0 (default: 1/200 of its median depth)")
     s.add_argument("--out", default="-", help="the run folder (required unless --manifest)")
     s.add_argument("--manifest", help='many videos in one call: JSON {"runs": [{"frames": DIR, "out": DIR, "masks": …, '
-                   '<any option above>: …}, …]}; each run\'s keys override the command line\'s options; all runs are '
+                   '<any option above>: …}, …]}; each run\'s keys override the command line\'s options; paths are read '
+                   'as on the command line (relative to the current folder, not the manifest\'s); all runs are '
                    "checked before the first starts, one executor serves them all")
     s.add_argument("--executor", default="sequential", choices=("sequential", "ray"),
                    help="where chunk inference runs: here, or as Ray tasks (pip install 'maskattn[ray]'); the run "

@@ -71,7 +71,8 @@ class RayExecutor:
     ``cpus_per_task`` / ``gpus_per_task`` are the Ray resources each chunk asks for (``gpus_per_task``
     ``None``: 1 when the shared reconstructor's model sits on a CUDA device, else 0); ``window``: the
     most jobs in flight (default: twice the cluster's slots, at least 2); ``num_cpus``: the CPUs of a
-    *local* instance (default: all). A failed task is retried ``retries`` times, then its error is
+    *local* instance (default: all); both are refused when this process is already connected to Ray
+    (that connection is used, never silently another). A failed task is retried ``retries`` times, then its error is
     raised here with the chunk it belongs to. The instance is shut down on ``close()`` only if this
     executor started it.
     """
@@ -95,6 +96,10 @@ class RayExecutor:
         self.address, self.cpus_per_task, self.gpus_per_task = address, cpus_per_task, gpus_per_task
         self.retries, self._window = int(retries), window
         self._started = False
+        if ray.is_initialized() and (address is not None or num_cpus is not None):
+            raise MaskAttnError("address / num_cpus only when this process is not connected to Ray yet",
+                                got=f"address={address!r}, num_cpus={num_cpus!r} with Ray already initialised here",
+                                fix="leave them out to use the connection already made, or ray.shutdown() first")
         if not ray.is_initialized():
             kwargs = {"include_dashboard": False, "log_to_driver": False, "logging_level": "ERROR"}
             if address is None:
