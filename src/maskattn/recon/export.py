@@ -26,7 +26,7 @@ from maskattn.errors import MaskAttnError
 from maskattn.geometry import check_poses, matrix_from_quat, quat_from_matrix
 from maskattn.recon.types import ChunkOutput
 
-__all__ = ["write_ply", "read_ply", "write_tum", "read_tum", "write_poses", "read_poses", "save_chunk", "load_chunk",
+__all__ = ["write_ply", "write_ply_blocks", "read_ply", "write_tum", "read_tum", "write_poses", "read_poses", "save_chunk", "load_chunk",
            "read_chunk_provenance", "write_json"]
 
 
@@ -34,15 +34,59 @@ def write_ply(path, points: np.ndarray, colors: np.ndarray | None = None) -> Non
     """Binary little-endian PLY with float32 x y z and uint8 red green blue (readable by plyfile / Open3D)."""
     from plyfile import PlyData, PlyElement
 
+    vertex = _vertices(points, colors)
+    with atomic_path(path) as tmp:
+        PlyData([PlyElement.describe(vertex, "vertex")]).write(str(tmp))
+
+
+def write_ply_blocks(path, blocks, colors: bool = True) -> int:
+    """``write_ply`` of a cloud given piece by piece — ``blocks`` yields (points (m, 3), colours (m, 3) uint8
+    or None) — holding one piece in memory: the very bytes ``write_ply`` writes for them concatenated.
+    Returns how many points were written.
+
+        >>> import numpy as np, tempfile, pathlib
+        >>> p = pathlib.Path(tempfile.mkdtemp()) / "c.ply"
+        >>> write_ply_blocks(p, [(np.zeros((2, 3)), np.zeros((2, 3), np.uint8)), (np.ones((1, 3)), np.ones((1, 3), np.uint8))])
+        3
+        >>> read_ply(p)[0].tolist()
+        [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]
+    """
+    import shutil
+
+    from plyfile import PlyData, PlyElement
+
+    n = 0
+    with atomic_path(path) as tmp:
+        body = tmp.with_name(tmp.name + ".body")  # the header needs the count: the body waits beside it
+        try:
+            with open(body, "wb") as f:
+                for pts, cols in blocks:
+                    if (cols is not None) != colors:
+                        raise MaskAttnError("colours in every block or in none, as colors= says",
+                                            got=f"a block {'with' if cols is not None else 'without'} colours")
+                    vertex = _vertices(pts, cols)
+                    f.write(vertex.tobytes())
+                    n += len(vertex)
+            empty = _vertices(np.empty((0, 3), np.float32), np.empty((0, 3), np.uint8) if colors else None)
+            header = PlyData([PlyElement.describe(np.empty(n, empty.dtype), "vertex")]).header
+            with open(tmp, "wb") as out, open(body, "rb") as f:
+                out.write(header.encode("ascii") + b"\n")
+                shutil.copyfileobj(f, out, 1 << 20)
+        finally:
+            body.unlink(missing_ok=True)
+    return n
+
+
+def _vertices(points, colors):
+    """(N, 3) points and optional (N, 3) colours → the PLY's structured vertex array."""
     points = np.asarray(points, np.float32).reshape(-1, 3)
-    dtype = [("x", "f4"), ("y", "f4"), ("z", "f4")] + ([("red", "u1"), ("green", "u1"), ("blue", "u1")] if colors is not None else [])
+    dtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")] + ([("red", "u1"), ("green", "u1"), ("blue", "u1")] if colors is not None else [])
     vertex = np.empty(len(points), dtype=dtype)
     vertex["x"], vertex["y"], vertex["z"] = points.T
     if colors is not None:
         colors = np.asarray(colors, np.uint8).reshape(-1, 3)
         vertex["red"], vertex["green"], vertex["blue"] = colors.T
-    with atomic_path(path) as tmp:
-        PlyData([PlyElement.describe(vertex, "vertex")]).write(str(tmp))
+    return vertex
 
 
 def read_ply(path):

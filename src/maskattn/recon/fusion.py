@@ -27,6 +27,7 @@ import numpy as np
 
 from maskattn.errors import MaskAttnError
 from maskattn.recon.sim3 import apply_sim3
+from maskattn.recon.voxelruns import VoxelRuns
 
 __all__ = ["FusedCloud", "VoxelFusion", "default_voxel", "fuse_chunks"]
 
@@ -41,6 +42,8 @@ _SUB = 1 << 15  # points reduced at once: their temporaries stay in the CPU's ca
 _SLAB = 1 << 16  # voxel entries merged at once, for the same reason
 _BUDGET = 1 << 22  # voxel entries that may wait beside the merged ones before they are merged
 _MAX_BLOCKS = 1 << 10  # waiting blocks before a merge: bounds the merge's per-slab loop (and its sums' range)
+_MAX_RUNS = 1 << 20  # spilled runs: one merge adds at most one entry per run to a voxel (fraction sums exact)
+_OUT_SLAB = 1 << 19  # voxel entries merged and finalized at once when the map is read out
 
 
 @dataclass(frozen=True, eq=False)
@@ -79,9 +82,15 @@ class VoxelFusion:
     Those per-batch sums wait in one arena and are merged into the sorted merged voxels (in place, slab
     by slab of the key range) once they outnumber them, or 4 M entries: the work per point stays bounded
     and memory stays a small multiple of the occupied voxels (64 bytes each) plus the waiting entries.
+
+    ``spill_dir``: a folder; then memory stays bounded whatever the map's size — once ``memory_voxels``
+    merged voxels are held, they are written there as one sorted run (``VoxelRuns``, in a fresh
+    sub-folder removed when this object goes) and memory starts afresh; ``blocks()`` merges the runs
+    slab by slab of the key range, ``result()`` into one cloud. The sums are integers, so the result
+    is the very bits of the in-memory one.
     """
 
-    def __init__(self, voxel: float, *, conf_quantile: float = 0.0):
+    def __init__(self, voxel: float, *, conf_quantile: float = 0.0, spill_dir=None, memory_voxels: int = 1 << 20):
         if isinstance(voxel, bool) or not isinstance(voxel, (int, float, np.integer, np.floating)) or not voxel > 0 \
                 or not np.isfinite(voxel):
             raise MaskAttnError("a positive voxel size (finite)", got=repr(voxel))
@@ -89,13 +98,24 @@ class VoxelFusion:
                 or not 0 <= conf_quantile < 1:
             raise MaskAttnError("conf_quantile in [0, 1): the share of each chunk's least confident points to drop",
                                 got=repr(conf_quantile), fix="e.g. 0.1, or 0 to keep every point")
+        if isinstance(memory_voxels, bool) or not isinstance(memory_voxels, (int, np.integer)) \
+                or not memory_voxels >= _SUB:
+            raise MaskAttnError(f"memory_voxels: an int ≥ {_SUB}, voxels held in memory before they are spilled",
+                                got=repr(memory_voxels), fix="e.g. 1 << 20 (64 MB of sums)")
         self.voxel = float(voxel)
         self.conf_quantile = float(conf_quantile)
+        self._spill_dir = None if spill_dir is None else VoxelRuns.check_folder(spill_dir)
+        self._runs = None
+        self._memory_voxels = int(memory_voxels)
+        budget = _BUDGET if spill_dir is None else max(self._memory_voxels // 2, _SUB)
+        self._budget = budget
+        self._count: tuple[int, int] | None = None  # (points_in, voxels) of the last full read-out
         self._scale = (1.0 / self.voxel) * float(1 << _FRAC)  # exactly 2**32 × (1/voxel): the same voxels as p·(1/voxel)
         # merged voxels (sorted packed keys and their sums (7, M) int64); blocks reduced since, each sorted,
         # waiting in one arena; all in arrays that are reused, since fresh memory is slow to touch
         # capacities only reserve address space: pages are touched as entries are written
-        self._store, self._arena, self._work = _Table(2 * _BUDGET + _SUB), _Table(_BUDGET + _SUB), _Table()
+        self._store = _Table(2 * _BUDGET + _SUB if spill_dir is None else self._memory_voxels + budget + _SUB)
+        self._arena, self._work, self._out = _Table(budget + _SUB), _Table(), _Table()
         self._blocks: list[int] = [0]  # where each waiting block starts in the arena
         self._buf = np.empty((3, _SUB))  # workspace, reused by every batch
         self._fixed = np.empty((3, _SUB), np.int64)
@@ -108,9 +128,32 @@ class VoxelFusion:
         self.points_in = 0
 
     def __len__(self) -> int:
-        """Occupied voxels so far."""
+        """Occupied voxels so far (with spilled runs: one pass over them, unless the map was just read out)."""
         self._merge()
-        return self._store.n
+        if self._runs is None:
+            return self._store.n
+        if self._count is None or self._count[0] != self.points_in:
+            self._count = (self.points_in, sum(len(k) for k, _ in self._voxel_slabs()))
+        return self._count[1]
+
+    @property
+    def spilled(self) -> int:
+        """How many sorted runs went to ``spill_dir`` so far."""
+        return 0 if self._runs is None else len(self._runs)
+
+    def blocks(self):
+        """The fused cloud in voxel order, one slab at a time: yields (points (m, 3) float64, colours (m, 3)
+        uint8, counts (m,)) — what ``result()`` holds, concatenated — in memory one slab at a time."""
+        done = 0
+        for keys, sums in self._voxel_slabs():
+            done += len(keys)
+            yield _finalize(keys, sums, self.voxel)
+        self._count = (self.points_in, done)
+
+    def close(self) -> None:
+        """Remove the spilled runs now (``result()`` and ``blocks()`` need them: call this when done)."""
+        if self._runs is not None:
+            self._runs.close()
 
     def add(self, points, colors=None, conf=None, *, drop=None) -> None:
         """Fuse one chunk's points (N, 3) in the global frame.
@@ -158,8 +201,10 @@ class VoxelFusion:
                 raise MaskAttnError(f"the chunk's prior rows of shape {keep.shape}", got=f"shape {d.shape}",
                                     fix="pass prior[out.frames], the rows of this chunk's frames")
             keep &= ~_as_bool(d)
-        pts = apply_sim3(sim, out.points[keep].astype(float))
-        self._add(pts, self._check_colors(None if out.rgb is None else out.rgb[keep], len(pts)))
+        points, rgb = out.points, out.rgb
+        for f in range(len(keep)):  # frame by frame: float64 temporaries of one frame, not of the chunk
+            pts = apply_sim3(sim, points[f][keep[f]].astype(float))
+            self._add(pts, self._check_colors(None if rgb is None else rgb[f][keep[f]], len(pts)))
 
     def points(self) -> np.ndarray:
         """``result().points()``: kept for callers that read the accumulator itself."""
@@ -174,25 +219,13 @@ class VoxelFusion:
         if self._result is not None and self._result.points_in == self.points_in:
             return self._result
         self._merge()
-        n = self._store.n
-        keys, sums = self._store.keys[:n], self._store.sums[:, :n]
-        count = sums[6]
-        pts, cols = np.empty((n, 3)), np.empty((n, 3), np.uint8)
-        q, tmp = np.empty(n, np.int64), np.empty(n)
-        for i in range(3):  # point = (voxel index + mean fraction) · voxel; colour = rounded mean
-            np.right_shift(keys, (2 - i) * _BITS, out=q)
-            q &= _AXIS
-            q -= _OFFSET
-            np.divide(sums[i], count, out=tmp)
-            tmp /= float(1 << _FRAC)
-            tmp += q
-            tmp *= self.voxel
-            pts[:, i] = tmp
-            np.divide(sums[3 + i], count, out=tmp)
-            np.round(tmp, out=tmp)
-            np.clip(tmp, 0, 255, out=tmp)
-            cols[:, i] = tmp
-        self._result = FusedCloud(self.voxel, self.points_in, count.copy(), pts, cols)
+        if self._runs is None:
+            n = self._store.n
+            pts, cols, count = _finalize(self._store.keys[:n], self._store.sums[:, :n], self.voxel)
+        else:
+            parts = list(self.blocks()) or [(np.empty((0, 3)), np.empty((0, 3), np.uint8), np.empty(0, np.int64))]
+            pts, cols, count = (np.concatenate([p[i] for p in parts]) for i in range(3))
+        self._result = FusedCloud(self.voxel, self.points_in, count, pts, cols)
         return self._result
 
     # -- internals ---------------------------------------------------------------------------------------
@@ -230,8 +263,11 @@ class VoxelFusion:
         for k in range(0, len(pts), _SUB):
             self._arena.append(*self._reduce(pts[k:k + _SUB], None if cols is None else cols[k:k + _SUB]))
             self._blocks.append(self._arena.n)
-            if self._arena.n > max(self._store.n, _BUDGET) or len(self._blocks) > _MAX_BLOCKS:
+            limit = self._budget if self._spill_dir is not None else max(self._store.n, self._budget)
+            if self._arena.n > limit or len(self._blocks) > _MAX_BLOCKS:
                 self._merge()
+                if self._spill_dir is not None and self._store.n >= self._memory_voxels:
+                    self._spill()
         self.points_in += len(pts)
 
     def _refuse(self, pts):
@@ -296,6 +332,43 @@ class VoxelFusion:
         sums[6] = counts
         return _global_keys(unique, shifts, qlo), sums
 
+    def _spill(self) -> None:
+        """Write the merged voxels as one sorted run and start afresh in memory."""
+        if self._runs is None:
+            self._runs = VoxelRuns(self._spill_dir)
+        if len(self._runs) >= _MAX_RUNS:
+            raise MaskAttnError(f"at most {_MAX_RUNS} spilled runs", got=f"{len(self._runs)}",
+                                fix="raise memory_voxels")
+        n = self._store.n
+        self._runs.write(self._store.keys[:n], self._store.sums[:, :n])
+        self._store.n = 0
+
+    def _voxel_slabs(self):
+        """(keys, sums) of the merged map, slab by slab of the key range (views into reused buffers: each is
+        valid until the next is asked for)."""
+        self._merge()
+        if self._runs is None:
+            n = self._store.n
+            for a in range(0, n, _OUT_SLAB):
+                b = min(a + _OUT_SLAB, n)
+                yield self._store.keys[a:b], self._store.sums[:, a:b]
+            return
+        if self._store.n:
+            self._spill()  # every voxel in a run: one merge reads them all alike
+        out = self._out
+        big = self.points_in >= 1 << (63 - _FRAC)
+        for parts in self._runs.slabs(_OUT_SLAB):
+            if len(parts) == 1:
+                keys, sums = parts[0]
+            else:
+                out.reserve(sum(len(k) for k, _ in parts))
+                u = _combine(parts, self._work, out.keys, out.sums)
+                keys, sums = out.keys[:u], out.sums[:, :u]
+            if big and sums[6].max() >= 1 << (63 - _FRAC):
+                raise MaskAttnError(f"fewer than 2**{63 - _FRAC} points in any one voxel (its int64 sums would overflow)",
+                                    got=f"{sums[6].max()}", fix="use a smaller voxel")
+            yield keys, sums
+
     def _merge(self) -> None:
         """Merge the waiting blocks into the merged voxels, in place, slab by slab of the key range.
 
@@ -335,28 +408,7 @@ class VoxelFusion:
                 store.sums[:, p:p + u] = sums
                 wrote[j] = u
                 continue
-            n = sum(len(k) for k, _ in parts)
-            ws.reserve(n)  # copies into reused memory: the slab's inputs are all read before any write
-            keys, sums, gid = ws.keys[:n], ws.sums[:, :n], ws.row[:n]
-            np.concatenate([k for k, _ in parts], out=keys)
-            np.concatenate([s for _, s in parts], axis=1, out=sums)
-            order, starts = _sort_groups(*_compact(keys))
-            u = len(starts)
-            np.take(keys, order[starts], out=store.keys[p:p + u])
-            gid[order] = np.repeat(_index(u), np.diff(np.append(starts, n)))
-            # bincount sums in float64, exact below 2**53: a voxel's colour sums and count stay below
-            # 255 · 2**31 (checked below); its fraction sums go in two halves, each group having at most one
-            # entry per block (at most _MAX_BLOCKS + 1: a low half sums below 2**53, a high half to at most the count)
-            for i in range(3):
-                lo_sum = np.bincount(gid, sums[i] & _LOW, u)
-                hi_sum = np.bincount(gid, sums[i] >> _FRAC, u)
-                out = store.sums[i, p:p + u]
-                np.copyto(out, hi_sum, casting="unsafe")
-                out <<= _FRAC
-                out += lo_sum.astype(np.int64)
-            for i in range(3, 7):
-                np.copyto(store.sums[i, p:p + u], np.bincount(gid, sums[i], u), casting="unsafe")
-            wrote[j] = u
+            wrote[j] = _combine(parts, ws, store.keys[p:], store.sums[:, p:])
         pos = 0
         for j in range(nslab):  # close the gaps, front to back (each move goes left)
             u = int(wrote[j])
@@ -369,6 +421,57 @@ class VoxelFusion:
         if self.points_in >= 1 << (63 - _FRAC) and store.sums[6, :pos].max() >= 1 << (63 - _FRAC):
             raise MaskAttnError(f"fewer than 2**{63 - _FRAC} points in any one voxel (its int64 sums would overflow)",
                                 got=f"{store.sums[6, :pos].max()}", fix="use a smaller voxel")
+
+
+def _combine(parts, ws, keys_out, sums_out) -> int:
+    """Sorted blocks [(keys (m,), sums (7, m))], each key once per block → their union, sums added, written at
+    the front of ``keys_out`` / ``sums_out`` (which may overlap the blocks: these are copied into the
+    workspace ``ws`` first). Returns how many voxels were written."""
+    n = sum(len(k) for k, _ in parts)
+    ws.reserve(n)
+    keys, sums, gid = ws.keys[:n], ws.sums[:, :n], ws.row[:n]
+    np.concatenate([k for k, _ in parts], out=keys)
+    np.concatenate([s for _, s in parts], axis=1, out=sums)
+    order, starts = _sort_groups(*_compact(keys))
+    u = len(starts)
+    np.take(keys, order[starts], out=keys_out[:u])
+    gid[order] = np.repeat(_index(u), np.diff(np.append(starts, n)))
+    # bincount sums in float64, exact below 2**53: a voxel's colour sums and count stay below 255 · 2**31
+    # (checked in _merge); its fraction sums go in two halves, each group having at most one entry per block
+    # (at most _MAX_PARTS: a low half sums below 2**53, a high half to at most the count)
+    for i in range(3):
+        lo_sum = np.bincount(gid, sums[i] & _LOW, u)
+        hi_sum = np.bincount(gid, sums[i] >> _FRAC, u)
+        out = sums_out[i, :u]
+        np.copyto(out, hi_sum, casting="unsafe")
+        out <<= _FRAC
+        out += lo_sum.astype(np.int64)
+    for i in range(3, 7):
+        np.copyto(sums_out[i, :u], np.bincount(gid, sums[i], u), casting="unsafe")
+    return u
+
+
+def _finalize(keys, sums, voxel):
+    """Merged voxels → (points (u, 3) float64, colours (u, 3) uint8, counts (u,)): point = (voxel index + mean
+    fraction) · voxel, colour = the rounded mean."""
+    n = len(keys)
+    count = sums[6]
+    pts, cols = np.empty((n, 3)), np.empty((n, 3), np.uint8)
+    q, tmp = np.empty(n, np.int64), np.empty(n)
+    for i in range(3):
+        np.right_shift(keys, (2 - i) * _BITS, out=q)
+        q &= _AXIS
+        q -= _OFFSET
+        np.divide(sums[i], count, out=tmp)
+        tmp /= float(1 << _FRAC)
+        tmp += q
+        tmp *= voxel
+        pts[:, i] = tmp
+        np.divide(sums[3 + i], count, out=tmp)
+        np.round(tmp, out=tmp)
+        np.clip(tmp, 0, 255, out=tmp)
+        cols[:, i] = tmp
+    return pts, cols, count.copy()
 
 
 class _Table:

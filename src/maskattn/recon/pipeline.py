@@ -42,7 +42,9 @@ __all__ = ["run_pipeline", "reconstruct_chunks", "check_stitchable", "RunResult"
 @dataclass
 class RunResult:
     """What ``run_pipeline`` made: ``outputs`` one lazy ``ChunkHandle`` per chunk (``.load()`` reads one),
-    ``stitched`` the ``StitchResult``, ``fusion`` the ``VoxelFusion``, ``out_dir`` and ``summary``."""
+    ``stitched`` the ``StitchResult``, ``fusion`` the ``VoxelFusion`` (``len``, ``result()``, ``points()``;
+    a large map keeps its sorted voxel runs in ``out_dir/.fusion-runs-*`` until it is collected or
+    ``fusion.close()``), ``out_dir`` and ``summary``."""
 
     outputs: list
     stitched: object
@@ -191,10 +193,12 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
 
 
 def fuse_streaming(outputs, sims, *, voxel: float | None = None, conf_quantile: float = 0.1, dynamic=None,
-                   progress=None):
+                   progress=None, spill_dir=None, memory_voxels: int = 1 << 20):
     """``maskattn.recon.fusion.fuse_chunks`` reading one chunk at a time (``outputs``: ``ChunkOutput``s or
     ``ChunkHandle``s; ``dynamic``: an array or a ``MaskSource``, read per chunk): the same points, voxels and
-    colours, in memory one chunk plus the voxel grid. Returns the ``FusedCloud``."""
+    colours. Returns the ``VoxelFusion`` (``result()``, ``blocks()``, ``len``). In memory one chunk plus
+    the voxel grid — or, with ``spill_dir``, plus at most ``memory_voxels`` voxels, the rest in sorted runs
+    on disk there (``VoxelFusion``), so memory does not grow with the map."""
     if len(outputs) != len(sims):
         raise MaskAttnError("one Sim(3) per chunk", got=f"{len(sims)} for {len(outputs)} chunks")
     if not len(outputs):
@@ -204,10 +208,11 @@ def fuse_streaming(outputs, sims, *, voxel: float | None = None, conf_quantile: 
     for handle, sim in (items if progress is None else progress(items)):
         out = handle.load()
         if fusion is None:
-            fusion = VoxelFusion(default_voxel(out) if voxel is None else voxel, conf_quantile=conf_quantile)
+            fusion = VoxelFusion(default_voxel(out) if voxel is None else voxel, conf_quantile=conf_quantile,
+                                 spill_dir=spill_dir, memory_voxels=memory_voxels)
         fusion.add_chunk(out, sim, dynamic=None if dynamic is None else np.asarray(dynamic[out.frames], bool))
         del out  # the chunk's maps go before the next one is read
-    return fusion.result()
+    return fusion
 
 
 def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int = 1, variant: str = "cumulative",
@@ -261,10 +266,12 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
     t1 = time.perf_counter()
     stitched = stitch(outputs, method=stitch_method, dynamic=prior)
     t2 = time.perf_counter()
+    # the voxels beyond a fixed budget wait in sorted runs in the run folder and are merged into the PLY
+    # slab by slab: memory stays flat however much of the scene the video covers
     fusion = fuse_streaming(outputs, stitched.sims, voxel=voxel, conf_quantile=conf_quantile, dynamic=prior,
-                            progress=_progress(progress, "fusion"))
+                            progress=_progress(progress, "fusion"), spill_dir=out_dir)
+    export.write_ply_blocks(out_dir / "fused.ply", ((p, c) for p, c, _ in fusion.blocks()))
     t3 = time.perf_counter()
-    export.write_ply(out_dir / "fused.ply", fusion.points(), fusion.colors())
     export.write_tum(out_dir / "trajectory.txt", stitched.cam2world, stitched.frames / fps)
     export.write_poses(out_dir / "trajectory.safetensors", stitched.cam2world, stitched.frames)
     files = _file_frames(source)
