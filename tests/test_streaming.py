@@ -156,3 +156,31 @@ def test_mask_source_reads_what_the_whole_stack_readers_read(tmp_path):
             assert np.array_equal(lazy[idx], m[idx])  # and both are the masks written
 
     check()
+
+
+def test_a_map_spilled_to_disk_writes_the_same_files_and_cleans_up(seq, tmp_path, monkeypatch):
+    """With a tiny in-memory budget the fused voxels go to sorted runs on disk and the PLY is streamed from
+    them: the same PLY bytes, summary and cloud as a run that held the map in memory; a stale runs folder a
+    killed run left goes, and the run's own goes with its result."""
+    import gc
+
+    from maskattn.recon import fusion as fusion_module
+    from maskattn.recon import pipeline
+
+    masks = ~seq.static
+    held = _streamed(Canonical(seq, noise=0.5), seq, masks, "dense", tmp_path / "held")
+    assert held.fusion.spilled == 0
+    (tmp_path / "spilled" / ".fusion-runs-killed").mkdir(parents=True)
+    monkeypatch.setattr(pipeline, "FUSION_VOXELS", 64)
+    monkeypatch.setattr(fusion_module, "_SUB", 32)
+    monkeypatch.setattr(fusion_module, "_OUT_SLAB", 50)
+    res = _streamed(Canonical(seq, noise=0.5), seq, masks, "dense", tmp_path / "spilled")
+    assert res.fusion.spilled > 2
+    assert (tmp_path / "spilled" / "fused.ply").read_bytes() == (tmp_path / "held" / "fused.ply").read_bytes()
+    assert res.summary["fused_points"] == held.summary["fused_points"] == len(res.fusion)
+    assert np.array_equal(res.fusion.points(), held.fusion.points())
+    leftovers = [p.name for p in (tmp_path / "spilled").glob(".fusion-runs-*")]
+    assert len(leftovers) == 1 and leftovers != [".fusion-runs-killed"]
+    del res
+    gc.collect()
+    assert not list((tmp_path / "spilled").glob(".fusion-runs-*"))

@@ -32,6 +32,7 @@ from maskattn.recon import export
 from maskattn.recon.chunkfile import CHUNK_FORMAT, ChunkHandle
 from maskattn.recon.chunks import check_plan, plan_chunks
 from maskattn.recon.fusion import VoxelFusion, default_voxel
+from maskattn.recon.voxelruns import VoxelRuns
 from maskattn.recon.reconstructors import VARIANTS
 from maskattn.recon.stitch import METHODS
 from maskattn.recon.stitching import stitch
@@ -51,6 +52,9 @@ class RunResult:
     fusion: object
     out_dir: Path
     summary: dict
+
+
+FUSION_VOXELS = 1 << 20  # fused voxels held in memory (64 MB of sums); the rest wait in sorted runs on disk
 
 
 def _progress(enabled: bool, desc: str):
@@ -268,8 +272,9 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
     t2 = time.perf_counter()
     # the voxels beyond a fixed budget wait in sorted runs in the run folder and are merged into the PLY
     # slab by slab: memory stays flat however much of the scene the video covers
+    VoxelRuns.remove_stale(out_dir)  # what a killed earlier run into this folder left
     fusion = fuse_streaming(outputs, stitched.sims, voxel=voxel, conf_quantile=conf_quantile, dynamic=prior,
-                            progress=_progress(progress, "fusion"), spill_dir=out_dir)
+                            progress=_progress(progress, "fusion"), spill_dir=out_dir, memory_voxels=FUSION_VOXELS)
     export.write_ply_blocks(out_dir / "fused.ply", ((p, c) for p, c, _ in fusion.blocks()))
     t3 = time.perf_counter()
     export.write_tum(out_dir / "trajectory.txt", stitched.cam2world, stitched.frames / fps)

@@ -63,6 +63,15 @@ class VoxelRuns:
                                 fix="pass a folder you can write to")
         return folder
 
+    @staticmethod
+    def remove_stale(folder) -> list[Path]:
+        """Remove the runs folders an interrupted fusion left in ``folder`` (a killed process cannot clean up);
+        call it before a new fusion into the same folder starts."""
+        stale = [p for p in Path(folder).glob(".fusion-runs-*") if p.is_dir() and not p.is_symlink()]
+        for p in stale:
+            shutil.rmtree(p, ignore_errors=True)
+        return stale
+
     def __len__(self) -> int:
         return len(self._runs)
 
@@ -101,10 +110,20 @@ class VoxelRuns:
             edges = np.empty(0, np.int64)
         cuts = []
         for path, n in self._runs:  # mapped only while searched: a few pages per edge
-            keys = np.memmap(path, np.int64, "r", shape=(n,))
+            try:
+                keys = np.memmap(path, np.int64, "r", shape=(n,))
+            except (OSError, ValueError) as err:
+                raise MaskAttnError("the fused map's voxel runs, kept until the fusion is read", got=f"{path}: {err}",
+                                    fix="read the fusion before its folder is cleaned (a new run into the same "
+                                        "folder removes an earlier run's leftovers)") from err
             cuts.append(np.concatenate(([0], np.searchsorted(keys, edges), [n])))
             del keys
-        files = [open(path, "rb") for path, _ in self._runs]
+        try:
+            files = [open(path, "rb") for path, _ in self._runs]
+        except OSError as err:
+            raise MaskAttnError("the fused map's voxel runs, kept until the fusion is read", got=str(err),
+                                fix="read the fusion before its folder is cleaned (a new run into the same folder "
+                                    "removes an earlier run's leftovers)") from err
         try:
             for j in range(len(edges) + 1):
                 parts = []
