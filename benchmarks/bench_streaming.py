@@ -3,6 +3,7 @@
     python benchmarks/bench_streaming.py            # 300 vs 1200 frames at 96×128 (a few minutes)
     python benchmarks/bench_streaming.py --paper    # also 3565 frames at 392×518 (the paper's setting; long)
     python benchmarks/bench_streaming.py --paper-frames 720   # a shorter run at the paper's resolution
+    python benchmarks/bench_streaming.py --paper --only-paper  # the paper row alone; the others stay as measured
 
 Each run is `maskattn reconstruct --model simulated --chunk 180 --overlap 90 --stitch dense` with the
 cumulative prior (read per chunk from its PNG folder), in a child process whose peak RSS comes from
@@ -126,7 +127,10 @@ def measure(work: Path, frames: int, size, chunk: int = 180, overlap: int = 90) 
             for k in set(f.keys()) & {"depth", "conf", "points", "rgb"}:
                 t = f.get_tensor(k)
                 per_pixel += t.nbytes
+    import datetime
+
     return {"frames": frames, "size": list(size), "chunk": chunk, "overlap": overlap, "chunks": summary["num_chunks"],
+            "date": datetime.date.today().isoformat(), "load_after": os.getloadavg()[0],
             "wall_s": r["wall_s"], "peak_rss_bytes": r["peak_rss_bytes"],
             "rss_after_stitch_bytes": stages.get("stitch"), "rss_after_reconstruct_bytes": stages.get("reconstruct_chunks"),
             "fused_points": summary["fused_points"], "points_in": summary["points_in"],
@@ -142,14 +146,14 @@ def table(res: dict) -> str:
              f"numpy {m['numpy']}; run {m['date']}.", "",
              "`maskattn reconstruct --model simulated --chunk 180 --overlap 90 --stitch dense`, cumulative prior read "
              "per chunk; peak RSS of the reconstruct process alone (its own VmHWM).", "",
-             "| frames | size | chunks | peak RSS | RSS up to stitching | fused points | wall | chunk B/px | run on disk | ATE |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| frames | size | chunks | peak RSS | RSS up to stitching | fused points | wall | chunk B/px | run on disk | ATE | measured |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         st = "–" if r["rss_after_stitch_bytes"] is None else f"{r['rss_after_stitch_bytes'] / 1e9:.2f} GB"
         ate = "–" if r["ate_rmse"] is None else f"{r['ate_rmse']:.4g}"
         lines.append(f"| {r['frames']} | {r['size'][0]}×{r['size'][1]} | {r['chunks']} | {r['peak_rss_bytes'] / 1e9:.2f} GB | "
                      f"{st} | {r['fused_points'] / 1e6:.2f} M | {r['wall_s']:.0f} s | {r['chunk_bytes_per_pixel']:.2f} | "
-                     f"{r['run_bytes'] / 1e9:.2f} GB | {ate} |")
+                     f"{r['run_bytes'] / 1e9:.2f} GB | {ate} | {r.get('date', m['date'])}, load {r.get('load_after', float('nan')):.1f} |")
     rows = {(r["frames"], tuple(r["size"])): r for r in res["rows"]}
     small, big = rows.get((300, (96, 128))), rows.get((1200, (96, 128)))
     lines += ["", "| target | measured | verdict |", "|---|---|---|"]
@@ -188,12 +192,17 @@ def write(res: dict) -> None:
     print(md)
 
 
-def main(quick: bool = False, paper_frames: int | None = None, work: Path | None = None) -> dict:
+def main(quick: bool = False, paper_frames: int | None = None, work: Path | None = None, only_paper: bool = False) -> dict:
+    """``only_paper``: measure the paper-resolution row alone and keep the other rows of results.json."""
     from common import machine
 
     work = Path(work or os.environ.get("MASKATTN_BENCH_WORK", "/tmp/maskattn-bench-streaming"))
     work.mkdir(parents=True, exist_ok=True)
-    rows = [measure(work, n, (96, 128)) for n in ((300, 1200) if not quick else (300,))]
+    if only_paper:
+        old = json.loads((HERE / "results.json").read_text()).get("streaming", {}) if (HERE / "results.json").exists() else {}
+        rows = [r for r in old.get("rows", []) if tuple(r["size"]) != PAPER[1]]
+    else:
+        rows = [measure(work, n, (96, 128)) for n in ((300, 1200) if not quick else (300,))]
     if paper_frames:
         rows.append(measure(work, paper_frames, PAPER[1]))
     return {"machine": machine(), "rows": rows}
@@ -203,4 +212,4 @@ if __name__ == "__main__":
     args = sys.argv[1:]
     frames = PAPER[0] if "--paper" in args else (int(args[args.index("--paper-frames") + 1]) if "--paper-frames" in args else None)
     work = args[args.index("--workdir") + 1] if "--workdir" in args else None
-    write(main("--quick" in args, frames, work))
+    write(main("--quick" in args, frames, work, only_paper="--only-paper" in args))

@@ -96,9 +96,11 @@ def test_memory_stays_bounded_with_a_spill_folder_and_grows_without(tmp_path):
         pts = rng.uniform(0, 10, size=(60_000, 3))  # nearly every point a new voxel
         spilled.add(pts)
         held.add(pts)
-    touched = spilled._store.n + spilled._arena.n
-    assert touched <= (1 << 15) + (1 << 14) + (1 << 15) and spilled.spilled >= 5
-    assert len(held) > 300_000 and len(spilled) == len(held)
+    sub = fusion_module._SUB
+    # what the tables can hold is what they may have touched: fixed with a spill folder, the map without
+    assert len(spilled._store.keys) <= 2 * ((1 << 15) + sub) and len(spilled._arena.keys) <= (1 << 15) + 2 * sub
+    assert spilled.spilled >= 5
+    assert len(held) > 300_000 and len(spilled) == len(held) and len(held._store.keys) >= len(held)
     assert np.array_equal(spilled.points(), held.points())
 
 

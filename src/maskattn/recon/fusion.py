@@ -114,8 +114,9 @@ class VoxelFusion:
         # merged voxels (sorted packed keys and their sums (7, M) int64); blocks reduced since, each sorted,
         # waiting in one arena; all in arrays that are reused, since fresh memory is slow to touch
         # capacities only reserve address space: pages are touched as entries are written
-        self._store = _Table(2 * _BUDGET + _SUB if spill_dir is None else self._memory_voxels + budget + _SUB)
-        self._arena, self._work, self._out = _Table(budget + _SUB), _Table(), _Table()
+        self._store = _Table(2 * _BUDGET + _SUB if spill_dir is None else 2 * (self._memory_voxels + _SUB))
+        self._arena = _Table(_BUDGET + _SUB if spill_dir is None else self._memory_voxels + 2 * _SUB)
+        self._work, self._out = _Table(), _Table()
         self._blocks: list[int] = [0]  # where each waiting block starts in the arena
         self._buf = np.empty((3, _SUB))  # workspace, reused by every batch
         self._fixed = np.empty((3, _SUB), np.int64)
@@ -263,8 +264,9 @@ class VoxelFusion:
         for k in range(0, len(pts), _SUB):
             self._arena.append(*self._reduce(pts[k:k + _SUB], None if cols is None else cols[k:k + _SUB]))
             self._blocks.append(self._arena.n)
-            limit = self._budget if self._spill_dir is not None else max(self._store.n, self._budget)
-            if self._arena.n > limit or len(self._blocks) > _MAX_BLOCKS:
+            # merge once the waiting entries outnumber the merged ones (or the budget): each merge then costs
+            # about what its new entries bring, and with a spill folder both stay below memory_voxels
+            if self._arena.n > max(self._store.n, self._budget) or len(self._blocks) > _MAX_BLOCKS:
                 self._merge()
                 if self._spill_dir is not None and self._store.n >= self._memory_voxels:
                     self._spill()
