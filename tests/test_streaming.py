@@ -184,3 +184,43 @@ def test_a_map_spilled_to_disk_writes_the_same_files_and_cleans_up(seq, tmp_path
     del res
     gc.collect()
     assert not list((tmp_path / "spilled").glob(".fusion-runs-*"))
+
+
+def test_eval_reads_one_chunk_at_a_time_and_scores_as_if_all_were_loaded(seq, tmp_path, monkeypatch):
+    """Every metric on lazy chunk handles equals the metrics on loaded chunks (the same numbers), while no
+    more than one chunk — or two chunks' overlap rows — is in memory at any time. Twin: the loaded run holds
+    every chunk at once, and the counter sees it."""
+    import weakref
+
+    from maskattn.metrics.evaluate import evaluate
+    from maskattn.recon.pipeline import load_run
+
+    masks = ~seq.static
+    _streamed(Canonical(seq, noise=0.5), seq, masks, "dense", tmp_path / "run")
+    alive, peak = [0], [0]
+    real = ChunkHandle._output
+
+    def gone():
+        alive[0] -= 1
+
+    def counted(self, rows=None, colours=True):
+        out = real(self, rows, colours)
+        alive[0] += 1
+        weakref.finalize(out, gone)
+        peak[0] = max(peak[0], alive[0])
+        return out
+
+    monkeypatch.setattr(ChunkHandle, "_output", counted)
+    kw = dict(instantaneous=masks, footprint=masks, gt=seq.cam2world)
+    lazy, sims, _ = load_run(tmp_path / "run", lazy=True)
+    assert len(lazy) >= 4
+    from maskattn.recon.export import read_poses
+
+    frames, cam = read_poses(tmp_path / "run" / "trajectory.safetensors")
+    got = evaluate(lazy, sims, frames=np.asarray(frames), cam2world=np.asarray(cam), **kw)
+    assert peak[0] <= 2
+    peak[0] = 0
+    loaded, _, _ = load_run(tmp_path / "run")
+    assert peak[0] == len(loaded)  # the twin: the counter does see chunks held together
+    want = evaluate(loaded, sims, frames=np.asarray(frames), cam2world=np.asarray(cam), **kw)
+    assert got == want

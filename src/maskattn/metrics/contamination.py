@@ -81,6 +81,7 @@ def contamination(outputs, masks, *, max_points: int = 100000, od_eps: float = E
     dens_d, dens_s, occ_d, occ_s, od_d, od_s = [], [], [], [], [], []
     n_dyn_total = n_st_total = 0
     for c, out in enumerate(outputs):
+        out = out.load(colours=False)  # a lazy chunk is read once, and goes with the next
         cloud = chunk_cloud(out, max_points, seed=c)
         H, W = out.size
         for k, f in enumerate(out.frames):
@@ -134,6 +135,7 @@ def multi_surface_ratio(outputs, masks, *, eps: float = 0.05, eps_mode: str = "a
     num = {"dyn": 0, "static": 0}
     den = {"dyn": 0, "static": 0}
     for c, out in enumerate(outputs):
+        out = out.load(colours=False)
         cloud = chunk_cloud(out, max_points, seed=c)
         H, W = out.size
         valid = out.valid()

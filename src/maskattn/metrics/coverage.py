@@ -24,6 +24,7 @@ def depth_coverage(outputs, masks=None) -> dict:
     masks = check_masks(masks, outputs, "evaluation masks")
     valid_all = total = valid_dyn = n_dyn = valid_st = n_st = 0
     for out in outputs:
+        out = out.load(colours=False)  # a lazy chunk is read once, and goes with the next
         valid = out.valid()
         valid_all += int(valid.sum())
         total += valid.size

@@ -111,6 +111,10 @@ def geometry_consistency(outputs, sims, static_masks=None, *, max_points: int | 
         raise MaskAttnError("max_points >= 1 (or None for every pixel)", got=repr(max_points))
     d_all, d_static = [], []
     for c, a, b, frames, ia, ib in _pairs(outputs):
+        if not len(frames):
+            continue
+        a, b = a.select(frames), b.select(frames)  # the overlap rows only (a lazy chunk reads just those)
+        ia = ib = np.arange(len(frames))
         unit = _unit(sims, c, units)
         H, W = a.size
         for k, (f, ka, kb) in enumerate(zip(frames, ia, ib)):

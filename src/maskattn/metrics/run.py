@@ -113,7 +113,7 @@ def evaluate_run(run, *, instantaneous=None, footprint=None, gt_poses=None, synt
         raise MaskAttnError("max_points >= 1 (points per chunk cloud)", got=repr(max_points),
                             fix="pass a positive --max-points, e.g. 100000")
     summary = _summary(run)
-    outputs, sims, _ = load_run(run)
+    outputs, sims, _ = load_run(run, lazy=True)  # every metric reads one chunk (or two overlaps) at a time
     n = int(summary["num_frames"])
     try:
         frames, cam = read_poses(run / "trajectory.safetensors")

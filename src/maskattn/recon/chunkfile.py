@@ -210,8 +210,9 @@ class ChunkHandle:
         unless ``colours``: stitching needs none)."""
         return self._output(self._rows(frames), colours)
 
-    def load(self) -> ChunkOutput:
-        return self._output()
+    def load(self, colours: bool = True) -> ChunkOutput:
+        """The whole chunk (``colours=False``: without reading its colours back from the frames)."""
+        return self._output(colours=colours)
 
     @property
     def depth(self) -> np.ndarray:

@@ -65,7 +65,7 @@ class ChunkOutput:
         return ChunkOutput(frames, self.depth[i], self.intrinsics[i], self.cam2world[i], self.points[i], self.conf[i],
                            None if self.rgb is None else self.rgb[i])
 
-    def load(self) -> "ChunkOutput":
+    def load(self, colours: bool = True) -> "ChunkOutput":
         """Itself (a lazy chunk handle reads its file here: code that takes either calls ``load``)."""
         return self
 
