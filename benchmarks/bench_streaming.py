@@ -137,6 +137,7 @@ def measure(work: Path, frames: int, size, chunk: int = 180, overlap: int = 90) 
             "chunk_bytes": summary["chunk_bytes"], "chunk_bytes_per_pixel": summary["chunk_bytes"] / pixels,
             "pixel_array_bytes_per_pixel": per_pixel / pixels,
             "run_bytes": _du(run), "seconds": summary["seconds"],
+            "spill_bytes": (summary.get("fusion_spill") or {}).get("bytes"),
             "ate_rmse": (summary.get("ate_sim3") or {}).get("rmse")}
 
 
@@ -146,14 +147,16 @@ def table(res: dict) -> str:
              f"numpy {m['numpy']}; run {m['date']}.", "",
              "`maskattn reconstruct --model simulated --chunk 180 --overlap 90 --stitch dense`, cumulative prior read "
              "per chunk; peak RSS of the reconstruct process alone (its own VmHWM).", "",
-             "| frames | size | chunks | peak RSS | RSS up to stitching | fused points | wall | chunk B/px | run on disk | ATE | measured |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| frames | size | chunks | peak RSS | RSS up to stitching | fused points | wall | chunk B/px | run on disk | fusion runs on disk (while fusing) | ATE | measured |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         st = "–" if r["rss_after_stitch_bytes"] is None else f"{r['rss_after_stitch_bytes'] / 1e9:.2f} GB"
         ate = "–" if r["ate_rmse"] is None else f"{r['ate_rmse']:.4g}"
+        spill = "–" if r.get("spill_bytes") is None else f"{r['spill_bytes'] / 1e9:.2f} GB"
+        when = r.get("date", m["date"]) + ("" if r.get("load_after") is None else f", load {r['load_after']:.1f} after")
         lines.append(f"| {r['frames']} | {r['size'][0]}×{r['size'][1]} | {r['chunks']} | {r['peak_rss_bytes'] / 1e9:.2f} GB | "
                      f"{st} | {r['fused_points'] / 1e6:.2f} M | {r['wall_s']:.0f} s | {r['chunk_bytes_per_pixel']:.2f} | "
-                     f"{r['run_bytes'] / 1e9:.2f} GB | {ate} | {r.get('date', m['date'])}, load {r.get('load_after', float('nan')):.1f} |")
+                     f"{r['run_bytes'] / 1e9:.2f} GB | {spill} | {ate} | {when} |")
     rows = {(r["frames"], tuple(r["size"])): r for r in res["rows"]}
     small, big = rows.get((300, (96, 128))), rows.get((1200, (96, 128)))
     lines += ["", "| target | measured | verdict |", "|---|---|---|"]

@@ -142,6 +142,11 @@ class VoxelFusion:
         """How many sorted runs went to ``spill_dir`` so far."""
         return 0 if self._runs is None else len(self._runs)
 
+    @property
+    def spilled_bytes(self) -> int:
+        """Bytes those runs take on disk (64 per voxel entry)."""
+        return 0 if self._runs is None else 64 * self._runs.entries()
+
     def blocks(self):
         """The fused cloud in voxel order, one slab at a time: yields (points (m, 3) float64, colours (m, 3)
         uint8, counts (m,)) — what ``result()`` holds, concatenated — in memory one slab at a time."""
@@ -455,24 +460,28 @@ def _combine(parts, ws, keys_out, sums_out) -> int:
 
 def _finalize(keys, sums, voxel):
     """Merged voxels → (points (u, 3) float64, colours (u, 3) uint8, counts (u,)): point = (voxel index + mean
-    fraction) · voxel, colour = the rounded mean."""
+    fraction) · voxel, colour = the rounded mean. Element by element, in pieces whose temporaries stay in
+    the CPU's cache."""
     n = len(keys)
     count = sums[6]
     pts, cols = np.empty((n, 3)), np.empty((n, 3), np.uint8)
-    q, tmp = np.empty(n, np.int64), np.empty(n)
-    for i in range(3):
-        np.right_shift(keys, (2 - i) * _BITS, out=q)
-        q &= _AXIS
-        q -= _OFFSET
-        np.divide(sums[i], count, out=tmp)
-        tmp /= float(1 << _FRAC)
-        tmp += q
-        tmp *= voxel
-        pts[:, i] = tmp
-        np.divide(sums[3 + i], count, out=tmp)
-        np.round(tmp, out=tmp)
-        np.clip(tmp, 0, 255, out=tmp)
-        cols[:, i] = tmp
+    q, tmp = np.empty(min(n, _SUB), np.int64), np.empty(min(n, _SUB))
+    for a in range(0, n, _SUB):
+        b = min(a + _SUB, n)
+        qq, tt, c, k = q[:b - a], tmp[:b - a], count[a:b], keys[a:b]
+        for i in range(3):
+            np.right_shift(k, (2 - i) * _BITS, out=qq)
+            qq &= _AXIS
+            qq -= _OFFSET
+            np.divide(sums[i, a:b], c, out=tt)
+            tt /= float(1 << _FRAC)
+            tt += qq
+            tt *= voxel
+            pts[a:b, i] = tt
+            np.divide(sums[3 + i, a:b], c, out=tt)
+            np.round(tt, out=tt)
+            np.clip(tt, 0, 255, out=tt)
+            cols[a:b, i] = tt
     return pts, cols, count.copy()
 
 

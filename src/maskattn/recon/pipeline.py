@@ -286,6 +286,7 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
                "stride": stride, "num_frames": n, "num_chunks": len(chunks), "fps": fps,
                "chunks": [c.tolist() for c in chunks], "fused_points": len(fusion), "points_in": fusion.points_in,
                "voxel": fusion.voxel, "conf_quantile": conf_quantile,
+               "fusion_spill": {"runs": fusion.spilled, "bytes": fusion.spilled_bytes, "memory_voxels": FUSION_VOXELS},
                "seconds": {"reconstruct": t1 - t0, "stitch": t2 - t1, "fuse": t3 - t2},
                "stitch": stitched.summary(), "resume": resumed,
                "executor": (executor.describe() if executor is not None else {"executor": "sequential"}),
