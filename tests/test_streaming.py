@@ -224,3 +224,42 @@ def test_eval_reads_one_chunk_at_a_time_and_scores_as_if_all_were_loaded(seq, tm
     assert peak[0] == len(loaded)  # the twin: the counter does see chunks held together
     want = evaluate(loaded, sims, frames=np.asarray(frames), cam2world=np.asarray(cam), **kw)
     assert got == want
+
+
+def test_exports_read_the_cameras_one_chunk_at_a_time(seq, tmp_path, monkeypatch):
+    """``run_cameras`` serves each camera's depth, colours and confidence from the chunk that first saw it —
+    the very rows of the loaded chunk — holding one chunk at a time; the COLMAP export with images (every
+    camera's colours) never holds two. Twin: loading the run holds all of them, and the counter sees it."""
+    import weakref
+
+    from maskattn.recon.cameras import run_cameras
+    from maskattn.recon.colmap import write_colmap
+    from maskattn.recon.pipeline import load_run
+
+    _streamed(Canonical(seq, noise=0.5), seq, ~seq.static, "dense", tmp_path / "run")
+    alive, peak = [0], [0]
+    real = ChunkHandle._output
+
+    def gone():
+        alive[0] -= 1
+
+    def counted(self, rows=None, colours=True):
+        out = real(self, rows, colours)
+        alive[0] += 1
+        weakref.finalize(out, gone)
+        peak[0] = max(peak[0], alive[0])
+        return out
+
+    monkeypatch.setattr(ChunkHandle, "_output", counted)
+    cams = run_cameras(tmp_path / "run")
+    loaded, _, _ = load_run(tmp_path / "run")
+    assert peak[0] == len(loaded) >= 4  # the twin
+    for i in range(len(cams.frames)):
+        o = loaded[cams.chunk[i]]
+        assert o.frames[cams.row[i]] == cams.frames[i]
+        assert np.array_equal(cams.depth(i), o.depth[cams.row[i]]) and np.array_equal(cams.rgb(i), o.rgb[cams.row[i]])
+        assert np.array_equal(cams.conf(i), o.conf[cams.row[i]])
+    del loaded, o, cams
+    peak[0] = 0
+    write_colmap(tmp_path / "colmap", tmp_path / "run", images=True)
+    assert peak[0] == 1 and len(list((tmp_path / "colmap" / "images").iterdir())) == N

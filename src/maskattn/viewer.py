@@ -96,6 +96,7 @@ def write_rrd(path, run, *, gt=None, masks=None, max_points: int = 500_000, max_
         rec.log("world", rr.ViewCoordinates.RDF, static=True)
         rec.log("world/fused", rr.Points3D(pts[keep], colors=None if cols is None else cols[keep]), static=True)
         for c, (out, sim) in enumerate(zip(cams.outputs, cams.sims)):
+            out = out.load()  # one chunk at a time
             valid = out.valid()
             raw = out.points[valid]
             rgb = None if out.rgb is None else out.rgb[valid]
@@ -112,10 +113,16 @@ def write_rrd(path, run, *, gt=None, masks=None, max_points: int = 500_000, max_
             ctx = rr.AnnotationContext([(0, "static", (0, 0, 0, 0)), (MASK_CLASS, "dynamic", (*MASK_COLOUR, 255))])
             rec.log("world/camera/image/mask" if mask_mode == "overlay" else "masks", ctx, static=True)
         H, W = cams.size
-        conf = np.stack([cams.outputs[c].conf[list(cams.outputs[c].frames).index(f)]
-                         for c, f in zip(cams.chunk, cams.frames.tolist())])
-        lo, hi = float(conf.min()), float(conf.max())
-        conf8 = np.zeros(conf.shape, np.uint8) if hi <= lo else ((conf - lo) / (hi - lo) * 255).round().astype(np.uint8)
+        # one confidence range for the whole run (each camera's map, read from its chunk's file)
+        lo, hi = np.inf, -np.inf
+        for c in np.unique(cams.chunk):
+            conf = cams.outputs[c].conf[cams.row[cams.chunk == c]]
+            lo, hi = min(lo, float(conf.min())), max(hi, float(conf.max()))
+        del conf
+
+        def conf8(i):
+            conf = cams.conf(i)
+            return np.zeros(conf.shape, np.uint8) if hi <= lo else ((conf - lo) / (hi - lo) * 255).round().astype(np.uint8)
         rows = range(len(cams.frames))
         for i in (rows if progress is None else progress(rows)):
             f = int(cams.frames[i])
@@ -123,12 +130,13 @@ def write_rrd(path, run, *, gt=None, masks=None, max_points: int = 500_000, max_
             T = cams.cam2world[i]
             rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
             rec.log("world/camera/image", rr.Pinhole(image_from_camera=cams.K[i], resolution=[W, H]))
-            if cams.rgb is not None:
-                rec.log("world/camera/image/rgb", rr.Image(cams.rgb[i]))
+            if cams.has_rgb:
+                rec.log("world/camera/image/rgb", rr.Image(cams.rgb(i)))
             s = float(cams.sims[cams.chunk[i]][0])
-            d = np.where(np.isfinite(cams.depth[i]) & (cams.depth[i] > 0), cams.depth[i] * s, 0).astype(np.float32)
+            depth = cams.depth(i)
+            d = np.where(np.isfinite(depth) & (depth > 0), depth * s, 0).astype(np.float32)
             rec.log("world/camera/image/depth", rr.DepthImage(d, meter=1.0))
-            rec.log("images/confidence", rr.Image(conf8[i]))
+            rec.log("images/confidence", rr.Image(conf8(i)))
             if mask_mode == "overlay":
                 rec.log("world/camera/image/mask", rr.SegmentationImage(masks[f].astype(np.uint8) * MASK_CLASS))
             elif mask_mode == "separate":

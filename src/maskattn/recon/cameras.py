@@ -32,30 +32,56 @@ __all__ = ["RunCameras", "run_cameras", "frustum_corners"]
 @dataclass
 class RunCameras:
     """``frames`` (N,), ``cam2world`` (N, 4, 4) stitched OpenCV poses, ``K`` (N, 3, 3), ``size`` (H, W),
-    ``chunk`` (N,) the chunk each camera's image comes from, ``rgb`` (N, H, W, 3) uint8 or None, ``depth``
-    (N, H, W) that chunk's raw depth (chunk units) and the run's ``outputs`` / ``sims`` / ``summary``."""
+    ``chunk`` (N,) the chunk each camera's image comes from and ``row`` (N,) its row there, ``has_rgb``, and
+    the run's ``outputs`` (lazy chunk handles) / ``sims`` / ``summary``.
+
+    Per-pixel maps are read per camera — ``rgb(i)`` (H, W, 3) uint8 or None, ``depth(i)`` (H, W) the chunk's
+    raw depth (chunk units), ``conf(i)`` — from one chunk held at a time (cameras in trajectory order read
+    each chunk once), so a paper-length run never has every chunk in memory."""
 
     frames: np.ndarray
     cam2world: np.ndarray
     K: np.ndarray
     size: tuple
     chunk: np.ndarray
-    rgb: np.ndarray | None
-    depth: np.ndarray
+    row: np.ndarray
+    has_rgb: bool
     outputs: list
     sims: list
     summary: dict
 
+    def __post_init__(self):
+        self._held: tuple[int, object] | None = None
+
+    def _chunk(self, i: int):
+        c = int(self.chunk[i])
+        if self._held is None or self._held[0] != c:
+            self._held = None  # the previous chunk goes before the next is read
+            self._held = (c, self.outputs[c].load(colours=self.has_rgb))
+        return self._held[1], int(self.row[i])
+
+    def rgb(self, i: int):
+        out, k = self._chunk(i)
+        return None if out.rgb is None else out.rgb[k]
+
+    def depth(self, i: int) -> np.ndarray:
+        out, k = self._chunk(i)
+        return out.depth[k]
+
+    def conf(self, i: int) -> np.ndarray:
+        out, k = self._chunk(i)
+        return out.conf[k]
+
 
 def run_cameras(run) -> RunCameras:
-    """Read a run folder written by ``run_pipeline`` / ``maskattn reconstruct``."""
+    """Read a run folder written by ``run_pipeline`` / ``maskattn reconstruct`` (chunk files stay on disk)."""
     from maskattn.recon.export import read_poses
     from maskattn.recon.pipeline import load_run
 
     run = Path(run)
-    outputs, sims, summary = load_run(run)
+    outputs, sims, summary = load_run(run, lazy=True)
     frames, cam2world = read_poses(run / "trajectory.safetensors")
-    sizes = {o.size for o in outputs}
+    sizes = {tuple(o.size) for o in outputs}
     if len(sizes) != 1:
         raise MaskAttnError("every chunk at one image size", got=str(sorted(sizes)),
                             fix="reconstruct at one resolution")
@@ -68,13 +94,17 @@ def run_cameras(run) -> RunCameras:
         raise MaskAttnError("every trajectory frame in some chunk of the run", got=f"frames {missing[:5]} in none",
                             fix="reconstruct the run again; its chunks/ and trajectory do not match")
     src = [where[int(f)] for f in frames]
-    has_rgb = all(o.rgb is not None for o in outputs)
+    has_rgb = all(_has_rgb(o) for o in outputs)
     return RunCameras(frames=np.asarray(frames), cam2world=np.asarray(cam2world),
-                      K=np.stack([outputs[c].intrinsics[i] for c, i in src]), size=next(iter(sizes)),
-                      chunk=np.array([c for c, _ in src]),
-                      rgb=np.stack([outputs[c].rgb[i] for c, i in src]) if has_rgb else None,
-                      depth=np.stack([outputs[c].depth[i] for c, i in src]), outputs=outputs, sims=sims,
-                      summary=summary)
+                      K=np.stack([np.asarray(outputs[c].intrinsics[i]) for c, i in src]), size=next(iter(sizes)),
+                      chunk=np.array([c for c, _ in src]), row=np.array([i for _, i in src]), has_rgb=has_rgb,
+                      outputs=outputs, sims=sims, summary=summary)
+
+
+def _has_rgb(handle) -> bool:
+    """Whether a chunk's colours can be read: stored in its file, or its frames folder is at hand."""
+    kind = handle.stored["rgb"]
+    return kind == "stored" or (kind == "frames" and handle.frames_source is not None)
 
 
 def frustum_corners(K: np.ndarray, cam2world: np.ndarray, size, depth: float) -> np.ndarray:

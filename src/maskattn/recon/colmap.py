@@ -74,7 +74,7 @@ def write_colmap(out, run, *, max_points: int = 1_000_000, images: bool = True, 
         img_lines += [f"{n + 1} " + " ".join(_fmt(v) for v in (qw, qx, qy, qz, *t)) + f" {cam_ids[key]} {name}", ""]
     pt_lines = [f"{i + 1} " + " ".join(_fmt(v) for v in p) + " " + " ".join(str(int(c)) for c in col) + " 0"
                 for i, (p, col) in enumerate(zip(pts, cols))]
-    write_images = images and cams.rgb is not None
+    write_images = images and cams.has_rgb
     with atomic_dir(out, overwrite=overwrite) as tmp:
         sparse = tmp / "sparse" / "0"
         sparse.mkdir(parents=True)
@@ -92,6 +92,6 @@ def write_colmap(out, run, *, max_points: int = 1_000_000, images: bool = True, 
             + ("\n" if pt_lines else ""))
         if write_images:
             (tmp / "images").mkdir()
-            for name, rgb in zip(names, cams.rgb):
-                Image.fromarray(np.asarray(rgb, np.uint8)).save(tmp / "images" / name)
+            for i, name in enumerate(names):  # cameras in trajectory order: each chunk is read once
+                Image.fromarray(np.asarray(cams.rgb(i), np.uint8)).save(tmp / "images" / name)
     return {"images": len(names), "cameras": len(cam_lines), "points": len(pt_lines), "image_files": write_images}

@@ -74,7 +74,7 @@ def write_glb(path, run, *, max_cameras: int = 300, frustum: float = 0.15, openc
     picks = np.unique(np.linspace(0, len(cams.frames) - 1, min(max_cameras, len(cams.frames))).round().astype(int))
     for i in picks:
         s = float(cams.sims[cams.chunk[i]][0])
-        d = cams.depth[i]
+        d = cams.depth(i)
         ok = np.isfinite(d) & (d > 0)
         depth = frustum * s * float(np.median(d[ok])) if ok.any() else frustum
         corners = move(frustum_corners(cams.K[i], cams.cam2world[i], cams.size, depth))
