@@ -220,6 +220,11 @@ class VoxelFusion:
         """``result().colors()``."""
         return self.result().colors()
 
+    @property
+    def counts(self) -> np.ndarray:
+        """``result().counts``: how many points each voxel averaged."""
+        return self.result().counts
+
     def result(self) -> FusedCloud:
         """The fused cloud so far (adding more afterwards is fine)."""
         if self._result is not None and self._result.points_in == self.points_in:
