@@ -22,6 +22,7 @@ import json
 import os
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -61,12 +62,16 @@ def inputs(n):
     return {"depth_map": (depth_map_points(n), 0.02), "surface": (surface, 0.02), "uniform": (uniform, 0.05)}, cols
 
 
-def maskattn_fuse(pts, cols, voxel, parts=10):
-    f = VoxelFusion(voxel)
+def maskattn_fuse(pts, cols, voxel, parts=10, spill_dir=None):
+    """``spill_dir``: fuse as ``reconstruct`` does — at most 1 M voxels in memory, the rest in sorted runs on
+    disk, read out slab by slab (the runs are removed after)."""
+    f = VoxelFusion(voxel, spill_dir=spill_dir)
     step = -(-len(pts) // parts)
     for k in range(0, len(pts), step):
         f.add(pts[k:k + step], cols[k:k + step])
-    return f.result()
+    res = f.result()
+    f.close()
+    return res
 
 
 def bench(n=10_000_000, rounds=3):
@@ -80,13 +85,20 @@ def bench(n=10_000_000, rounds=3):
     if o3d is None:
         out["open3d_note"] = why
     for name, (pts, voxel) in data.items():
-        ours, theirs, conv = [], [], []
+        ours, spilling, theirs, conv = [], [], [], []
         row = {"voxel": voxel}
         for _ in range(rounds):
             t = time.perf_counter()
             res = maskattn_fuse(pts, cols, voxel)
             ours.append(time.perf_counter() - t)
             row["voxels"] = len(res)
+            with tempfile.TemporaryDirectory() as spill:
+                t = time.perf_counter()
+                spilled = maskattn_fuse(pts, cols, voxel, spill_dir=spill)
+                spilling.append(time.perf_counter() - t)
+            row["spilled_same"] = bool(np.array_equal(spilled.points(), res.points())
+                                       and np.array_equal(spilled.colors(), res.colors()))
+            del spilled
             if o3d is not None:
                 t = time.perf_counter()
                 pc = o3d.geometry.PointCloud()
@@ -100,6 +112,7 @@ def bench(n=10_000_000, rounds=3):
                 del pc, down
         row["points_per_s"] = n / statistics.median(ours)
         row["seconds"] = ours
+        row["spilling_points_per_s"], row["spilling_seconds"] = n / statistics.median(spilling), spilling
         if theirs:
             row["open3d_points_per_s"] = n / statistics.median(theirs)
             row["open3d_seconds"], row["open3d_conversion_s"] = theirs, statistics.median(conv)
@@ -126,8 +139,8 @@ def table(res) -> str:
              f"median of {res['rounds']} rounds; run {m['date']}, 1-minute load average "
              f"{res.get('load_before', float('nan')):.1f} before and {res.get('load_after', float('nan')):.1f} after "
              "(a shared machine: absolute numbers move with the load, the ratio to Open3D in the same round much less).", "",
-             "| input | voxels | maskattn M points/s | Open3D M points/s | maskattn ÷ Open3D throughput | ≥ 10 M/s | ≥ Open3D |",
-             "|---|---|---|---|---|---|---|"]
+             "| input | voxels | maskattn M points/s | spilling beyond 1 M voxels (as `reconstruct`), M points/s | Open3D M points/s | maskattn ÷ Open3D throughput | ≥ 10 M/s | ≥ Open3D |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, r in res["inputs"].items():
         ours = r["points_per_s"] / 1e6
         if "open3d_points_per_s" in r:
@@ -135,7 +148,9 @@ def table(res) -> str:
             beat = "met" if r["vs_open3d"] >= 1 else "**missed**"
         else:
             theirs, ratio, beat = "–", "–", "not measured"
-        lines.append(f"| {LABELS[name]} | {r['voxels']} | {ours:.2f} | {theirs} | {ratio} | "
+        spill = "–" if "spilling_points_per_s" not in r else (
+            f"{r['spilling_points_per_s'] / 1e6:.2f}" + ("" if r.get("spilled_same") else " (**different result**)"))
+        lines.append(f"| {LABELS[name]} | {r['voxels']} | {ours:.2f} | {spill} | {theirs} | {ratio} | "
                      f"{'met' if ours >= 10 else '**missed**'} | {beat} |")
     if res.get("open3d_note"):
         lines += ["", f"Open3D row skipped: {res['open3d_note']}."]
