@@ -14,6 +14,7 @@ sys.path.insert(0, str(HERE))
 
 from common import put_block  # noqa: E402
 import bench_attention  # noqa: E402
+import bench_fusion  # noqa: E402
 import bench_pipeline  # noqa: E402
 import bench_ray  # noqa: E402
 import bench_streaming  # noqa: E402
@@ -103,6 +104,8 @@ def main() -> None:
     readme = HERE / "README.md"
     text = readme.read_text() if readme.exists() else ""
     text = put_block(text, TABLE_START, TABLE_END, md)
+    if "inputs" in pipe.get("fusion", {}):  # the fusion table from the very run the results table's rows read
+        text = put_block(text, bench_fusion.START, bench_fusion.END, bench_fusion.table(pipe["fusion"]))
     readme.write_text(text)
     print(md)
     # long videos (300 vs 1200 frames; the paper-scale row: python benchmarks/bench_streaming.py --paper)

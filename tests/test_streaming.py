@@ -171,7 +171,7 @@ def test_a_map_spilled_to_disk_writes_the_same_files_and_cleans_up(seq, tmp_path
     held = _streamed(Canonical(seq, noise=0.5), seq, masks, "dense", tmp_path / "held")
     assert held.fusion.spilled == 0
     (tmp_path / "spilled" / ".fusion-runs-killed").mkdir(parents=True)
-    monkeypatch.setattr(pipeline, "FUSION_VOXELS", 64)
+    monkeypatch.setattr(pipeline, "fusion_budget", lambda chunk, size: 64)
     monkeypatch.setattr(fusion_module, "_SUB", 32)
     monkeypatch.setattr(fusion_module, "_OUT_SLAB", 50)
     res = _streamed(Canonical(seq, noise=0.5), seq, masks, "dense", tmp_path / "spilled")

@@ -54,7 +54,16 @@ class RunResult:
     summary: dict
 
 
-FUSION_VOXELS = 1 << 20  # fused voxels held in memory (64 MB of sums); the rest wait in sorted runs on disk
+FUSION_VOXELS = 1 << 20  # the least fused voxels held in memory (64 MB of sums); the rest wait in sorted runs on disk
+
+
+def fusion_budget(chunk: int, size) -> int:
+    """Fused voxels held in memory while fusing: a quarter of one chunk's pixels, at least ``FUSION_VOXELS``.
+
+    A voxel's exact sums take 64 B and a merge may hold twice the budget, so fusion holds about what one
+    chunk's outputs take (≈ 23 B per pixel) — memory O(chunk) whatever the video's length or the map's
+    size; voxels beyond it wait in sorted runs on disk."""
+    return max(FUSION_VOXELS, int(chunk) * int(size[0]) * int(size[1]) // 4)
 
 
 def _progress(enabled: bool, desc: str):
@@ -270,11 +279,13 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
     t1 = time.perf_counter()
     stitched = stitch(outputs, method=stitch_method, dynamic=prior)
     t2 = time.perf_counter()
-    # the voxels beyond a fixed budget wait in sorted runs in the run folder and are merged into the PLY
+    # the voxels beyond a budget of about one chunk wait in sorted runs in the run folder and are merged into the PLY
     # slab by slab: memory stays flat however much of the scene the video covers
     VoxelRuns.remove_stale(out_dir)  # what a killed earlier run into this folder left
+    budget = fusion_budget(chunk, outputs[0].size)
     fusion = fuse_streaming(outputs, stitched.sims, voxel=voxel, conf_quantile=conf_quantile, dynamic=prior,
-                            progress=_progress(progress, "fusion"), spill_dir=out_dir, memory_voxels=FUSION_VOXELS)
+                            progress=_progress(progress, "fusion"), spill_dir=out_dir,
+                            memory_voxels=budget)
     export.write_ply_blocks(out_dir / "fused.ply", ((p, c) for p, c, _ in fusion.blocks()))
     t3 = time.perf_counter()
     export.write_tum(out_dir / "trajectory.txt", stitched.cam2world, stitched.frames / fps)
@@ -286,7 +297,7 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
                "stride": stride, "num_frames": n, "num_chunks": len(chunks), "fps": fps,
                "chunks": [c.tolist() for c in chunks], "fused_points": len(fusion), "points_in": fusion.points_in,
                "voxel": fusion.voxel, "conf_quantile": conf_quantile,
-               "fusion_spill": {"runs": fusion.spilled, "bytes": fusion.spilled_bytes, "memory_voxels": FUSION_VOXELS},
+               "fusion_spill": {"runs": fusion.spilled, "bytes": fusion.spilled_bytes, "memory_voxels": budget},
                "seconds": {"reconstruct": t1 - t0, "stitch": t2 - t1, "fuse": t3 - t2},
                "stitch": stitched.summary(), "resume": resumed,
                "executor": (executor.describe() if executor is not None else {"executor": "sequential"}),
