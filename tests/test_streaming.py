@@ -263,3 +263,11 @@ def test_exports_read_the_cameras_one_chunk_at_a_time(seq, tmp_path, monkeypatch
     peak[0] = 0
     write_colmap(tmp_path / "colmap", tmp_path / "run", images=True)
     assert peak[0] == 1 and len(list((tmp_path / "colmap" / "images").iterdir())) == N
+
+
+def test_the_fusion_budget_is_about_one_chunk():
+    from maskattn.recon.pipeline import FUSION_VOXELS, fusion_budget
+
+    assert fusion_budget(180, (392, 518)) == 180 * 392 * 518 // 4  # paper chunks: 9.1 M voxels
+    assert fusion_budget(12, (20, 28)) == FUSION_VOXELS == 1 << 20  # small chunks: the floor
+    assert fusion_budget(360, (392, 518)) == 2 * fusion_budget(180, (392, 518))
