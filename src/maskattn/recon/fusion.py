@@ -2,8 +2,10 @@
 
 Points are accumulated chunk by chunk into a voxel grid (one averaged point and colour per occupied
 voxel), so memory is bounded by the occupied volume, not by the number of frames — the paper's 40
-chunks × 180 frames at 518×392 (1.5 G points) fit easily. ``fuse_chunks`` does it for a list of chunk
-outputs; a streaming pipeline feeds a ``VoxelFusion`` one chunk at a time and reads ``result()``:
+chunks × 180 frames at 518×392 (1.5 G points) fit easily; with a ``spill_dir`` it is bounded by a fixed
+budget whatever the map's size (the rest waits in sorted runs on disk, ``voxelruns.py``). ``fuse_chunks``
+does it for a list of chunk outputs; a streaming pipeline feeds a ``VoxelFusion`` one chunk at a time and
+reads ``result()`` or, slab by slab, ``blocks()``:
 
     >>> import numpy as np
     >>> fusion = VoxelFusion(voxel=1.0)
@@ -450,7 +452,8 @@ def _combine(parts, ws, keys_out, sums_out) -> int:
     gid[order] = np.repeat(_index(u), np.diff(np.append(starts, n)))
     # bincount sums in float64, exact below 2**53: a voxel's colour sums and count stay below 255 · 2**31
     # (checked in _merge); its fraction sums go in two halves, each group having at most one entry per block
-    # (at most _MAX_PARTS: a low half sums below 2**53, a high half to at most the count)
+    # (at most _MAX_BLOCKS + 1 in a merge, _MAX_RUNS in a read-out: a low half sums below 2**53, a high half to
+    # at most the count)
     for i in range(3):
         lo_sum = np.bincount(gid, sums[i] & _LOW, u)
         hi_sum = np.bincount(gid, sums[i] >> _FRAC, u)
