@@ -186,17 +186,11 @@ def test_a_map_spilled_to_disk_writes_the_same_files_and_cleans_up(seq, tmp_path
     assert not list((tmp_path / "spilled").glob(".fusion-runs-*"))
 
 
-def test_eval_reads_one_chunk_at_a_time_and_scores_as_if_all_were_loaded(seq, tmp_path, monkeypatch):
-    """Every metric on lazy chunk handles equals the metrics on loaded chunks (the same numbers), while no
-    more than one chunk — or two chunks' overlap rows — is in memory at any time. Twin: the loaded run holds
-    every chunk at once, and the counter sees it."""
+def _count_loaded_chunks(monkeypatch) -> list:
+    """Count the chunk outputs read from files that are alive at once: returns [the peak so far] (reset it
+    by assigning 0)."""
     import weakref
 
-    from maskattn.metrics.evaluate import evaluate
-    from maskattn.recon.pipeline import load_run
-
-    masks = ~seq.static
-    _streamed(Canonical(seq, noise=0.5), seq, masks, "dense", tmp_path / "run")
     alive, peak = [0], [0]
     real = ChunkHandle._output
 
@@ -211,6 +205,19 @@ def test_eval_reads_one_chunk_at_a_time_and_scores_as_if_all_were_loaded(seq, tm
         return out
 
     monkeypatch.setattr(ChunkHandle, "_output", counted)
+    return peak
+
+
+def test_eval_reads_one_chunk_at_a_time_and_scores_as_if_all_were_loaded(seq, tmp_path, monkeypatch):
+    """Every metric on lazy chunk handles equals the metrics on loaded chunks (the same numbers), while no
+    more than one chunk — or two chunks' overlap rows — is in memory at any time. Twin: the loaded run holds
+    every chunk at once, and the counter sees it."""
+    from maskattn.metrics.evaluate import evaluate
+    from maskattn.recon.pipeline import load_run
+
+    masks = ~seq.static
+    _streamed(Canonical(seq, noise=0.5), seq, masks, "dense", tmp_path / "run")
+    peak = _count_loaded_chunks(monkeypatch)
     kw = dict(instantaneous=masks, footprint=masks, gt=seq.cam2world)
     lazy, sims, _ = load_run(tmp_path / "run", lazy=True)
     assert len(lazy) >= 4
@@ -230,27 +237,12 @@ def test_exports_read_the_cameras_one_chunk_at_a_time(seq, tmp_path, monkeypatch
     """``run_cameras`` serves each camera's depth, colours and confidence from the chunk that first saw it —
     the very rows of the loaded chunk — holding one chunk at a time; the COLMAP export with images (every
     camera's colours) never holds two. Twin: loading the run holds all of them, and the counter sees it."""
-    import weakref
-
     from maskattn.recon.cameras import run_cameras
     from maskattn.recon.colmap import write_colmap
     from maskattn.recon.pipeline import load_run
 
     _streamed(Canonical(seq, noise=0.5), seq, ~seq.static, "dense", tmp_path / "run")
-    alive, peak = [0], [0]
-    real = ChunkHandle._output
-
-    def gone():
-        alive[0] -= 1
-
-    def counted(self, rows=None, colours=True):
-        out = real(self, rows, colours)
-        alive[0] += 1
-        weakref.finalize(out, gone)
-        peak[0] = max(peak[0], alive[0])
-        return out
-
-    monkeypatch.setattr(ChunkHandle, "_output", counted)
+    peak = _count_loaded_chunks(monkeypatch)
     cams = run_cameras(tmp_path / "run")
     loaded, _, _ = load_run(tmp_path / "run")
     assert peak[0] == len(loaded) >= 4  # the twin

@@ -67,8 +67,7 @@ def write_ply_blocks(path, blocks, colors: bool = True) -> int:
                     vertex = _vertices(pts, cols)
                     f.write(vertex.tobytes())
                     n += len(vertex)
-            empty = _vertices(np.empty((0, 3), np.float32), np.empty((0, 3), np.uint8) if colors else None)
-            header = PlyData([PlyElement.describe(np.empty(n, empty.dtype), "vertex")]).header
+            header = PlyData([PlyElement.describe(np.empty(n, _vertex_dtype(colors)), "vertex")]).header
             with open(tmp, "wb") as out, open(body, "rb") as f:
                 out.write(header.encode("ascii") + b"\n")
                 shutil.copyfileobj(f, out, 1 << 20)
@@ -77,11 +76,14 @@ def write_ply_blocks(path, blocks, colors: bool = True) -> int:
     return n
 
 
+def _vertex_dtype(colored: bool):
+    return [("x", "<f4"), ("y", "<f4"), ("z", "<f4")] + ([("red", "u1"), ("green", "u1"), ("blue", "u1")] if colored else [])
+
+
 def _vertices(points, colors):
     """(N, 3) points and optional (N, 3) colours → the PLY's structured vertex array."""
     points = np.asarray(points, np.float32).reshape(-1, 3)
-    dtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")] + ([("red", "u1"), ("green", "u1"), ("blue", "u1")] if colors is not None else [])
-    vertex = np.empty(len(points), dtype=dtype)
+    vertex = np.empty(len(points), dtype=_vertex_dtype(colors is not None))
     vertex["x"], vertex["y"], vertex["z"] = points.T
     if colors is not None:
         colors = np.asarray(colors, np.uint8).reshape(-1, 3)

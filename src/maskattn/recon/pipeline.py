@@ -206,7 +206,7 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
 
 
 def fuse_streaming(outputs, sims, *, voxel: float | None = None, conf_quantile: float = 0.1, dynamic=None,
-                   progress=None, spill_dir=None, memory_voxels: int = 1 << 20):
+                   progress=None, spill_dir=None, memory_voxels: int = FUSION_VOXELS):
     """``maskattn.recon.fusion.fuse_chunks`` reading one chunk at a time (``outputs``: ``ChunkOutput``s or
     ``ChunkHandle``s; ``dynamic``: an array or a ``MaskSource``, read per chunk): the same points, voxels and
     colours. Returns the ``VoxelFusion`` (``result()``, ``blocks()``, ``len``). In memory one chunk plus
