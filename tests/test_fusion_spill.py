@@ -166,3 +166,31 @@ def test_an_unwritable_spill_folder_is_refused_before_any_point(tmp_path):
     blocker.write_text("not a folder")
     with pytest.raises(MaskAttnError, match="writable folder"):
         VoxelFusion(0.05, spill_dir=blocker / "sub")
+
+
+def test_only_runs_folders_whose_owner_is_gone_are_removed(tmp_path):
+    """A killed run's folder (its process gone, or no owner recorded) is removed before a new fusion; a live
+    fusion's — this process's — and another machine's stay. Twin: the live folder without its owner
+    record would be taken for a killed run's and removed."""
+    import socket
+    import subprocess
+    import sys
+
+    live = voxelruns.VoxelRuns(tmp_path)
+    live.write(np.array([1, 2]), np.ones((7, 2), np.int64))
+    dead_pid = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                              text=True).stdout.strip()
+    dead = tmp_path / ".fusion-runs-dead"
+    dead.mkdir()
+    (dead / "owner").write_text(f"{socket.gethostname()} {dead_pid}\n")
+    unowned = tmp_path / ".fusion-runs-unowned"
+    unowned.mkdir()
+    elsewhere = tmp_path / ".fusion-runs-elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "owner").write_text(f"not-{socket.gethostname()} {dead_pid}\n")
+    removed = voxelruns.VoxelRuns.remove_stale(tmp_path)
+    assert sorted(p.name for p in removed) == [".fusion-runs-dead", ".fusion-runs-unowned"]
+    assert live.dir.exists() and elsewhere.exists() and not dead.exists() and not unowned.exists()
+    assert [len(k) for parts in live.slabs(1 << 16) for k, _ in parts] == [2]  # still readable
+    (live.dir / "owner").unlink()  # the twin
+    assert voxelruns.VoxelRuns.remove_stale(tmp_path) == [live.dir] and not live.dir.exists()

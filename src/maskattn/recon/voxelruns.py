@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import socket
 import tempfile
 import weakref
 from pathlib import Path
@@ -32,6 +33,7 @@ from maskattn.errors import MaskAttnError
 __all__ = ["VoxelRuns"]
 
 _SAMPLE = 256  # every 256th key of a run is kept in memory, to cut the key range into slabs of equal size
+_OWNER = "owner"  # "<host> <pid>" of the process whose fusion the folder holds
 
 
 class VoxelRuns:
@@ -41,9 +43,9 @@ class VoxelRuns:
         folder = self.check_folder(folder)
         try:
             self.dir = Path(tempfile.mkdtemp(prefix=".fusion-runs-", dir=folder))
+            (self.dir / _OWNER).write_text(f"{socket.gethostname()} {os.getpid()}\n")
         except OSError as err:
-            raise MaskAttnError("a writable folder for the fused map's voxel runs", got=f"{folder}: {err}",
-                                fix="pass a spill folder on a disk with free space") from err
+            raise _unwritable(folder, err) from err
         self._cleanup = weakref.finalize(self, shutil.rmtree, str(self.dir), True)
         self._runs: list[tuple[Path, int]] = []
         self._samples: list[np.ndarray] = []
@@ -56,18 +58,18 @@ class VoxelRuns:
         try:
             folder.mkdir(parents=True, exist_ok=True)
         except OSError as err:
-            raise MaskAttnError("a writable folder for the fused map's voxel runs", got=f"{folder}: {err}",
-                                fix="pass a spill folder on a disk with free space") from err
+            raise _unwritable(folder, err) from err
         if not os.access(folder, os.W_OK | os.X_OK):
-            raise MaskAttnError("a writable folder for the fused map's voxel runs", got=f"{folder}: not writable",
-                                fix="pass a folder you can write to")
+            raise _unwritable(folder, "not writable")
         return folder
 
     @staticmethod
     def remove_stale(folder) -> list[Path]:
         """Remove the runs folders an interrupted fusion left in ``folder`` (a killed process cannot clean up);
-        call it before a new fusion into the same folder starts."""
-        stale = [p for p in Path(folder).glob(".fusion-runs-*") if p.is_dir() and not p.is_symlink()]
+        call it before a new fusion into the same folder starts. Only folders whose owner is known gone are
+        removed: written by a process of this machine that no longer runs, or with no owner recorded; a live
+        fusion's, or another machine's, stay."""
+        stale = [p for p in Path(folder).glob(".fusion-runs-*") if p.is_dir() and not p.is_symlink() and _orphaned(p)]
         for p in stale:
             shutil.rmtree(p, ignore_errors=True)
         return stale
@@ -113,17 +115,13 @@ class VoxelRuns:
             try:
                 keys = np.memmap(path, np.int64, "r", shape=(n,))
             except (OSError, ValueError) as err:
-                raise MaskAttnError("the fused map's voxel runs, kept until the fusion is read", got=f"{path}: {err}",
-                                    fix="read the fusion before its folder is cleaned (a new run into the same "
-                                        "folder removes an earlier run's leftovers)") from err
+                raise _gone(f"{path}: {err}") from err
             cuts.append(np.concatenate(([0], np.searchsorted(keys, edges), [n])))
             del keys
         try:
             files = [open(path, "rb") for path, _ in self._runs]
         except OSError as err:
-            raise MaskAttnError("the fused map's voxel runs, kept until the fusion is read", got=str(err),
-                                fix="read the fusion before its folder is cleaned (a new run into the same folder "
-                                    "removes an earlier run's leftovers)") from err
+            raise _gone(str(err)) from err
         try:
             for j in range(len(edges) + 1):
                 parts = []
@@ -148,3 +146,31 @@ class VoxelRuns:
         """Remove the runs' folder (also done when the object is collected, or at exit)."""
         self._cleanup()
         self._runs, self._samples = [], []
+
+
+def _unwritable(folder, why) -> MaskAttnError:
+    return MaskAttnError("a writable folder for the fused map's voxel runs", got=f"{folder}: {why}",
+                         fix="pass a spill folder you can write to, on a disk with free space")
+
+
+def _gone(why) -> MaskAttnError:
+    return MaskAttnError("the fused map's voxel runs, kept until the fusion is read", got=why,
+                         fix="read the fusion before its folder is removed")
+
+
+def _orphaned(folder: Path) -> bool:
+    """Whether the process that made this runs folder is known to be gone."""
+    try:
+        host, pid = (folder / _OWNER).read_text().split()
+        pid = int(pid)
+    except (OSError, ValueError):
+        return True  # no owner recorded: a folder this version did not make, or one cut short while made
+    if host != socket.gethostname():
+        return False  # another machine's (a shared disk): whether it runs cannot be told from here
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False  # alive, another user's
+    return False
