@@ -194,3 +194,13 @@ def test_only_runs_folders_whose_owner_is_gone_are_removed(tmp_path):
     assert [len(k) for parts in live.slabs(1 << 16) for k, _ in parts] == [2]  # still readable
     (live.dir / "owner").unlink()  # the twin
     assert voxelruns.VoxelRuns.remove_stale(tmp_path) == [live.dir] and not live.dir.exists()
+
+
+def test_a_block_without_colours_in_a_coloured_ply_is_refused_and_leaves_no_file(tmp_path):
+    """Twin: the same blocks, all coloured, are written."""
+    pts, cols = np.zeros((2, 3)), np.zeros((2, 3), np.uint8)
+    with pytest.raises(MaskAttnError, match="colours in every block"):
+        export.write_ply_blocks(tmp_path / "c.ply", [(pts, cols), (pts, None)])
+    assert list(tmp_path.iterdir()) == []
+    assert export.write_ply_blocks(tmp_path / "c.ply", [(pts, cols), (pts, cols)]) == 4
+    assert [p.name for p in tmp_path.iterdir()] == ["c.ply"]
