@@ -6,11 +6,14 @@ from whatever Conv2d the model holds (prediction heads have 1×1 stride-1 convol
 the model's own inputs carry the images (a (B, S, 3, H, W) tensor, (S, 3, H, W), or a list / dict
 of per-view tensors), each row the patch embedding receives is matched against the input frame the
 masks say it is: equal up to a per-channel affine map (the model may normalise). A model that
-reorders or subsamples its views is caught there, not mis-masked.
+reorders or subsamples its views is caught there, not mis-masked. The proof costs what a checksum
+does (``check_order``): the input tensor itself, or a fingerprint of each frame on a fixed strided
+grid; every pixel is compared only where fingerprints cannot tell the frames apart.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -42,15 +45,32 @@ def find_images(inputs, H: int, W: int, limit: int = 4) -> list[torch.Tensor]:
     return found
 
 
-def frames_of(found: list[torch.Tensor], B: int, S: int) -> torch.Tensor | None:
-    """The input frames as (B, S, 3, H, W) from what ``find_images`` found, or None if they do not add up."""
+class InputFrames:
+    """The frames a forward was given, as (B, S) views into the caller's tensors — nothing is copied or stacked.
+
+    ``tensor`` is the (B, S, 3, H, W) view when one tensor holds every frame (for the identity shortcut of
+    ``check_order``), else None; ``view(b, s)`` is one (3, H, W) frame either way.
+    """
+
+    def __init__(self, views: list[torch.Tensor], B: int, S: int, tensor: torch.Tensor | None = None):
+        self.views, self.B, self.S, self.tensor = views, B, S, tensor
+        self.version = tensor._version if tensor is not None else None  # written in place since: no shortcut
+
+    def view(self, b: int, s: int) -> torch.Tensor:
+        return self.views[s][b]
+
+
+def frames_of(found: list[torch.Tensor], B: int, S: int) -> InputFrames | None:
+    """The input frames from what ``find_images`` found (one tensor of B·S frames, or S per-view tensors of B),
+    or None if they do not add up."""
     if len(found) == 1:
         t = found[0]
         if t.numel() == B * S * t.shape[-3:].numel():
-            return t.reshape(B, S, *t.shape[-3:])
+            t5 = t.reshape(B, S, *t.shape[-3:])  # a view for every layout in which the frames are whole
+            return InputFrames([t5[:, s] for s in range(S)], B, S, t5)
         return None
     if len(found) == S and all(t.ndim == 4 and t.shape[0] == B for t in found):
-        return torch.stack(found, dim=1)
+        return InputFrames(list(found), B, S)
     return None
 
 
@@ -66,12 +86,86 @@ def same_frame(x: torch.Tensor, y: torch.Tensor, tol: float = 1e-3) -> bool:
     return bool((resid.norm(dim=1) <= tol * xc.norm(dim=1) + 1e-6).all())
 
 
-def check_order(consumed: torch.Tensor, frames: torch.Tensor, order: str, where: str) -> None:
-    """Raise ``LayoutError`` unless row r of ``consumed`` (B·S, 3, H, W) is the frame the batch ``order`` says."""
-    B, S = frames.shape[:2]
-    expected = frames.transpose(0, 1) if order == "sb" else frames
-    expected = expected.reshape(B * S, *frames.shape[2:])
-    bad = [r for r in range(B * S) if not same_frame(consumed[r], expected[r])]
+# ---- the order check at the cost of a checksum ------------------------------------------------------------
+# A frame's fingerprint: its pixels on a fixed strided grid of at most SAMPLE_SIDE × SAMPLE_SIDE positions
+# (per channel, centred and normalised: a per-channel affine map — the model's normalisation — leaves it alone).
+SAMPLE_SIDE = 16
+TOL = 1e-3
+
+
+def _grid(H: int, W: int) -> tuple[slice, slice]:
+    sy, sx = max(1, H // SAMPLE_SIDE), max(1, W // SAMPLE_SIDE)
+    return slice(sy // 2, None, sy), slice(sx // 2, None, sx)
+
+
+def _fingerprints(rows: list[torch.Tensor] | torch.Tensor, ys: slice, xs: slice) -> np.ndarray:
+    """(N, 3, k) float64 samples of N frames on the grid, centred per channel. The arithmetic is numpy's on
+    a few thousand numbers: single-threaded, so it costs the same on a loaded machine as on an idle one."""
+    if isinstance(rows, torch.Tensor):
+        sample = rows.detach()[:, :, ys, xs].flatten(2)
+    else:
+        sample = torch.stack([r.detach()[:, ys, xs].flatten(1) for r in rows])
+    a = sample.cpu().numpy().astype(np.float64)
+    return a - a.mean(-1, keepdims=True)
+
+
+def _affine_match(xc: np.ndarray, yc: np.ndarray, tol: float) -> np.ndarray:
+    """``same_frame``'s test, row by row, on centred samples (N, 3, k): bool (N,)."""
+    var = (yc * yc).sum(-1)
+    a = np.where(var > 0, (xc * yc).sum(-1) / np.maximum(var, 1e-300), 0.0)
+    resid = np.linalg.norm(xc - a[..., None] * yc, axis=-1)
+    return (resid <= tol * np.linalg.norm(xc, axis=-1) + 1e-6).all(-1)
+
+
+def _ambiguous(yc: np.ndarray, tol: float) -> bool:
+    """Whether two of the expected frames could pass for each other on their fingerprints (conservatively: any
+    pair within 2.5× the tolerance in every channel, or a channel constant on the grid). Then a match on the
+    fingerprints proves nothing about the order and the full check decides."""
+    norm = np.linalg.norm(yc, axis=-1)  # (N, 3)
+    if bool((norm <= 1e-12).any()):
+        return True
+    z = yc / norm[..., None]
+    corr = np.abs(np.einsum("ick,jck->cij", z, z))  # (3, N, N)
+    close = (corr >= (1 - (2.5 * tol) ** 2) ** 0.5).all(0)
+    np.fill_diagonal(close, False)
+    return bool(close.any())
+
+
+def _same_memory(consumed: torch.Tensor, frames: InputFrames, order: str) -> bool:
+    """Whether ``consumed`` *is* the input tensor, row r at the frame the order says (no pixel to compare)."""
+    t5 = frames.tensor
+    if t5 is None or t5._version != frames.version or consumed.ndim != 4 or consumed.dtype != t5.dtype or consumed.device != t5.device:
+        return False
+    if consumed.untyped_storage().data_ptr() != t5.untyped_storage().data_ptr() or consumed.stride()[1:] != t5.stride()[2:]:
+        return False
+    B, S = frames.B, frames.S
+    pairs = [(s, b) for s in range(S) for b in range(B)] if order == "sb" else [(b, s) for b in range(B) for s in range(S)]
+    base = consumed.storage_offset()
+    return all(t5.storage_offset() + b * t5.stride(0) + s * t5.stride(1) == base + r * consumed.stride(0)
+               for r, (b, s) in enumerate(pairs))
+
+
+def check_order(consumed: torch.Tensor, frames: InputFrames, order: str, where: str) -> None:
+    """Raise ``LayoutError`` unless row r of ``consumed`` (B·S, 3, H, W) is the frame the batch ``order`` says.
+
+    Cheapest proof first: ``consumed`` is the input tensor itself (same memory, rows where the order puts them);
+    else each row's fingerprint matches its frame's and no two frames share a fingerprint (every pixel of a row
+    is then compared only for rows that do not match, to confirm before refusing); else — duplicate or blank
+    frames, which fingerprints cannot tell apart — every row is compared in full.
+    """
+    B, S = frames.B, frames.S
+    pairs = [(s, b) for s in range(S) for b in range(B)] if order == "sb" else [(b, s) for b in range(B) for s in range(S)]
+    expected = [frames.view(b, s) for b, s in pairs]
+    with torch.no_grad():
+        if _same_memory(consumed, frames, order):
+            return
+        ys, xs = _grid(*consumed.shape[-2:])
+        xc, yc = _fingerprints(consumed, ys, xs), _fingerprints(expected, ys, xs)
+        if _ambiguous(yc, TOL):
+            bad = [r for r in range(B * S) if not same_frame(consumed[r], expected[r])]
+        else:
+            ok = _affine_match(xc, yc, TOL)
+            bad = [r for r in range(B * S) if not bool(ok[r]) and not same_frame(consumed[r], expected[r])]
     if not bad:
         return
     found = {}

@@ -1,0 +1,144 @@
+"""The view-order check at the cost of a checksum (issue 27): the proof that the patch embedding receives the
+model's images in the masks' order stays, but costs an identity test or a strided fingerprint per frame; every
+pixel is compared only where the fingerprints cannot decide (duplicate or blank frames) or to confirm a refusal.
+
+Each path has its twin: a swap the fingerprints see is refused; a swap of two frames that differ only off the
+fingerprint grid is refused too, because such frames make the fingerprints ambiguous and the full check runs.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from maskattn import mask_dynamic
+from maskattn.errors import LayoutError
+from maskattn.masking import images as order
+from maskattn.testing import TinyReconstructor
+
+P = 4
+
+
+class Permuting(nn.Module):
+    """A patch embedding fed the views in ``perm`` order (None: as given), through a copy (a normalisation)."""
+
+    def __init__(self, perm=None, copy=True):
+        super().__init__()
+        torch.manual_seed(0)
+        self.embed = nn.Conv2d(3, 8, P, P)
+        self.attn = nn.MultiheadAttention(8, 2, batch_first=True)
+        self.perm, self.copy = perm, copy
+
+    def forward(self, images):  # (1, S, 3, H, W)
+        x = images[:, self.perm] if self.perm is not None else images
+        x = x.flatten(0, 1)
+        if self.copy:
+            x = (x - 0.5) / 0.25  # a per-channel affine map: the order check must see through it
+        t = self.embed(x).flatten(2).transpose(1, 2).reshape(1, -1, 8)
+        return self.attn(t, t, t, need_weights=False)[0]
+
+
+def _frames(S=4, H=8 * P, W=8 * P, seed=0):
+    return torch.rand(1, S, 3, H, W, generator=torch.Generator().manual_seed(seed))
+
+
+def _masks(S, H=8 * P, W=8 * P):
+    m = torch.zeros(1, S, H, W, dtype=torch.bool)
+    m[:, :, :P, :P] = True
+    return m
+
+
+@pytest.fixture
+def full_checks(monkeypatch):
+    """Counts the per-pixel comparisons the order check makes."""
+    calls = []
+    original = order.same_frame
+
+    def counting(x, y, tol=1e-3):
+        calls.append(1)
+        return original(x, y, tol)
+
+    monkeypatch.setattr(order, "same_frame", counting)
+    return calls
+
+
+def _run(model, images, masks):
+    with torch.no_grad(), mask_dynamic(model, masks) as session:
+        model(images)
+    return session
+
+
+def test_distinct_frames_are_checked_by_fingerprint_only(full_checks):
+    images = _frames()
+    session = _run(Permuting(), images, _masks(4))
+    assert session.view_order.startswith("checked") and full_checks == []
+
+
+def test_the_input_tensor_itself_needs_no_pixel_comparison(full_checks):
+    model = TinyReconstructor(patch_size=P, dim=16, heads=2)
+    session = _run(model, _frames(S=3), _masks(3))
+    assert session.view_order.startswith("checked") and full_checks == []
+
+
+def test_a_swap_the_fingerprints_see_is_refused():
+    images = _frames()
+    with pytest.raises(LayoutError, match="row 1 holds input frame 2, row 2 holds input frame 1"):
+        _run(Permuting(perm=[0, 2, 1, 3]), images, _masks(4))
+    _run(Permuting(perm=[0, 1, 2, 3]), images, _masks(4))  # twin: the identity permutation passes
+
+
+def test_duplicate_frames_take_the_exact_path(full_checks):
+    images = _frames()
+    images[:, 1] = images[:, 0]
+    _run(Permuting(), images, _masks(4))
+    assert len(full_checks) == 4  # every row compared in full: the fingerprints cannot tell frames 0 and 1 apart
+    with pytest.raises(LayoutError, match="reorders"):  # and a swap of two distinct frames is still refused
+        _run(Permuting(perm=[0, 1, 3, 2]), images, _masks(4))
+
+
+def test_frames_differing_off_the_fingerprint_grid_are_told_apart_in_full():
+    """Frames 1 and 2 differ in one pixel that no fingerprint samples: the fingerprints call them ambiguous,
+    so the swap is found by the full comparison (the twin: without the swap, the run passes)."""
+    images = _frames(S=3, H=32 * P, W=32 * P)
+    ys, xs = order._grid(*images.shape[-2:])
+    assert (0 - ys.start) % ys.step != 0  # row 0 is off the grid
+    images[:, 2] = images[:, 1]
+    images[:, 2, :, 0, 0] += 0.5
+    assert order._ambiguous(order._fingerprints(list(images[0]), ys, xs), order.TOL)
+    with pytest.raises(LayoutError, match="row 1 holds input frame 2"):
+        _run(Permuting(perm=[0, 2, 1]), images, _masks(3, 32 * P, 32 * P))
+    _run(Permuting(), images, _masks(3, 32 * P, 32 * P))
+
+
+def test_an_altered_frame_is_refused():
+    class Flipping(Permuting):
+        def forward(self, images):
+            return super().forward(images.flip(-1))
+
+    with pytest.raises(LayoutError, match="no input frame"):
+        _run(Flipping(), _frames(), _masks(4))
+
+
+def test_a_channels_last_input_gets_the_same_verdicts():
+    images = _frames()
+    cl = images.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
+    assert not cl.is_contiguous()
+    _run(Permuting(copy=False), cl, _masks(4))
+    with pytest.raises(LayoutError, match="reorders"):
+        _run(Permuting(perm=[1, 0, 2, 3], copy=False), cl, _masks(4))
+
+
+def test_per_view_inputs_are_not_stacked(full_checks):
+    """A list of per-view tensors (MapAnything's views) is checked without stacking the frames."""
+    class Views(Permuting):
+        def forward(self, views):
+            return super().forward(torch.stack(views, dim=1))
+
+    images = _frames()
+    views = [images[:, s] for s in range(4)]
+    found = order.frames_of(order.find_images(views, *images.shape[-2:]), 1, 4)
+    assert found.tensor is None and all(v.data_ptr() == w.data_ptr() for v, w in zip(found.views, views))
+    with torch.no_grad(), mask_dynamic(model := Views(), _masks(4)) as session:
+        model(views)
+    assert session.view_order.startswith("checked") and full_checks == []
