@@ -2,7 +2,11 @@
 
 It runs the model masked on ``inputs`` and on copies in which every masked pixel is replaced by
 strong noise (``seeds`` of them), and — as the twin that shows each check can fail — the same pair
-without the block. Per output tensor (walking dicts, lists, tuples) it reports whether it stayed
+without the block. The copies are like the originals in everything but the masked pixels: shape,
+dtype, device, strides, storage offset and alignment (a kernel may round differently for another
+memory layout, and that is not masking's doing). Before any comparison it runs the masked model
+twice on the same inputs: a model that is not bit-reproducible with itself on this machine is
+reported as such (``deterministic``, with the first module whose outputs part), not as "moved". Per output tensor (walking dicts, lists, tuples) it reports whether it stayed
 bit-identical, the largest absolute difference and how many elements changed; for per-pixel
 outputs (trailing (H, W) or (H, W, C) at the masks' resolution) only the pixels of static tokens
 must stay, and it says how far (in patches) from any dynamic token changes still reach. It also
@@ -66,6 +70,8 @@ class VerifyReport:
     token_mismatches: list[str]
     summary: str
     notes: list[str] = field(default_factory=list)
+    deterministic: bool = True
+    nondeterministic_at: str | None = None
 
     @property
     def attention_exact(self) -> bool:
@@ -77,7 +83,8 @@ class VerifyReport:
 
     @property
     def exact(self) -> bool:
-        return self.attention_exact and self.tokens_exact and all(o.identical for o in self.outputs)
+        return (self.deterministic and self.attention_exact and self.tokens_exact
+                and all(o.identical for o in self.outputs))
 
     def not_exact(self) -> list[str]:
         """Names of the outputs that moved where they must not."""
@@ -85,7 +92,11 @@ class VerifyReport:
 
     def __str__(self) -> str:
         width = max([6] + [len(o.name) for o in self.outputs])
-        lines = [f"attention: largest weight on a masked key {self.max_masked_weight}; "
+        lines = [] if self.deterministic else [
+            "NOT DETERMINISTIC on this machine: two masked runs on the same inputs differ"
+            + (f" (first at {self.nondeterministic_at})" if self.nondeterministic_at else "")
+            + "; the comparisons below cannot tell masking from the model's own noise"]
+        lines += [f"attention: largest weight on a masked key {self.max_masked_weight}; "
                  f"{'every attention module covered' if self.covered else 'NOT covered: ' + ', '.join(self.uncovered)}",
                  "attention outputs at static / special tokens: " + (
                      "bit-identical" if self.tokens_exact else "MOVED in " + ", ".join(self.token_mismatches)),
@@ -130,10 +141,13 @@ def verify(model: torch.nn.Module, inputs, masks, *, call=None, seeds: int = 2, 
             hooks = _capture_sites(session, site_outputs)
             try:
                 base = run(model, inputs)
+                again = run(model, inputs)  # the same inputs: what a model that is not bit-reproducible moves
                 masked = [run(model, p) for p in perturbed]
             finally:
                 for h in hooks:
                     h.remove()
+            deterministic = _same_outputs(base, again) and _sites_reproduce(site_outputs, runs=seeds + 2)
+            parted_at = None if deterministic else _first_parting(model, lambda: run(model, inputs))
         plain_base = run(model, inputs)
         plain = [run(model, p) for p in perturbed]
     P, grid = session.patch_size, session.grid
@@ -146,13 +160,14 @@ def verify(model: torch.nn.Module, inputs, masks, *, call=None, seeds: int = 2, 
         others = [_flatten(m).get(name) for m in masked]
         twins = [_flatten(p).get(name) for p in plain]
         checks.append(_check(name, ref, others, flat_plain_base.get(name), twins, dyn_tokens, P, H, W))
-    mismatches = _token_mismatches(site_outputs, seeds)
+    mismatches = _token_mismatches(site_outputs, seeds, runs=seeds + 2, skip=1)
     idle = [s.name for s in session.sites if session.stats[s.name].calls == 0]
     notes = [f"view order {session.view_order}; patch size {session.patch_size} ({session.patch_source})"]
     if idle:
         notes.append(f"never ran on these inputs (nothing to mask): {', '.join(idle)}")
     # Every attention module that ran was masked or passed through with no patch keys (else the block raised).
-    return VerifyReport(checks, session.max_masked_weight(), True, [], mismatches, session.summary(), notes)
+    return VerifyReport(checks, session.max_masked_weight(), True, [], mismatches, session.summary(), notes,
+                        deterministic, parted_at)
 
 
 def _perturb(inputs, found, pix4, seed, noise):
@@ -172,7 +187,7 @@ def _perturb(inputs, found, pix4, seed, noise):
         if isinstance(x, torch.Tensor) and id(x) in ids:
             m = mask_for(x, ids[id(x)]).to(x.device)
             n = (torch.rand(x.shape, generator=g) * 2 * noise - noise).to(x.device, x.dtype)
-            return torch.where(m, n, x)
+            return laid_out_like(x, torch.where(m, n, x))
         if isinstance(x, list):
             return [walk(y) for y in x]
         if isinstance(x, tuple):
@@ -182,6 +197,75 @@ def _perturb(inputs, found, pix4, seed, noise):
         return x
 
     return walk(inputs)
+
+
+def laid_out_like(x: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """``values`` (x's shape) in memory laid out exactly as ``x``: dtype, device, strides and the data pointer's
+    alignment (mod 64 bytes) — so a kernel that picks its path by layout picks the same one for both.
+
+        >>> x = torch.rand(2, 3, 8, 8).contiguous(memory_format=torch.channels_last)
+        >>> y = laid_out_like(x, torch.zeros(2, 3, 8, 8))
+        >>> y.stride() == x.stride() and y.data_ptr() % 64 == x.data_ptr() % 64
+        True
+    """
+    if values.shape != x.shape:
+        raise MaskAttnError(f"values of the tensor's shape {tuple(x.shape)}", got=f"{tuple(values.shape)}")
+    shares = torch._debug_has_internal_overlap(x) == 1 or any(st == 0 and n > 1 for n, st in zip(x.shape, x.stride()))
+    if shares:
+        raise MaskAttnError(
+            "image tensors whose frames each own their pixels", got=f"a tensor whose elements share memory (strides "
+            f"{x.stride()}, e.g. an expand()): a masked pixel cannot be changed in one frame alone",
+            fix="pass images.clone() (and the same to the model you certify for)")
+    size = x.element_size()
+    span = 1 + sum((n - 1) * st for n, st in zip(x.shape, x.stride()) if n > 0) if x.numel() else 0
+    pad = max(1, 64 // size)
+    buf = torch.empty(x.storage_offset() + span + pad, dtype=x.dtype, device=x.device)
+    want = x.data_ptr() % 64
+    shift = next((k for k in range(pad) if (buf.data_ptr() + (k + x.storage_offset()) * size) % 64 == want), 0)
+    out = buf.as_strided(x.shape, x.stride(), shift + x.storage_offset())
+    out.copy_(values)
+    return out
+
+
+def _same_outputs(a, b) -> bool:
+    fa, fb = _flatten(a), _flatten(b)
+    return fa.keys() == fb.keys() and all(
+        not isinstance(t, torch.Tensor) or (isinstance(fb[k], torch.Tensor) and t.shape == fb[k].shape
+                                            and torch.equal(t, fb[k]))
+        for k, t in fa.items())
+
+
+def _first_parting(model: torch.nn.Module, forward) -> str | None:
+    """The first module (in the order their outputs are made) whose output differs between two runs of
+    ``forward`` on the same inputs, as ``name (call k)``; None if the two runs now agree."""
+    import hashlib
+
+    def record(store):
+        def post(module, args, output, name=None):
+            digest = hashlib.blake2b(digest_size=16)
+            for t in _flatten(output).values():
+                if isinstance(t, torch.Tensor):
+                    digest.update(t.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes())
+            store.append((names[id(module)], digest.digest()))
+        return post
+
+    names = {id(m): n or type(model).__name__ for n, m in model.named_modules()}
+    runs = []
+    for _ in range(2):
+        store = []
+        hooks = [m.register_forward_hook(record(store)) for m in model.modules()]
+        try:
+            forward()
+        finally:
+            for h in hooks:
+                h.remove()
+        runs.append(store)
+    counts: dict = {}
+    for (name, da), (_, db) in zip(*runs):
+        counts[name] = counts.get(name, 0) + 1
+        if da != db:
+            return f"{name} (call {counts[name]})"
+    return None
 
 
 def _flatten(x, prefix="") -> dict:
@@ -295,18 +379,30 @@ def _capture_sites(session, store):
     return hooks
 
 
-def _token_mismatches(site_outputs, seeds) -> list[str]:
-    """Attention modules whose outputs moved at static / special query tokens between the runs."""
+def _sites_reproduce(site_outputs, runs) -> bool:
+    """Whether every attention module's outputs of the second run equal the first's, at every token."""
+    for outs in site_outputs.values():
+        if len(outs) % runs:
+            continue
+        per_run = len(outs) // runs
+        if not all(a.shape == b.shape and torch.equal(a, b) for (a, _), (b, _) in zip(outs[:per_run], outs[per_run:2 * per_run])):
+            return False
+    return True
+
+
+def _token_mismatches(site_outputs, compared, runs, skip=0) -> list[str]:
+    """Attention modules whose outputs moved at static / special query tokens between the first run and the
+    ``compared`` runs after the ``skip`` that follow it (of ``runs`` recorded)."""
     bad = []
     for name, outs in site_outputs.items():
-        if len(outs) % (seeds + 1):
+        if len(outs) % runs:
             continue
-        per_run = len(outs) // (seeds + 1)
+        per_run = len(outs) // runs
         for j in range(per_run):
             ref, static = outs[j]
             if static is None:
                 continue
-            for r in range(1, seeds + 1):
+            for r in range(1 + skip, 1 + skip + compared):
                 other = outs[r * per_run + j][0]
                 if other.shape != ref.shape or not torch.equal(ref[static], other[static]):
                     bad.append(name)
