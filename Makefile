@@ -30,8 +30,11 @@ $(STAMP): pyproject.toml Makefile
 demo: $(STAMP)
 	$(PY) examples/demo.py
 
+# The suite, then its bit-identity tests again under other kernels (one thread, channels-last images): a test that
+# passes only because two kernels agree on this CPU fails here too, on any machine (tests/conftest.py).
 test: $(STAMP)
 	$(PY) -m pytest src tests
+	MASKATTN_TEST_THREADS=1 MASKATTN_TEST_LAYOUT=channels_last $(PY) -m pytest tests -m exactness -p no:cacheprovider
 
 bench: $(STAMP)
 	$(PY) benchmarks/run_all.py

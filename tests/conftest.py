@@ -1,8 +1,17 @@
-"""Shared helpers: deterministic hypothesis settings, mask drawing, perturbation of masked pixels."""
+"""Shared helpers: deterministic hypothesis settings, mask drawing, perturbation of masked pixels, and the
+kernel conditions a run is under.
+
+``make test`` runs the suite twice: as it is, then the exactness tests (``-m exactness``) again with
+``MASKATTN_TEST_THREADS=1`` and ``MASKATTN_TEST_LAYOUT=channels_last`` — torch on one thread, and every image a
+test hands a model through ``as_test_layout`` laid out channels-last per frame. A bit-identity test that holds
+only because two different kernels happen to agree on this CPU (another layout, another thread count on one
+side) fails there on any machine.
+"""
 
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 
 import numpy as np
 import torch
@@ -13,6 +22,26 @@ settings.register_profile("ci", max_examples=50, deadline=None, derandomize=True
                           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 settings.register_profile("dev", max_examples=200, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+LAYOUT = os.environ.get("MASKATTN_TEST_LAYOUT", "contiguous")
+if LAYOUT not in ("contiguous", "channels_last"):
+    raise ValueError(f"MASKATTN_TEST_LAYOUT in ('contiguous', 'channels_last'); got {LAYOUT!r}")
+if os.environ.get("MASKATTN_TEST_THREADS"):
+    torch.set_num_threads(int(os.environ["MASKATTN_TEST_THREADS"]))
+
+
+def as_test_layout(x):
+    """Images (any tensor whose third-last dim is 3, inside lists / tuples / dicts too) in this run's layout:
+    unchanged, or channels-last per frame (the strides a permuted H×W×3 decode gives)."""
+    if LAYOUT == "contiguous":
+        return x
+    if isinstance(x, torch.Tensor):
+        return x.movedim(-3, -1).contiguous().movedim(-1, -3) if x.ndim >= 4 and x.shape[-3] == 3 else x
+    if isinstance(x, (list, tuple)):
+        return type(x)(as_test_layout(y) for y in x)
+    if isinstance(x, dict):
+        return {k: as_test_layout(v) for k, v in x.items()}
+    return x
 
 
 def random_masks(rng: np.random.Generator, B: int, S: int, H: int, W: int, density: float) -> torch.Tensor:
@@ -30,10 +59,24 @@ def random_masks(rng: np.random.Generator, B: int, S: int, H: int, W: int, densi
 
 
 def perturb(images: torch.Tensor, masks: torch.Tensor, seed: int) -> torch.Tensor:
-    """Replace every masked pixel of images (B, S, 3, H, W) with other finite values."""
+    """Replace every masked pixel of images (B, S, 3, H, W) with other finite values, in the images' own layout
+    (a contiguous copy of a channels-last input would be compared through another kernel)."""
+    from maskattn.verification import laid_out_like
+
     g = torch.Generator().manual_seed(seed)
     noise = torch.rand(images.shape, generator=g) * 10 - 5  # far outside [0, 1] on purpose
-    return torch.where(masks.unsqueeze(2), noise, images)
+    return laid_out_like(images, torch.where(masks.unsqueeze(2), noise, images))
+
+
+@contextmanager
+def torch_threads(n: int):
+    """torch's intra-op threads at ``n`` inside the block (to compare with a Ray task, which runs with its CPUs)."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 def token_grid(masks: torch.Tensor, P: int) -> torch.Tensor:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 import torch.nn.functional as F
 from hypothesis import given
@@ -11,7 +12,9 @@ from hypothesis import strategies as st
 from maskattn import TokenLayout, mask_dynamic
 from maskattn.masking import backends
 from maskattn.testing import TinyReconstructor
-from tests.conftest import perturb, random_masks, token_grid
+from tests.conftest import as_test_layout, perturb, random_masks, token_grid
+
+pytestmark = pytest.mark.exactness  # rerun by `make test` on one thread with channels-last inputs
 
 P = 8
 
@@ -22,7 +25,7 @@ def test_compact_equals_bias_on_the_stand_in(B, S, h, w, suffix, cross, seed):
     rng = np.random.default_rng(seed)
     model = TinyReconstructor(patch_size=P, dim=32, heads=2, special="suffix" if suffix else "prefix",
                               global_tokens=1, cross_attention=cross, seed=seed % 5)
-    images = torch.from_numpy(rng.random((B, S, 3, h * P, w * P), dtype=np.float32))
+    images = as_test_layout(torch.from_numpy(rng.random((B, S, 3, h * P, w * P), dtype=np.float32)))
     masks = random_masks(rng, B, S, h * P, w * P, 0.4)
     with torch.no_grad():
         with mask_dynamic(model, masks, backend="bias") as sb:
@@ -38,7 +41,7 @@ def test_compact_equals_bias_on_the_stand_in(B, S, h, w, suffix, cross, seed):
 def test_compact_keeps_static_outputs_bit_identical():
     rng = np.random.default_rng(3)
     model = TinyReconstructor(patch_size=P, dim=32, heads=2, global_tokens=1)
-    images = torch.from_numpy(rng.random((2, 3, 3, 4 * P, 4 * P), dtype=np.float32))
+    images = as_test_layout(torch.from_numpy(rng.random((2, 3, 3, 4 * P, 4 * P), dtype=np.float32)))
     masks = random_masks(rng, 2, 3, 4 * P, 4 * P, 0.5)
     masks[:, :, :P, :P] = True
     tok = token_grid(masks, P)

@@ -15,6 +15,8 @@ from maskattn import MaskAttnError
 from maskattn.testing import families
 from maskattn.testing.families import FAMILIES, availability, build
 
+pytestmark = pytest.mark.exactness  # rerun by `make test` on one thread with channels-last inputs
+
 AVAILABLE = availability()
 _BUILT: dict = {}  # seed-0 builds made by the first test, reused by the seed test
 

@@ -15,6 +15,9 @@ import torch
 from maskattn import mask_dynamic, verify
 from maskattn.errors import LayoutError
 from maskattn.testing.families import FAMILIES, availability, build
+from tests.conftest import as_test_layout  # noqa: E402
+
+pytestmark = pytest.mark.exactness  # rerun by `make test` on one thread with channels-last inputs
 
 AVAILABLE = availability()
 H, W = 56, 70
@@ -40,7 +43,7 @@ def family(request):
 
 def test_plain_block_is_exact_in_attention_and_tokens(family):
     S = 3  # three views: DA3 reorders its views from three on
-    images = family.example(frames=S, height=H, width=W)
+    images = as_test_layout(family.example(frames=S, height=H, width=W))
     report = verify(family.model, images, _masks(S), call=family.run, seeds=1)
     assert report.attention_exact and report.max_masked_weight == 0.0, str(report)
     assert report.tokens_exact, str(report)
@@ -51,7 +54,7 @@ def test_plain_block_is_exact_in_attention_and_tokens(family):
 
 
 def test_plain_block_refuses_masks_at_another_resolution(family):
-    images = family.example(frames=2, height=H, width=W)
+    images = as_test_layout(family.example(frames=2, height=H, width=W))
     with pytest.raises(LayoutError, match="resolution"):
         with torch.no_grad(), mask_dynamic(family.model, torch.zeros(1, 2, H - 14, W, dtype=torch.bool)):
             family.run(family.model, images)
@@ -63,7 +66,7 @@ def test_da3_without_following_its_reordering_is_refused_not_mis_masked():
     from maskattn.masking.adapters import da3
 
     fam = build("da3", seed=0)
-    images = fam.example(frames=3, height=H, width=W)
+    images = as_test_layout(fam.example(frames=3, height=H, width=W))
     original = da3.plan
 
     def without_scope(model):

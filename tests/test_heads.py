@@ -13,14 +13,16 @@ from hypothesis import strategies as st
 from maskattn import MaskAttnError, mask_dynamic, verify
 from maskattn.testing import TinyReconstructor
 from maskattn.testing.families import availability, build
-from tests.conftest import random_masks
+from tests.conftest import as_test_layout, random_masks
+
+pytestmark = pytest.mark.exactness  # rerun by `make test` on one thread with channels-last inputs
 
 P = 8
 
 
 def _case(seed, S=3, h=3, w=4):
     rng = np.random.default_rng(seed)
-    images = torch.from_numpy(rng.random((1, S, 3, h * P, w * P), dtype=np.float32))
+    images = as_test_layout(torch.from_numpy(rng.random((1, S, 3, h * P, w * P), dtype=np.float32)))
     masks = random_masks(rng, 1, S, h * P, w * P, 0.3)
     masks[0, 0, :P, :P] = True
     masks[0, :, -P:, -P:] = False  # a static patch in every frame
@@ -103,7 +105,7 @@ def test_heads_true_on_real_families(name, exact):
         pytest.skip(AVAILABLE[name])
     fam = build(name, seed=0)
     H, W, S = 56, 70, 3
-    images = fam.example(frames=S, height=H, width=W)
+    images = as_test_layout(fam.example(frames=S, height=H, width=W))
     masks = torch.zeros(1, S, H, W, dtype=torch.bool)
     masks[0, 0, :14, :28] = True
     with_heads = verify(fam.model, images, masks, call=fam.run, seeds=1, heads=True)

@@ -24,6 +24,9 @@ from torch import nn
 from maskattn import MaskAttnError, TokenLayout, verify
 from maskattn.masking import provenance
 from maskattn.testing.families import availability, build
+from tests.conftest import as_test_layout  # noqa: E402
+
+pytestmark = pytest.mark.exactness  # rerun by `make test` on one thread with channels-last inputs
 
 P, C = 8, 16
 
@@ -94,7 +97,7 @@ class ViewMajor(nn.Module):
 
 def _case(seed, B, V=3, h=3, w=4):
     rng = np.random.default_rng(seed)
-    images = torch.from_numpy(rng.random((B, V, 3, h * P, w * P), dtype=np.float32))
+    images = as_test_layout(torch.from_numpy(rng.random((B, V, 3, h * P, w * P), dtype=np.float32)))
     tokens = rng.random((B, V, h, w)) < 0.3
     tokens[:, :, -1, -1] = False  # a static patch in every frame
     tokens[B - 1, 0, 0, 0] = True  # and a dynamic one in the last batch element's first view only
@@ -157,7 +160,7 @@ PIXELS = ("ray_directions", "depth_along_ray", "conf", "pts3d_cam")
 def _mapanything_case(B):
     H, W, S = 28, 42, 3
     g = torch.Generator().manual_seed(B)
-    images = torch.rand(B, S, 3, H, W, generator=g)
+    images = as_test_layout(torch.rand(B, S, 3, H, W, generator=g))
     masks = torch.zeros(B, S, H, W, dtype=torch.bool)
     masks[B - 1, 0, :14, :14] = True
     masks[0, 2, 14:, 14:28] = True

@@ -25,8 +25,10 @@ from maskattn import MaskAttnError, TokenLayout, mask_dynamic
 from maskattn.errors import LayoutError, UnmaskableAttentionError
 from maskattn.masking import state
 from maskattn.testing import TinyReconstructor
-from tests.conftest import (WeightSpy, mode_stack_empty, no_hooks_left, oracle_key_mask, perturb, random_masks,
+from tests.conftest import (WeightSpy, as_test_layout, mode_stack_empty, no_hooks_left, oracle_key_mask, perturb, random_masks,
                             token_grid)
+
+pytestmark = pytest.mark.exactness  # rerun by `make test` on one thread with channels-last inputs
 
 P = 8
 configs = st.fixed_dictionaries({
@@ -61,7 +63,7 @@ def _case(cfg, shape, seed, density=0.3):
     B, S, h, w = shape
     rng = np.random.default_rng(seed)
     model = build(cfg)
-    images = torch.from_numpy(rng.random((B, S, 3, h * P, w * P), dtype=np.float32))
+    images = as_test_layout(torch.from_numpy(rng.random((B, S, 3, h * P, w * P), dtype=np.float32)))
     masks = random_masks(rng, B, S, h * P, w * P, density)
     return model, images, masks
 

@@ -23,7 +23,9 @@ from torch import nn
 from maskattn import MaskAttnError, TokenLayout, mask_dynamic, verify
 from maskattn.errors import LayoutError
 from maskattn.testing import TinyReconstructor
-from tests.conftest import WeightSpy, no_hooks_left, oracle_key_mask, perturb, random_masks, token_grid
+from tests.conftest import as_test_layout, WeightSpy, no_hooks_left, oracle_key_mask, perturb, random_masks, token_grid
+
+pytestmark = pytest.mark.exactness  # rerun by `make test` on one thread with channels-last inputs
 
 P = 8
 
@@ -102,7 +104,7 @@ class ViT(nn.Module):
 
 def _case(S=3, h=3, w=3, seed=0):
     rng = np.random.default_rng(seed)
-    images = torch.from_numpy(rng.random((1, S, 3, h * P, w * P), dtype=np.float32))
+    images = as_test_layout(torch.from_numpy(rng.random((1, S, 3, h * P, w * P), dtype=np.float32)))
     masks = random_masks(rng, 1, S, h * P, w * P, 0.4)
     masks[0, 0, :P, :P] = True
     masks[0, -1, -P:, -P:] = False

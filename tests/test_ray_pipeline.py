@@ -20,6 +20,7 @@ from maskattn.prior.io import write_prior_pngs
 from maskattn.recon.pipeline import run_pipeline
 from maskattn.testing import SimulatedReconstructor, StandinReconstructor, synthetic_sequence
 from maskattn.testing.synthetic_io import write_synthetic
+from tests.conftest import torch_threads
 
 ray = pytest.importorskip("ray", reason="the Ray executor needs pip install 'maskattn[ray]'")
 
@@ -78,9 +79,13 @@ def test_twin_a_different_run_is_told_apart(seq, executor, tmp_path):
     assert any("tensors" in d for d in differences(tmp_path / "a", tmp_path / "b"))
 
 
+@pytest.mark.exactness
 def test_network_run_is_the_sequential_run(seq, executor, tmp_path):
-    """The stand-in network (torch inside the worker, its weights sent once) under the gating variant."""
-    _run(StandinReconstructor(), seq, tmp_path / "seq", stitch_method="centers")
+    """The stand-in network (torch inside the worker, its weights sent once) under the gating variant. A Ray task
+    runs torch on the CPUs it holds, so the sequential run is made on as many threads: the same kernels on both
+    sides (with another thread count a reduction may be split otherwise, and the last bits differ on some CPUs)."""
+    with torch_threads(int(executor.cpus_per_task)):
+        _run(StandinReconstructor(), seq, tmp_path / "seq", stitch_method="centers")
     _run(StandinReconstructor(), seq, tmp_path / "ray", executor, stitch_method="centers")
     assert differences(tmp_path / "seq", tmp_path / "ray") == []
 

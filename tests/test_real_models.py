@@ -17,8 +17,10 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from maskattn import mask_dynamic
-from tests.conftest import (WeightSpy, masked_twin_runs, no_hooks_left, oracle_key_mask, perturb, random_masks,
+from tests.conftest import (as_test_layout, WeightSpy, masked_twin_runs, no_hooks_left, oracle_key_mask, perturb, random_masks,
                             token_grid)
+
+pytestmark = pytest.mark.exactness  # rerun by `make test` on one thread with channels-last inputs
 
 timm = pytest.importorskip("timm", reason="timm (needs torchvision) is not installed")
 transformers = pytest.importorskip("transformers", reason="transformers is not installed")
@@ -28,7 +30,7 @@ P = 14
 
 def _frames_case(S: int, h: int, w: int, seed: int):
     rng = np.random.default_rng(seed)
-    images = torch.from_numpy(rng.random((1, S, 3, h * P, w * P), dtype=np.float32))
+    images = as_test_layout(torch.from_numpy(rng.random((1, S, 3, h * P, w * P), dtype=np.float32)))
     masks = random_masks(rng, 1, S, h * P, w * P, 0.4)
     masks[0, 0, :P, :P] = True  # at least one dynamic patch
     masks[0, -1, -P:, -P:] = False  # at least one static patch

@@ -14,6 +14,8 @@ from maskattn import MaskAttnError
 from maskattn.tokens import CenterCrop, Pad, Resize, as_bool_masks, blackout, pixel_to_token, replay
 from tests.conftest import token_grid
 
+pytestmark = pytest.mark.exactness  # rerun by `make test` on one thread with channels-last inputs
+
 
 @given(st.integers(1, 4), st.integers(1, 4), st.sampled_from([1, 2, 7, 14]), st.integers(0, 2**31 - 1))
 def test_pixel_to_token_is_any_pixel_of_the_patch(h, w, P, seed):

@@ -17,8 +17,10 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import (WeightSpy, masked_twin_runs, no_hooks_left, oracle_key_mask, perturb, random_masks,
+from tests.conftest import (as_test_layout, WeightSpy, masked_twin_runs, no_hooks_left, oracle_key_mask, perturb, random_masks,
                             token_grid)
+
+pytestmark = pytest.mark.exactness  # rerun by `make test` on one thread with channels-last inputs
 
 pytest.importorskip("uniception.models.encoders.dinov2", reason="uniception is not installed")
 pytest.importorskip("dinov2.models.vision_transformer", reason="the dinov2 package (PyPI) is not installed")
@@ -65,7 +67,7 @@ def test_uniception_dinov2_encoder(encoder):
 
     P, S, h, w = 14, 3, 3, 4
     rng = np.random.default_rng(0)
-    images = torch.from_numpy(rng.random((1, S, 3, h * P, w * P), dtype=np.float32))
+    images = as_test_layout(torch.from_numpy(rng.random((1, S, 3, h * P, w * P), dtype=np.float32)))
     masks = random_masks(rng, 1, S, h * P, w * P, 0.4)
     masks[0, 0, :P, :P] = True
     masks[0, -1, -P:, -P:] = False
@@ -124,7 +126,7 @@ def test_mapanything_adapter_on_mapanything_wiring(encoder):
     model = MiniMapAnything(encoder, info).eval()
     P, B, V, h, w = 14, 2, 3, 3, 3
     rng = np.random.default_rng(2)
-    images = torch.from_numpy(rng.random((B, V, 3, h * P, w * P), dtype=np.float32))
+    images = as_test_layout(torch.from_numpy(rng.random((B, V, 3, h * P, w * P), dtype=np.float32)))
     masks = random_masks(rng, B, V, h * P, w * P, 0.4)
     masks[:, 0, :P, :P] = True
     masks[:, -1, -P:, -P:] = False

@@ -19,6 +19,8 @@ from maskattn.errors import MaskAttnError
 from maskattn.testing import TinyReconstructor
 from maskattn import verification
 
+pytestmark = pytest.mark.exactness  # rerun by `make test` on one thread with channels-last inputs
+
 P = 4
 
 
@@ -113,3 +115,16 @@ def test_twin_the_same_model_without_its_counter_is_deterministic_and_exact():
     images = torch.rand(1, 2, 3, 4 * P, 4 * P)
     report = verify(Unrepeatable(on=False), images, _masks(2, 4 * P, 4 * P), seeds=1)
     assert report.deterministic and report.nondeterministic_at is None and report.exact, str(report)
+
+
+def test_the_ci_layout_reaches_the_models_and_survives_perturbation():
+    """What `make test`'s second pass relies on: with MASKATTN_TEST_LAYOUT=channels_last, as_test_layout makes
+    images channels-last per frame and perturb keeps them so (in the default pass both stay contiguous)."""
+    from tests.conftest import LAYOUT, as_test_layout, perturb
+
+    images = as_test_layout(torch.rand(1, 2, 3, 8, 8))
+    masks = _masks(2, 8, 8)
+    other = perturb(images, masks, 0)
+    assert images.is_contiguous() == (LAYOUT == "contiguous") and other.stride() == images.stride()
+    assert not torch.equal(other, images) and torch.equal(other[~masks.unsqueeze(2).expand_as(other)],
+                                                          images[~masks.unsqueeze(2).expand_as(images)])

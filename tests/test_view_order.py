@@ -17,6 +17,8 @@ from maskattn.errors import LayoutError
 from maskattn.masking import images as order
 from maskattn.testing import TinyReconstructor
 
+pytestmark = pytest.mark.exactness  # rerun by `make test` on one thread with channels-last inputs
+
 P = 4
 
 
@@ -142,3 +144,17 @@ def test_per_view_inputs_are_not_stacked(full_checks):
     with torch.no_grad(), mask_dynamic(model := Views(), _masks(4)) as session:
         model(views)
     assert session.view_order.startswith("checked") and full_checks == []
+
+
+@pytest.mark.parametrize("B", [1, 2])
+def test_view_major_rows_are_matched_to_their_frames(B):
+    """Per-view tensors concatenated view-major (MapAnything's encoder: row s·B + b is view s of batch item b);
+    the twin: the same rows read as frame rows are refused when B > 1."""
+    images = _frames(S=3).expand(B, -1, -1, -1, -1).clone()
+    images[1:] = images[1:].flip(-1) if B > 1 else images[1:]
+    views = [images[:, s] for s in range(3)]
+    frames = order.frames_of(order.find_images(views, *images.shape[-2:]), B, 3)
+    order.check_order(torch.cat(views), frames, "sb", "encoder")
+    if B > 1:
+        with pytest.raises(LayoutError, match="reorders"):
+            order.check_order(torch.cat(views), frames, "bs", "encoder")

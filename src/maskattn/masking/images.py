@@ -131,6 +131,11 @@ def _ambiguous(yc: np.ndarray, tol: float) -> bool:
     return bool(close.any())
 
 
+def _rows(B: int, S: int, order: str) -> list[tuple[int, int]]:
+    """(b, s) of each row the patch embedding receives: view-major (``"sb"``) or frame rows (``"bs"``)."""
+    return [(b, s) for s in range(S) for b in range(B)] if order == "sb" else [(b, s) for b in range(B) for s in range(S)]
+
+
 def _same_memory(consumed: torch.Tensor, frames: InputFrames, order: str) -> bool:
     """Whether ``consumed`` *is* the input tensor, row r at the frame the order says (no pixel to compare)."""
     t5 = frames.tensor
@@ -139,7 +144,7 @@ def _same_memory(consumed: torch.Tensor, frames: InputFrames, order: str) -> boo
     if consumed.untyped_storage().data_ptr() != t5.untyped_storage().data_ptr() or consumed.stride()[1:] != t5.stride()[2:]:
         return False
     B, S = frames.B, frames.S
-    pairs = [(s, b) for s in range(S) for b in range(B)] if order == "sb" else [(b, s) for b in range(B) for s in range(S)]
+    pairs = _rows(B, S, order)
     base = consumed.storage_offset()
     return all(t5.storage_offset() + b * t5.stride(0) + s * t5.stride(1) == base + r * consumed.stride(0)
                for r, (b, s) in enumerate(pairs))
@@ -154,7 +159,7 @@ def check_order(consumed: torch.Tensor, frames: InputFrames, order: str, where: 
     frames, which fingerprints cannot tell apart — every row is compared in full.
     """
     B, S = frames.B, frames.S
-    pairs = [(s, b) for s in range(S) for b in range(B)] if order == "sb" else [(b, s) for b in range(B) for s in range(S)]
+    pairs = _rows(B, S, order)
     expected = [frames.view(b, s) for b, s in pairs]
     with torch.no_grad():
         if _same_memory(consumed, frames, order):
