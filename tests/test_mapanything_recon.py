@@ -94,7 +94,7 @@ def test_cli_reconstruct_mapanything_random_init(tmp_path, capsys):
     rc = main(["reconstruct", "--frames", str(s / "frames"), "--masks", str(s / "prior" / "cumulative"), "--model",
                "mapanything", "--random-init", "--chunk", "5", "--overlap", "3", "--out", str(run)])
     chunks = sorted((run / "chunks").glob("chunk_*.safetensors"))
-    assert len(chunks) == 3
+    assert len(chunks) == 2  # frames 0-4 and 2-6 (K 5, O 3 over 7 frames)
     for path in chunks:
         h = ChunkHandle(path, None)
         assert h.provenance["reconstructor"]["checkpoint"] == "random-init"

@@ -61,6 +61,10 @@ def test_readme_pipeline_block_runs_as_written(tmp_path, monkeypatch):
     assert {"synth", "prior", "reconstruct", "eval", "compare"} <= set(ran)
     summary = _strict("runs/cum/summary.json")
     assert summary["num_chunks"] >= 3, "the README's --chunk/--overlap must give several chunks on its clip"
+    # issue 24: the README said "120 frames → 5 chunks" while the run made 6 (a last chunk inside the one before)
+    stated = re.search(r"\((\d+) frames → (\d+) chunks\)", (ROOT / "README.md").read_text())
+    assert stated, "the README states the block's chunk count"
+    assert (summary["num_frames"], summary["num_chunks"]) == (int(stated[1]), int(stated[2]))
     assert Path("runs/cum/overlaps.png").exists() and Path("runs/cum/trajectory.png").exists()
     for run in ("runs/cum", "runs/none"):
         m = _strict(f"{run}/metrics.json")

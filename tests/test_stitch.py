@@ -17,19 +17,19 @@ from maskattn.testing.simulate import random_rotation
 
 
 # ------------------------------------------------------------------ chunks
-@pytest.mark.parametrize("n, k, o, stride, expected", [(3565, 180, 90, 1, 40), (3565, 180, 90, 5, 8),
-                                                       (713, 180, 90, 1, 8), (3565, 192, 96, 1, 38)])
-def test_plan_chunks_reproduces_the_paper_counts(n, k, o, stride, expected):
+# a start every K - O until a chunk reaches the last kept frame: ceil((kept - K) / (K - O)) + 1 chunks
+@pytest.mark.parametrize("n, k, o, stride, expected", [(3565, 180, 90, 1, 39), (3565, 180, 90, 5, 7),
+                                                       (713, 180, 90, 1, 7), (3565, 192, 96, 1, 37)])
+def test_plan_chunks_counts(n, k, o, stride, expected):
     chunks = plan_chunks(n, k, o, stride)
     assert len(chunks) == expected
     kept = np.arange(0, n, stride)
     assert np.array_equal(np.unique(np.concatenate(chunks)), kept)
     for a, b in zip(chunks, chunks[1:]):
-        assert len(np.intersect1d(a, b)) == min(o, len(b))
+        assert len(np.intersect1d(a, b)) == o
 
 
-def test_plan_chunks_drop_contained_and_bad_arguments():
-    assert len(plan_chunks(3565, 180, 90, drop_contained=True)) == 39
+def test_plan_chunks_bad_arguments():
     for args, match in [((10, 3, 3), "chunk > overlap"), ((10, 5, 2), "overlap >= 3"), ((0, 5, 3), "num_frames"),
                         ((10, 5, 3, 0), "stride")]:
         with pytest.raises(MaskAttnError, match=match):

@@ -4,7 +4,7 @@ Example::
 
     >>> from maskattn.recon import plan_chunks
     >>> len(plan_chunks(713, 180, 90))
-    8
+    7
 """
 
 from maskattn.recon.chunks import overlap_frames, plan_chunks

@@ -2,18 +2,23 @@
 
 Feed-forward reconstructors cannot take a whole long video at once, so it is cut into chunks of K
 frames, each sharing O frames with the previous one (the overlap that stitching aligns on).
-The defaults reproduce the paper's counts. Every plan stitches: each chunk shares at least 3 frames
-with the one before it (a tail that would share fewer lies wholly inside the previous chunk and is
-merged into it), and ``check_plan`` proves that before any chunk is reconstructed.
+Chunk c starts at kept frame c·(K − O); the plan stops at the first chunk that reaches the last frame,
+so the last chunk ends there and shares exactly O frames with the one before it, and no chunk lies
+wholly inside another (such a tail adds no frame, only another Sim(3) to estimate and another panel).
+``check_plan`` proves that every plan stitches before any chunk is reconstructed.
+
+The seed paper counts 40 chunks for 3565 frames (K 180, O 90) and 8 for its 713 frames at 6 Hz: its
+last chunk (frames 3510–3564, or kept frames 630–712) lies wholly inside the one before it. The same
+frames are covered here by 39 and 7 chunks.
 
 Example::
 
     >>> len(plan_chunks(3565, 180, 90)), len(plan_chunks(3565, 180, 90, stride=5))
-    (40, 8)
+    (39, 7)
     >>> [c.tolist() for c in plan_chunks(10, 6, 3)]
     [[0, 1, 2, 3, 4, 5], [3, 4, 5, 6, 7, 8], [6, 7, 8, 9]]
-    >>> [len(c) for c in plan_chunks(182, 180, 90)]      # the 2-frame tail is merged, not left alone
-    [180, 92]
+    >>> [(int(c[0]), int(c[-1])) for c in plan_chunks(120, 40, 20)]   # no 100–119 inside 80–119
+    [(0, 39), (20, 59), (40, 79), (60, 99), (80, 119)]
 """
 
 from __future__ import annotations
@@ -27,14 +32,13 @@ __all__ = ["plan_chunks", "overlap_frames", "check_plan", "MIN_SHARED"]
 MIN_SHARED = 3  # a Sim(3) needs at least 3 shared camera centres
 
 
-def plan_chunks(num_frames: int, chunk: int, overlap: int, stride: int = 1, drop_contained: bool = False) -> list[np.ndarray]:
+def plan_chunks(num_frames: int, chunk: int, overlap: int, stride: int = 1) -> list[np.ndarray]:
     """The chunks as arrays of original frame indices.
 
     Every ``stride``-th frame is kept first (30 Hz → 6 Hz with stride 5); chunk c then starts at kept
-    frame c·(K − O). A trailing chunk that would share fewer than 3 frames with the previous one (it is
-    then shorter than 3 frames and wholly inside the previous chunk) is dropped, so every plan stitches.
-    ``drop_contained`` also drops longer trailing chunks that lie wholly inside the previous one (they
-    add no frame, only another Sim(3) to estimate).
+    frame c·(K − O), and the first chunk that reaches the last kept frame is the last one. Every chunk
+    but the last holds K frames; the last ends at the last kept frame, shares O frames with the one
+    before it and adds at least one frame of its own.
     """
     for name, value in (("num_frames", num_frames), ("chunk", chunk), ("stride", stride)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
@@ -47,12 +51,10 @@ def plan_chunks(num_frames: int, chunk: int, overlap: int, stride: int = 1, drop
                             fix=f"pass --overlap below --chunk (e.g. --overlap {max(MIN_SHARED, chunk // 2)})")
     kept = np.arange(0, num_frames, stride)
     step = chunk - overlap
-    chunks = [kept[s:s + chunk] for s in range(0, len(kept), step)]
-    while len(chunks) > 1 and len(np.intersect1d(chunks[-1], chunks[-2])) < MIN_SHARED:
-        chunks.pop()  # wholly inside the previous chunk: its frames are already reconstructed there
-    if drop_contained:
-        while len(chunks) > 1 and chunks[-1][-1] <= chunks[-2][-1]:
-            chunks.pop()
+    starts = [0]
+    while starts[-1] + chunk < len(kept):  # this chunk ends before the last frame: another one follows
+        starts.append(starts[-1] + step)
+    chunks = [kept[s:s + chunk] for s in starts]
     check_plan(chunks, num_frames, stride)
     return chunks
 
@@ -79,7 +81,7 @@ def check_plan(chunks, num_frames: int | None = None, stride: int = 1) -> None:
             if len(shared) < MIN_SHARED:
                 raise MaskAttnError(f"chunks {c - 1} and {c} to share at least {MIN_SHARED} frames",
                                     got=f"{len(shared)} shared ({shared.tolist()})",
-                                    fix="plan with maskattn.recon.plan_chunks (overlap >= 3), which merges short tails")
+                                    fix="plan with maskattn.recon.plan_chunks (overlap >= 3)")
     if num_frames is not None:
         covered = np.unique(np.concatenate([np.asarray(c) for c in chunks]))
         missing = np.setdiff1d(np.arange(0, num_frames, stride), covered)
