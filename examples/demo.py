@@ -86,12 +86,13 @@ def main(argv=None) -> dict:
         m = evaluate_run(out / "runs" / name, instantaneous=ev["instantaneous"], footprint=ev["footprint"],
                          synthetic=seq, max_points=20000 if args.tiny else 60000, progress=_ticker(name))
         m["fused_points"] = len(run.fusion)
-        m["degenerate_transitions"] = sum(t.degenerate for t in run.stitched.transitions)
+        tr = run.stitched.transitions
+        m["flagged_transitions"] = f"{sum(bool(t.flags) for t in tr)} ({sum(t.degenerate for t in tr)})"
         write_json(out / "runs" / name / "metrics.json", m)
         results[name] = m
     md = format_tables(results)
-    rows = ["", "| run | ATE Sim(3) RMSE | fused points | degenerate transitions |", "|---|---|---|---|"]
-    rows += [f"| {n} | {m['trajectory']['ate_sim3']['rmse']:.4g} | {m['fused_points']} | {m['degenerate_transitions']} |"
+    rows = ["", "| run | ATE Sim(3) RMSE | fused points | flagged transitions (degenerate) |", "|---|---|---|---|"]
+    rows += [f"| {n} | {m['trajectory']['ate_sim3']['rmse']:.4g} | {m['fused_points']} | {m['flagged_transitions']} |"
              for n, m in results.items()]
     md += "\n" + "\n".join(rows)
     (out / "compare.md").write_text(md + "\n")
@@ -106,7 +107,8 @@ What ran what:
     itself uses the prior: dense stitching uses static pixels only and fusion drops points under D_t
     (see 'fused points', and the fused-map ghost rate against the static ground truth, which each run's
     reprojection.png shows). Centre alignment is flagged where it is doubtful (pure rotation, standstill,
-    near-collinear overlaps) and falls back to dense points (see 'degenerate transitions' and ATE).
+    near-collinear overlaps) and falls back to dense points (see 'flagged transitions' and ATE; a transition
+    is degenerate only where no sound evidence was left to fall back to).
   * To run it on MapAnything (GPU, weights): maskattn reconstruct --model mapanything --frames VIDEO
     --masks PRIOR_DIR --variant cumulative --out RUN   (see README).
 

@@ -48,6 +48,18 @@ def test_a_scale_collapse_is_flagged_from_the_chunk_where_it_starts(run, tmp_pat
     assert scale_collapse(scene_sizes(outs, _shrunk(res, outs, 0, 0.01).sims)) == []
 
 
+@pytest.mark.parametrize("method", ["centers", "dense", "graph"])
+def test_the_collapse_advice_never_names_the_stitcher_that_was_run(run, tmp_path, method):
+    """Issue 24: the scale-collapse box advised "try --stitch dense" to a run that used dense."""
+    seq, outs, res = run
+    bad = _shrunk(StitchResult(res.frames, res.cam2world, res.sims, res.transitions, method), outs, 3, 0.01)
+    advice = plot_trajectory(tmp_path / "t.png", bad, outputs=outs)["advice"]
+    assert f"--stitch {method}" not in advice
+    others = [m for m in ("centers", "dense", "graph") if m != method and f"--stitch {m}" in advice]
+    assert others or method == "graph"  # something else to try; graph is the last stitcher, it names other knobs
+    assert plot_trajectory(tmp_path / "t.png", res, outputs=outs)["advice"] is None  # twin: no collapse, no advice
+
+
 def test_scene_size_is_scale_times_median_depth(run):
     _, outs, res = run
     expect = [s * np.median(o.depth[np.isfinite(o.depth) & (o.depth > 0)]) for o, (s, _, _) in zip(outs, res.sims)]
@@ -57,11 +69,12 @@ def test_scene_size_is_scale_times_median_depth(run):
 def test_overlaps_are_a_grid_of_every_transition(run, tmp_path):
     _, outs, res = run
     info = plot_overlaps(tmp_path / "o.png", outs, res)
-    assert info == {"panels": len(res.transitions), "transitions": len(res.transitions)}
+    assert info == {"panels": len(res.transitions), "transitions": len(res.transitions),
+                    "flagged": {t.chunk: t.status for t in res.transitions if t.flags}}
     w, h = Image.open(tmp_path / "o.png").size
     assert w / h < 3  # not one long strip
     few = plot_overlaps(tmp_path / "few.png", outs, res, max_panels=2)
-    assert few["panels"] == 2 + sum(t.degenerate for t in res.transitions[2:])
+    assert few["panels"] == 2 + sum(bool(t.flags) for t in res.transitions[2:])
 
 
 def test_no_transitions_writes_no_overlap_picture(run, tmp_path):

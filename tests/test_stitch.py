@@ -95,7 +95,8 @@ def test_pure_rotation_is_flagged_and_dense_still_recovers(mixed):
     outs, _ = simulate_chunk_outputs(mixed, chunks, seed=5)
     with pytest.warns(StitchWarning, match="coincident"):
         centres = stitch(outs, method="centers")
-    assert centres.transitions[0].degenerate and "coincident" in centres.transitions[0].reason
+    assert centres.transitions[0].centres_doubtful and "coincident" in centres.transitions[0].reason
+    assert centres.transitions[0].status == "fallback"  # flagged, but the sound dense evidence gave the Sim(3)
     assert centres.transitions[0].used == "dense" and centres.summary()["flagged_transitions"] == [1]
     dense = stitch(outs, method="dense")
     # gauge-free check: relative rotations between a frame of chunk 0 only and every other frame

@@ -119,7 +119,7 @@ def test_pure_rotation():
     for m in METHODS:
         res, warned = _run(outs, m)
         errs[m], flagged[m] = _ate(res, seq), bool(warned)
-        assert all(t.degenerate for t in res.transitions)  # the centres test sees the standstill of the centres
+        assert all(t.centres_doubtful for t in res.transitions)  # the centres test sees the standstill of the centres
         if m == "centers":  # …so centres are never used: every transition fell back to dense, loudly
             assert warned and all(t.used == "dense" for t in res.transitions)
     _check_order(errs, NOISE, flagged)
@@ -132,7 +132,7 @@ def test_standstill():
     outs, _ = simulate_chunk_outputs(seq, [frames[: len(frames) * 2 // 3], frames[len(frames) // 3:]], seed=2)
     for m in METHODS:
         res, warned = _run(outs, m)
-        assert res.transitions[0].degenerate
+        assert res.transitions[0].centres_doubtful
         # a standstill has no centre spread: ATE cannot be asked; the relative rotation of every frame must be exact
         est, gt = res.cam2world, seq.cam2world[res.frames]
         rel = np.einsum("ji,njk->nik", est[0, :3, :3], est[:, :3, :3])
@@ -207,8 +207,8 @@ def test_collinear_walk_is_flagged_and_falls_back():
         res, warned = _run(outs, m)
         errs[m], flagged[m] = _ate(res, seq), bool(warned)
         if m == "centers":
-            assert warned and all(t.degenerate and "collinear" in t.reason for t in res.transitions)
-            assert all(t.used == "dense" for t in res.transitions)
+            assert warned and all(t.centres_doubtful and "collinear" in t.reason for t in res.transitions)
+            assert all(t.used == "dense" and t.status == "fallback" for t in res.transitions)
         assert _rot(res, seq) < rot_bound(NOISE), m  # positions on a line hide a turn about it: check rotations
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -226,7 +226,7 @@ def test_few_collinear_correspondences_warn(walk):
     for m in ("dense", "graph"):
         res, warned = _run(outs, m, dynamic=dyn)
         assert warned and all(t.dense_doubtful for t in res.transitions), m
-        assert all(t.used == "centers" for t in res.transitions if not t.degenerate)
+        assert all(t.used == "centers" for t in res.transitions if not t.centres_doubtful)
         assert _ate(res, walk) < bound(NOISE) or all(t.flags for t in res.transitions)
         if m == "graph":
             assert res.graph["edges"] == 0 and len(res.graph["dropped_edges"]) >= len(outs) - 1
@@ -256,3 +256,39 @@ def test_graph_leaves_an_exact_start_where_it_is(walk):
     for (s, R, t), (s0, R0, t0) in zip(sims, true_sims):
         assert abs(s / s0 - 1) < 1e-6 and np.abs(R - R0).max() < 1e-6 and np.abs(t - t0).max() < 1e-5 * max(1, s0)
     assert report["residual_before"] < 1e-6 and report["residual_after"] <= report["residual_before"] + 1e-12
+
+
+def test_a_healthy_dense_run_has_no_degenerate_transition_in_any_output(tmp_path):
+    """Issue 24: dense runs printed "degenerate transitions: 4" (the centre test, unused by dense) while
+    summary.json's flagged_transitions was [], overlaps.png wrote DEGENERATE on every panel and
+    trajectory.png ringed most of the path. Every output now uses ``Transition.status``."""
+    from maskattn.recon.plots import plot_overlaps, plot_trajectory
+    from maskattn.recon.stitch import transitions_line
+
+    seq = _straight()
+    outs, _ = simulate_chunk_outputs(seq, plan_chunks(60, 20, 10), seed=8, noise=NOISE)
+    res, warned = _run(outs, "dense")
+    assert not warned
+    assert all(t.centres_doubtful for t in res.transitions)  # the twin: the old signal fired on every transition
+    s = res.summary()
+    assert s["flagged_transitions"] == [] and s["degenerate_transitions"] == []
+    assert {t["status"] for t in s["transitions"]} == {"ok"}
+    assert transitions_line(res.transitions) == "flagged transitions: none"
+    assert plot_overlaps(tmp_path / "o.png", outs, res)["flagged"] == {}
+    assert plot_trajectory(tmp_path / "t.png", res, outputs=outs)["degenerate"] == []
+    # the same centres stitched without a fallback use the failed evidence: degenerate, in every output
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        bad = stitch(outs, method="centers", fallback=False)
+    chunks = [t.chunk for t in bad.transitions]
+    assert bad.summary()["degenerate_transitions"] == chunks == bad.summary()["flagged_transitions"]
+    assert transitions_line(bad.transitions).startswith(f"flagged transitions: {len(chunks)} of {len(chunks)}: "
+                                                        f"degenerate {chunks}")
+    assert set(plot_overlaps(tmp_path / "o2.png", outs, bad)["flagged"].values()) == {"degenerate"}
+    assert plot_trajectory(tmp_path / "t2.png", bad, outputs=outs)["degenerate"] == chunks
+    # with the fallback the sound dense evidence gave the Sim(3): flagged, a fallback, not degenerate
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fell = stitch(outs, method="centers")
+    assert fell.summary()["degenerate_transitions"] == [] and fell.summary()["flagged_transitions"] == chunks
+    assert "fallback" in transitions_line(fell.transitions) and "degenerate" not in transitions_line(fell.transitions)

@@ -405,6 +405,7 @@ def cmd_reconstruct(args) -> int | None:
 def _reconstruct_one(args, executor) -> None:
     from maskattn.recon.frames import FrameSource
     from maskattn.recon.pipeline import run_pipeline
+    from maskattn.recon.stitch import transitions_line
     from maskattn.testing import StandinReconstructor
 
     _check_fps(args.fps)
@@ -466,7 +467,7 @@ def _reconstruct_one(args, executor) -> None:
     print(f"{res.summary['num_chunks']} chunks, {len(res.stitched.frames)} frames, {len(res.fusion)} fused points → {args.out}")
     if tr:
         print(f"overlap centre RMSE before → after: {np.mean([t.rmse_before for t in tr]):.4g} → "
-              f"{np.mean([t.rmse_after for t in tr]):.4g}; degenerate transitions: {sum(t.degenerate for t in tr)}")
+              f"{np.mean([t.rmse_after for t in tr]):.4g}; {transitions_line(tr)}")
     if "ate_sim3" in res.summary:
         print(f"ATE (Sim(3)-aligned) RMSE: {res.summary['ate_sim3']['rmse']:.4g}")
 
@@ -499,7 +500,8 @@ def cmd_eval(args) -> None:
                      static_from=args.static_from, show_frames=args.show, progress=_progress("metrics"))
     print(format_tables({run.name: m}))
     if m["stitch"]["flagged"]:
-        print(f"doubtful stitch transitions (see summary.json): {m['stitch']['flagged']}")
+        print(f"flagged transitions: {m['stitch']['flagged']}; degenerate {m['stitch']['degenerate']} "
+              "(see summary.json)")
     print(f"wrote {run / 'metrics.json'} and {run / 'reprojection.png'}")
 
 
@@ -532,7 +534,8 @@ def cmd_compare(args) -> None:
 
 
 def _provenance_table(runs: dict) -> str:
-    cols = ("model", "network", "variant", "stitcher", "chunk/overlap/stride", "flagged transitions", "fallbacks")
+    cols = ("model", "network", "variant", "stitcher", "chunk/overlap/stride", "flagged transitions", "degenerate",
+            "fallbacks")
     lines = ["**Provenance** — what produced each run (from its summary.json) and its stitch flags", "",
              "| run | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for name, m in runs.items():
@@ -542,6 +545,7 @@ def _provenance_table(runs: dict) -> str:
         model = str(p.get("reconstructor")) + (f" ({ckpt})" if ckpt else "")
         vals = (model, net, p.get("variant"), p.get("stitcher"), f"{p.get('chunk')}/{p.get('overlap')}/{p.get('stride')}",
                 ", ".join(map(str, st.get("flagged") or [])) or "none",
+                ", ".join(map(str, st.get("degenerate") or [])) or "none",
                 ", ".join(f"{k}→{v}" for k, v in (st.get("fallbacks") or {}).items()) or "none")
         lines.append(f"| {name} | " + " | ".join(str(v) for v in vals) + " |")
     lines.append("")

@@ -90,7 +90,9 @@ def stitch_flags(summary: dict) -> dict:
     st = summary.get("stitch") or {}
     trans = st.get("transitions") or []
     return {"method": st.get("method"), "transitions": len(trans),
-            "flagged": [t.get("chunk") for t in trans if t.get("flags") or t.get("degenerate") and st.get("method") == "centers"],
+            "flagged": [t.get("chunk") for t in trans if t.get("flags")],
+            # "status" is written since issue 24; an older summary's "degenerate" was the centre test alone
+            "degenerate": [t.get("chunk") for t in trans if t.get("status") == "degenerate"],
             "fallbacks": st.get("fallbacks", {}),
             "flags": {str(t.get("chunk")): t.get("flags") for t in trans if t.get("flags")},
             "graph_kept_start": st.get("kept_start"), "graph_dropped_edges": st.get("dropped_edges")}

@@ -5,7 +5,7 @@ camera centres (the raw centres of the new chunk usually lie far away, in that c
 says where), with the RMSE before → after and the scale in its title.
 
 ``trajectory.png``: the top-down trajectory with labelled axes and units, start and end, the first frame of
-each chunk and every flagged (degenerate) transition; with ground truth the Sim(3)-aligned estimate against
+each chunk and every degenerate transition (``Transition.status``); with ground truth the Sim(3)-aligned estimate against
 it and the ATE in the title; beside it each chunk's Sim(3) scale, which shows a scale collapse at a glance —
 and when the trajectory collapses, the picture says so and why.
 
@@ -22,7 +22,7 @@ Example::
     >>> plot_trajectory(d / "t.png", res, seq.cam2world, outputs=outs)["ate_rmse"] < 1e-6
     True
     >>> plot_overlaps(d / "o.png", outs, res)["panels"]
-    3
+    2
 """
 
 from __future__ import annotations
@@ -37,6 +37,19 @@ from maskattn.recon.sim3 import apply_sim3
 __all__ = ["plot_overlaps", "plot_trajectory", "scene_sizes", "scale_collapse"]
 
 COLLAPSE_RATIO = 0.2  # a chunk whose stitched scene is below 1/5 of the largest chunk's is flagged as collapsed
+STATUS_COLOURS = {"degenerate": "tab:red", "fallback": "tab:orange", "ok": "black"}  # Transition.status
+# what to try after a scale collapse depends on what was run: never advise the stitcher that collapsed
+COLLAPSE_ADVICE = {
+    "centers": "Try --stitch dense (static pixel correspondences) or --stitch graph.",
+    "dense": "Try --stitch graph (one Sim(3) per chunk over every overlapping pair), or a longer --overlap.",
+    "graph": "Try a longer --overlap, and check that the prior leaves static pixels in every overlap.",
+}
+
+
+def _status_text(tr) -> str:
+    if tr.degenerate:
+        return f"degenerate: {tr.why}"
+    return f"fallback to the {tr.used} evidence: {'; '.join(tr.flags)}"
 
 
 def _plt():
@@ -110,13 +123,15 @@ def plot_overlaps(path, outputs, result, max_panels: int = 12, columns: int = 4)
     """Per transition, zoomed on the stitched (black) and aligned (blue) overlap centres; raw centres (red) are
     drawn where they fall inside the panel, and the title says how far away they are otherwise.
 
-    Shows the first ``max_panels`` transitions plus every degenerate one beyond them (the title says which are
-    left out). Returns ``{"panels": n, "transitions": total}``; writes nothing without transitions."""
+    Shows the first ``max_panels`` transitions plus every flagged one beyond them (the title says which are
+    left out). A panel's title names its transition's ``status`` in red (degenerate) or orange (fallback),
+    the words of ``summary.json``. Returns ``{"panels": n, "transitions": total, "flagged": {chunk: status}}``
+    (the panels with a status line); writes nothing without transitions."""
     plt = _plt()
     allt = list(result.transitions)
     if not allt:
-        return {"panels": 0, "transitions": 0}
-    trans = allt[:max_panels] + [t for t in allt[max_panels:] if t.degenerate][: max(0, 2 * columns)]
+        return {"panels": 0, "transitions": 0, "flagged": {}}
+    trans = allt[:max_panels] + [t for t in allt[max_panels:] if t.flags][: max(0, 2 * columns)]
     cols = min(columns, len(trans))
     rows = -(-len(trans) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 3.7 * rows + 0.6), squeeze=False)
@@ -138,10 +153,10 @@ def plot_overlaps(path, outputs, result, max_panels: int = 12, columns: int = 4)
         if not inside.all():
             d = float(np.linalg.norm(raw.mean(0) - ref.mean(0)))
             note = f"\nraw centres: {(~inside).sum()}/{len(raw)} off-panel, {d:.3g} away"
-        flag = "\n" + textwrap.fill(f"DEGENERATE: {tr.reason}", 48) if tr.degenerate else ""
+        flag = "\n" + textwrap.fill(_status_text(tr), 48) if tr.flags else ""
         ax.set_title(f"chunk {tr.chunk - 1}→{tr.chunk}, {len(frames)} frames, s={tr.scale:.3g}\n"
                      f"RMSE {tr.rmse_before:.3g} → {tr.rmse_after:.3g}" + note + flag, fontsize=7,
-                     color="tab:red" if tr.degenerate else "black")
+                     color=STATUS_COLOURS[tr.status])
         ax.set_xlabel("x (units of chunk 0)", fontsize=7)
         ax.set_ylabel("z (units of chunk 0)", fontsize=7)
         ax.tick_params(labelsize=6)
@@ -150,12 +165,12 @@ def plot_overlaps(path, outputs, result, max_panels: int = 12, columns: int = 4)
     for ax in axes.flat[len(trans):]:
         ax.axis("off")
     shown = f"{len(trans)} of {len(allt)} transitions" + ("" if len(trans) == len(allt) else
-                                                          f" (first {max_panels} and the degenerate ones)")
+                                                          f" (first {max_panels} and the flagged ones)")
     fig.suptitle(f"overlap camera centres, top-down, before / after each chunk's Sim(3) ({result.method}); {shown}",
                  fontsize=9)
     fig.tight_layout()
     _save(fig, path, plt)
-    return {"panels": len(trans), "transitions": len(allt)}
+    return {"panels": len(trans), "transitions": len(allt), "flagged": {t.chunk: t.status for t in trans if t.flags}}
 
 
 def plot_trajectory(path, result, gt=None, outputs=None) -> dict:
@@ -164,7 +179,8 @@ def plot_trajectory(path, result, gt=None, outputs=None) -> dict:
     scale shows there and is explained under the plot); with ``gt`` (N, 4, 4) for all frames, the
     Sim(3)-aligned estimate against it and the ATE in the title. Returns what it drew: ``ate_rmse`` (None
     without ``gt``), ``collapsed`` (chunks whose scene shrank, see ``scale_collapse``), ``degenerate``
-    (chunks whose incoming transition was flagged)."""
+    (chunks whose incoming transition is degenerate, ``Transition.status``), ``advice`` (what the collapse
+    box suggests, for this run's stitcher; None without a collapse)."""
     from maskattn.recon.sim3 import align_poses
 
     plt = _plt()
@@ -200,7 +216,7 @@ def plot_trajectory(path, result, gt=None, outputs=None) -> dict:
     if degenerate and chunks is not None:
         for k, t in enumerate(degenerate):
             idx = [pos[int(f)] for f in np.intersect1d(chunks[t.chunk - 1], chunks[t.chunk]) if int(f) in pos]
-            ax.plot(*_top(est[idx]), "o", mfc="none", color="tab:orange", ms=7,
+            ax.plot(*_top(est[idx]), "o", mfc="none", color=STATUS_COLOURS["degenerate"], ms=7,
                     label="overlap of a degenerate transition" if k == 0 else None)
     ax.set_xlabel(f"x ({units})")
     ax.set_ylabel(f"z, forward ({units})")
@@ -212,14 +228,14 @@ def plot_trajectory(path, result, gt=None, outputs=None) -> dict:
         title += f"\nATE (Sim(3)-aligned) RMSE = {ate_rmse:.4g} {units.replace('units of the ', '')} units"
     ax.set_title(title, fontsize=9)
 
-    collapsed = []
+    collapsed, advice = [], None
     if outputs is not None:
         sizes = scene_sizes(outputs, result.sims)
         collapsed = scale_collapse(sizes)
         axs.bar(np.arange(len(sizes)), sizes, color=["tab:red" if c in collapsed else "tab:gray"
                                                      for c in range(len(sizes))])
         for k, t in enumerate(degenerate):
-            axs.axvline(t.chunk, color="tab:orange", ls="--", lw=1,
+            axs.axvline(t.chunk, color=STATUS_COLOURS["degenerate"], ls="--", lw=1,
                         label="degenerate transition into it" if k == 0 else None)
         axs.set_xlabel("chunk")
         axs.set_ylabel("median depth × Sim(3) scale (units of chunk 0)")
@@ -230,16 +246,17 @@ def plot_trajectory(path, result, gt=None, outputs=None) -> dict:
             axs.legend(fontsize=7)
     if collapsed:
         first = collapsed[0]
-        why = next((t.reason for t in reversed(result.transitions) if t.chunk <= first and t.degenerate), None)
+        advice = COLLAPSE_ADVICE.get(result.method, COLLAPSE_ADVICE["graph"])
+        why = next((t.why for t in reversed(result.transitions) if t.chunk <= first and t.degenerate), None)
         msg = (f"SCALE COLLAPSE: from chunk {first} (frame {int(chunks[first][0])}) on, the stitched scene is "
                f"{sizes[first] / np.nanmax(sizes):.2g}× the largest chunk's;\nthe cameras there move that much "
                "less than they should, so the trajectory seems to stop."
-               + (f"\nFlagged transition before it: {why}." if why else "")
-               + "\nTry --stitch dense (static pixel correspondences) or --stitch graph.")
+               + (f"\nDegenerate transition before it: {why}." if why else "")
+               + "\n" + advice)
         fig.text(0.5, 0.01, msg, ha="center", va="bottom", fontsize=8, color="tab:red",
                  bbox={"facecolor": "white", "edgecolor": "tab:red"})
         fig.tight_layout(rect=(0, 0.14, 1, 1))
     else:
         fig.tight_layout()
     _save(fig, path, plt)
-    return {"ate_rmse": ate_rmse, "collapsed": collapsed, "degenerate": [t.chunk for t in degenerate]}
+    return {"ate_rmse": ate_rmse, "collapsed": collapsed, "degenerate": [t.chunk for t in degenerate], "advice": advice}

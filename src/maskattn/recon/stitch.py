@@ -47,7 +47,7 @@ from maskattn.recon.correspond import (MIN_POINTS, NOISE_FACTOR, conditioning, c
                                        robust_weights)
 from maskattn.recon.sim3 import apply_sim3, apply_to_poses, identity, umeyama
 
-__all__ = ["stitch_sequential", "StitchResult", "Transition", "METHODS", "robust_weights", "StitchWarning", "correspondences"]
+__all__ = ["stitch_sequential", "StitchResult", "Transition", "transitions_line", "METHODS", "robust_weights", "StitchWarning", "correspondences"]
 
 METHODS = ("centers", "dense", "graph")
 
@@ -60,8 +60,11 @@ class StitchWarning(UserWarning):
 class Transition:
     """Diagnostics of aligning chunk ``chunk`` onto the stitched trajectory.
 
-    ``degenerate`` / ``reason``: the centre test; ``dense_doubtful`` / ``dense_reason``: the correspondence
-    test; ``used``: which evidence gave the Sim(3) ("centers" or "dense"); ``flags``: every doubt, in words.
+    ``centres_doubtful`` / ``reason``: the centre test; ``dense_doubtful`` / ``dense_reason``: the
+    correspondence test; ``used``: which evidence gave the Sim(3) ("centers" or "dense"); ``flags``: every
+    doubt that concerns this run's method, in words. ``status`` says it in one word for every output: a
+    transition is ``degenerate`` only where it is flagged *and* its Sim(3) came from the evidence that failed
+    its test; ``fallback`` where it is flagged but the other, sound evidence gave the Sim(3).
     """
 
     chunk: int
@@ -69,7 +72,7 @@ class Transition:
     scale: float
     rmse_before: float
     rmse_after: float
-    degenerate: bool
+    centres_doubtful: bool
     reason: str
     singular_values: list
     n_points: int = 0
@@ -78,6 +81,43 @@ class Transition:
     dense_reason: str = ""
     used: str = "centers"
     flags: list = field(default_factory=list)
+
+    @property
+    def degenerate(self) -> bool:
+        """Flagged, and the Sim(3) came from the evidence that failed its test (no sound fallback was taken)."""
+        return bool(self.flags) and (self.centres_doubtful if self.used == "centers" else self.dense_doubtful)
+
+    @property
+    def status(self) -> str:
+        """``"degenerate"``, ``"fallback"`` (flagged; the other evidence, which passed its test, gave the Sim(3))
+        or ``"ok"``."""
+        return "degenerate" if self.degenerate else ("fallback" if self.flags else "ok")
+
+    @property
+    def why(self) -> str:
+        """The failed test behind a degenerate transition (the evidence it used), else ``""``."""
+        if not self.degenerate:
+            return ""
+        return self.reason if self.used == "centers" else self.dense_reason
+
+    def record(self) -> dict:
+        """The JSON record in ``summary.json``: the fields plus ``status``."""
+        return {**asdict(self), "status": self.status}
+
+
+def transitions_line(transitions) -> str:
+    """The one-line verdict that the CLI prints, in the words of ``summary.json`` and the plots.
+
+    >>> transitions_line([])
+    'flagged transitions: none'
+    """
+    flagged = [t for t in transitions if t.flags]
+    if not flagged:
+        return "flagged transitions: none"
+    deg = [t.chunk for t in flagged if t.degenerate]
+    fell = [f"{t.chunk} ({t.used})" for t in flagged if not t.degenerate]
+    parts = ([f"degenerate {deg}"] if deg else []) + ([f"fallback {', '.join(fell)}"] if fell else [])
+    return f"flagged transitions: {len(flagged)} of {len(transitions)}: " + "; ".join(parts) + " (see summary.json)"
 
 
 @dataclass
@@ -99,8 +139,9 @@ class StitchResult:
     def summary(self) -> dict:
         return {"method": self.method, "num_frames": int(len(self.frames)),
                 "flagged_transitions": [t.chunk for t in self.flagged],
+                "degenerate_transitions": [t.chunk for t in self.transitions if t.degenerate],
                 "fallbacks": {str(t.chunk): t.used for t in self.transitions if t.used != _primary(self.method)},
-                "transitions": [asdict(t) for t in self.transitions],
+                "transitions": [t.record() for t in self.transitions],
                 "sims": [{"s": float(s), "R": R.tolist(), "t": t.tolist()} for s, R, t in self.sims], **self.graph}
 
 
