@@ -197,6 +197,9 @@ def cmd_prior(args) -> None:
     finally:
         shutil.rmtree(stage, ignore_errors=True)
     print(f"prior ({args.mode}): {len(D)} frames, {100 * D.mean():.1f}% dynamic; hands {sorted(hands)}; wrote {out}")
+    from maskattn.signals import emit, run_checks, unmasked_tracks
+
+    emit(unmasked_tracks(inst.track_ids, hands, onsets, args.mode) + run_checks(dynamic_fraction=float(D.mean())))
     if not has_windows:
         print("evaluation masks need interaction windows (start, end); only onsets were given, so none were written")
 

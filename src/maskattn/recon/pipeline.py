@@ -36,6 +36,7 @@ from maskattn.recon.voxelruns import VoxelRuns
 from maskattn.recon.reconstructors import VARIANTS
 from maskattn.recon.stitch import METHODS
 from maskattn.recon.stitching import stitch
+from maskattn.signals import emit, run_checks
 
 __all__ = ["run_pipeline", "reconstruct_chunks", "check_stitchable", "RunResult", "load_run", "fuse_streaming"]
 
@@ -206,25 +207,34 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
 
 
 def fuse_streaming(outputs, sims, *, voxel: float | None = None, conf_quantile: float = 0.1, dynamic=None,
-                   progress=None, spill_dir=None, memory_voxels: int = FUSION_VOXELS):
+                   progress=None, spill_dir=None, memory_voxels: int = FUSION_VOXELS, report=None):
     """``maskattn.recon.fusion.fuse_chunks`` reading one chunk at a time (``outputs``: ``ChunkOutput``s or
     ``ChunkHandle``s; ``dynamic``: an array or a ``MaskSource``, read per chunk): the same points, voxels and
     colours. Returns the ``VoxelFusion`` (``result()``, ``blocks()``, ``len``). In memory one chunk plus
     the voxel grid — or, with ``spill_dir``, plus at most ``memory_voxels`` voxels, the rest in sorted runs
-    on disk there (``VoxelFusion``), so memory does not grow with the map."""
+    on disk there (``VoxelFusion``), so memory does not grow with the map. ``report``: an optional dict that
+    receives ``dynamic_fraction``, the mean share of dynamic pixels over the frames read (with ``dynamic``)."""
     if len(outputs) != len(sims):
         raise MaskAttnError("one Sim(3) per chunk", got=f"{len(sims)} for {len(outputs)} chunks")
     if not len(outputs):
         raise MaskAttnError("at least one chunk to fuse", got="none")
     fusion = None
     items = list(zip(outputs, sims))
+    seen, dyn_sum = set(), 0.0  # the prior's dynamic share, each frame counted once (overlaps are read twice)
     for handle, sim in (items if progress is None else progress(items)):
         out = handle.load()
         if fusion is None:
             fusion = VoxelFusion(default_voxel(out) if voxel is None else voxel, conf_quantile=conf_quantile,
                                  spill_dir=spill_dir, memory_voxels=memory_voxels)
-        fusion.add_chunk(out, sim, dynamic=None if dynamic is None else np.asarray(dynamic[out.frames], bool))
+        d = None if dynamic is None else np.asarray(dynamic[out.frames], bool)
+        if d is not None:
+            new = [k for k, f in enumerate(out.frames.tolist()) if f not in seen]
+            seen.update(out.frames.tolist())
+            dyn_sum += float(d[new].mean(axis=(1, 2)).sum()) if new else 0.0
+        fusion.add_chunk(out, sim, dynamic=d)
         del out  # the chunk's maps go before the next one is read
+    if report is not None and seen:
+        report["dynamic_fraction"] = dyn_sum / len(seen)
     return fusion
 
 
@@ -283,9 +293,10 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
     # slab by slab: memory stays flat however much of the scene the video covers
     VoxelRuns.remove_stale(out_dir)  # what a killed earlier run into this folder left
     budget = fusion_budget(chunk, outputs[0].size)
+    fused_report: dict = {}
     fusion = fuse_streaming(outputs, stitched.sims, voxel=voxel, conf_quantile=conf_quantile, dynamic=prior,
                             progress=_progress(progress, "fusion"), spill_dir=out_dir,
-                            memory_voxels=budget)
+                            memory_voxels=budget, report=fused_report)
     export.write_ply_blocks(out_dir / "fused.ply", ((p, c) for p, c, _ in fusion.blocks()))
     t3 = time.perf_counter()
     export.write_tum(out_dir / "trajectory.txt", stitched.cam2world, stitched.frames / fps)
@@ -304,6 +315,9 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
                "frames": None if files is None else str(files.path.resolve()),
                "chunk_bytes": int(sum((out_dir / "chunks" / f"chunk_{c:03d}.safetensors").stat().st_size
                                       for c in range(len(chunks))))}
+    summary["warnings"] = run_checks(dynamic_fraction=fused_report.get("dynamic_fraction"), fused_points=len(fusion),
+                                     points_in=fusion.points_in, scales=[float(sm[0]) for sm in stitched.sims])
+    emit(summary["warnings"])
     if plots:
         try:
             from maskattn.recon.plots import plot_overlaps, plot_trajectory
