@@ -187,6 +187,45 @@ def test_colmap_refuses_a_non_empty_folder_and_leaves_it_alone(run):
     assert [p.name for p in target.iterdir()] == ["mine.txt"]
 
 
+def test_export_checks_every_output_before_writing_any(run, capsys):
+    """Issue 24: `export --glb X --colmap EXISTING` wrote the GLB, then failed with a fix naming Python's
+    `overwrite=True` and an `--out` export does not have."""
+    pytest.importorskip("trimesh")
+    from maskattn.cli import main
+
+    taken = run / "taken-all"
+    taken.mkdir()
+    (taken / "mine.txt").write_text("keep")
+    glb = run / "new.glb"
+    assert main(["export", str(run / "run"), "--glb", str(glb), "--colmap", str(taken)]) == 2
+    err = capsys.readouterr().err
+    assert not glb.exists() and [p.name for p in taken.iterdir()] == ["mine.txt"]
+    assert "--overwrite" in err and "overwrite=True" not in err and "--out" not in err
+    # an existing GLB is refused the same way (it was replaced silently)
+    glb.write_bytes(b"mine")
+    assert main(["export", str(run / "run"), "--glb", str(glb)]) == 2
+    assert glb.read_bytes() == b"mine"
+    # twin: --overwrite replaces both
+    assert main(["export", str(run / "run"), "--glb", str(glb), "--colmap", str(taken), "--overwrite"]) in (0, None)
+    assert glb.read_bytes()[:4] == b"glTF" and (taken / "sparse" / "0" / "images.txt").exists()
+
+
+def test_export_leaves_the_glb_alone_when_the_colmap_model_fails(run, monkeypatch):
+    pytest.importorskip("trimesh")
+    from maskattn.cli import main
+    from maskattn.recon import colmap
+
+    glb = run / "kept.glb"
+    glb.write_bytes(b"mine")
+
+    def broken(*a, **kw):
+        raise MaskAttnError("a COLMAP model", got="a failure half-way")
+
+    monkeypatch.setattr(colmap, "write_colmap", broken)
+    assert main(["export", str(run / "run"), "--glb", str(glb), "--colmap", str(run / "c-new"), "--overwrite"]) == 2
+    assert glb.read_bytes() == b"mine" and not list(run.glob(".kept.glb.*"))  # nothing staged is left behind
+
+
 # ---------------------------------------------------------------- properties
 
 from hypothesis import given  # noqa: E402

@@ -94,10 +94,10 @@ def atomic_dir(path, overwrite: bool = False):
     """
     path = Path(path)
     if path.exists() and not path.is_dir():
-        raise MaskAttnError("an output folder", got=f"{path}, which is a file", fix="choose another --out")
+        raise MaskAttnError("an output folder", got=f"{path}, which is a file", fix="choose another output folder")
     if path.exists() and any(path.iterdir()) and not overwrite:
         raise MaskAttnError("an empty or new output folder", got=f"{path} with files in it",
-                            fix="choose another --out, or pass overwrite=True / --overwrite")
+                            fix="choose another output folder, or pass overwrite=True")
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_parts(path)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent))

@@ -572,19 +572,37 @@ def cmd_view(args) -> None:
 
 
 def cmd_export(args) -> None:
+    """All or nothing: every output is checked before any is written, and the GLB stays staged beside its
+    path until the COLMAP model is complete, so a failure leaves every existing file as it was."""
+    from contextlib import ExitStack
+
+    from maskattn.atomic import atomic_path
+
     if not (args.glb or args.colmap):
         raise MaskAttnError("--glb FILE and / or --colmap DIR", got="neither", fix="say what to export")
-    if args.glb:
-        from maskattn.recon.glb import write_glb
+    taken = ([f"--glb {args.glb}"] if args.glb and Path(args.glb).exists() else []) + \
+            ([f"--colmap {args.colmap}"] if args.colmap and Path(args.colmap).exists()
+             and (not Path(args.colmap).is_dir() or any(Path(args.colmap).iterdir())) else [])
+    if taken and not args.overwrite:
+        raise MaskAttnError("export outputs that do not exist yet", got=f"{' and '.join(taken)} already there",
+                            fix="choose other --glb / --colmap paths, or pass --overwrite to replace them")
+    if args.colmap and Path(args.colmap).exists() and not Path(args.colmap).is_dir():
+        raise MaskAttnError("--colmap a folder", got=f"{args.colmap}, which is a file", fix="choose another --colmap")
+    lines = []
+    with ExitStack() as stack:
+        if args.glb:
+            from maskattn.recon.glb import write_glb
 
-        info = write_glb(args.glb, args.run, opencv=args.opencv)
-        print(f"wrote {args.glb}: {info['points']} points, {len(info['cameras'])} camera frustums")
-    if args.colmap:
-        from maskattn.recon.colmap import write_colmap
+            staged = stack.enter_context(atomic_path(args.glb))  # replaces --glb only when the block succeeds
+            info = write_glb(staged, args.run, opencv=args.opencv)
+            lines.append(f"wrote {args.glb}: {info['points']} points, {len(info['cameras'])} camera frustums")
+        if args.colmap:
+            from maskattn.recon.colmap import write_colmap
 
-        info = write_colmap(args.colmap, args.run, max_points=args.max_points, overwrite=args.overwrite)
-        print(f"wrote {args.colmap}: {info['images']} images ({'with' if info['image_files'] else 'no'} image files), "
-              f"{info['cameras']} cameras, {info['points']} points")
+            info = write_colmap(args.colmap, args.run, max_points=args.max_points, overwrite=args.overwrite)
+            lines.append(f"wrote {args.colmap}: {info['images']} images ({'with' if info['image_files'] else 'no'} "
+                         f"image files), {info['cameras']} cameras, {info['points']} points")
+    print("\n".join(lines))
 
 
 class _Help(argparse.RawDescriptionHelpFormatter):
@@ -777,7 +795,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-points", type=int, default=1000000, help="COLMAP points3D: subsample to at most this many")
     s.add_argument("--opencv", action="store_true",
                    help="GLB in the run's OpenCV frame (default: the first camera's, y-up for glTF viewers)")
-    s.add_argument("--overwrite", action="store_true", help="replace an existing --colmap folder")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing --glb file and --colmap folder")
     s.set_defaults(func=cmd_export)
 
     s = cmd("verify", "certify masking on a family's random-weight build: zero weight on masked keys, static "
