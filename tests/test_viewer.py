@@ -97,6 +97,17 @@ def test_view_command_writes_the_recording_and_refuses_a_wrong_gt(run, tmp_path,
     assert "one pose per video frame" in capsys.readouterr().err and not (tmp_path / "w.rrd").exists()
 
 
+def test_view_refuses_an_existing_recording_unless_overwrite(run, tmp_path, capsys):
+    """Issue 24: `view` overwrote an .rrd silently."""
+    d, _, _ = run
+    rrd = tmp_path / "mine.rrd"
+    rrd.write_bytes(b"mine")
+    assert main(["view", str(d / "run"), "--rrd", str(rrd)]) == 2
+    assert rrd.read_bytes() == b"mine" and "--overwrite" in capsys.readouterr().err
+    assert main(["view", str(d / "run"), "--rrd", str(rrd), "--overwrite"]) == 0  # twin: asked for, replaced
+    assert rrd.read_bytes() != b"mine"
+
+
 def test_masks_of_another_size_are_not_overlaid_on_the_image(run, tmp_path):
     from maskattn.viewer import write_rrd
 

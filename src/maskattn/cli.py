@@ -561,6 +561,9 @@ def cmd_view(args) -> None:
     from maskattn.recon.pipeline import load_run
     from maskattn.viewer import spawn_viewer, write_rrd
 
+    if Path(args.rrd).exists() and not args.overwrite:
+        raise MaskAttnError("an --rrd that does not exist yet", got=f"{args.rrd} already there",
+                            fix="choose another --rrd, or pass --overwrite to replace it")
     n = load_run(args.run)[2]["num_frames"]
     gt = read_tum(args.gt)[1] if args.gt else None
     masks = _masks_from(args.masks, n) if args.masks else None
@@ -782,6 +785,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = cmd("view", "a run as a rerun recording (.rrd): clouds, cameras, images, depth, masks")
     s.add_argument("run", help="a run folder written by `maskattn reconstruct`")
     s.add_argument("--rrd", required=True, help="write the recording here")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing --rrd")
     s.add_argument("--spawn", action="store_true", help="then open it in the rerun viewer, where there is a display")
     s.add_argument("--gt", help="ground-truth TUM trajectory of the whole video")
     s.add_argument("--masks", help="the prior to overlay (folder of PNGs or .safetensors)")
