@@ -197,6 +197,9 @@ def cmd_prior(args) -> None:
     finally:
         shutil.rmtree(stage, ignore_errors=True)
     print(f"prior ({args.mode}): {len(D)} frames, {100 * D.mean():.1f}% dynamic; hands {sorted(hands)}; wrote {out}")
+    from maskattn.signals import emit, run_checks, unmasked_tracks
+
+    emit(unmasked_tracks(inst.track_ids, hands, onsets, args.mode) + run_checks(dynamic_fraction=float(D.mean())))
     if not has_windows:
         print("evaluation masks need interaction windows (start, end); only onsets were given, so none were written")
 
@@ -405,6 +408,7 @@ def cmd_reconstruct(args) -> int | None:
 def _reconstruct_one(args, executor) -> None:
     from maskattn.recon.frames import FrameSource
     from maskattn.recon.pipeline import run_pipeline
+    from maskattn.recon.stitch import transitions_line
     from maskattn.testing import StandinReconstructor
 
     _check_fps(args.fps)
@@ -466,7 +470,7 @@ def _reconstruct_one(args, executor) -> None:
     print(f"{res.summary['num_chunks']} chunks, {len(res.stitched.frames)} frames, {len(res.fusion)} fused points → {args.out}")
     if tr:
         print(f"overlap centre RMSE before → after: {np.mean([t.rmse_before for t in tr]):.4g} → "
-              f"{np.mean([t.rmse_after for t in tr]):.4g}; degenerate transitions: {sum(t.degenerate for t in tr)}")
+              f"{np.mean([t.rmse_after for t in tr]):.4g}; {transitions_line(tr)}")
     if "ate_sim3" in res.summary:
         print(f"ATE (Sim(3)-aligned) RMSE: {res.summary['ate_sim3']['rmse']:.4g}")
 
@@ -499,7 +503,8 @@ def cmd_eval(args) -> None:
                      static_from=args.static_from, show_frames=args.show, progress=_progress("metrics"))
     print(format_tables({run.name: m}))
     if m["stitch"]["flagged"]:
-        print(f"doubtful stitch transitions (see summary.json): {m['stitch']['flagged']}")
+        print(f"flagged transitions: {m['stitch']['flagged']}; degenerate {m['stitch']['degenerate']} "
+              "(see summary.json)")
     print(f"wrote {run / 'metrics.json'} and {run / 'reprojection.png'}")
 
 
@@ -532,7 +537,8 @@ def cmd_compare(args) -> None:
 
 
 def _provenance_table(runs: dict) -> str:
-    cols = ("model", "network", "variant", "stitcher", "chunk/overlap/stride", "flagged transitions", "fallbacks")
+    cols = ("model", "network", "variant", "stitcher", "chunk/overlap/stride", "flagged transitions", "degenerate",
+            "fallbacks")
     lines = ["**Provenance** — what produced each run (from its summary.json) and its stitch flags", "",
              "| run | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for name, m in runs.items():
@@ -542,6 +548,7 @@ def _provenance_table(runs: dict) -> str:
         model = str(p.get("reconstructor")) + (f" ({ckpt})" if ckpt else "")
         vals = (model, net, p.get("variant"), p.get("stitcher"), f"{p.get('chunk')}/{p.get('overlap')}/{p.get('stride')}",
                 ", ".join(map(str, st.get("flagged") or [])) or "none",
+                ", ".join(map(str, st.get("degenerate") or [])) or "none",
                 ", ".join(f"{k}→{v}" for k, v in (st.get("fallbacks") or {}).items()) or "none")
         lines.append(f"| {name} | " + " | ".join(str(v) for v in vals) + " |")
     lines.append("")
@@ -554,6 +561,9 @@ def cmd_view(args) -> None:
     from maskattn.recon.pipeline import load_run
     from maskattn.viewer import spawn_viewer, write_rrd
 
+    if Path(args.rrd).exists() and not args.overwrite:
+        raise MaskAttnError("an --rrd that does not exist yet", got=f"{args.rrd} already there",
+                            fix="choose another --rrd, or pass --overwrite to replace it")
     n = load_run(args.run)[2]["num_frames"]
     gt = read_tum(args.gt)[1] if args.gt else None
     masks = _masks_from(args.masks, n) if args.masks else None
@@ -565,19 +575,37 @@ def cmd_view(args) -> None:
 
 
 def cmd_export(args) -> None:
+    """All or nothing: every output is checked before any is written, and the GLB stays staged beside its
+    path until the COLMAP model is complete, so a failure leaves every existing file as it was."""
+    from contextlib import ExitStack
+
+    from maskattn.atomic import atomic_path
+
     if not (args.glb or args.colmap):
         raise MaskAttnError("--glb FILE and / or --colmap DIR", got="neither", fix="say what to export")
-    if args.glb:
-        from maskattn.recon.glb import write_glb
+    taken = ([f"--glb {args.glb}"] if args.glb and Path(args.glb).exists() else []) + \
+            ([f"--colmap {args.colmap}"] if args.colmap and Path(args.colmap).exists()
+             and (not Path(args.colmap).is_dir() or any(Path(args.colmap).iterdir())) else [])
+    if taken and not args.overwrite:
+        raise MaskAttnError("export outputs that do not exist yet", got=f"{' and '.join(taken)} already there",
+                            fix="choose other --glb / --colmap paths, or pass --overwrite to replace them")
+    if args.colmap and Path(args.colmap).exists() and not Path(args.colmap).is_dir():
+        raise MaskAttnError("--colmap a folder", got=f"{args.colmap}, which is a file", fix="choose another --colmap")
+    lines = []
+    with ExitStack() as stack:
+        if args.glb:
+            from maskattn.recon.glb import write_glb
 
-        info = write_glb(args.glb, args.run, opencv=args.opencv)
-        print(f"wrote {args.glb}: {info['points']} points, {len(info['cameras'])} camera frustums")
-    if args.colmap:
-        from maskattn.recon.colmap import write_colmap
+            staged = stack.enter_context(atomic_path(args.glb))  # replaces --glb only when the block succeeds
+            info = write_glb(staged, args.run, opencv=args.opencv)
+            lines.append(f"wrote {args.glb}: {info['points']} points, {len(info['cameras'])} camera frustums")
+        if args.colmap:
+            from maskattn.recon.colmap import write_colmap
 
-        info = write_colmap(args.colmap, args.run, max_points=args.max_points, overwrite=args.overwrite)
-        print(f"wrote {args.colmap}: {info['images']} images ({'with' if info['image_files'] else 'no'} image files), "
-              f"{info['cameras']} cameras, {info['points']} points")
+            info = write_colmap(args.colmap, args.run, max_points=args.max_points, overwrite=args.overwrite)
+            lines.append(f"wrote {args.colmap}: {info['images']} images ({'with' if info['image_files'] else 'no'} "
+                         f"image files), {info['cameras']} cameras, {info['points']} points")
+    print("\n".join(lines))
 
 
 class _Help(argparse.RawDescriptionHelpFormatter):
@@ -757,6 +785,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = cmd("view", "a run as a rerun recording (.rrd): clouds, cameras, images, depth, masks")
     s.add_argument("run", help="a run folder written by `maskattn reconstruct`")
     s.add_argument("--rrd", required=True, help="write the recording here")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing --rrd")
     s.add_argument("--spawn", action="store_true", help="then open it in the rerun viewer, where there is a display")
     s.add_argument("--gt", help="ground-truth TUM trajectory of the whole video")
     s.add_argument("--masks", help="the prior to overlay (folder of PNGs or .safetensors)")
@@ -770,7 +799,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-points", type=int, default=1000000, help="COLMAP points3D: subsample to at most this many")
     s.add_argument("--opencv", action="store_true",
                    help="GLB in the run's OpenCV frame (default: the first camera's, y-up for glTF viewers)")
-    s.add_argument("--overwrite", action="store_true", help="replace an existing --colmap folder")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing --glb file and --colmap folder")
     s.set_defaults(func=cmd_export)
 
     s = cmd("verify", "certify masking on a family's random-weight build: zero weight on masked keys, static "
