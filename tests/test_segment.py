@@ -210,7 +210,7 @@ def _faults(clip):
         ("missing checkpoint", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--checkpoint", str(d / "x.pt")],
          "a local SAM2 .pt"),
         ("garbage checkpoint", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--checkpoint", write("g.pt", "not a checkpoint")],
-         "a SAM2 checkpoint of the sam2.1_hiera_t configuration"),
+         "SAM2 (sam2.1_hiera_t) weights: a torch state dict"),
         ("bad config", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--random-init", "--config", "hiera_xl"],
          "--config among SAM2's configs"),
         ("bad image size", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--random-init", "--image-size", "100"],
@@ -587,5 +587,5 @@ def test_sam2_checkpoint_loads_into_its_config_and_is_refused_by_another(tmp_pat
     key = "image_encoder.trunk.patch_embed.proj.weight"
     assert torch.equal(b.state_dict()[key], a.state_dict()[key])
     assert not torch.equal(fresh.state_dict()[key], a.state_dict()[key])  # the twin: seed 2 alone gives other weights
-    with pytest.raises(MaskAttnError, match="a SAM2 checkpoint of the sam2.1_hiera_s configuration"):
+    with pytest.raises(MaskAttnError, match="a state dict of the SAM2 sam2.1_hiera_s architecture .* mismatched shapes"):
         build_sam2("sam2.1_hiera_s", checkpoint=tmp_path / "t.pt", image_size=128)

@@ -450,5 +450,5 @@ def test_checkpoint_loads_a_state_dict_and_is_recorded(tmp_path, monkeypatch, fa
     assert not all(torch.equal(fresh.state_dict()[k], want[k]) for k in want)  # the load did something
     assert reconstructor_identity(recon)["checkpoint"] == str(path)
     torch.save({"blocks.0.weight": torch.zeros(2)}, str(tmp_path / "other.pt"))  # another model's keys
-    with pytest.raises(MaskAttnError, match="state dict of the released"):
+    with pytest.raises(MaskAttnError, match=r"state dict of the (vggt|pi3) full-size architecture .* missing .* unexpected"):
         network_reconstructor(family, checkpoint=str(tmp_path / "other.pt"))

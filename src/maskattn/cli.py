@@ -277,24 +277,21 @@ def _da3(args):
                                                "of DA3's da3-small network")
     model = build("da3", seed=args.seed).model
     if ckpt:
-        path = Path(ckpt)
-        if not path.is_file():
-            raise MaskAttnError("--checkpoint naming a local state-dict file for --model da3", got=repr(ckpt),
-                                fix="download the weights first; this machine loads no hub ids for DA3")
-        if path.suffix == ".safetensors":
-            from safetensors.torch import load_file
+        from maskattn.recon.weights import load_weights, read_weights
 
-            state = load_file(str(path))
-        else:
-            import torch
-
-            state = torch.load(str(path), map_location="cpu", weights_only=True)
-        try:
-            model.load_state_dict(state.get("model", state) if isinstance(state, dict) else state)
-        except (RuntimeError, KeyError, TypeError) as err:
-            raise MaskAttnError("a state dict of DA3's da3-small network", got=str(err).splitlines()[0],
-                                fix="give the weights of the da3-small configuration") from err
+        load_weights(model, read_weights(ckpt, "da3", "da3-small"), family="da3", configuration="da3-small", path=ckpt)
     return DA3Reconstructor(model.eval(), checkpoint=ckpt or "random-init", heads=args.heads)
+
+
+def _mapanything_class():
+    try:
+        from mapanything.models import MapAnything
+    except ImportError as err:
+        raise MaskAttnError("the mapanything package for --model mapanything", got="not importable",
+                            fix="install MapAnything from its repository and its weights (see README), or "
+                                "--random-init with MASKATTN_MAPANYTHING_PATH / MASKATTN_DINOV2_PATH naming "
+                                "checkouts, for a trial") from err
+    return MapAnything
 
 
 def _network(args, src):
@@ -432,17 +429,12 @@ def _reconstruct_one(args, executor) -> None:
         recon = MapAnythingReconstructor(build("mapanything", seed=args.seed).model.eval(), checkpoint="random-init",
                                          heads=args.heads)
     else:
-        try:
-            from mapanything.models import MapAnything
-        except ImportError as err:
-            raise MaskAttnError("the mapanything package for --model mapanything", got="not importable",
-                                fix="install MapAnything from its repository and its weights (see README), or "
-                                    "--random-init with MASKATTN_MAPANYTHING_PATH / MASKATTN_DINOV2_PATH naming "
-                                    "checkouts, for a trial") from err
         from maskattn.recon.reconstructors import MapAnythingReconstructor
+        from maskattn.recon.weights import model_from_folder
 
-        recon = MapAnythingReconstructor(MapAnything.from_pretrained(args.checkpoint).eval(), checkpoint=args.checkpoint,
-                                         heads=args.heads)
+        # never from_pretrained: its config may name a pickle that MapAnything's constructor would unpickle
+        recon = MapAnythingReconstructor(model_from_folder(args.checkpoint, "mapanything", _mapanything_class).eval(),
+                                         checkpoint=args.checkpoint, heads=args.heads)
     if args.gt:
         from maskattn.recon.export import read_tum
 

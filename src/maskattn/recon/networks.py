@@ -431,32 +431,6 @@ class Pi3Reconstructor:
         return ChunkOutput(frames, depth, K, cam, pts, conf, images)
 
 
-def _read_state(family: str, path: str) -> dict:
-    from pathlib import Path
-
-    p = Path(path)
-    if not p.is_file():
-        raise MaskAttnError(f"a local weights file for {family} (.safetensors, .pt or .pth)", got=repr(path),
-                            fix="download the released weights first; no hub ids are loaded here")
-    try:
-        if p.suffix == ".safetensors":
-            from safetensors.torch import load_file
-
-            state = load_file(str(p))
-        else:
-            state = torch.load(str(p), map_location="cpu", weights_only=True)
-    except Exception as err:  # a corrupt or foreign file: say so, never a traceback
-        raise MaskAttnError(f"a readable {family} weights file (.safetensors or a torch state dict)", got=f"{path}: "
-                            f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}",
-                            fix="give the released weights file") from err
-    if isinstance(state, dict) and isinstance(state.get("model"), dict):
-        state = state["model"]
-    if not isinstance(state, dict):
-        raise MaskAttnError(f"a state dict of the released {family} architecture", got=type(state).__name__,
-                            fix="save model.state_dict(), not the model")
-    return state
-
-
 def network_reconstructor(family: str, *, checkpoint: str | None = None, seed: int = 0, heads: bool = False,
                           input_size: int | None = None, intrinsics=None):
     """A ``VGGTReconstructor`` or ``Pi3Reconstructor`` built from upstream's code.
@@ -476,16 +450,14 @@ def network_reconstructor(family: str, *, checkpoint: str | None = None, seed: i
     if checkpoint is None:
         model = build(family, seed=seed).model
     else:
-        state = _read_state(family, checkpoint)  # before the full-size build, which takes a while
+        from maskattn.recon.weights import load_weights, read_weights
+
+        state = read_weights(checkpoint, family)  # checked, before the full-size build, which takes a while
         _, (mod,) = _import(family, "vggt.models.vggt" if family == "vggt" else "pi3.models.pi3")
         with torch.random.fork_rng():
             torch.manual_seed(seed)
             model = mod.VGGT() if family == "vggt" else mod.Pi3()
-        try:
-            model.load_state_dict(state)
-        except (RuntimeError, KeyError, TypeError, AttributeError) as err:
-            raise MaskAttnError(f"a state dict of the released {family} architecture", got=str(err).splitlines()[0],
-                                fix="give the weights of the full-size released model") from err
+        load_weights(model, state, family=family, configuration="full-size", path=checkpoint)
     model.eval()
     ckpt = checkpoint or "random-init"
     if family == "vggt":

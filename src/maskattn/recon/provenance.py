@@ -61,13 +61,16 @@ def _plain(value):
     return None
 
 
-WEIGHTS_DIGEST_LIMIT = 50_000_000  # parameters: larger models are identified by checkpoint, class and size
+WEIGHTS_DIGEST_LIMIT = 50_000_000  # parameters: larger models are identified by their checkpoint's digest, class and size
 
 
 def _object(value) -> dict:
     """What identifies a non-plain attribute: its type, and for a torch module its size and (if small) weights."""
     cls = type(value)
     out = {"type": f"{cls.__module__}.{cls.__qualname__}"}
+    tag = getattr(value, "checkpoint_sha256", None)  # set by maskattn.recon.weights.load_weights: the file's digest
+    if isinstance(tag, str):
+        out["checkpoint_sha256"] = tag
     if hasattr(value, "state_dict") and callable(value.state_dict):
         try:
             state = value.state_dict()
@@ -92,8 +95,9 @@ def reconstructor_identity(reconstructor) -> dict:
 
     A reconstructor may define ``provenance() -> dict`` (what identifies its weights and data). Its
     public attributes are recorded in any case: plain ones (numbers, strings, flags) by value, arrays
-    by digest, torch modules by type, size and — up to 50 M parameters — a digest of their weights,
-    anything else by type. A plain function is identified by its qualified name.
+    by digest, torch modules by type, size, the SHA-256 of the checkpoint file they were loaded from
+    (``maskattn.recon.weights.load_weights`` records it, whatever the size) and — up to 50 M parameters —
+    a digest of their weights, anything else by type. A plain function is identified by its qualified name.
     """
     cls = type(reconstructor)
     params = {}

@@ -22,8 +22,6 @@ Example (needs ``sam2``; see ``tests/test_segment.py``)::
 
 from __future__ import annotations
 
-import pickle
-
 import numpy as np
 
 from maskattn.errors import MaskAttnError
@@ -68,12 +66,17 @@ def build_sam2(config: str = "sam2.1_hiera_t", checkpoint=None, random_init: boo
                             fix="pass --checkpoint sam2.1_hiera_tiny.pt (with --config sam2.1_hiera_t), or --random-init")
     if image_size is not None and (image_size < 64 or image_size % 32):
         raise MaskAttnError("--image-size a multiple of 32, at least 64 (SAM2's backbone strides)", got=repr(image_size))
+    state = None
     if checkpoint is not None:
         from pathlib import Path
+
+        from maskattn.recon.weights import read_weights
 
         if not Path(checkpoint).is_file():
             raise MaskAttnError("--checkpoint naming a local SAM2 .pt file", got=repr(str(checkpoint)),
                                 fix="download it first (e.g. sam2.1_hiera_tiny.pt from the SAM2 release)")
+        sam2_config(config)  # an unknown --config is refused before the file is read
+        state = read_weights(checkpoint, "SAM2", config)  # checked here; sam2 itself never reads the file
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     try:
         dev = torch.device(device)
@@ -93,14 +96,13 @@ def build_sam2(config: str = "sam2.1_hiera_t", checkpoint=None, random_init: boo
     torch.manual_seed(seed)
     try:
         with initialize_config_module("sam2", version_base="1.2"):
-            predictor = build(sam2_config(config), ckpt_path=None if checkpoint is None else str(checkpoint),
-                              device=device, hydra_overrides_extra=overrides)
-    except (RuntimeError, KeyError, ValueError, EOFError, pickle.UnpicklingError) as err:
-        # a checkpoint of another configuration, or not a SAM2 checkpoint at all
-        raise MaskAttnError(f"a SAM2 checkpoint of the {config} configuration", got=str(err).splitlines()[0][:200],
-                            fix="pass the --config the checkpoint was trained with") from err
+            predictor = build(sam2_config(config), ckpt_path=None, device=device, hydra_overrides_extra=overrides)
     finally:
         restore_gh_from_backup(backup)
+    if state is not None:
+        from maskattn.recon.weights import load_weights
+
+        load_weights(predictor, state, family="SAM2", configuration=config, path=checkpoint)
     return predictor
 
 

@@ -27,7 +27,6 @@ Example (needs ``sam3`` and a GPU)::
 from __future__ import annotations
 
 import gzip
-import pickle
 import tempfile
 from pathlib import Path
 
@@ -85,12 +84,17 @@ def build_sam3(checkpoint=None, random_init: bool = False, bpe=None, seed: int =
                                 fix="take assets/bpe_simple_vocab_16e6.txt.gz from the SAM3 repository and pass --bpe FILE")
     elif not Path(bpe).is_file():
         raise MaskAttnError("--bpe naming a local bpe_simple_vocab_16e6.txt.gz", got=repr(str(bpe)))
+    state = None
+    if checkpoint is not None:
+        from maskattn.recon.weights import read_weights
+
+        state = read_weights(checkpoint, "SAM3")  # checked here; sam3 itself never reads the file
     torch.manual_seed(seed)
-    try:
-        model = build(checkpoint_path=None if checkpoint is None else str(checkpoint), load_from_HF=False,
-                      bpe_path=str(bpe), device="cuda").eval()
-    except (RuntimeError, KeyError, ValueError, EOFError, pickle.UnpicklingError) as err:
-        raise MaskAttnError("a SAM3 checkpoint (sam3.pt)", got=str(err).splitlines()[0][:200]) from err
+    model = build(checkpoint_path=None, load_from_HF=False, bpe_path=str(bpe), device="cuda").eval()
+    if state is not None:
+        from maskattn.recon.weights import load_weights
+
+        load_weights(model, state, family="SAM3", configuration="sam3 video", path=checkpoint)
 
     class _Predictor(Predictor):
         """SAM3's predictor around a model built here (its own __init__ would download the weights)."""
