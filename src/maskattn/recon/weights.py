@@ -140,7 +140,7 @@ def _unpickling(err: BaseException) -> str:
     detail = next((ln for ln in lines if ln.startswith("Unsupported") or "Unpickler error" in ln and ln[-1] != ":"), None)
     if "Weights only load failed" in str(err):
         return "not a torch state dict: a pickle of other objects, or not a pickle at all" + (f" ({detail})" if detail else "")
-    return _first_line(err)
+    return f"not a torch state dict ({_first_line(err)})"
 
 
 def _unwrap(state):
@@ -234,12 +234,13 @@ def _listed(names) -> str:
 
 
 def load_weights(model: torch.nn.Module, state: dict, *, family: str, configuration: str | None = None,
-                 path=None) -> torch.nn.Module:
+                 path=None, fix: str | None = None) -> torch.nn.Module:
     """Check ``state`` against ``model`` in full, then ``model.load_state_dict(state, strict=True)``; ``model`` back,
     tagged with ``checkpoint_sha256`` (the digest of ``path``) when ``path`` is given.
 
     Refused before anything is copied: keys missing from or unexpected in ``state``, a shape that differs, a
     float tensor of the model from non-float weights (int32 …), a non-float buffer from weights of another dtype.
+    ``fix``: what the refusal tells the user to do (default: give the weights of that configuration).
     """
     want = model.state_dict()
     where = family + (f" {configuration}" if configuration else "")
@@ -264,8 +265,7 @@ def load_weights(model: torch.nn.Module, state: dict, *, family: str, configurat
         name = f"{Path(path).name}: " if path is not None else ""
         raise MaskAttnError(f"a state dict of the {where} architecture ({len(want)} tensors)",
                             got=name + "; ".join(parts),
-                            fix=f"give the released weights of the {where} configuration" +
-                                (", or the --config they were trained with" if configuration else ""))
+                            fix=fix or f"give the released weights of the {where} configuration")
     try:
         model.load_state_dict(state, strict=True)
     except (RuntimeError, KeyError, TypeError, ValueError) as err:  # pragma: no cover - the checks above cover it

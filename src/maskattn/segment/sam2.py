@@ -102,7 +102,8 @@ def build_sam2(config: str = "sam2.1_hiera_t", checkpoint=None, random_init: boo
     if state is not None:
         from maskattn.recon.weights import load_weights
 
-        load_weights(predictor, state, family="SAM2", configuration=config, path=checkpoint)
+        load_weights(predictor, state, family="SAM2", configuration=config, path=checkpoint,
+                     fix="pass the --config the checkpoint was trained with (sam2.1_hiera_tiny.pt: sam2.1_hiera_t)")
     return predictor
 
 
