@@ -36,6 +36,7 @@ Example::
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -47,11 +48,12 @@ from maskattn.geometry import backproject
 from maskattn.recon.types import ChunkOutput
 
 __all__ = ["CHUNK_FORMAT", "POINTS_TOL", "rebuild_points", "encode", "write_chunk", "ChunkHandle", "chunk_format",
-           "PROVENANCE_KEY"]
+           "PROVENANCE_KEY", "DIGEST_KEY", "content_digest", "check_run_chunks"]
 
 CHUNK_FORMAT = 2
 POINTS_TOL = 1e-5  # rebuilt vs given point, as a fraction of the ray length
 PROVENANCE_KEY = "maskattn.provenance"
+DIGEST_KEY = "maskattn.sha256"
 _FORMAT_KEY = "maskattn.chunk_format"
 _POINTS_KEY = "maskattn.points"
 _RGB_KEY = "maskattn.rgb"
@@ -102,20 +104,51 @@ def encode(out: ChunkOutput, images=None) -> tuple[dict, dict]:
     return tensors, meta
 
 
+def content_digest(read, names, meta: dict) -> str:
+    """SHA-256 over the chunk's metadata (but the digest itself) and its tensors (``read(name)``), by sorted name:
+    what ``write_chunk`` records under ``maskattn.sha256`` and every ``ChunkHandle`` checks."""
+    from maskattn.recon.provenance import array_digest
+
+    h = hashlib.sha256()
+    h.update(json.dumps({k: v for k, v in meta.items() if k != DIGEST_KEY}, sort_keys=True).encode())
+    for name in sorted(names):
+        h.update(f"\0{name}\0{array_digest(read(name))}".encode())
+    return h.hexdigest()
+
+
+def _sorted_header(data: bytes) -> bytes:
+    """The same safetensors bytes with the metadata keys in sorted order (safetensors writes them in hash order,
+    so two identical chunks differed in bytes); unchanged if the header would not keep its length."""
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8:8 + n])
+    header["__metadata__"] = dict(sorted(header.get("__metadata__", {}).items()))
+    text = json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode()
+    if len(text) > n:  # pragma: no cover - another JSON escaping than safetensors': keep its own bytes
+        return data
+    return data[:8] + text + b" " * (n - len(text)) + data[8 + n:]
+
+
 def write_chunk(path, out: ChunkOutput, provenance: dict | None = None, images=None) -> None:
-    """Write ``out`` compactly (atomically), with its provenance as JSON in the metadata (see ``encode``)."""
-    from safetensors.numpy import save_file
+    """Write ``out`` compactly (atomically), with its provenance as JSON and its content digest in the metadata
+    (see ``encode``); the same chunk always gives the same bytes."""
+    from safetensors.numpy import save
 
     tensors, meta = encode(out, images)
     if provenance is not None:
         meta[PROVENANCE_KEY] = json.dumps(provenance, sort_keys=True)
+    meta[DIGEST_KEY] = content_digest(tensors.__getitem__, tensors, meta)
+    data = _sorted_header(save(tensors, metadata=meta))
     with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata=meta)
+        Path(tmp).write_bytes(data)
 
 
 def chunk_format(meta: dict) -> int:
     """The format of a chunk file from its metadata: 1 = points and colours stored (before issue 15)."""
-    return int(meta.get(_FORMAT_KEY, 1))
+    text = meta.get(_FORMAT_KEY, "1")
+    if not (isinstance(text, str) and text.isdigit()):
+        raise MaskAttnError(f"a chunk file whose {_FORMAT_KEY} is a whole number", got=repr(text)[:40],
+                            fix="delete it to recompute that chunk")
+    return int(text)
 
 
 def _unreadable(path, err):
@@ -141,9 +174,23 @@ class ChunkHandle:
                 self._keys = set(f.keys())
                 small = {k: f.get_tensor(k) for k in _SMALL}
                 shape = f.get_slice("depth").get_shape()
+                self.digest_ok = None  # no digest recorded (an older maskattn)
+                if DIGEST_KEY in self.meta:
+                    self.digest_ok = content_digest(f.get_tensor, self._keys, self.meta) == self.meta[DIGEST_KEY]
         except Exception as err:
             raise _unreadable(self.path, err) from err
+        if self.digest_ok is False:
+            raise MaskAttnError(f"chunk {self.path.name} whose contents match the digest it was written with",
+                                got=f"contents in {self.path} that fail its digest (changed or damaged after it was written)",
+                                fix="rerun `maskattn reconstruct` with the same options: it recomputes that chunk")
         self.format = chunk_format(self.meta)
+        text = self.meta.get(PROVENANCE_KEY)
+        try:
+            self._provenance = None if text is None else json.loads(text)
+        except ValueError as err:
+            raise _unreadable(self.path, f"its provenance is not JSON ({err})") from err
+        if self._provenance is not None and not isinstance(self._provenance, dict):
+            raise _unreadable(self.path, f"its provenance is a {type(self._provenance).__name__}, not an object")
         self.stored = {"points": "stored" if self.format == 1 or self.meta.get(_POINTS_KEY) == "stored" else "depth",
                        "rgb": ("stored" if "rgb" in self._keys else "none") if self.format == 1 else self.meta.get(_RGB_KEY, "none")}
         if self.stored["points"] == "stored" and "points" not in self._keys:
@@ -157,8 +204,7 @@ class ChunkHandle:
 
     @property
     def provenance(self) -> dict | None:
-        text = self.meta.get(PROVENANCE_KEY)
-        return None if text is None else json.loads(text)
+        return self._provenance
 
     def _read(self, key, rows=None):
         from safetensors import safe_open
@@ -239,3 +285,31 @@ def _stack(source, idx) -> np.ndarray:
     if hasattr(source, "stack"):
         return source.stack(idx)
     return np.asarray(source[np.asarray(idx)])
+
+
+_PER_CHUNK = ("frames", "images_sha256", "masks_sha256")  # provenance entries that differ from chunk to chunk
+
+
+def check_run_chunks(handles) -> None:
+    """Refuse a run's chunks that a reader must not compute from: one without a content digest (it cannot be
+    checked), or chunks that disagree on how they were made (a killed rerun with other settings leaves such a
+    mix). Each chunk's own digest is checked when its handle opens."""
+    first = None
+    for h in handles:
+        if h.digest_ok is None:
+            raise MaskAttnError(f"chunk {h.path.name} with the content digest this maskattn records",
+                                got=f"none in {h.path} (written by an older maskattn)",
+                                fix="rerun `maskattn reconstruct` with the same options: it recomputes such chunks")
+        settings = {k: v for k, v in (h.provenance or {}).items() if k not in _PER_CHUNK}
+        if first is None:
+            first = (h, settings)
+            continue
+        from maskattn.recon.provenance import compare
+
+        diffs = compare(first[1], settings)
+        if diffs:
+            raise MaskAttnError(f"chunks of one run, made with the same settings as {first[0].path.name}",
+                                got=f"{h.path.name} differs: {'; '.join(diffs[:3])}",
+                                fix="rerun `maskattn reconstruct` into this folder to finish the run "
+                                    "(it recomputes the chunks that differ)")
+

@@ -29,7 +29,7 @@ import numpy as np
 
 from maskattn.errors import MaskAttnError
 from maskattn.recon import export
-from maskattn.recon.chunkfile import CHUNK_FORMAT, ChunkHandle
+from maskattn.recon.chunkfile import CHUNK_FORMAT, ChunkHandle, check_run_chunks
 from maskattn.recon.chunks import check_plan, plan_chunks
 from maskattn.recon.fusion import VoxelFusion, default_voxel
 from maskattn.recon.voxelruns import VoxelRuns
@@ -165,6 +165,8 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
                     diffs = compare(saved.provenance, wanted)
                     if saved.format != CHUNK_FORMAT:
                         diffs.append(f"chunk file format {saved.format} (points stored) → {CHUNK_FORMAT} (compact)")
+                    elif saved.digest_ok is None:
+                        diffs.append("no content digest recorded (written by an older maskattn)")
                 except MaskAttnError as err:
                     diffs = [f"unreadable ({err.got})"]
                 if not diffs:
@@ -339,6 +341,7 @@ def load_run(run_dir, lazy: bool = False):
         except MaskAttnError:
             frames = None
     handles = [ChunkHandle(run_dir / "chunks" / f"chunk_{c:03d}.safetensors", frames) for c in range(summary["num_chunks"])]
+    check_run_chunks(handles)  # each checked against its digest as it opened; together, one run's settings
     if frames is None and any(h.stored["rgb"] == "frames" for h in handles):
         warnings.warn(f"the chunk colours of {run_dir} are read from its frames at {summary.get('frames')}, which "
                       "cannot be opened: the chunks load without colours", UserWarning, stacklevel=2)
