@@ -27,6 +27,7 @@ def test_da3_reconstruct_and_eval_end_to_end(tmp_path):
                  "--stitch", "dense", "--out", str(run)]) == 0
     summary = json.loads((run / "summary.json").read_text())
     assert summary["reconstructor"] == "da3" and summary["num_chunks"] >= 2 and summary["variant"] == "cumulative"
+    assert summary["checkpoint"] == "random-init" and summary["intrinsics_source"] == "nominal"
     assert main(["eval", str(run), "--masks-instant", str(tmp_path / "p" / "instantaneous"),
                  "--masks-footprint", str(tmp_path / "p" / "footprint")]) == 0
     metrics = json.loads((run / "metrics.json").read_text())  # strict JSON: json.loads would refuse NaN
@@ -42,10 +43,7 @@ def test_da3_gating_verified_on_a_real_chunk_input():
 
     seq = synthetic_sequence(6, (48, 64), seed=1)
     recon = DA3Reconstructor(build("da3", seed=0).model)
-    rgb = recon._images(seq.rgb[:4])
-    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 1, 3, 1, 1)
-    std = torch.tensor([0.229, 0.224, 0.225]).view(1, 1, 3, 1, 1)
-    x = (torch.from_numpy(rgb).permute(0, 3, 1, 2).float().div(255).unsqueeze(0) - mean) / std
+    x = recon.inputs(seq.rgb[:4])  # the very tensor the reconstructor hands the network (contiguous, as DA3's own)
     masks = torch.from_numpy(da3_masks(seq.dynamic()[:4]))[None]  # hands and objects: the widest prior
     assert masks.any() and tuple(masks.shape[-2:]) == tuple(x.shape[-2:])
     report = verify(recon.model, x, masks, call=lambda m, inp: m(inp), seeds=1)

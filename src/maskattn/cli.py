@@ -294,22 +294,24 @@ def _da3(args):
         except (RuntimeError, KeyError, TypeError) as err:
             raise MaskAttnError("a state dict of DA3's da3-small network", got=str(err).splitlines()[0],
                                 fix="give the weights of the da3-small configuration") from err
-    return DA3Reconstructor(model.eval(), checkpoint=ckpt or "random-init", heads=args.heads)
+    # random weights predict no usable camera: a nominal pinhole of the frames stands in (recorded in summary.json)
+    return DA3Reconstructor(model.eval(), checkpoint=ckpt or "random-init", heads=args.heads,
+                            intrinsics=None if ckpt else "nominal")
 
 
 def _network(args, src):
     """VGGT / π³ (upstream checkouts): the small random-weight build (--random-init) or the full-size one with a local
     state dict (--checkpoint FILE); MaskAttnError naming MASKATTN_VGGT_PATH / MASKATTN_PI3_PATH when not importable."""
-    from maskattn.recon.networks import network_reconstructor, nominal_intrinsics
+    from maskattn.recon.networks import network_reconstructor
 
     ckpt = None if args.checkpoint == _MAPANYTHING_HUB else args.checkpoint
     if args.random_init == bool(ckpt):
         raise MaskAttnError(f"--model {args.model} with either --random-init (random weights, for trials) or "
                             "--checkpoint FILE", got="both" if ckpt else "neither",
                             fix=f"pass --random-init, or --checkpoint the released {args.model} weights (.safetensors / .pt)")
-    # random weights predict no usable camera: a nominal pinhole of the frames stands in (recorded in the chunks)
+    # random weights predict no usable camera: a nominal pinhole of the frames stands in (recorded in summary.json)
     return network_reconstructor(args.model, checkpoint=ckpt, seed=args.seed, heads=args.heads,
-                                 input_size=args.input_size, intrinsics=None if ckpt else nominal_intrinsics(src.size))
+                                 input_size=args.input_size, intrinsics=None if ckpt else "nominal")
 
 
 def _executor(args):
@@ -430,7 +432,7 @@ def _reconstruct_one(args, executor) -> None:
             raise MaskAttnError("--model mapanything with either --random-init or --checkpoint", got="both",
                                 fix="drop one of them")
         recon = MapAnythingReconstructor(build("mapanything", seed=args.seed).model.eval(), checkpoint="random-init",
-                                         heads=args.heads)
+                                         heads=args.heads, intrinsics="nominal")
     else:
         try:
             from mapanything.models import MapAnything
@@ -688,8 +690,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="model=mapanything: its checkpoint (default: facebook/map-anything); model=da3: a local "
                    "state-dict file; model=vggt / pi3: a local state dict of the full-size released model")
     s.add_argument("--random-init", action="store_true", help="model=da3 / vggt / pi3 / mapanything: random weights, offline (for trials "
-                   "and tests; vggt, pi3 and mapanything are built small; for vggt and pi3 a nominal pinhole (focal = frame width) stands in for "
-                   "the camera they cannot predict)")
+                   "and tests; vggt, pi3 and mapanything are built small; for every model a nominal pinhole (focal = frame width) stands in for "
+                   "the camera random weights cannot predict; summary.json records checkpoint random-init and intrinsics_source nominal)")
     s.add_argument("--input-size", type=int, help="model=vggt: the input width (default 518, upstream's); model=pi3: "
                    "the input pixel limit (default 255000, upstream's); smaller runs faster")
     s.add_argument("--heads", action="store_true",

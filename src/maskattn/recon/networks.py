@@ -38,10 +38,11 @@ import torch
 
 from maskattn.errors import MaskAttnError
 from maskattn.geometry import backproject
+from maskattn.recon.resample import at_frame_pixels
 from maskattn.recon.types import ChunkOutput
 
 __all__ = ["InputGeometry", "vggt_geometry", "pi3_geometry", "vggt_cameras", "fit_pinhole", "nominal_intrinsics",
-           "IntrinsicsFitWarning",
+           "IntrinsicsFitWarning", "INTRINSICS_SOURCES", "chosen_intrinsics", "frames_intrinsics", "check_focal",
            "VGGTReconstructor", "Pi3Reconstructor", "network_reconstructor"]
 
 _PATCH = 14
@@ -90,13 +91,13 @@ class InputGeometry:
         out = []
         for im in images:
             pil = Image.fromarray(np.ascontiguousarray(im)).resize((w1, h1), flag)
-            x = torch.from_numpy(np.array(pil)).permute(2, 0, 1).float().div(255)  # torchvision's ToTensor
+            x = torch.from_numpy(np.array(pil)).permute(2, 0, 1).contiguous().float().div(255)  # ToTensor: NCHW
             x = x[:, self.crop_top:self.crop_top + self.network[0]]
             if any(self.pad):
                 top, bottom, left, right = self.pad
                 x = F.pad(x, (left, right, top, bottom), mode="constant", value=self.pad_value)
             out.append(x)
-        return torch.stack(out)
+        return torch.stack(out).contiguous()  # the layout upstream's loader hands the network
 
     def masks(self, masks) -> np.ndarray:
         """(S, H, W) binary masks at the frames' resolution → (S, h, w) bool at the network's."""
@@ -115,10 +116,7 @@ class InputGeometry:
             canvas = np.full((a.shape[0], h1, w1) + a.shape[3:], fill, a.dtype)
             canvas[:, self.crop_top:self.crop_top + a.shape[1]] = a
             a = canvas
-        H, W = self.frame
-        rows = np.minimum(((np.arange(H) + 0.5) * h1 / H).astype(int), h1 - 1)
-        cols = np.minimum(((np.arange(W) + 0.5) * w1 / W).astype(int), w1 - 1)
-        return np.ascontiguousarray(a[:, rows][:, :, cols])
+        return at_frame_pixels(a, self.frame)
 
     def intrinsics_to_frames(self, K: np.ndarray) -> np.ndarray:
         """(S, 3, 3) intrinsics of the network image (pixel centres at +0.5) → of the frames."""
@@ -278,6 +276,55 @@ def _known_intrinsics(intrinsics):
     return K
 
 
+INTRINSICS_SOURCES = ("network", "fit", "nominal", "given")
+
+
+def chosen_intrinsics(intrinsics, own: str):
+    """(what to keep, its source) for a reconstructor's ``intrinsics`` argument, its own cameras being ``own``.
+
+    ``None``: the family's own (``own``: "network" or "fit"); ``"nominal"``: ``nominal_intrinsics`` of
+    each chunk's frames; a K: validated by ``_known_intrinsics``, "given". The source goes into
+    ``summary.json`` and every chunk's provenance.
+
+    Example::
+
+        >>> chosen_intrinsics(None, "fit"), chosen_intrinsics("nominal", "network")
+        ((None, 'fit'), ('nominal', 'nominal'))
+    """
+    if intrinsics is None:
+        return None, own
+    if isinstance(intrinsics, str):
+        if intrinsics != "nominal":
+            raise MaskAttnError("intrinsics None, 'nominal' or a (3, 3) / (S, 3, 3) K of the frames", got=repr(intrinsics))
+        return "nominal", "nominal"
+    return _known_intrinsics(intrinsics), "given"
+
+
+def frames_intrinsics(chosen, S: int, size_hw) -> np.ndarray:
+    """(S, 3, 3): a ``chosen_intrinsics`` K (or ``"nominal"``) for the S frames of size ``size_hw`` of a chunk."""
+    return _per_frame(nominal_intrinsics(size_hw) if isinstance(chosen, str) else chosen, S)
+
+
+def check_focal(K, frames, expected: str, fix: str) -> None:
+    """Refuse (``MaskAttnError``) intrinsics (S, 3, 3) with a non-finite entry or a non-positive focal length.
+
+    The one check every family's own cameras pass before use (VGGT's decoded fields of view, π³'s fit,
+    DA3's and MapAnything's predictions), naming the first bad frame.
+
+    Example::
+
+        >>> check_focal(np.diag([-0.0, 5, 1])[None], [7], "positive focal lengths", "pass intrinsics=K")
+        Traceback (most recent call last):
+        ...
+        maskattn.errors.MaskAttnError: positive focal lengths; got fx=-0, fy=5 on frame 7. Fix: pass intrinsics=K
+    """
+    K = np.asarray(K, dtype=np.float64)
+    bad = ~(np.isfinite(K).all((1, 2)) & (K[:, 0, 0] > 0) & (K[:, 1, 1] > 0))
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise MaskAttnError(expected, got=f"fx={K[i, 0, 0]:.4g}, fy={K[i, 1, 1]:.4g} on frame {int(frames[i])}", fix=fix)
+
+
 def _per_frame(K: np.ndarray, S: int) -> np.ndarray:
     if K.ndim == 3 and len(K) != S:
         raise MaskAttnError(f"one K per frame of the chunk ({S})", got=f"{len(K)}", fix="pass a single (3, 3) K")
@@ -321,7 +368,7 @@ class VGGTReconstructor:
                  checkpoint: str | None = None, heads: bool = False):
         vggt_geometry((target_size, target_size), mode, target_size)  # refuses a bad mode / size now
         self.model, self.mode, self.target_size, self.checkpoint, self.heads = model, mode, target_size, checkpoint, heads
-        self.intrinsics = _known_intrinsics(intrinsics)
+        self.intrinsics, self.intrinsics_source = chosen_intrinsics(intrinsics, "network")
 
     def provenance(self) -> dict:
         return _model_name(self.model)
@@ -338,14 +385,10 @@ class VGGTReconstructor:
         out = _forward("vggt", self.model, x, geo.masks(masks) if suppression == "gating" else None, self.heads)
         cam, K_net = vggt_cameras(out["pose_enc"][0], geo.network)
         if self.intrinsics is not None:
-            K = _per_frame(self.intrinsics, len(images))
+            K = frames_intrinsics(self.intrinsics, len(images), images.shape[1:3])
         else:
-            bad = ~(np.isfinite(K_net).all((1, 2)) & (K_net[:, 0, 0] > 0) & (K_net[:, 1, 1] > 0))
-            if bad.any():
-                i = int(np.argmax(bad))
-                raise MaskAttnError("VGGT fields of view that decode to finite positive focal lengths",
-                                    got=f"fx={K_net[i, 0, 0]:.4g}, fy={K_net[i, 1, 1]:.4g} on frame {int(frames[i])}",
-                                    fix="pass intrinsics=K (the frames' camera) to VGGTReconstructor")
+            check_focal(K_net, frames, "VGGT fields of view that decode to finite positive focal lengths",
+                        fix="pass intrinsics=K (the frames' camera) to VGGTReconstructor")
             K = geo.intrinsics_to_frames(K_net)
         depth = geo.to_frames(out["depth"][0, ..., 0].float().numpy(), 0.0)
         conf = geo.to_frames(out["depth_conf"][0].float().numpy(), 0.0)
@@ -380,7 +423,7 @@ class Pi3Reconstructor:
     def __init__(self, model, pixel_limit: int = 255000, intrinsics=None, fit_tolerance: float | None = _FIT_TOLERANCE,
                  checkpoint: str | None = None, heads: bool = False):
         pi3_geometry((64, 64), pixel_limit)  # refuses a bad limit now
-        intrinsics = _known_intrinsics(intrinsics)
+        intrinsics, self.intrinsics_source = chosen_intrinsics(intrinsics, "fit")
         if fit_tolerance is not None and not fit_tolerance > 0:
             raise MaskAttnError("fit_tolerance > 0 (a fraction of the image diagonal) or None", got=repr(fit_tolerance))
         self.model, self.pixel_limit, self.intrinsics, self.fit_tolerance = model, pixel_limit, intrinsics, fit_tolerance
@@ -394,16 +437,13 @@ class Pi3Reconstructor:
 
     def _intrinsics(self, geo: InputGeometry, local: np.ndarray, frames) -> np.ndarray:
         if self.intrinsics is not None:
-            return _per_frame(self.intrinsics, len(local))
+            return frames_intrinsics(self.intrinsics, len(local), geo.frame)
         K, rms = fit_pinhole(local)
         diag = math.hypot(*geo.network)
-        bad_focal = ~(np.isfinite(K).all((1, 2)) & (K[:, 0, 0] > 0) & (K[:, 1, 1] > 0))
         worst = int(np.argmax(np.where(np.isfinite(rms), rms, np.inf)))
         fix = "pass intrinsics=K (the frames' camera) to Pi3Reconstructor"
-        if bad_focal.any():
-            i = int(np.argmax(bad_focal))
-            raise MaskAttnError("π³ local points that a pinhole camera with positive focal lengths explains",
-                                got=f"fit fx={K[i, 0, 0]:.4g}, fy={K[i, 1, 1]:.4g} on frame {int(frames[i])}", fix=fix)
+        check_focal(K, frames, "π³ local points that a pinhole camera with finite positive focal lengths explains (fit)",
+                    fix=fix)
         if rms[worst] > (self.fit_tolerance or np.inf) * diag:
             raise MaskAttnError(f"a pinhole fit to π³'s local points with RMS ≤ {self.fit_tolerance:g} of the diagonal "
                                 f"({self.fit_tolerance * diag:.2f} px at {geo.network[0]}×{geo.network[1]})",
@@ -466,7 +506,7 @@ def network_reconstructor(family: str, *, checkpoint: str | None = None, seed: i
     full-size upstream architecture (``VGGT()``, ``Pi3()``) with that local state dict.
     ``input_size``: VGGT's ``target_size`` (518) or π³'s ``pixel_limit`` (255000). ``intrinsics``: a K
     of the frames used instead of the network's (random weights predict no usable camera: pass
-    ``nominal_intrinsics(frame_size)`` for trials). Raises ``MaskAttnError`` naming the environment
+    ``"nominal"`` for trials, ``nominal_intrinsics`` of each chunk's frames). Raises ``MaskAttnError`` naming the environment
     variable to set when the upstream code is not importable.
     """
     from maskattn.families import _import, build

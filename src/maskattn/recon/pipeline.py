@@ -293,6 +293,8 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
     files = _file_frames(source)
     summary = {"variant": variant, "suppression": suppression, "heads": bool(getattr(reconstructor, "heads", False)),
                "reconstructor": getattr(reconstructor, "name", "custom"),
+               "checkpoint": getattr(reconstructor, "checkpoint", None),
+               "intrinsics_source": getattr(reconstructor, "intrinsics_source", None),
                "is_network": bool(getattr(reconstructor, "is_network", True)), "chunk": chunk, "overlap": overlap,
                "stride": stride, "num_frames": n, "num_chunks": len(chunks), "fps": fps,
                "chunks": [c.tolist() for c in chunks], "fused_points": len(fusion), "points_in": fusion.points_in,

@@ -30,6 +30,7 @@ import torch
 
 from maskattn.errors import MaskAttnError
 from maskattn.geometry import backproject
+from maskattn.recon.resample import at_frame_pixels
 from maskattn.recon.types import ChunkOutput
 
 __all__ = ["VARIANTS", "MapAnythingReconstructor", "DA3Reconstructor", "suppress", "check_inputs"]
@@ -69,14 +70,20 @@ class MapAnythingReconstructor:
     Outputs (depth, pts3d, conf, camera_poses) come back at the frames' resolution (nearest; pixels the
     crop removed are invalid, depth 0), intrinsics moved by the crop, scaled, and their principal point
     shifted by half a pixel (MapAnything's rays put pixel centres at u = 0 … W−1, maskattn at +0.5).
+    Predicted intrinsics with a non-finite or non-positive focal length are refused; ``intrinsics`` (a
+    (3, 3) or (S, 3, 3) K of the frames, or ``"nominal"``: ``nominal_intrinsics`` of the frames, for
+    random weights) replaces them.
     """
 
     is_network = True
     name = "mapanything"
 
     def __init__(self, model, resolution_set: int = 518, checkpoint: str | None = None, heads: bool = False,
-                 **infer_kwargs):
+                 intrinsics=None, **infer_kwargs):
+        from maskattn.recon.networks import chosen_intrinsics
+
         self.model, self.resolution_set, self.infer_kwargs = model, resolution_set, infer_kwargs
+        self.intrinsics, self.intrinsics_source = chosen_intrinsics(intrinsics, "network")
         self.checkpoint = checkpoint  # recorded in every saved chunk, so resume never mixes checkpoints
         self.heads = heads  # mask_dynamic(heads=...) for the gating variants; recorded in every saved chunk
 
@@ -98,10 +105,7 @@ class MapAnythingReconstructor:
         target, (w1, h1), (left, top) = self._geometry(images)
         canvas = np.full((a.shape[0], h1, w1) + a.shape[3:], fill, a.dtype)
         canvas[:, top:top + target[1], left:left + target[0]] = a
-        H, W = images.shape[1:3]
-        rows = np.minimum(((np.arange(H) + 0.5) * h1 / H).astype(int), h1 - 1)
-        cols = np.minimum(((np.arange(W) + 0.5) * w1 / W).astype(int), w1 - 1)
-        return np.ascontiguousarray(canvas[:, rows][:, :, cols])
+        return at_frame_pixels(canvas, images.shape[1:3])
 
     def _intrinsics_to_frames(self, K, images):
         _, (w1, h1), (left, top) = self._geometry(images)
@@ -125,13 +129,14 @@ class MapAnythingReconstructor:
             pil = Image.fromarray(im)
             pil = pil.resize(size, Image.LANCZOS if scale < 1 else Image.BICUBIC)
             pil = pil.crop((left, top, left + target[0], top + target[1]))
-            img = (torch.from_numpy(np.asarray(pil)).permute(2, 0, 1).float() / 255 - mean) / std
+            img = (torch.from_numpy(np.asarray(pil)).permute(2, 0, 1).contiguous().float() / 255 - mean) / std  # ToTensor's NCHW
             views.append({"img": img[None], "data_norm_type": ["dinov2"]})
         return views
 
     def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
         from maskattn import mask_dynamic
         from maskattn.masking import mapanything_masks
+        from maskattn.recon.networks import check_focal, frames_intrinsics
 
         check_inputs(images, masks, suppression)
         views = self._views(suppress(images, masks, suppression))
@@ -142,27 +147,47 @@ class MapAnythingReconstructor:
             preds = self.model.infer(views, **self.infer_kwargs)
         get = lambda key: np.stack([p[key][0].float().cpu().numpy() for p in preds])  # noqa: E731
         back = lambda a: self._to_frames(a, images)  # noqa: E731
-        return ChunkOutput(frames, back(get("depth_z")[..., 0]), self._intrinsics_to_frames(get("intrinsics"), images),
-                           get("camera_poses").astype(np.float64), back(get("pts3d")), back(get("conf")), images)
+        if self.intrinsics is not None:
+            K = frames_intrinsics(self.intrinsics, len(images), images.shape[1:3])
+        else:
+            K = get("intrinsics")
+            check_focal(K, frames, "MapAnything intrinsics with finite positive focal lengths",
+                        fix="pass intrinsics=K (the frames' camera) to MapAnythingReconstructor")
+            K = self._intrinsics_to_frames(K, images)
+        return ChunkOutput(frames, back(get("depth_z")[..., 0]), K, get("camera_poses").astype(np.float64),
+                           back(get("pts3d")), back(get("conf")), images)
 
 
 class DA3Reconstructor:
     """Depth Anything 3 (PyPI ``depth-anything-3``) on one chunk, masked with ``mask_dynamic`` for the gating variants.
 
     ``model``: a built DA3 network (``maskattn.families.build("da3").model`` for random weights, or one
-    with weights loaded by the caller). Frames go through the steps of DA3's input processor
-    (``upper_bound_resize`` to ``process_res``, then each side to the nearest multiple of 14, OpenCV cubic /
-    area, ImageNet normalisation); masks follow through ``maskattn.masking.adapters.da3.da3_masks``.
-    DA3 gives world-to-camera extrinsics: they are inverted to cam2world here. Depth and confidence are
-    resized back to the frames' resolution (nearest) and the intrinsics scaled with them, so the chunk's
-    outputs line up pixel for pixel with the frames and the prior, as the pipeline expects.
+    with weights loaded by the caller). Frames become exactly the tensor DA3's ``InputProcessor``
+    (``process_res_method="upper_bound_resize"``) makes of them: ``upper_bound_resize`` to ``process_res``,
+    then each side to the nearest multiple of 14 (OpenCV cubic / area), ``ToTensor`` + ImageNet
+    normalisation, a contiguous (1, S, 3, h, w) float32 (``inputs``); masks follow through
+    ``maskattn.masking.adapters.da3.da3_masks``.
+
+    The outputs are brought to the frames as DA3 defines its geometry: its intrinsics put pixel centres
+    at integer u = 0 … w−1 (``depth_anything_3.utils.geometry.unproject_depth``), maskattn at +0.5, so
+    the principal point moves by half a network pixel before the intrinsics scale to the frames; depth
+    and confidence are sampled at the network pixel holding each frame pixel's centre
+    (``maskattn.recon.resample``); the points are that depth unprojected at each frame pixel's own
+    position, which is ``unproject_depth`` at the frame pixel's position in the network image. DA3's
+    world-to-camera extrinsics are inverted to cam2world. ``intrinsics`` (a (3, 3) or (S, 3, 3) K of
+    the frames, or ``"nominal"``: ``nominal_intrinsics`` of the frames) replaces the network's own;
+    network intrinsics with a non-finite or non-positive focal length are refused.
     """
 
     is_network = True
     name = "da3"
 
-    def __init__(self, model, process_res: int = 504, checkpoint: str | None = None, heads: bool = False):
+    def __init__(self, model, process_res: int = 504, checkpoint: str | None = None, heads: bool = False,
+                 intrinsics=None):
+        from maskattn.recon.networks import chosen_intrinsics
+
         self.model, self.process_res, self.checkpoint, self.heads = model, process_res, checkpoint, heads
+        self.intrinsics, self.intrinsics_source = chosen_intrinsics(intrinsics, "network")
 
     def provenance(self) -> dict:
         return {"model": f"{type(self.model).__module__}.{type(self.model).__qualname__}"}
@@ -179,15 +204,21 @@ class DA3Reconstructor:
             out.append(x)
         return np.stack(out)
 
+    def inputs(self, images: np.ndarray) -> torch.Tensor:
+        """(S, H, W, 3) uint8 → the network's (1, S, 3, h, w) input, value for value and stride for stride what
+        ``InputProcessor`` gives ``DepthAnything3`` (torchvision's ``ToTensor`` makes it contiguous NCHW)."""
+        x = torch.from_numpy(self._images(images)).permute(0, 3, 1, 2).contiguous().float().div(255)
+        mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+        std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+        return x.sub(mean).div(std)[None]
+
     def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
         from maskattn import mask_dynamic
         from maskattn.masking.adapters.da3 import da3_masks
+        from maskattn.recon.networks import check_focal, frames_intrinsics
 
         check_inputs(images, masks, suppression)
-        rgb = self._images(suppress(images, masks, suppression))
-        mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 1, 3, 1, 1)
-        std = torch.tensor([0.229, 0.224, 0.225]).view(1, 1, 3, 1, 1)
-        x = (torch.from_numpy(rgb).permute(0, 3, 1, 2).float().div(255).unsqueeze(0) - mean) / std
+        x = self.inputs(suppress(images, masks, suppression))
         with torch.no_grad():
             if suppression == "gating":
                 with mask_dynamic(self.model, torch.from_numpy(da3_masks(masks, self.process_res))[None], heads=self.heads):
@@ -195,13 +226,18 @@ class DA3Reconstructor:
             else:
                 out = self.model(x)
         S, H, W = images.shape[:3]
-        h, w = rgb.shape[1:3]
-        back = lambda a: np.stack([cv2.resize(f, (W, H), interpolation=cv2.INTER_NEAREST) for f in a])  # noqa: E731
-        depth = back(out["depth"][0].float().numpy())
-        conf = back(out["depth_conf"][0].float().numpy()) if "depth_conf" in out else np.ones_like(depth)
-        K = out["intrinsics"][0].double().numpy().copy()
-        K[:, 0] *= W / w
-        K[:, 1] *= H / h
+        h, w = x.shape[-2:]
+        depth = at_frame_pixels(out["depth"][0].float().numpy(), (H, W))
+        conf = at_frame_pixels(out["depth_conf"][0].float().numpy(), (H, W)) if "depth_conf" in out else np.ones_like(depth)
+        if self.intrinsics is not None:
+            K = frames_intrinsics(self.intrinsics, S, (H, W))
+        else:
+            K = out["intrinsics"][0].double().numpy().copy()
+            check_focal(K, frames, "DA3 intrinsics with finite positive focal lengths",
+                        fix="pass intrinsics=K (the frames' camera) to DA3Reconstructor")
+            K[:, :2, 2] += 0.5  # DA3's integer pixel centres → maskattn's +0.5
+            K[:, 0] *= W / w
+            K[:, 1] *= H / h
         w2c = np.tile(np.eye(4), (S, 1, 1))
         w2c[:, :3, :4] = out["extrinsics"][0].double().numpy()
         cam = np.linalg.inv(w2c)
