@@ -1,5 +1,12 @@
 """Frames from a folder of images or a video file, read by index, as uint8 RGB (H, W, 3).
 
+An image file is read as every family's own loader reads it — Pillow's ``Image.open(f).convert("RGB")``
+(VGGT's ``load_and_preprocess_images``, π³'s ``load_images_as_tensor``, DA3's ``InputProcessor``,
+MapAnything's ``load_images``) — where those loaders agree, and refused (``MaskAttnError``) where they
+do not: an RGBA image with any transparent pixel (VGGT composites it on white, the others drop the
+alpha) and a file with an EXIF orientation other than 1 (MapAnything's ``exif_transpose`` rotates it,
+the other three do not). Flatten or rotate such frames once, the way you mean them, and pass those.
+
 A folder's frames are ordered by the number their names end in (``maskattn.frameindex``: ``0.png``,
 ``1.png`` … ``10.png`` in that order), must be numbered without gaps, and keep those numbers in
 ``numbers`` so masks can be checked to name the same frames.
@@ -24,7 +31,7 @@ import numpy as np
 from maskattn.errors import MaskAttnError
 from maskattn.frameindex import contiguous, numbered
 
-__all__ = ["FrameSource", "IMAGE_SUFFIXES"]
+__all__ = ["FrameSource", "IMAGE_SUFFIXES", "read_image"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -40,6 +47,51 @@ def header_sizes(files, what: str = "a readable image"):
         except Exception as err:
             raise MaskAttnError(what, got=f"{f}: {err}") from err
         yield i, f, size
+
+
+_ORIENTATION = 0x0112  # the EXIF tag
+
+
+def read_image(path) -> np.ndarray:
+    """(H, W, 3) uint8: ``Image.open(path).convert("RGB")``, the upstream loaders' read, where they all agree (module docstring).
+
+    Example::
+
+        >>> import tempfile, pathlib
+        >>> from PIL import Image
+        >>> f = pathlib.Path(tempfile.mkdtemp()) / "0.png"
+        >>> Image.new("RGBA", (3, 2), (10, 20, 30, 128)).save(f)
+        >>> read_image(f)
+        Traceback (most recent call last):
+        ...
+        maskattn.errors.MaskAttnError: frames without transparent pixels (VGGT's loader composites them on white, π³'s, DA3's and MapAnything's drop the alpha); got 6 of 6 pixels with alpha < 255 in 0.png. Fix: flatten the frames first (e.g. Image.alpha_composite on the background you mean, then convert("RGB"))
+    """
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            im.load()
+            orientation = im.getexif().get(_ORIENTATION, 1)
+            if orientation not in (None, 1):
+                raise MaskAttnError("frames without an EXIF rotation (MapAnything's loader applies it, VGGT's, π³'s and "
+                                    "DA3's do not: the families would see different images)",
+                                    got=f"EXIF orientation {orientation} in {Path(path).name}",
+                                    fix="rotate the frames once as you mean them (e.g. PIL.ImageOps.exif_transpose) and "
+                                        "save them without the tag")
+            if im.mode == "RGBA":
+                alpha = np.asarray(im.getchannel("A"))
+                if (alpha < 255).any():
+                    raise MaskAttnError("frames without transparent pixels (VGGT's loader composites them on white, "
+                                        "π³'s, DA3's and MapAnything's drop the alpha)",
+                                        got=f"{int((alpha < 255).sum())} of {alpha.size} pixels with alpha < 255 in "
+                                            f"{Path(path).name}",
+                                        fix='flatten the frames first (e.g. Image.alpha_composite on the background '
+                                            'you mean, then convert("RGB"))')
+            return np.array(im.convert("RGB"))
+    except MaskAttnError:
+        raise
+    except Exception as err:  # not an image Pillow can read
+        raise MaskAttnError("a readable image", got=f"{path}: {type(err).__name__}: {err}") from err
 
 
 class FrameSource:
@@ -78,15 +130,13 @@ class FrameSource:
         if not 0 <= i < len(self):
             raise MaskAttnError(f"a frame index in 0..{len(self) - 1}", got=str(i))
         if self._video is None:
-            img = cv2.imread(str(self.files[i]), cv2.IMREAD_COLOR)
-            if img is None:
-                raise MaskAttnError("a readable image", got=str(self.files[i]))
+            img = read_image(self.files[i])
         else:
             self._video.set(cv2.CAP_PROP_POS_FRAMES, i)
             ok, img = self._video.read()
             if not ok:
                 raise MaskAttnError(f"frame {i} of the video", got=f"no frame from {self.path}")
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
         if hasattr(self, "size") and img.shape[:2] != self.size:
             raise MaskAttnError(f"every frame of size {self.size}", got=f"{img.shape[:2]} at frame {i}")
         return img
