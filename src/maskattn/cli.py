@@ -294,7 +294,7 @@ def _da3(args):
         except (RuntimeError, KeyError, TypeError) as err:
             raise MaskAttnError("a state dict of DA3's da3-small network", got=str(err).splitlines()[0],
                                 fix="give the weights of the da3-small configuration") from err
-    return DA3Reconstructor(model.eval(), checkpoint=ckpt or "random-init", heads=args.heads)
+    return DA3Reconstructor(model.eval(), checkpoint=ckpt or "random-init", heads=args.heads, placement=_placement(args))
 
 
 def _network(args, src):
@@ -309,7 +309,36 @@ def _network(args, src):
                             fix=f"pass --random-init, or --checkpoint the released {args.model} weights (.safetensors / .pt)")
     # random weights predict no usable camera: a nominal pinhole of the frames stands in (recorded in the chunks)
     return network_reconstructor(args.model, checkpoint=ckpt, seed=args.seed, heads=args.heads,
-                                 input_size=args.input_size, intrinsics=None if ckpt else nominal_intrinsics(src.size))
+                                 input_size=args.input_size, intrinsics=None if ckpt else nominal_intrinsics(src.size),
+                                 placement=_placement(args))
+
+
+def _placement(args):
+    """``--device`` / ``--precision`` resolved (``maskattn.recon.device``); None for the simulator, which runs no network.
+
+    With ``--executor ray`` the network runs in the tasks, not here: ``auto`` is CUDA when each task holds a GPU
+    (``--gpus-per-task`` > 0) and the device is checked in the task, where Ray has set the GPU it assigned."""
+    from maskattn.recon.device import resolve
+
+    if args.model == "simulated":
+        if args.device != "auto" or args.precision != "auto":
+            raise MaskAttnError("--device / --precision only with a network --model", got="--model simulated (no network)",
+                                fix="drop them, or pass --model standin / da3 / vggt / pi3 / mapanything")
+        return None
+    if args.executor != "ray":
+        return resolve(args.device, args.precision)
+    device, gpus = args.device, args.gpus_per_task
+    if device == "auto":
+        device = "cuda" if gpus else "cpu" if gpus == 0 else "auto"
+    placement = resolve(device, args.precision, here=device == "auto")
+    if placement.type == "cuda":
+        if placement.device != "cuda":
+            raise MaskAttnError("--device cuda (no index) with --executor ray: each task runs on the GPU Ray assigns it",
+                                got=f"--device {args.device}", fix="pass --device cuda")
+        if gpus == 0:
+            raise MaskAttnError("--gpus-per-task > 0 for --device cuda with --executor ray", got="--gpus-per-task 0",
+                                fix="pass --gpus-per-task 1 (or --device cpu)")
+    return placement
 
 
 def _executor(args):
@@ -322,8 +351,11 @@ def _executor(args):
             raise MaskAttnError(f"{', '.join(given)} only with --executor ray", got=f"--executor {args.executor}",
                                 fix="add --executor ray, or drop them")
         return executor_from("sequential")
+    gpus = args.gpus_per_task
+    if gpus is None and args.model != "simulated":  # a CUDA placement asks Ray for one GPU per chunk task
+        gpus = 1.0 if _placement(args).type == "cuda" else 0.0
     return executor_from("ray", address=args.address, cpus_per_task=1 if args.cpus_per_task is None else args.cpus_per_task,
-                         gpus_per_task=args.gpus_per_task)
+                         gpus_per_task=gpus)
 
 
 def _manifest_runs(args) -> list:
@@ -346,10 +378,11 @@ def _manifest_runs(args) -> list:
         for key, value in entry.items():
             dest = str(key).lstrip("-").replace("-", "_")
             action = actions.get(dest)
-            if action is None or dest in ("manifest", "executor", "address", "cpus_per_task", "gpus_per_task", "help"):
+            if action is None or dest in ("manifest", "executor", "address", "cpus_per_task", "gpus_per_task", "device",
+                                          "help"):
                 raise MaskAttnError(f"run {i} of {args.manifest}: options of `maskattn reconstruct` as keys",
-                                    got=repr(key), fix="see `maskattn reconstruct --help`; the executor is set once, "
-                                                       "on the command line")
+                                    got=repr(key), fix="see `maskattn reconstruct --help`; the executor and the device "
+                                                       "are set once, on the command line")
             if action.nargs == 0:
                 if not isinstance(value, bool):
                     raise MaskAttnError(f"run {i}: {key} true or false", got=repr(value))
@@ -415,9 +448,10 @@ def _reconstruct_one(args, executor) -> None:
     src = FrameSource(args.frames)
     gt = None
     if args.model == "simulated":
+        _placement(args)  # refuses --device / --precision: the simulator runs no network
         recon, gt = _simulated(args, src)
     elif args.model == "standin":
-        recon = StandinReconstructor(heads=args.heads)
+        recon = StandinReconstructor(heads=args.heads, placement=_placement(args))
     elif args.model == "da3":
         recon = _da3(args)
     elif args.model in ("vggt", "pi3"):
@@ -430,7 +464,7 @@ def _reconstruct_one(args, executor) -> None:
             raise MaskAttnError("--model mapanything with either --random-init or --checkpoint", got="both",
                                 fix="drop one of them")
         recon = MapAnythingReconstructor(build("mapanything", seed=args.seed).model.eval(), checkpoint="random-init",
-                                         heads=args.heads)
+                                         heads=args.heads, placement=_placement(args))
     else:
         try:
             from mapanything.models import MapAnything
@@ -441,8 +475,9 @@ def _reconstruct_one(args, executor) -> None:
                                     "checkouts, for a trial") from err
         from maskattn.recon.reconstructors import MapAnythingReconstructor
 
+        placement = _placement(args)  # before the download
         recon = MapAnythingReconstructor(MapAnything.from_pretrained(args.checkpoint).eval(), checkpoint=args.checkpoint,
-                                         heads=args.heads)
+                                         heads=args.heads, placement=placement)
     if args.gt:
         from maskattn.recon.export import read_tum
 
@@ -728,8 +763,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--address", help="executor=ray: an existing cluster (ray://HEAD:10001, or auto on a node of it); "
                    "default: a local Ray instance on this machine's CPUs")
     s.add_argument("--cpus-per-task", type=float, help="executor=ray: CPUs each chunk task holds (default 1)")
-    s.add_argument("--gpus-per-task", type=float, help="executor=ray: GPUs each chunk task holds (default: 1 if the "
-                   "model is on a CUDA device, else 0)")
+    s.add_argument("--gpus-per-task", type=float, help="executor=ray: GPUs each chunk task holds (default: 1 when "
+                   "--device is cuda, else 0); each task runs on the GPU Ray assigned it")
+    s.add_argument("--device", default="auto", help="network models: auto (cuda when available; with --executor ray, "
+                   "cuda when --gpus-per-task > 0), cpu, cuda or cuda:N; recorded in every chunk by type (cpu / cuda)")
+    s.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "fp16"),
+                   help="network models: the forward's autocast precision; auto = fp32 on the CPU, bf16 on a CUDA GPU "
+                   "that supports it (else fp16), as upstream's demos run; part of every chunk's identity, so resume "
+                   "never mixes precisions")
     s.set_defaults(func=cmd_reconstruct, parser=s)
 
     s = cmd("eval", "the paper's metrics for one run (Tables 2 and 3), ATE / RPE, fused map vs truth")

@@ -69,7 +69,9 @@ class RayExecutor:
     """Run jobs as Ray tasks: a local instance (``address=None``), or an existing cluster.
 
     ``cpus_per_task`` / ``gpus_per_task`` are the Ray resources each chunk asks for (``gpus_per_task``
-    ``None``: 1 when the shared reconstructor's model sits on a CUDA device, else 0); ``window``: the
+    ``None``: 1 when the shared reconstructor's ``placement`` is CUDA — or, without one, its model sits on
+    a CUDA device — else 0; Ray sets each task's ``CUDA_VISIBLE_DEVICES`` to the GPU it assigned, so the
+    task's ``cuda`` is that GPU); ``window``: the
     most jobs in flight (default: twice the cluster's slots, at least 2); ``num_cpus``: the CPUs of a
     *local* instance (default: all); both are refused when this process is already connected to Ray
     (that connection is used, never silently another). A failed task is retried ``retries`` times, then its error is
@@ -128,6 +130,9 @@ class RayExecutor:
     @staticmethod
     def _wants_gpu(shared) -> bool:
         for obj in shared if isinstance(shared, (tuple, list)) else (shared,):
+            placement = getattr(obj, "placement", None)  # maskattn.recon.device: where the task will run it
+            if placement is not None and hasattr(placement, "type"):
+                return placement.type == "cuda"
             model = getattr(obj, "model", None)
             params = getattr(model, "parameters", None)
             if callable(params):

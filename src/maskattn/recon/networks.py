@@ -284,16 +284,13 @@ def _per_frame(K: np.ndarray, S: int) -> np.ndarray:
     return np.broadcast_to(K, (S, 3, 3)).copy()
 
 
-def _forward(family: str, model, x, masks, heads: bool):
-    """``model(x)`` under ``torch.no_grad``, inside ``mask_dynamic`` when masks are given, with the checkout on sys.path."""
-    from maskattn import mask_dynamic
+def _forward(family: str, placement, model, x, masks, heads: bool):
+    """``model(x)`` where ``placement`` says (``maskattn.recon.device.forward``), with the checkout on sys.path."""
     from maskattn.families import _checkout, _on_path
+    from maskattn.recon.device import forward
 
-    with torch.no_grad(), _on_path(_checkout(family)):  # upstream code may import lazily
-        if masks is None:
-            return model(x)
-        with mask_dynamic(model, torch.from_numpy(masks)[None], heads=heads):
-            return model(x)
+    with _on_path(_checkout(family)):  # upstream code may import lazily
+        return forward(placement, model, x, masks=None if masks is None else masks[None], heads=heads)
 
 
 def _model_name(model) -> dict:
@@ -311,16 +308,21 @@ class VGGTReconstructor:
     with them, and the points are the depth unprojected with those cameras (what VGGT's authors
     recommend over its point head). ``intrinsics`` (a (3, 3) or (S, 3, 3) K of the frames) replaces
     the network's own; a field of view that decodes to a non-finite or non-positive focal length is
-    refused. ``checkpoint`` and ``heads`` are recorded in every saved chunk.
+    refused. ``placement``: device and precision (``maskattn.recon.device.resolve``; default the CPU in
+    float32; upstream's demo runs bf16 autocast on CUDA). ``checkpoint``, ``heads`` and the placement are
+    recorded in every saved chunk.
     """
 
     is_network = True
     name = "vggt"
 
     def __init__(self, model, mode: str = "crop", target_size: int = 518, intrinsics=None,
-                 checkpoint: str | None = None, heads: bool = False):
+                 checkpoint: str | None = None, heads: bool = False, placement=None):
+        from maskattn.recon.device import Placement
+
         vggt_geometry((target_size, target_size), mode, target_size)  # refuses a bad mode / size now
         self.model, self.mode, self.target_size, self.checkpoint, self.heads = model, mode, target_size, checkpoint, heads
+        self.placement = placement or Placement("cpu", "fp32")
         self.intrinsics = _known_intrinsics(intrinsics)
 
     def provenance(self) -> dict:
@@ -335,7 +337,7 @@ class VGGTReconstructor:
         check_inputs(images, masks, suppression)
         geo = self.geometry(images.shape[1:3])
         x = geo.images(suppress(images, masks, suppression))[None]
-        out = _forward("vggt", self.model, x, geo.masks(masks) if suppression == "gating" else None, self.heads)
+        out = _forward("vggt", self.placement, self.model, x, geo.masks(masks) if suppression == "gating" else None, self.heads)
         cam, K_net = vggt_cameras(out["pose_enc"][0], geo.network)
         if self.intrinsics is not None:
             K = _per_frame(self.intrinsics, len(images))
@@ -370,21 +372,25 @@ class Pi3Reconstructor:
     (``fit_pinhole``), at the network resolution, then scaled to the frames. The fit must explain the
     points: an RMS residual above ``fit_tolerance`` × the network image's diagonal (default 0.5 %; not
     measured here on the released weights) or a non-positive focal length is refused; with
-    ``fit_tolerance=None`` a poor fit is accepted with an ``IntrinsicsFitWarning``. ``checkpoint`` and ``heads`` are recorded
-    in every saved chunk.
+    ``fit_tolerance=None`` a poor fit is accepted with an ``IntrinsicsFitWarning``. ``placement``: device and
+    precision (``maskattn.recon.device.resolve``; default the CPU in float32). ``checkpoint``, ``heads`` and the
+    placement are recorded in every saved chunk.
     """
 
     is_network = True
     name = "pi3"
 
     def __init__(self, model, pixel_limit: int = 255000, intrinsics=None, fit_tolerance: float | None = _FIT_TOLERANCE,
-                 checkpoint: str | None = None, heads: bool = False):
+                 checkpoint: str | None = None, heads: bool = False, placement=None):
+        from maskattn.recon.device import Placement
+
         pi3_geometry((64, 64), pixel_limit)  # refuses a bad limit now
         intrinsics = _known_intrinsics(intrinsics)
         if fit_tolerance is not None and not fit_tolerance > 0:
             raise MaskAttnError("fit_tolerance > 0 (a fraction of the image diagonal) or None", got=repr(fit_tolerance))
         self.model, self.pixel_limit, self.intrinsics, self.fit_tolerance = model, pixel_limit, intrinsics, fit_tolerance
         self.checkpoint, self.heads = checkpoint, heads
+        self.placement = placement or Placement("cpu", "fp32")
 
     def provenance(self) -> dict:
         return _model_name(self.model)
@@ -421,7 +427,7 @@ class Pi3Reconstructor:
         check_inputs(images, masks, suppression)
         geo = self.geometry(images.shape[1:3])
         x = geo.images(suppress(images, masks, suppression))[None]
-        out = _forward("pi3", self.model, x, geo.masks(masks) if suppression == "gating" else None, self.heads)
+        out = _forward("pi3", self.placement, self.model, x, geo.masks(masks) if suppression == "gating" else None, self.heads)
         local = out["local_points"][0].double().numpy()
         K = self._intrinsics(geo, local, frames)
         cam = out["camera_poses"][0].double().numpy()
@@ -458,7 +464,7 @@ def _read_state(family: str, path: str) -> dict:
 
 
 def network_reconstructor(family: str, *, checkpoint: str | None = None, seed: int = 0, heads: bool = False,
-                          input_size: int | None = None, intrinsics=None):
+                          input_size: int | None = None, intrinsics=None, placement=None):
     """A ``VGGTReconstructor`` or ``Pi3Reconstructor`` built from upstream's code.
 
     ``checkpoint=None``: the small random-weight build of ``maskattn.families.build`` (for trials
@@ -466,7 +472,8 @@ def network_reconstructor(family: str, *, checkpoint: str | None = None, seed: i
     full-size upstream architecture (``VGGT()``, ``Pi3()``) with that local state dict.
     ``input_size``: VGGT's ``target_size`` (518) or π³'s ``pixel_limit`` (255000). ``intrinsics``: a K
     of the frames used instead of the network's (random weights predict no usable camera: pass
-    ``nominal_intrinsics(frame_size)`` for trials). Raises ``MaskAttnError`` naming the environment
+    ``nominal_intrinsics(frame_size)`` for trials). ``placement``: device and precision
+    (``maskattn.recon.device.resolve``; default the CPU in float32). Raises ``MaskAttnError`` naming the environment
     variable to set when the upstream code is not importable.
     """
     from maskattn.families import _import, build
@@ -490,5 +497,6 @@ def network_reconstructor(family: str, *, checkpoint: str | None = None, seed: i
     ckpt = checkpoint or "random-init"
     if family == "vggt":
         return VGGTReconstructor(model, target_size=input_size or 518, intrinsics=intrinsics, checkpoint=ckpt,
-                                 heads=heads)
-    return Pi3Reconstructor(model, pixel_limit=input_size or 255000, intrinsics=intrinsics, checkpoint=ckpt, heads=heads)
+                                 heads=heads, placement=placement)
+    return Pi3Reconstructor(model, pixel_limit=input_size or 255000, intrinsics=intrinsics, checkpoint=ckpt, heads=heads,
+                            placement=placement)

@@ -26,6 +26,8 @@ import json
 
 import numpy as np
 
+from maskattn.recon.device import Placement
+
 __all__ = ["FORMAT", "reconstructor_identity", "chunk_provenance", "compare", "array_digest"]
 
 FORMAT = 1
@@ -49,6 +51,8 @@ def _plain(value):
     """A JSON-able view of a parameter value (arrays → digest), or None when it has none."""
     if isinstance(value, _SCALARS):
         return value
+    if isinstance(value, Placement):  # device type and precision; the index does not change results
+        return value.identity()
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, (list, tuple)) and all(isinstance(v, _SCALARS) for v in value):

@@ -69,14 +69,26 @@ class MapAnythingReconstructor:
     Outputs (depth, pts3d, conf, camera_poses) come back at the frames' resolution (nearest; pixels the
     crop removed are invalid, depth 0), intrinsics moved by the crop, scaled, and their principal point
     shifted by half a pixel (MapAnything's rays put pixel centres at u = 0 … W−1, maskattn at +0.5).
+    ``placement``: device and precision (``maskattn.recon.device.resolve``; default the CPU in float32):
+    ``infer`` gets ``use_amp`` / ``amp_dtype`` from it (an ``infer_kwargs`` that contradicts it is refused).
     """
 
     is_network = True
     name = "mapanything"
 
     def __init__(self, model, resolution_set: int = 518, checkpoint: str | None = None, heads: bool = False,
-                 **infer_kwargs):
-        self.model, self.resolution_set, self.infer_kwargs = model, resolution_set, infer_kwargs
+                 placement=None, **infer_kwargs):
+        from maskattn.recon.device import Placement
+
+        self.placement = placement or Placement("cpu", "fp32")
+        amp = {"use_amp": self.placement.precision != "fp32"}
+        if amp["use_amp"]:
+            amp["amp_dtype"] = self.placement.precision
+        for key, value in amp.items():
+            if key in infer_kwargs and infer_kwargs[key] != value:
+                raise MaskAttnError(f"MapAnything's {key} as the placement says ({value!r} for {self.placement.precision})",
+                                    got=f"{key}={infer_kwargs[key]!r}", fix=f"leave {key} out and pick the precision")
+        self.model, self.resolution_set, self.infer_kwargs = model, resolution_set, {**infer_kwargs, **amp}
         self.checkpoint = checkpoint  # recorded in every saved chunk, so resume never mixes checkpoints
         self.heads = heads  # mask_dynamic(heads=...) for the gating variants; recorded in every saved chunk
 
@@ -130,17 +142,15 @@ class MapAnythingReconstructor:
         return views
 
     def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
-        from maskattn import mask_dynamic
         from maskattn.masking import mapanything_masks
+        from maskattn.recon.device import forward
 
         check_inputs(images, masks, suppression)
         views = self._views(suppress(images, masks, suppression))
-        if suppression == "gating":
-            with mask_dynamic(self.model, torch.from_numpy(mapanything_masks(masks, self.resolution_set)), heads=self.heads):
-                preds = self.model.infer(views, **self.infer_kwargs)
-        else:
-            preds = self.model.infer(views, **self.infer_kwargs)
-        get = lambda key: np.stack([p[key][0].float().cpu().numpy() for p in preds])  # noqa: E731
+        small = mapanything_masks(masks, self.resolution_set) if suppression == "gating" else None
+        preds = forward(self.placement, self.model, views, masks=small, heads=self.heads,
+                        call=lambda v: self.model.infer(v, **self.infer_kwargs))
+        get = lambda key: np.stack([p[key][0].numpy() for p in preds])  # noqa: E731
         back = lambda a: self._to_frames(a, images)  # noqa: E731
         return ChunkOutput(frames, back(get("depth_z")[..., 0]), self._intrinsics_to_frames(get("intrinsics"), images),
                            get("camera_poses").astype(np.float64), back(get("pts3d")), back(get("conf")), images)
@@ -155,14 +165,19 @@ class DA3Reconstructor:
     area, ImageNet normalisation); masks follow through ``maskattn.masking.adapters.da3.da3_masks``.
     DA3 gives world-to-camera extrinsics: they are inverted to cam2world here. Depth and confidence are
     resized back to the frames' resolution (nearest) and the intrinsics scaled with them, so the chunk's
-    outputs line up pixel for pixel with the frames and the prior, as the pipeline expects.
+    outputs line up pixel for pixel with the frames and the prior, as the pipeline expects. ``placement``:
+    device and precision (``maskattn.recon.device.resolve``; default the CPU in float32).
     """
 
     is_network = True
     name = "da3"
 
-    def __init__(self, model, process_res: int = 504, checkpoint: str | None = None, heads: bool = False):
+    def __init__(self, model, process_res: int = 504, checkpoint: str | None = None, heads: bool = False,
+                 placement=None):
+        from maskattn.recon.device import Placement
+
         self.model, self.process_res, self.checkpoint, self.heads = model, process_res, checkpoint, heads
+        self.placement = placement or Placement("cpu", "fp32")
 
     def provenance(self) -> dict:
         return {"model": f"{type(self.model).__module__}.{type(self.model).__qualname__}"}
@@ -180,20 +195,16 @@ class DA3Reconstructor:
         return np.stack(out)
 
     def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
-        from maskattn import mask_dynamic
         from maskattn.masking.adapters.da3 import da3_masks
+        from maskattn.recon.device import forward
 
         check_inputs(images, masks, suppression)
         rgb = self._images(suppress(images, masks, suppression))
         mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 1, 3, 1, 1)
         std = torch.tensor([0.229, 0.224, 0.225]).view(1, 1, 3, 1, 1)
         x = (torch.from_numpy(rgb).permute(0, 3, 1, 2).float().div(255).unsqueeze(0) - mean) / std
-        with torch.no_grad():
-            if suppression == "gating":
-                with mask_dynamic(self.model, torch.from_numpy(da3_masks(masks, self.process_res))[None], heads=self.heads):
-                    out = self.model(x)
-            else:
-                out = self.model(x)
+        small = da3_masks(masks, self.process_res)[None] if suppression == "gating" else None
+        out = forward(self.placement, self.model, x, masks=small, heads=self.heads)
         S, H, W = images.shape[:3]
         h, w = rgb.shape[1:3]
         back = lambda a: np.stack([cv2.resize(f, (W, H), interpolation=cv2.INTER_NEAREST) for f in a])  # noqa: E731

@@ -209,7 +209,8 @@ class StandinReconstructor:
     """``TinyReconstructor`` as a chunk reconstructor (frames resized to a multiple of its patch size).
 
     Its pose head gives (t, quaternion); intrinsics are a fixed pinhole with focal 0.8·W; points are the
-    backprojection of its depth.
+    backprojection of its depth. ``placement``: where it runs and in which precision
+    (``maskattn.recon.device.resolve``; default the CPU in float32), recorded in every saved chunk.
 
     >>> import numpy as np
     >>> out = StandinReconstructor()(np.arange(2), np.zeros((2, 28, 28, 3), np.uint8), None)
@@ -220,16 +221,19 @@ class StandinReconstructor:
     is_network = True
     name = "standin"
 
-    def __init__(self, model=None, heads: bool = False):
+    def __init__(self, model=None, heads: bool = False, placement=None):
+        from maskattn.recon.device import Placement
+
         self.model = TinyReconstructor() if model is None else model
         self.heads = heads  # mask_dynamic(heads=...): recorded in every saved chunk
+        self.placement = placement or Placement("cpu", "fp32")  # maskattn.recon.device.resolve(--device, --precision)
 
     def __call__(self, frames, images, masks, suppression="none"):
         import cv2
         import numpy as np
 
-        from maskattn import mask_dynamic
         from maskattn.geometry import backproject, matrix_from_quat
+        from maskattn.recon.device import forward
         from maskattn.recon.reconstructors import check_inputs, suppress
         from maskattn.recon.types import ChunkOutput
         from maskattn.tokens import Resize, replay
@@ -240,13 +244,8 @@ class StandinReconstructor:
         h, w = max(P, H // P * P), max(P, W // P * P)
         x = np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in suppress(images, masks, suppression)])
         x = torch.from_numpy(x).permute(0, 3, 1, 2).float().div(255).unsqueeze(0)
-        with torch.no_grad():
-            if suppression == "gating":
-                small = replay(masks, [Resize((h, w), "area")])
-                with mask_dynamic(self.model, torch.from_numpy(small)[None], heads=self.heads):
-                    out = self.model(x)
-            else:
-                out = self.model(x)
+        small = replay(masks, [Resize((h, w), "area")])[None] if suppression == "gating" else None
+        out = forward(self.placement, self.model, x, masks=small, heads=self.heads)
         depth = np.stack([cv2.resize(d, (W, H), interpolation=cv2.INTER_NEAREST) for d in out["depth"][0].numpy()])
         pose = out["pose"][0].double().numpy()
         cam = np.tile(np.eye(4), (S, 1, 1))
