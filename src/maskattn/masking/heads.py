@@ -113,7 +113,7 @@ def neutralise(session, name: str, args, kwargs):
 
 def _replace(session, name, path, t: torch.Tensor, span) -> torch.Tensor:
     """``t`` with each dynamic patch token replaced by the mean of its frame's static patch tokens, per channel."""
-    tokens = session.tokens_in_input_order() if span.order == "input" else session.tokens
+    tokens = session.tokens_on(t.device, input_order=span.order == "input")
     B, S, hw = tokens.shape
     k = 2 if isinstance(span, provenance.Grid) else 1
     d = span.dim
@@ -129,7 +129,7 @@ def _replace(session, name, path, t: torch.Tensor, span) -> torch.Tensor:
         dyn = tokens[b_idx, frame if frame is not None else span.view + f]  # (rows…, hw) broadcast over t's other axes
         dyn = _place(dyn, t.ndim, d)
         piece = t.narrow(d, a, hw)
-        out.narrow(d, a, hw).copy_(_mean_fill(piece, dyn.to(t.device), d))
+        out.narrow(d, a, hw).copy_(_mean_fill(piece, dyn, d))
     return out
 
 

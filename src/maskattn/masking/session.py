@@ -367,6 +367,14 @@ class MaskSession:
         """The token masks (B, S, h·w) in the order the model was given its views (``tokens`` follows its reordering)."""
         return self._tokens_in_input_order if self._view_order is not None else self.tokens
 
+    def tokens_on(self, device, input_order: bool = False) -> torch.Tensor:
+        """The token masks (``tokens``, or ``tokens_in_input_order()``) on ``device``: copied once per block and order."""
+        key = ("tokens", str(device), input_order)
+        moved = self._cache.get(key)
+        if moved is None:
+            moved = self._cache[key] = (self.tokens_in_input_order() if input_order else self.tokens).to(device)
+        return moved
+
     def _restore_view_order(self) -> None:
         if self._view_order is not None:
             self.tokens, self._view_order = self._tokens_in_input_order, None
@@ -429,6 +437,8 @@ class MaskSession:
             return func(q, k, v, **call)
         keymask = entry.keymask
         attn_mask, is_causal = call.pop("attn_mask", None), bool(call.pop("is_causal", False))
+        if attn_mask is not None and attn_mask.is_floating_point() and attn_mask.dtype != q.dtype:
+            attn_mask = attn_mask.to(q.dtype)  # judge rows left without a key in the dtype the kernel adds (autocast)
         model_mask = attn_mask is not None or is_causal
         chosen = backends.choose(self.backend, k.shape[-2], entry.fraction, model_mask)
         self.stats[site.name].backends.add(chosen)
@@ -438,8 +448,6 @@ class MaskSession:
                 self._audit_sdpa(site, q, k, keep, keymask, call)
             return backends.compact_sdpa(func, q, k, v, keymask, **call)
         mask = backends.combine(keep, attn_mask, is_causal, q, k) if model_mask else keep
-        if mask.is_floating_point() and mask.dtype != q.dtype:
-            mask = mask.to(q.dtype)
         if self.audit:
             self._audit_sdpa(site, q, k, mask, keymask, call)
         return func(q, k, v, attn_mask=mask, is_causal=False, **call)
