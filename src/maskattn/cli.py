@@ -381,8 +381,8 @@ def _manifest_runs(args) -> list:
             if action is None or dest in ("manifest", "executor", "address", "cpus_per_task", "gpus_per_task", "device",
                                           "help"):
                 raise MaskAttnError(f"run {i} of {args.manifest}: options of `maskattn reconstruct` as keys",
-                                    got=repr(key), fix="see `maskattn reconstruct --help`; the executor and the device "
-                                                       "are set once, on the command line")
+                                    got=repr(key), fix="see `maskattn reconstruct --help`; the executor is set once, "
+                                                       "on the command line, and so is --device")
             if action.nargs == 0:
                 if not isinstance(value, bool):
                     raise MaskAttnError(f"run {i}: {key} true or false", got=repr(value))
