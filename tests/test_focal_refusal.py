@@ -26,8 +26,9 @@ class _DA3Net(torch.nn.Module):
                 "extrinsics": torch.eye(4)[:3].repeat(B, S, 1, 1)}
 
 
-class _MapAnything:
+class _MapAnything(torch.nn.Module):  # a module, as the placement moves the model it is given
     def __init__(self, focal):
+        super().__init__()
         self.focal = focal
 
     def infer(self, views, **kw):

@@ -73,16 +73,27 @@ class MapAnythingReconstructor:
     Predicted intrinsics with a non-finite or non-positive focal length are refused; ``intrinsics`` (a
     (3, 3) or (S, 3, 3) K of the frames, or ``"nominal"``: ``nominal_intrinsics`` of the frames, for
     random weights) replaces them.
+    ``placement``: device and precision (``maskattn.recon.device.resolve``; default the CPU in float32):
+    ``infer`` gets ``use_amp`` / ``amp_dtype`` from it (an ``infer_kwargs`` that contradicts it is refused).
     """
 
     is_network = True
     name = "mapanything"
 
     def __init__(self, model, resolution_set: int = 518, checkpoint: str | None = None, heads: bool = False,
-                 intrinsics=None, **infer_kwargs):
+                 intrinsics=None, placement=None, **infer_kwargs):
+        from maskattn.recon.device import Placement
         from maskattn.recon.networks import chosen_intrinsics
 
-        self.model, self.resolution_set, self.infer_kwargs = model, resolution_set, infer_kwargs
+        self.placement = placement or Placement("cpu", "fp32")
+        amp = {"use_amp": self.placement.precision != "fp32"}
+        if amp["use_amp"]:
+            amp["amp_dtype"] = self.placement.precision
+        for key, value in amp.items():
+            if key in infer_kwargs and infer_kwargs[key] != value:
+                raise MaskAttnError(f"MapAnything's {key} as the placement says ({value!r} for {self.placement.precision})",
+                                    got=f"{key}={infer_kwargs[key]!r}", fix=f"leave {key} out and pick the precision")
+        self.model, self.resolution_set, self.infer_kwargs = model, resolution_set, {**infer_kwargs, **amp}
         self.intrinsics, self.intrinsics_source = chosen_intrinsics(intrinsics, "network")
         self.checkpoint = checkpoint  # recorded in every saved chunk, so resume never mixes checkpoints
         self.heads = heads  # mask_dynamic(heads=...) for the gating variants; recorded in every saved chunk
@@ -134,18 +145,16 @@ class MapAnythingReconstructor:
         return views
 
     def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
-        from maskattn import mask_dynamic
         from maskattn.masking import mapanything_masks
+        from maskattn.recon.device import forward
         from maskattn.recon.networks import check_focal, frames_intrinsics
 
         check_inputs(images, masks, suppression)
         views = self._views(suppress(images, masks, suppression))
-        if suppression == "gating":
-            with mask_dynamic(self.model, torch.from_numpy(mapanything_masks(masks, self.resolution_set)), heads=self.heads):
-                preds = self.model.infer(views, **self.infer_kwargs)
-        else:
-            preds = self.model.infer(views, **self.infer_kwargs)
-        get = lambda key: np.stack([p[key][0].float().cpu().numpy() for p in preds])  # noqa: E731
+        small = mapanything_masks(masks, self.resolution_set) if suppression == "gating" else None
+        preds = forward(self.placement, self.model, views, masks=small, heads=self.heads,
+                        call=lambda v: self.model.infer(v, **self.infer_kwargs))
+        get = lambda key: np.stack([p[key][0].numpy() for p in preds])  # noqa: E731
         back = lambda a: self._to_frames(a, images)  # noqa: E731
         if self.intrinsics is not None:
             K = frames_intrinsics(self.intrinsics, len(images), images.shape[1:3])
@@ -177,17 +186,20 @@ class DA3Reconstructor:
     world-to-camera extrinsics are inverted to cam2world. ``intrinsics`` (a (3, 3) or (S, 3, 3) K of
     the frames, or ``"nominal"``: ``nominal_intrinsics`` of the frames) replaces the network's own;
     network intrinsics with a non-finite or non-positive focal length are refused.
+    ``placement``: device and precision (``maskattn.recon.device.resolve``; default the CPU in float32).
     """
 
     is_network = True
     name = "da3"
 
     def __init__(self, model, process_res: int = 504, checkpoint: str | None = None, heads: bool = False,
-                 intrinsics=None):
+                 intrinsics=None, placement=None):
+        from maskattn.recon.device import Placement
         from maskattn.recon.networks import chosen_intrinsics
 
         self.model, self.process_res, self.checkpoint, self.heads = model, process_res, checkpoint, heads
         self.intrinsics, self.intrinsics_source = chosen_intrinsics(intrinsics, "network")
+        self.placement = placement or Placement("cpu", "fp32")
 
     def provenance(self) -> dict:
         return {"model": f"{type(self.model).__module__}.{type(self.model).__qualname__}"}
@@ -213,18 +225,14 @@ class DA3Reconstructor:
         return x.sub(mean).div(std)[None]
 
     def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
-        from maskattn import mask_dynamic
         from maskattn.masking.adapters.da3 import da3_masks
+        from maskattn.recon.device import forward
         from maskattn.recon.networks import check_focal, frames_intrinsics
 
         check_inputs(images, masks, suppression)
         x = self.inputs(suppress(images, masks, suppression))
-        with torch.no_grad():
-            if suppression == "gating":
-                with mask_dynamic(self.model, torch.from_numpy(da3_masks(masks, self.process_res))[None], heads=self.heads):
-                    out = self.model(x)
-            else:
-                out = self.model(x)
+        small = da3_masks(masks, self.process_res)[None] if suppression == "gating" else None
+        out = forward(self.placement, self.model, x, masks=small, heads=self.heads)
         S, H, W = images.shape[:3]
         h, w = x.shape[-2:]
         depth = at_frame_pixels(out["depth"][0].float().numpy(), (H, W))
