@@ -79,11 +79,23 @@ def static_surface(depth, intrinsics, cam2world, static, *, spacing: float | Non
         raise MaskAttnError("ground truth with at least one valid static pixel", got="none")
     P = np.concatenate(pts)
     if spacing:
-        _, first = np.unique(np.floor(P / spacing).astype(np.int64), axis=0, return_index=True)
-        P = P[np.sort(first)]
+        P = P[np.sort(_first_per_voxel(np.floor(P / spacing).astype(np.int64)))]
     if max_points is not None and len(P) > max_points:
         P = P[np.random.default_rng(seed).choice(len(P), max_points, replace=False)]
     return P
+
+
+def _first_per_voxel(cells: np.ndarray) -> np.ndarray:
+    """Index of the first point in each distinct voxel of ``cells`` (N, 3) int64 — what
+    ``np.unique(cells, axis=0, return_index=True)`` gives, from one packed int64 key per point (a plain integer
+    sort, not a sort of rows)."""
+    lo = cells.min(0)
+    extent = cells.max(0) - lo + 1
+    if float(np.prod(extent.astype(float))) >= 2.0 ** 62:  # too wide to pack: the row sort
+        return np.unique(cells, axis=0, return_index=True)[1]
+    c = cells - lo
+    key = (c[:, 0] * extent[1] + c[:, 1]) * extent[2] + c[:, 2]
+    return np.unique(key, return_index=True)[1]
 
 
 def align_to_gt(est_cam2world, gt_cam2world):
@@ -95,13 +107,18 @@ def ghost_distances(points, gt_points) -> np.ndarray:
     """d(f, G) for every fused point f (KD-tree)."""
     from scipy.spatial import cKDTree
 
-    return cKDTree(gt_points).query(np.asarray(points, float))[0]
+    return cKDTree(gt_points).query(np.asarray(points, float), workers=-1)[0]
 
 
 def fused_map_scores(points, gt_points, *, tau: float) -> dict:
     """Accuracy, completeness, precision, recall, F-score and ghost rate at ``tau`` (module docstring).
 
     ``points`` must already be in the ground truth's frame (``align_to_gt``)."""
+    return _scores_and_distances(points, gt_points, tau)[0]
+
+
+def _scores_and_distances(points, gt_points, tau: float):
+    """``fused_map_scores`` and d(f, G) for every fused point f (the ghost distances), from one query each way."""
     from scipy.spatial import cKDTree
 
     if not (isinstance(tau, (int, float)) and np.isfinite(tau) and tau > 0):
@@ -113,14 +130,14 @@ def fused_map_scores(points, gt_points, *, tau: float) -> dict:
         return {"tau": tau, "accuracy": None, "completeness": None, "precision": None, "recall": 0.0,
                 "f_score": None, "ghost_rate": None, "fused_points": 0, "gt_points": len(G),
                 "undefined": {k: "the fused map is empty" for k in ("accuracy", "completeness", "precision",
-                                                                   "f_score", "ghost_rate")}}
-    d_f = cKDTree(G).query(F)[0]
-    d_g = cKDTree(F).query(G)[0]
+                                                                   "f_score", "ghost_rate")}}, np.zeros(0)
+    d_f = cKDTree(G).query(F, workers=-1)[0]
+    d_g = cKDTree(F).query(G, workers=-1)[0]
     P, R = float((d_f < tau).mean()), float((d_g < tau).mean())
     out = {"tau": float(tau), "accuracy": float(d_f.mean()), "completeness": float(d_g.mean()), "precision": P,
            "recall": R, "f_score": (2 * P * R / (P + R)) if P + R > 0 else 0.0, "ghost_rate": 1.0 - P,
            "fused_points": int(len(F)), "gt_points": int(len(G))}
-    return out
+    return out, d_f
 
 
 def evaluate_fused_map(points, est_frames, est_cam2world, gt, *, tau: float = 0.05, max_gt_points: int | None = None,
@@ -133,14 +150,38 @@ def evaluate_fused_map(points, est_frames, est_cam2world, gt, *, tau: float = 0.
         raise MaskAttnError(f"ground truth for every stitched frame (up to {frames.max()})",
                             got=f"{len(gt.depth)} frames", fix="pass the synthetic folder the run was made from")
     sim = align_to_gt(est_cam2world, gt.cam2world[frames])
-    G = static_surface(gt.depth, gt.intrinsics, gt.cam2world, gt.static, spacing=tau / 4, max_points=max_gt_points)
-    aligned = apply_sim3(sim, np.asarray(points, float))
-    scores = fused_map_scores(aligned, G, tau=tau)
+    G = _surface_of(gt, tau / 4, max_gt_points)
+    aligned = apply_sim3(sim, np.asarray(points, float)).reshape(-1, 3)
+    scores, d_f = _scores_and_distances(aligned, G, tau)
     spread = np.linalg.svd(gt.cam2world[frames][:, :3, 3] - gt.cam2world[frames][:, :3, 3].mean(0), compute_uv=False)
     if spread[1] < 1e-3 * max(spread[0], 1e-12) or spread[0] < 1e-9:
         scores["alignment_warning"] = ("the true camera centres are (near-)collinear or coincident: the Sim(3) to "
                                        "the ground truth is not fixed by them, so these scores may be pessimistic")
     scores["sim_to_gt"] = {"s": float(sim[0]), "R": sim[1].tolist(), "t": sim[2].tolist()}
     if return_distances:
-        return scores, (ghost_distances(aligned, G) if len(aligned) else np.zeros(0))
+        return scores, d_f
     return scores
+
+
+_SURFACES: dict = {}
+
+
+def _surface_of(gt, spacing: float, max_points: int | None) -> np.ndarray:
+    """``static_surface`` of a ground truth, built once per content and setting: evaluating several runs of one
+    synthetic video (the demo's eight) builds it once. The key is a digest of the ground truth's arrays, so a
+    changed ground truth is never served an old surface; the result is read-only."""
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=16)
+    for a in (gt.depth, gt.intrinsics, gt.cam2world, gt.static):
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.view(np.uint8).reshape(-1))
+    key = (h.hexdigest(), float(spacing), max_points)
+    if key not in _SURFACES:
+        G = static_surface(gt.depth, gt.intrinsics, gt.cam2world, gt.static, spacing=spacing, max_points=max_points)
+        G.setflags(write=False)
+        while len(_SURFACES) >= 2:  # one video's at a time, or two: bounded memory
+            _SURFACES.pop(next(iter(_SURFACES)))
+        _SURFACES[key] = G
+    return _SURFACES[key]
