@@ -459,6 +459,9 @@ def _reconstruct_one(args, executor) -> None:
         write_json(Path(args.out) / "summary.json", res.summary)
     tr = res.stitched.transitions
     _report_resume(res.summary, not args.no_resume)
+    if res.summary.get("retired_metrics"):
+        print(f"removed {' and '.join(res.summary['retired_metrics'])} of the run this one replaced: "
+              f"evaluate it again with `maskattn eval {args.out}`")
     print(f"{res.summary['num_chunks']} chunks, {len(res.stitched.frames)} frames, {len(res.fusion)} fused points → {args.out}")
     if tr:
         print(f"overlap centre RMSE before → after: {np.mean([t.rmse_before for t in tr]):.4g} → "
@@ -557,6 +560,10 @@ def cmd_view(args) -> None:
         raise MaskAttnError("an --rrd that does not exist yet", got=f"{args.rrd} already there",
                             fix="choose another --rrd, or pass --overwrite to replace it")
     n = load_run(args.run)[2]["num_frames"]
+    if (Path(args.run) / "metrics.json").exists():  # beside the recording it would be read as this run's
+        from maskattn.metrics.run import load_metrics
+
+        load_metrics(args.run)
     gt = read_tum(args.gt)[1] if args.gt else None
     masks = _masks_from(args.masks, n) if args.masks else None
     info = write_rrd(args.rrd, args.run, gt=gt, masks=masks, max_points=args.max_points, progress=_progress("frames"))

@@ -2,7 +2,8 @@
 
 ``evaluate_run`` reads a folder written by ``maskattn reconstruct``, checks every file it needs and
 says which one is broken and how to fix it, computes every metric (``evaluate``), adds the run's
-provenance (model or simulator, variant, stitcher, chunking) and its stitch flags from ``summary.json``,
+provenance (model or simulator, variant, stitcher, chunking) and its stitch flags from ``summary.json``
+and the digests of what it was computed from (``maskattn.metrics.inputs``: ``load_metrics`` refuses a stale one),
 writes ``metrics.json`` (strict JSON) and ``reprojection.png`` (the fused map seen from chosen frames,
 beside the frames), and returns the metrics.
 
@@ -115,6 +116,9 @@ def evaluate_run(run, *, instantaneous=None, footprint=None, gt_poses=None, synt
         raise MaskAttnError("max_points >= 1 (points per chunk cloud)", got=repr(max_points),
                             fix="pass a positive --max-points, e.g. 100000")
     summary = _summary(run)
+    from maskattn.metrics.inputs import run_inputs
+
+    inputs = run_inputs(run, instantaneous=instantaneous, footprint=footprint)  # before reading: what it is read from
     outputs, sims, _ = load_run(run, lazy=True)  # every metric reads one chunk (or two overlaps) at a time
     n = int(summary["num_frames"])
     try:
@@ -173,6 +177,7 @@ def evaluate_run(run, *, instantaneous=None, footprint=None, gt_poses=None, synt
     if identity is not None:
         m["provenance"]["reconstructor_identity"] = identity
     m["stitch"] = stitch_flags(summary)
+    m["inputs"] = inputs
     if write:
         _picture(run, m, outputs, frames, cam, fused, dist, tau, show_frames)
         from maskattn.recon.export import write_json
@@ -215,11 +220,17 @@ def _picture(run, m, outputs, frames, cam, fused, dist, tau, show_frames):
                       ghost=ghost, tau=tau, title=title)
 
 
-def load_metrics(run) -> dict:
-    """A run's metrics.json, checked."""
+def load_metrics(run, current: bool = True) -> dict:
+    """A run's metrics.json, checked; ``current``: refused unless computed from the run now in the folder
+    (``maskattn.metrics.inputs.check_current``)."""
     run = Path(run)
-    return _read_json(run / "metrics.json", f"the metrics of run {run} (metrics.json from `maskattn eval`)",
-                      f"run `maskattn eval {run}` (again)")
+    m = _read_json(run / "metrics.json", f"the metrics of run {run} (metrics.json from `maskattn eval`)",
+                   f"run `maskattn eval {run}` (again)")
+    if current:
+        from maskattn.metrics.inputs import check_current
+
+        check_current(run, m)
+    return m
 
 
 def run_names(paths) -> list:

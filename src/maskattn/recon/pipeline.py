@@ -251,7 +251,8 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
     anywhere); ``gt``: optional ground-truth cam2world (N, 4, 4) for ATE / RPE in the summary; ``voxel`` /
     ``conf_quantile``: see ``fuse_chunks``. Writes ``chunks/``, ``trajectory.txt`` (TUM),
     ``trajectory.safetensors``, ``fused.ply``, ``summary.json`` and, with matplotlib, ``overlaps.png`` and
-    ``trajectory.png``. ``executor``: where chunk inference runs (``reconstruct_chunks``; e.g. a
+    ``trajectory.png``; first it removes the metrics.json and reprojection.png of an earlier ``maskattn eval``
+    of the folder (they describe the run this one replaces). ``executor``: where chunk inference runs (``reconstruct_chunks``; e.g. a
     ``RayExecutor``); the files are the same whichever runs it.
     """
     if variant not in VARIANTS:
@@ -283,6 +284,9 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
         source.check()  # one resolution for every frame (stitching needs it), from the headers
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    from maskattn.metrics.inputs import retire_metrics
+
+    retired = retire_metrics(out_dir)  # the metrics of the run this one replaces must not read as its own
     t0 = time.perf_counter()
     resumed: dict = {}
     outputs = reconstruct_chunks(reconstructor, source, chunks, suppression=suppression, masks=prior,
@@ -312,7 +316,7 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
                "voxel": fusion.voxel, "conf_quantile": conf_quantile,
                "fusion_spill": {"runs": fusion.spilled, "bytes": fusion.spilled_bytes, "memory_voxels": budget},
                "seconds": {"reconstruct": t1 - t0, "stitch": t2 - t1, "fuse": t3 - t2},
-               "stitch": stitched.summary(), "resume": resumed,
+               "stitch": stitched.summary(), "resume": resumed, "retired_metrics": retired,
                "executor": (executor.describe() if executor is not None else {"executor": "sequential"}),
                "frames": None if files is None else str(files.path.resolve()),
                "chunk_bytes": int(sum((out_dir / "chunks" / f"chunk_{c:03d}.safetensors").stat().st_size
