@@ -57,7 +57,7 @@ def _same(a: Path, b: Path) -> bool:
 def run(frames: int = 120, size=(96, 128)) -> dict:
     work = Path(tempfile.mkdtemp(prefix="maskattn-bench-ray-"))
     synth = work / "synth"
-    _cli(["synth", "--out", str(synth), "--frames", str(frames), "--size", *map(str, size), "--motion", "walk"])
+    _cli(["synth", "--out", str(synth), "--num-frames", str(frames), "--size", *map(str, size), "--motion", "walk"])
     _cli(["prior", "--instances", str(synth / "instances"), "--hands", "hand", "--onsets", str(synth / "onsets.json"),
           "--out", str(synth / "prior")])
     common = ["reconstruct", "--frames", str(synth / "frames"), "--masks", str(synth / "prior" / "cumulative"),

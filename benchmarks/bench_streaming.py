@@ -95,7 +95,7 @@ def _child_rss(code: str, args: list[str]) -> dict:
 def _clip(work: Path, frames: int, size) -> Path:
     d = work / f"clip-{frames}-{size[0]}x{size[1]}"
     if not (d / "prior" / "cumulative").is_dir():
-        _child(_CLI, ["synth", "--out", str(d / "synth"), "--frames", str(frames), "--size", str(size[0]), str(size[1]),
+        _child(_CLI, ["synth", "--out", str(d / "synth"), "--num-frames", str(frames), "--size", str(size[0]), str(size[1]),
                       "--overwrite"])
         _child(_CLI, ["prior", "--instances", str(d / "synth" / "instances"), "--hands", "hand", "--onsets",
                       str(d / "synth" / "onsets.json"), "--mode", "cumulative", "--out", str(d / "prior"), "--overwrite"])

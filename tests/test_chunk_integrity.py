@@ -112,8 +112,8 @@ def test_broken_metadata_is_a_maskattn_error(tmp_path, chunk_out, key, value, fr
 @pytest.fixture(scope="module")
 def made(tmp_path_factory):
     d = tmp_path_factory.mktemp("integrity")
-    assert main(["synth", "--out", str(d / "s"), "--frames", "16", "--size", "16", "24"]) == 0
-    argv = ["reconstruct", "--frames", str(d / "s" / "frames"), "--variant", "none", "--chunk", "8", "--overlap", "4"]
+    assert main(["synth", "--out", str(d / "s"), "--num-frames", "16", "--size", "16", "24"]) == 0
+    argv = ["reconstruct", "--model", "simulated", "--frames", str(d / "s" / "frames"), "--variant", "none", "--chunk", "8", "--overlap", "4"]
     assert main(argv + ["--out", str(d / "a")]) == 0
     return d, argv
 

@@ -17,7 +17,7 @@ from maskattn.recon.export import read_ply, read_tum
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
     d = tmp_path_factory.mktemp("cli")
-    assert main(["synth", "--out", str(d / "s"), "--frames", "30", "--size", "32", "40"]) == 0
+    assert main(["synth", "--out", str(d / "s"), "--num-frames", "30", "--size", "32", "40"]) == 0
     return d
 
 
@@ -33,7 +33,7 @@ def test_synth_prior_reconstruct_eval_compare(synth, capsys):
     assert (d / "p" / "cumulative_sheet.png").exists() and (d / "p" / "footprint").is_dir()
     for variant, masks in (("none", []), ("cumulative", ["--masks", str(d / "p" / "cumulative")])):
         run = d / f"run-{variant}"
-        assert main(["reconstruct", "--frames", str(s / "frames"), *masks, "--variant", variant, "--chunk", "12",
+        assert main(["reconstruct", "--model", "simulated", "--frames", str(s / "frames"), *masks, "--variant", variant, "--chunk", "12",
                      "--overlap", "6", "--out", str(run)]) == 0
         pts, cols = read_ply(run / "fused.ply")
         assert len(pts) > 100 and cols is not None
@@ -43,11 +43,11 @@ def test_synth_prior_reconstruct_eval_compare(synth, capsys):
         assert summary["ate_sim3"]["rmse"] < 0.05  # against the synthetic ground truth
         assert main(["eval", str(run), "--masks-instant", str(d / "p" / "instantaneous"),
                      "--masks-footprint", str(d / "p" / "footprint"), "--gt", str(s / "trajectory_gt.txt"),
-                     "--max-points", "5000"]) == 0
+                     "--max-chunk-points", "5000"]) == 0
     out = capsys.readouterr().out
     assert "Table 2" in out and "Table 3" in out
-    assert main(["compare", str(d / "run-none"), str(d / "run-cumulative"), "--out", str(d / "cmp.md")]) == 0
-    assert "run-cumulative" in (d / "cmp.md").read_text() and (d / "cmp.png").exists()
+    assert main(["compare", str(d / "run-none"), str(d / "run-cumulative"), "--out", str(d / "cmp")]) == 0
+    assert "run-cumulative" in (d / "cmp/compare.md").read_text() and (d / "cmp/compare.png").exists()
     # fewer points are fused when the prior drops the dynamic ones
     assert len(read_ply(d / "run-cumulative" / "fused.ply")[0]) < len(read_ply(d / "run-none" / "fused.ply")[0])
 
@@ -55,7 +55,7 @@ def test_synth_prior_reconstruct_eval_compare(synth, capsys):
 def test_resume_reuses_saved_chunks(synth):
     d = synth
     run = d / "resume"
-    args = ["reconstruct", "--frames", str(d / "s" / "frames"), "--variant", "none", "--chunk", "12", "--overlap", "6",
+    args = ["reconstruct", "--model", "simulated", "--frames", str(d / "s" / "frames"), "--variant", "none", "--chunk", "12", "--overlap", "6",
             "--out", str(run)]
     assert main(args) == 0
     first = (run / "chunks" / "chunk_000.safetensors").stat().st_mtime_ns
@@ -71,7 +71,7 @@ def test_bad_input_gives_a_clear_error_and_exit_code(synth, tmp_path, capsys):
     from maskattn.prior.io import write_prior_pngs
 
     write_prior_pngs(masks, few / "m")
-    code = main(["reconstruct", "--frames", str(d / "s" / "frames"), "--masks", str(few / "m"), "--chunk", "12",
+    code = main(["reconstruct", "--model", "simulated", "--frames", str(d / "s" / "frames"), "--masks", str(few / "m"), "--chunk", "12",
                  "--overlap", "6", "--out", str(tmp_path / "r")])
     assert code == 2 and "30 masks, one per frame" in capsys.readouterr().err
     assert main(["reconstruct", "--frames", str(d / "s" / "frames"), "--model", "mapanything", "--out",

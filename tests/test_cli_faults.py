@@ -23,7 +23,7 @@ N, H, W = 12, 16, 24
 def base(tmp_path_factory):
     """A synth folder and its cumulative prior, made once (read-only for the rows)."""
     d = tmp_path_factory.mktemp("faults")
-    assert main(["synth", "--out", str(d / "s"), "--frames", str(N), "--size", str(H), str(W)]) == 0
+    assert main(["synth", "--out", str(d / "s"), "--num-frames", str(N), "--size", str(H), str(W)]) == 0
     (d / "onsets.json").write_text(json.dumps({"3": [[2, 6]]}))
     assert main(["prior", "--instances", str(d / "s" / "instances"), "--hands", "hand", "--onsets",
                  str(d / "onsets.json"), "--out", str(d / "p")]) == 0
@@ -47,7 +47,7 @@ def _prior(b, t, *, onsets=None, hands="hand", extra=(), instances=None):
 
 
 def _recon(b, t, *extra, frames=None, out=None):
-    return ["reconstruct", "--frames", str(frames or b / "s" / "frames"), "--variant", "none", "--chunk", "8",
+    return ["reconstruct", "--model", "simulated", "--frames", str(frames or b / "s" / "frames"), "--variant", "none", "--chunk", "8",
             "--overlap", "4", "--out", str(out or t / "run"), *extra]
 
 
@@ -90,7 +90,7 @@ def _renamed(folder: Path, dst: Path, name) -> Path:
 
 def _masks_shifted(b, t):  # masks numbered 1..N, frames 0..N-1: same count, other frames
     m = _renamed(b / "p" / "cumulative", t / "m", lambda i: f"{i + 1:05d}.png")
-    return ["reconstruct", "--frames", str(b / "s" / "frames"), "--masks", str(m), "--variant", "cumulative",
+    return ["reconstruct", "--model", "simulated", "--frames", str(b / "s" / "frames"), "--masks", str(m), "--variant", "cumulative",
             "--chunk", "8", "--overlap", "4", "--out", str(t / "run")]
 
 
@@ -98,7 +98,7 @@ def _masks_all_dynamic(b, t):
     from maskattn.prior.io import write_prior_pngs
 
     write_prior_pngs(np.ones((N, H, W), bool), t / "m")
-    return ["reconstruct", "--frames", str(b / "s" / "frames"), "--masks", str(t / "m"), "--variant", "cumulative",
+    return ["reconstruct", "--model", "simulated", "--frames", str(b / "s" / "frames"), "--masks", str(t / "m"), "--variant", "cumulative",
             "--stitch", "dense", "--chunk", "8", "--overlap", "4", "--out", str(t / "run")]
 
 
@@ -106,7 +106,7 @@ def _masks_wrong_size(b, t):
     from maskattn.prior.io import write_prior_pngs
 
     write_prior_pngs(np.zeros((N, H, W + 8), bool), t / "m")
-    return ["reconstruct", "--frames", str(b / "s" / "frames"), "--masks", str(t / "m"), "--variant", "cumulative",
+    return ["reconstruct", "--model", "simulated", "--frames", str(b / "s" / "frames"), "--masks", str(t / "m"), "--variant", "cumulative",
             "--chunk", "8", "--overlap", "4", "--out", str(t / "run")]
 
 
@@ -149,10 +149,10 @@ SPO = {"start": 2, "end": 6, "subject": "hand", "predicate": "pick up", "object"
 
 ROWS = [
     # synth
-    ("synth --fps 0", lambda b, t: ["synth", "--out", str(t / "s"), "--frames", "4", "--fps", "0"], "--fps > 0"),
-    ("synth --fps -30", lambda b, t: ["synth", "--out", str(t / "s"), "--frames", "4", "--fps", "-30"], "--fps > 0"),
-    ("synth --out a file", lambda b, t: ["synth", "--out", str(_file(t)), "--frames", "4"], "which is a file"),
-    ("synth --out under a file", lambda b, t: ["synth", "--out", str(_file(t) / "s"), "--frames", "4"], "is a file"),
+    ("synth --fps 0", lambda b, t: ["synth", "--out", str(t / "s"), "--num-frames", "4", "--fps", "0"], "--fps > 0"),
+    ("synth --fps -30", lambda b, t: ["synth", "--out", str(t / "s"), "--num-frames", "4", "--fps", "-30"], "--fps > 0"),
+    ("synth --out a file", lambda b, t: ["synth", "--out", str(_file(t)), "--num-frames", "4"], "which is a file"),
+    ("synth --out under a file", lambda b, t: ["synth", "--out", str(_file(t) / "s"), "--num-frames", "4"], "is a file"),
     # prior: onsets
     ("onsets file missing", lambda b, t: _prior(b, t)[:6] + [str(t / "nope.json"), "--out", str(t / "o")],
      "does not exist"),
@@ -210,7 +210,7 @@ ROWS = [
     ("reconstruct --out a file", lambda b, t: _recon(b, t, out=_file(t)), "which is a file"),
     ("reconstruct --out under a file", lambda b, t: _recon(b, t, out=_file(t) / "run"), "is a file"),
     ("reconstruct --gt shorter than the video", _gt_short, "one pose per frame"),
-    ("default --model simulated on a real video", _real_video, "--model simulated (the default)"),
+    ("--model simulated on a real video", _real_video, "--model simulated on a `maskattn synth` folder"),
     ("synth folder with a missing middle frame", lambda b, t: _synth_missing(b, t, 5), "numbered without gaps"),
     ("synth folder with the last frame missing", lambda b, t: _synth_missing(b, t, N - 1), "one frame, depth map and pose"),
     ("frames folder with a gap", _frames_gap, "numbered without gaps"),
@@ -264,7 +264,7 @@ def test_an_unwritable_out_is_refused(base, tmp_path, capsys, monkeypatch, comma
     """As root every folder is writable, so the permission answer is simulated; the check itself is real."""
     import maskattn.cli as cli
 
-    argv = {"synth": ["synth", "--out", str(tmp_path / "s"), "--frames", "4"], "prior": _prior(base, tmp_path),
+    argv = {"synth": ["synth", "--out", str(tmp_path / "s"), "--num-frames", "4"], "prior": _prior(base, tmp_path),
             "reconstruct": _recon(base, tmp_path)}[command]
     monkeypatch.setattr(cli.os, "access", lambda path, mode: False)
     assert main(argv) == 2

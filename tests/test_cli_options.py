@@ -15,13 +15,13 @@ from maskattn.recon.pipeline import load_run
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
     d = tmp_path_factory.mktemp("opts")
-    assert main(["synth", "--out", str(d / "s"), "--frames", "16", "--size", "24", "32"]) == 0
+    assert main(["synth", "--out", str(d / "s"), "--num-frames", "16", "--size", "24", "32"]) == 0
     return d
 
 
 def _reconstruct(d, name, *extra):
     run = d / name
-    assert main(["reconstruct", "--frames", str(d / "s" / "frames"), "--variant", "none", "--chunk", "8",
+    assert main(["reconstruct", "--model", "simulated", "--frames", str(d / "s" / "frames"), "--variant", "none", "--chunk", "8",
                  "--overlap", "4", "--out", str(run), *extra]) == 0
     return run, json.loads((run / "summary.json").read_text())
 
@@ -47,7 +47,7 @@ def test_conf_quantile_option_sets_how_many_points_are_dropped(synth):
 @pytest.mark.parametrize("flag,value,msg", [("--conf-quantile", "1.5", "conf_quantile in [0, 1)"),
                                             ("--voxel", "-1", "positive voxel size")])
 def test_bad_fusion_options_exit_2_with_the_reason(synth, capsys, flag, value, msg):
-    assert main(["reconstruct", "--frames", str(synth / "s" / "frames"), "--variant", "none", "--chunk", "8",
+    assert main(["reconstruct", "--model", "simulated", "--frames", str(synth / "s" / "frames"), "--variant", "none", "--chunk", "8",
                  "--overlap", "4", "--out", str(synth / f"bad{flag}"), flag, value]) == 2
     assert msg in capsys.readouterr().err
 

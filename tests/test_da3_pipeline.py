@@ -18,7 +18,7 @@ pytestmark = pytest.mark.skipif(availability()["da3"] is not None, reason=str(av
 def test_da3_reconstruct_and_eval_end_to_end(tmp_path):
     from maskattn.cli import main
 
-    assert main(["synth", "--out", str(tmp_path / "s"), "--frames", "12", "--size", "48", "64"]) == 0
+    assert main(["synth", "--out", str(tmp_path / "s"), "--num-frames", "12", "--size", "48", "64"]) == 0
     assert main(["prior", "--instances", str(tmp_path / "s" / "instances"), "--hands", "hand", "--onsets",
                  str(tmp_path / "s" / "onsets.json"), "--out", str(tmp_path / "p")]) == 0
     run = tmp_path / "run"

@@ -52,8 +52,9 @@ EVAL_FAULTS = [
      "readable trajectory.safetensors"),
     ("truncated chunk", lambda w, r: _truncate(r / "chunks" / "chunk_001.safetensors") or [], "readable chunk file"),
     ("truncated fused.ply", lambda w, r: _truncate(r / "fused.ply") or [], "readable fused.ply"),
-    ("--max-points 0", lambda w, r: ["--max-points", "0"], "--max-points >= 1"),
-    ("--max-points negative", lambda w, r: ["--max-points", "-5"], "--max-points >= 1"),
+    ("--max-chunk-points 0", lambda w, r: ["--max-chunk-points", "0"], "--max-chunk-points >= 1"),
+    ("--max-chunk-points negative", lambda w, r: ["--max-chunk-points", "-5"], "--max-chunk-points >= 1"),
+    ("deprecated --max-points 0", lambda w, r: ["--max-points", "0"], "--max-chunk-points >= 1"),
     ("--tau 0", lambda w, r: ["--tau", "0"], "--tau > 0"),
     ("--show a frame not in the run", lambda w, r: ["--show", "999"], "frames to show"),
     ("--synthetic not a synth folder", lambda w, r: ["--synthetic", str(r)], "written by `maskattn synth`"),
@@ -76,12 +77,17 @@ def test_eval_of_a_missing_folder(tmp_path, capsys):
 
 
 COMPARE_FAULTS = [
-    ("--out a directory", lambda w, t: [str(w / "a/run"), str(w / "b/run"), "--out", str(t)], "a file name"),
-    ("truncated metrics.json", lambda w, t: [str(_evaluated(w, t, truncate=True)), "--out", str(t / "c.md")],
+    ("--out an existing file", lambda w, t: [str(w / "a/run"), str(w / "b/run"), "--out", str(_a_file(t))], "which is a file"),
+    ("truncated metrics.json", lambda w, t: [str(_evaluated(w, t, truncate=True)), "--out", str(t / "c")],
      "complete JSON"),
-    ("a run never evaluated", lambda w, t: [str(_unevaluated(w, t)), "--out", str(t / "c.md")], "maskattn eval"),
+    ("a run never evaluated", lambda w, t: [str(_unevaluated(w, t)), "--out", str(t / "c")], "maskattn eval"),
     ("the same run twice", lambda w, t: [str(w / "a/run"), str(w / "a/run")], "each run once"),
 ]
+
+
+def _a_file(tmp_path):
+    (tmp_path / "taken").write_text("x")
+    return tmp_path / "taken"
 
 
 def _unevaluated(world, tmp_path):
@@ -92,7 +98,7 @@ def _unevaluated(world, tmp_path):
 
 def _evaluated(world, tmp_path, truncate=False):
     run = _copy(world, tmp_path)
-    assert main(["eval", str(run), "--max-points", "2000"]) == 0
+    assert main(["eval", str(run), "--max-chunk-points", "2000"]) == 0
     if truncate:
         _truncate(run / "metrics.json")
     return run
@@ -102,7 +108,7 @@ def _evaluated(world, tmp_path, truncate=False):
 def test_compare_bad_input_exits_2_with_a_message(world, tmp_path, capsys, name, make, fragment):
     for run in ("a/run", "b/run"):
         if not (world / run / "metrics.json").exists():
-            assert main(["eval", str(world / run), "--synthetic", str(world / "s"), "--max-points", "2000"]) == 0
+            assert main(["eval", str(world / run), "--synthetic", str(world / "s"), "--max-chunk-points", "2000"]) == 0
     capsys.readouterr()
     assert main(["compare", *make(world, tmp_path)]) == 2
     err = capsys.readouterr().err
@@ -111,7 +117,7 @@ def test_compare_bad_input_exits_2_with_a_message(world, tmp_path, capsys, name,
 
 def test_eval_writes_strict_json_with_provenance_flags_and_a_picture(world, capsys):
     run = world / "a/run"
-    assert main(["eval", str(run), "--synthetic", str(world / "s"), "--max-points", "2000"]) == 0
+    assert main(["eval", str(run), "--synthetic", str(world / "s"), "--max-chunk-points", "2000"]) == 0
     text = (run / "metrics.json").read_text()
     m = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
     assert m["provenance"]["reconstructor"] == "simulated" and m["provenance"]["is_network"] is False
@@ -127,9 +133,9 @@ def test_eval_writes_strict_json_with_provenance_flags_and_a_picture(world, caps
 
 def test_compare_keeps_runs_whose_folders_share_a_name(world, tmp_path, capsys):
     for run in ("a/run", "b/run"):
-        assert main(["eval", str(world / run), "--synthetic", str(world / "s"), "--max-points", "2000"]) == 0
-    out = tmp_path / "cmp.md"
-    assert main(["compare", str(world / "a/run"), str(world / "b/run"), "--out", str(out)]) == 0
+        assert main(["eval", str(world / run), "--synthetic", str(world / "s"), "--max-chunk-points", "2000"]) == 0
+    assert main(["compare", str(world / "a/run"), str(world / "b/run"), "--out", str(tmp_path / "cmp")]) == 0
+    out = tmp_path / "cmp" / "compare.md"
     md = out.read_text()
     assert "| a/run |" in md and "| b/run |" in md  # both rows, told apart by their parent folders
     assert "ATE sim3" in md and "ghost_rate" in md and "Provenance" in md

@@ -62,7 +62,7 @@ def test_a_missing_davis_frame_is_refused_not_read_as_empty(tmp_path):
 def test_unpadded_frames_with_padded_masks_pair_by_number_end_to_end(tmp_path):
     """ffmpeg's %d names (0.png … 11.png) with the prior's 00000.png …: each frame gets its own mask."""
     s = tmp_path / "s"
-    assert main(["synth", "--out", str(s), "--frames", str(N), "--size", "16", "24"]) == 0
+    assert main(["synth", "--out", str(s), "--num-frames", str(N), "--size", "16", "24"]) == 0
     for p in (s / "frames").glob("*.png"):
         p.rename(p.with_name(f"{int(p.stem)}.png"))
     src = FrameSource(s / "frames")
@@ -70,7 +70,7 @@ def test_unpadded_frames_with_padded_masks_pair_by_number_end_to_end(tmp_path):
     D = np.zeros((N, 16, 24), bool)
     D[:, :3, :3] = True
     write_prior_pngs(D, tmp_path / "m")
-    assert main(["reconstruct", "--frames", str(s / "frames"), "--masks", str(tmp_path / "m"), "--chunk", "8",
+    assert main(["reconstruct", "--model", "simulated", "--frames", str(s / "frames"), "--masks", str(tmp_path / "m"), "--chunk", "8",
                  "--overlap", "4", "--out", str(tmp_path / "r")]) == 0
 
 

@@ -120,7 +120,7 @@ def test_reconstruct_heads_flag_reaches_the_model_and_the_summary(tmp_path):
 
     from maskattn.cli import main
 
-    assert main(["synth", "--out", str(tmp_path / "s"), "--frames", "12", "--size", "28", "28"]) == 0
+    assert main(["synth", "--out", str(tmp_path / "s"), "--num-frames", "12", "--size", "28", "28"]) == 0
     prior = ["prior", "--instances", str(tmp_path / "s" / "instances"), "--hands", "hand",
              "--onsets", str(tmp_path / "s" / "onsets.json"), "--out", str(tmp_path / "p")]
     assert main(prior) == 0

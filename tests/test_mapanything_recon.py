@@ -87,7 +87,7 @@ def test_cli_reconstruct_mapanything_random_init(tmp_path, capsys):
     from maskattn.recon.chunkfile import ChunkHandle
 
     s = tmp_path / "s"
-    assert main(["synth", "--out", str(s), "--frames", "7", "--size", "48", "64", "--motion", "walk"]) == 0
+    assert main(["synth", "--out", str(s), "--num-frames", "7", "--size", "48", "64", "--motion", "walk"]) == 0
     assert main(["prior", "--instances", str(s / "instances"), "--hands", "hand", "--onsets", str(s / "onsets.json"),
                  "--out", str(s / "prior")]) == 0
     run = tmp_path / "run"

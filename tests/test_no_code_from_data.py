@@ -51,7 +51,7 @@ def _pickle_payload(path: Path, marker: Path, how: str = "torch") -> Path:
 @pytest.fixture(scope="module")
 def frames(tmp_path_factory):
     d = tmp_path_factory.mktemp("frames")
-    assert main(["synth", "--out", str(d / "s"), "--frames", "6", "--size", "16", "24"]) == 0
+    assert main(["synth", "--out", str(d / "s"), "--num-frames", "6", "--size", "16", "24"]) == 0
     return d / "s" / "frames"
 
 

@@ -77,7 +77,7 @@ def test_spo_fractional_times_need_fps():
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
     d = tmp_path_factory.mktemp("prior_inputs")
-    assert main(["synth", "--out", str(d / "s"), "--frames", "12", "--size", "16", "24"]) == 0
+    assert main(["synth", "--out", str(d / "s"), "--num-frames", "12", "--size", "16", "24"]) == 0
     return d / "s"
 
 

@@ -120,10 +120,10 @@ def test_cli_manifest_many_videos_on_ray_as_each_alone(tmp_path, executor, capsy
              "chunk": 10} for d in (a, b)]
     runs[1]["stitch"] = "centers"  # a run's own option over the command line's
     (tmp_path / "m.json").write_text(json.dumps({"runs": runs}))
-    assert main(["reconstruct", "--manifest", str(tmp_path / "m.json"), "--overlap", "5", "--executor", "ray"]) == 0
+    assert main(["reconstruct", "--model", "simulated", "--manifest", str(tmp_path / "m.json"), "--overlap", "5", "--executor", "ray"]) == 0
     assert "[2/2]" in capsys.readouterr().out
     for d, extra in ((a, []), (b, ["--stitch", "centers"])):
-        assert main(["reconstruct", "--frames", str(d / "frames"), "--masks", str(d / "prior"), "--chunk", "10",
+        assert main(["reconstruct", "--model", "simulated", "--frames", str(d / "frames"), "--masks", str(d / "prior"), "--chunk", "10",
                      "--overlap", "5", "--out", str(tmp_path / f"alone_{d.name}"), *extra]) == 0
         assert differences(tmp_path / f"run_{d.name}", tmp_path / f"alone_{d.name}") == []
     assert json.loads((tmp_path / "run_b" / "summary.json").read_text())["stitch"]["method"] == "centers"
@@ -143,15 +143,15 @@ def test_cli_bad_manifest_refused_before_any_run(tmp_path, runs, expect, capsys,
     monkeypatch.chdir(tmp_path)
     (tmp_path / "F").mkdir()
     (tmp_path / "m.json").write_text(json.dumps(runs if isinstance(runs, dict) else {"runs": runs}))
-    assert main(["reconstruct", "--manifest", "m.json"]) == 2
+    assert main(["reconstruct", "--model", "simulated", "--manifest", "m.json"]) == 2
     assert expect in capsys.readouterr().err
     assert not (tmp_path / "o1").exists()
 
 
 def test_cli_executor_options_only_with_ray(tmp_path, capsys):
     d = _synth(tmp_path, "a", 1)
-    assert main(["reconstruct", "--frames", str(d / "frames"), "--masks", str(d / "prior"), "--out",
+    assert main(["reconstruct", "--model", "simulated", "--frames", str(d / "frames"), "--masks", str(d / "prior"), "--out",
                  str(tmp_path / "o"), "--address", "auto"]) == 2
     assert "--address only with --executor ray" in capsys.readouterr().err
-    assert main(["reconstruct", "--frames", str(d / "frames"), "--manifest", "x.json"]) == 2
+    assert main(["reconstruct", "--model", "simulated", "--frames", str(d / "frames"), "--manifest", "x.json"]) == 2
     assert "inside the manifest's runs" in capsys.readouterr().err

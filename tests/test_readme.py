@@ -70,7 +70,7 @@ def test_readme_pipeline_block_runs_as_written(tmp_path, monkeypatch):
         m = _strict(f"{run}/metrics.json")
         assert m["table2"]["e_cen_mean"] is not None
     assert Path("data/prior-cumulative/cumulative").is_dir() and Path("data/prior-dynamic/dynamic").is_dir()
-    assert Path("runs/compare.md").exists()
+    assert Path("runs/compare/compare.md").exists()
     if have["view"]:
         assert Path("runs/cum.rrd").stat().st_size > 0
     if have["export"]:

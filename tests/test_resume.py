@@ -107,11 +107,11 @@ def test_a_chunk_without_provenance_is_recomputed(seq, tmp_path):
 
 def test_cli_rerun_with_another_variant_recomputes_and_says_why(tmp_path, capsys):
     s = tmp_path / "s"
-    assert main(["synth", "--out", str(s), "--frames", "16", "--size", "16", "24"]) == 0
+    assert main(["synth", "--out", str(s), "--num-frames", "16", "--size", "16", "24"]) == 0
     (tmp_path / "on.json").write_text(json.dumps({"3": [[2, 9]]}))
     assert main(["prior", "--instances", str(s / "instances"), "--hands", "hand", "--onsets", str(tmp_path / "on.json"),
                  "--out", str(tmp_path / "p")]) == 0
-    run = ["reconstruct", "--frames", str(s / "frames"), "--chunk", "8", "--overlap", "4", "--out", str(tmp_path / "r")]
+    run = ["reconstruct", "--model", "simulated", "--frames", str(s / "frames"), "--chunk", "8", "--overlap", "4", "--out", str(tmp_path / "r")]
     assert main(run + ["--variant", "none"]) == 0
     capsys.readouterr()
     assert main(run + ["--variant", "cumulative", "--masks", str(tmp_path / "p" / "cumulative")]) == 0

@@ -39,7 +39,7 @@ def _has_cuda() -> bool:
 
 
 def _synth(d: Path, frames: int = T) -> Path:
-    assert main(["synth", "--out", str(d), "--frames", str(frames), "--size", str(H), str(W)]) == 0
+    assert main(["synth", "--out", str(d), "--num-frames", str(frames), "--size", str(H), str(W)]) == 0
     return d
 
 
@@ -213,7 +213,7 @@ def _faults(clip):
          "SAM2 (sam2.1_hiera_t) weights: a torch state dict"),
         ("bad config", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--random-init", "--config", "hiera_xl"],
          "--config among SAM2's configs"),
-        ("bad image size", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--random-init", "--image-size", "100"],
+        ("bad image size", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--random-init", "--input-size", "100"],
          "a multiple of 32"),
         ("config for sam3", ["--frames", frames, "--prompts", write("t3.json", {"objects": [{"text": "cup"}]}), "--model", "sam3",
                              "--random-init", "--config", "sam2.1_hiera_t"], "no --config with --model sam3"),
@@ -252,7 +252,7 @@ def segmented(clip):
     d, synth, prompts = clip
     out = d / "seg"
     assert main(["segment", "--frames", str(synth / "frames"), "--prompts", str(d / "prompts.json"), "--out", str(out),
-                 "--model", "sam2", "--random-init", "--image-size", "128"]) == 0
+                 "--model", "sam2", "--random-init", "--input-size", "128"]) == 0
     return d, synth, prompts, out
 
 
@@ -303,7 +303,7 @@ def test_segment_refuses_an_existing_out_and_leaves_it(segmented, capsys):
     before = {p.name: p.read_bytes() for p in sorted((out / "instances").iterdir())}
     capsys.readouterr()
     assert main(["segment", "--frames", str(synth / "frames"), "--prompts", str(d / "prompts.json"), "--out", str(out),
-                 "--random-init", "--image-size", "128"]) == 2
+                 "--random-init", "--input-size", "128"]) == 2
     assert "--out a new or empty folder" in capsys.readouterr().err
     assert {p.name: p.read_bytes() for p in sorted((out / "instances").iterdir())} == before
 
@@ -564,7 +564,7 @@ def test_readme_walkthrough_runs_as_written(tmp_path, monkeypatch):
             args[i:i + 2] = ["--random-init"]
         if args[0] == "segment":
             Path(args[args.index("--prompts") + 1]).write_text(json.dumps(_prompts_from_truth(synth)))
-            args += ["--image-size", "128"]
+            args += ["--input-size", "128"]
         if args[0] == "view" and importlib.util.find_spec("rerun") is None:
             continue  # the optional extra is missing here; test_viewer skips with the reason
         assert main(args) == 0, f"README command failed: {shlex.join(cmd)}"

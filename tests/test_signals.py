@@ -108,7 +108,7 @@ def test_prior_warns_about_a_track_it_never_masks(tmp_path):
     from maskattn.cli import main
 
     s = tmp_path / "s"
-    assert main(["synth", "--out", str(s), "--frames", "8", "--size", "32", "40"]) == 0
+    assert main(["synth", "--out", str(s), "--num-frames", "8", "--size", "32", "40"]) == 0
     onsets = json.loads((s / "onsets.json").read_text())
     dropped = sorted(onsets)[0]
     (tmp_path / "few.json").write_text(json.dumps({k: v for k, v in onsets.items() if k != dropped}))

@@ -16,7 +16,7 @@ from maskattn.cli import main
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
     d = tmp_path_factory.mktemp("stale")
-    assert main(["synth", "--out", str(d / "s"), "--frames", "24", "--size", "24", "32", "--motion", "walk"]) == 0
+    assert main(["synth", "--out", str(d / "s"), "--num-frames", "24", "--size", "24", "32", "--motion", "walk"]) == 0
     return d
 
 
@@ -29,13 +29,13 @@ def _reconstruct(synth, out, *extra):
 def evaluated(synth, tmp_path, capsys):
     run = tmp_path / "run"
     assert _reconstruct(synth, run) == 0
-    assert main(["eval", str(run), "--max-points", "2000"]) == 0
+    assert main(["eval", str(run), "--max-chunk-points", "2000"]) == 0
     capsys.readouterr()
     return run
 
 
 def _compare(run, tmp_path):
-    return main(["compare", str(run), "--out", str(tmp_path / "cmp.md")])
+    return main(["compare", str(run), "--out", str(tmp_path / "cmp")])
 
 
 def test_metrics_record_the_digests_of_what_they_were_computed_from(evaluated, tmp_path):
@@ -65,9 +65,9 @@ def test_rerunning_reconstruct_into_an_evaluated_folder_removes_its_old_metrics(
         assert main(["view", str(evaluated), "--rrd", str(tmp_path / "r.rrd")]) == 2
         assert "stale" in capsys.readouterr().err and not (tmp_path / "r.rrd").exists()
     # the fix it names works
-    assert main(["eval", str(evaluated), "--max-points", "2000"]) == 0
+    assert main(["eval", str(evaluated), "--max-chunk-points", "2000"]) == 0
     assert _compare(evaluated, tmp_path) == 0
-    assert json.loads((tmp_path / "cmp.json").read_text())["runs"]["run"]["provenance"]["stitcher"] == "centers"
+    assert json.loads((tmp_path / "cmp" / "compare.json").read_text())["runs"]["run"]["provenance"]["stitcher"] == "centers"
 
 
 def test_a_chunk_swapped_after_eval_makes_the_metrics_stale(synth, evaluated, tmp_path, capsys):
@@ -102,7 +102,7 @@ def test_the_evaluation_masks_digest_tells_masks_apart(synth, evaluated):
     assert main(["prior", "--instances", str(synth / "s/instances"), "--hands", "hand", "--onsets",
                  str(synth / "s/onsets.json"), "--out", str(synth / "p")]) == 0 or (synth / "p").exists()
     inst = read_prior_pngs(synth / "p/instantaneous")
-    assert main(["eval", str(evaluated), "--max-points", "2000", "--masks-instant", str(synth / "p/instantaneous")]) == 0
+    assert main(["eval", str(evaluated), "--max-chunk-points", "2000", "--masks-instant", str(synth / "p/instantaneous")]) == 0
     m = json.loads((evaluated / "metrics.json").read_text())
     assert m["inputs"]["masks"]["instantaneous"] == mask_digest(inst)
     flipped = inst.copy()

@@ -44,7 +44,7 @@ def _quiet():
 def test_reconstruct_and_eval_end_to_end(tmp_path, family):
     from maskattn.cli import main
 
-    assert main(["synth", "--out", str(tmp_path / "s"), "--frames", "12", "--size", "48", "64"]) == 0
+    assert main(["synth", "--out", str(tmp_path / "s"), "--num-frames", "12", "--size", "48", "64"]) == 0
     assert main(["prior", "--instances", str(tmp_path / "s" / "instances"), "--hands", "hand", "--onsets",
                  str(tmp_path / "s" / "onsets.json"), "--out", str(tmp_path / "p")]) == 0
     run = tmp_path / "run"
@@ -66,7 +66,7 @@ def test_cli_says_which_variable_to_set_when_the_code_is_not_importable(tmp_path
 
     var = {"vggt": "MASKATTN_VGGT_PATH", "pi3": "MASKATTN_PI3_PATH"}[family]
     monkeypatch.setenv(var, str(tmp_path))  # a folder without the package
-    assert main(["synth", "--out", str(tmp_path / "s"), "--frames", "6", "--size", "32", "40"]) == 0
+    assert main(["synth", "--out", str(tmp_path / "s"), "--num-frames", "6", "--size", "32", "40"]) == 0
     rc = main(["reconstruct", "--frames", str(tmp_path / "s" / "frames"), "--model", family, "--random-init",
                "--variant", "none", "--chunk", "6", "--overlap", "3", "--out", str(tmp_path / "run")])
     err = capsys.readouterr().err
@@ -82,7 +82,7 @@ def test_cli_refuses_bad_network_options(tmp_path, capsys, argv, says):
 
     if "100" in argv and AVAILABLE["vggt"] is not None:
         pytest.skip(AVAILABLE["vggt"])
-    assert main(["synth", "--out", str(tmp_path / "s"), "--frames", "6", "--size", "32", "40"]) == 0
+    assert main(["synth", "--out", str(tmp_path / "s"), "--num-frames", "6", "--size", "32", "40"]) == 0
     rc = main(["reconstruct", "--frames", str(tmp_path / "s" / "frames"), "--model", "vggt", *argv,
                "--variant", "none", "--chunk", "6", "--overlap", "3", "--out", str(tmp_path / "run")])
     assert rc == 2 and says in capsys.readouterr().err

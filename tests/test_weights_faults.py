@@ -146,7 +146,7 @@ def test_an_integer_buffer_must_keep_its_dtype():
 @pytest.fixture(scope="module")
 def frames(tmp_path_factory):
     d = tmp_path_factory.mktemp("frames")
-    assert main(["synth", "--out", str(d / "s"), "--frames", "6", "--size", "16", "24"]) == 0
+    assert main(["synth", "--out", str(d / "s"), "--num-frames", "6", "--size", "16", "24"]) == 0
     return d / "s" / "frames"
 
 

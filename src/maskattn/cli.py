@@ -1,13 +1,17 @@
-"""``maskattn`` on the command line: synth, segment, prior, reconstruct, eval, compare, view, export.
+"""``maskattn`` on the command line: synth, segment, prior, reconstruct, eval, compare, view, export, verify.
 
     maskattn synth --out data/synth
     maskattn segment --frames data/synth/frames --prompts prompts.json --out data/seg --model sam2 --random-init
     maskattn prior --instances data/synth/instances --hands hand --onsets data/synth/onsets.json --out data/prior
     maskattn reconstruct --frames data/synth/frames --masks data/prior/cumulative --model simulated --out runs/cum
     maskattn eval runs/cum --masks-instant data/prior/instantaneous --masks-footprint data/prior/footprint
-    maskattn compare runs/none runs/cum --out runs/compare.md
+    maskattn compare runs/none runs/cum --out runs/compare
     maskattn view runs/cum --rrd runs/cum.rrd --masks data/prior/cumulative
     maskattn export runs/cum --glb runs/cum.glb --colmap runs/cum-colmap
+    maskattn verify --model da3
+
+One vocabulary: --frames is the video (a folder of frames or a video file), --num-frames a count of frames,
+--input-size the network's input size, --out the folder written into, --max-points the fused-map points written.
 """
 
 from __future__ import annotations
@@ -34,6 +38,26 @@ def _progress(desc):
     except ImportError:  # pragma: no cover
         return None
     return lambda it: tqdm(it, desc=desc, leave=False)
+
+
+class _Deprecated(argparse.Action):
+    """An old spelling kept for one release: stores into the new option's ``dest`` and says so on stderr.
+
+    ``s.add_argument("--frames", dest="num_frames", type=int, action=_Deprecated, new="--num-frames")``"""
+
+    def __init__(self, option_strings, dest, new: str, **kw):
+        self.new = new
+        kw.setdefault("default", argparse.SUPPRESS)
+        kw.setdefault("help", argparse.SUPPRESS)
+        super().__init__(option_strings, dest, **kw)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        _deprecated(parser.prog, option_string, self.new)
+        setattr(namespace, self.dest, values)
+
+
+def _deprecated(prog: str, old: str, new: str) -> None:
+    print(f"{prog}: {old} is deprecated and goes in the next release: use {new}", file=sys.stderr)
 
 
 def _check_out(path, flag: str = "--out", folder: bool = True) -> Path:
@@ -72,7 +96,7 @@ def cmd_synth(args) -> None:
 
     _check_fps(args.fps)
     _check_out(args.out)
-    seq = synthetic_sequence(args.frames, tuple(args.size), seed=args.seed, motion=args.motion, fps=args.fps)
+    seq = synthetic_sequence(args.num_frames, tuple(args.size), seed=args.seed, motion=args.motion, fps=args.fps)
     write_synthetic(seq, args.out, overwrite=args.overwrite)
     print(f"wrote {seq.num_frames} frames of {args.size[0]}×{args.size[1]} ({args.motion}) with ground truth to {args.out}")
 
@@ -220,17 +244,27 @@ def _simulated(args, src):
 
     synth = Path(args.synthetic) if args.synthetic else Path(args.frames).parent
     if not (synth / "depth.safetensors").exists():
-        raise MaskAttnError("--model simulated (the default) on a `maskattn synth` folder: it replays that folder's "
+        raise MaskAttnError("--model simulated on a `maskattn synth` folder: it replays that folder's "
                             "ground truth, it is not a model", got=f"{args.frames}, with no synth folder at {synth}",
-                            fix="for a real video pass --model mapanything (or --model standin, random weights, "
-                                "for a smoke test); for synthetic data pass --synthetic DIR")
+                            fix=f"for a real video pass {_real_models_hint()}; for synthetic data pass --synthetic DIR")
     seq = open_synthetic(synth)  # read per chunk: memory O(chunk), however long the clip
     last = seq.num_frames - 1
     if len(src) != seq.num_frames or not np.array_equal(src[0], seq.rgb[0]) or not np.array_equal(src[len(src) - 1], seq.rgb[last]):
         raise MaskAttnError("--frames to be the frames of the --synthetic folder the simulator replays",
                             got=f"{len(src)} frames in {args.frames} that differ from the {seq.num_frames} of {synth}",
-                            fix="pass that folder's frames/ (or --model mapanything for a real video)")
+                            fix=f"pass that folder's frames/ (or, for a real video, {_real_models_hint()})")
     return SimulatedReconstructor(seq, noise=args.noise, outlier_fraction=args.outliers, seed=args.seed), seq.cam2world
+
+
+def _real_models_hint() -> str:
+    """The --model values that run on a real video here (their code importable), for an error's fix."""
+    from maskattn.families import availability
+
+    ready = [f for f in ("da3", "mapanything", "vggt", "pi3") if availability()[f] is None]
+    if not ready:
+        return ("--model standin (random weights, a smoke test); no network is installed: `make demo` installs "
+                "da3 (see README)")
+    return " or ".join(f"--model {f}" for f in ready) + " (--checkpoint FILE of its weights, or --random-init)"
 
 
 def _paired_masks(args, src):
@@ -275,15 +309,17 @@ def _da3(args):
 
     ckpt = None if args.checkpoint == _MAPANYTHING_HUB else args.checkpoint
     if not args.random_init and not ckpt:
-        raise MaskAttnError("--model da3 with --random-init (random weights, for trials) or --checkpoint FILE",
-                            got="neither", fix="pass --random-init, or --checkpoint a .safetensors / .pt state dict "
-                                               "of DA3's da3-small network")
+        raise MaskAttnError("--model da3 (the default) with --checkpoint FILE (its weights) or --random-init (random "
+                            "weights, for trials)", got="neither",
+                            fix="pass --checkpoint a .safetensors / .pt state dict of DA3's da3-small network, or "
+                                "--random-init; for a `maskattn synth` folder pass --model simulated")
     model = build("da3", seed=args.seed).model
     if ckpt:
         from maskattn.recon.weights import load_weights, read_weights
 
         load_weights(model, read_weights(ckpt, "da3", "da3-small"), family="da3", configuration="da3-small", path=ckpt)
-    return DA3Reconstructor(model.eval(), checkpoint=ckpt or "random-init", heads=args.heads)
+    size = {} if args.input_size is None else {"process_res": args.input_size}
+    return DA3Reconstructor(model.eval(), checkpoint=ckpt or "random-init", heads=args.heads, **size)
 
 
 def _mapanything_class():
@@ -410,9 +446,11 @@ def _reconstruct_one(args, executor) -> None:
 
     _check_fps(args.fps)
     _check_out(args.out)
-    if args.input_size is not None and args.model not in ("vggt", "pi3"):
-        raise MaskAttnError("--input-size only with --model vggt or pi3", got=f"--model {args.model}",
+    if args.input_size is not None and args.model not in ("vggt", "pi3", "da3"):
+        raise MaskAttnError("--input-size only with --model da3, vggt or pi3", got=f"--model {args.model}",
                             fix="drop --input-size")
+    if args.input_size is not None and args.input_size < 14:
+        raise MaskAttnError("--input-size >= 14 (one patch)", got=str(args.input_size), fix="e.g. --input-size 252")
     src = FrameSource(args.frames)
     gt = None
     if args.model == "simulated":
@@ -474,9 +512,9 @@ def cmd_eval(args) -> None:
     from maskattn.metrics import format_tables
     from maskattn.metrics.run import evaluate_run
 
-    if args.max_points < 1:
-        raise MaskAttnError("--max-points >= 1 (points per chunk cloud for (A) and (C))", got=str(args.max_points),
-                            fix="pass a positive number, e.g. --max-points 100000")
+    if args.max_chunk_points < 1:
+        raise MaskAttnError("--max-chunk-points >= 1 (points per chunk cloud for (A) and (C))",
+                            got=str(args.max_chunk_points), fix="pass a positive number, e.g. --max-chunk-points 100000")
     if not (args.tau > 0 and np.isfinite(args.tau)):
         raise MaskAttnError("--tau > 0 (a distance in ground-truth units)", got=str(args.tau))
     run = Path(args.run)
@@ -494,7 +532,7 @@ def cmd_eval(args) -> None:
             raise MaskAttnError(f"a ground-truth pose for each of the run's {n} frames", got=f"{len(gt)} in {args.gt}",
                                 fix="pass the ground-truth trajectory of the whole video")
     m = evaluate_run(run, instantaneous=inst, footprint=foot, gt_poses=gt, synthetic=args.synthetic, tau=args.tau,
-                     max_points=args.max_points, units=args.units, rho_eps_mode=args.rho_eps,
+                     max_points=args.max_chunk_points, units=args.units, rho_eps_mode=args.rho_eps,
                      static_from=args.static_from, show_frames=args.show, progress=_progress("metrics"))
     print(format_tables({run.name: m}))
     if m["stitch"]["flagged"]:
@@ -509,15 +547,20 @@ def cmd_compare(args) -> None:
     from maskattn.metrics.run import load_metrics, run_names
     from maskattn.recon.export import write_json
 
-    out = Path(args.out) if args.out else None
-    if out is not None and (out.is_dir() or args.out.endswith(("/", "\\"))):
-        raise MaskAttnError("--out a file name for the markdown (e.g. runs/compare.md)", got=f"{args.out} (a folder)",
-                            fix=f"pass {out / 'compare.md'}")
+    out = None
+    if args.out and args.out.endswith(".md") and not Path(args.out).is_dir():  # the old form: the markdown's file name
+        _deprecated("maskattn compare", f"--out FILE.md ({args.out})", f"--out FOLDER (e.g. {Path(args.out).parent / 'compare'}), "
+                    "which gets compare.md, compare.json and compare.png")
+        out = Path(args.out)
+    elif args.out:
+        folder = _check_out(args.out)
+        out = folder / "compare.md"
     names = run_names(args.runs)
     runs = {name: load_metrics(path) for name, path in zip(names, args.runs)}
     md = format_tables(runs) + "\n\n" + _provenance_table(runs)
     print(md)
     if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(out) as tmp:
             tmp.write_text(md + "\n")
         write_json(out.with_suffix(".json"), {"runs": {n: {"provenance": m.get("provenance"), "stitch": m.get("stitch"),
@@ -635,9 +678,9 @@ def cmd_verify(args) -> int:
     if H % P or W % P:
         raise MaskAttnError(f"--size multiples of the patch size {P}", got=f"{H} {W}")
     g = torch.Generator().manual_seed(args.seed)
-    images = torch.rand(1, args.frames, 3, H, W, generator=g)
-    masks = torch.zeros(1, args.frames, H, W, dtype=torch.bool)
-    for s in range(0, args.frames, 2):  # a dynamic patch block in every other frame; the odd frames stay static
+    images = torch.rand(1, args.num_frames, 3, H, W, generator=g)
+    masks = torch.zeros(1, args.num_frames, H, W, dtype=torch.bool)
+    for s in range(0, args.num_frames, 2):  # a dynamic patch block in every other frame; the odd frames stay static
         y, x = int(torch.randint(0, H // P, (1,), generator=g)), int(torch.randint(0, W // P, (1,), generator=g))
         masks[0, s, y * P:(y + 1) * P, x * P:min(W, (x + 2) * P)] = True
     report = verify(model, images, masks, call=run, seeds=args.seeds, heads=args.heads)
@@ -653,7 +696,7 @@ def cmd_segment(args) -> None:
     from maskattn.segment import segment_video
 
     info = segment_video(args.frames, args.prompts, args.out, model=args.model, checkpoint=args.checkpoint,
-                         random_init=args.random_init, config=args.config, image_size=args.image_size, bpe=args.bpe,
+                         random_init=args.random_init, config=args.config, image_size=args.input_size, bpe=args.bpe,
                          device=args.device, seed=args.seed, overwrite=args.overwrite)
     out = Path(args.out)
     hands = ",".join(str(h) for h in info["hands"]) or "<hand ids>"
@@ -664,7 +707,10 @@ def cmd_segment(args) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from maskattn import __version__
+
     p = argparse.ArgumentParser(prog="maskattn", description=__doc__, formatter_class=_Help)
+    p.add_argument("--version", action="version", version=f"maskattn {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def cmd(name, help):
@@ -672,7 +718,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = cmd("synth", "write a synthetic egocentric sequence with ground truth")
     s.add_argument("--out", required=True, help="the folder to write (frames/, instances/, names.json, onsets.json, …)")
-    s.add_argument("--frames", type=int, default=120, help="number of frames")
+    s.add_argument("--num-frames", type=int, default=120, help="number of frames (was --frames, deprecated)")
+    s.add_argument("--frames", dest="num_frames", type=int, action=_Deprecated, new="--num-frames")
     s.add_argument("--size", type=int, nargs=2, default=(128, 128), metavar=("H", "W"), help="frame height and width")
     s.add_argument("--seed", type=int, default=0, help="random seed of the scene and motion")
     s.add_argument("--motion", default="mixed", choices=("walk", "rotate", "mixed"), help="camera motion")
@@ -706,19 +753,21 @@ def build_parser() -> argparse.ArgumentParser:
                    "gaps) or a video file (required unless --manifest)")
     s.add_argument("--masks", help="the prior for the variant: a folder of 0/255 PNGs naming the same frame numbers as "
                    "--frames, or a .safetensors stack (required unless --variant none)")
-    s.add_argument("--model", default="simulated", choices=("standin", "simulated", "mapanything", "da3", "vggt", "pi3"),
-                   help="mapanything / da3 / vggt / pi3: real networks (da3: PyPI; vggt, pi3: the upstream checkouts "
-                   "named by MASKATTN_VGGT_PATH / MASKATTN_PI3_PATH; each with --random-init or --checkpoint FILE); "
-                   "simulated: the chunk simulator on a `maskattn synth` folder (not a "
-                   "model); standin: the random-weight stand-in network")
+    s.add_argument("--model", default="da3", choices=("da3", "mapanything", "vggt", "pi3", "simulated", "standin"),
+                   help="da3 (the default: installed with maskattn) / mapanything / vggt / pi3: real networks, each "
+                   "needing its weights (--checkpoint FILE) or --random-init (random weights: runs, meaningless "
+                   "maps); mapanything, vggt, pi3 need their upstream code (MASKATTN_MAPANYTHING_PATH / "
+                   "MASKATTN_VGGT_PATH / MASKATTN_PI3_PATH, see README); simulated: the chunk simulator replaying a "
+                   "`maskattn synth` folder (not a model); standin: the random-weight stand-in network")
     s.add_argument("--checkpoint", default=_MAPANYTHING_HUB,
                    help="model=mapanything: its checkpoint (default: facebook/map-anything); model=da3: a local "
                    "state-dict file; model=vggt / pi3: a local state dict of the full-size released model")
     s.add_argument("--random-init", action="store_true", help="model=da3 / vggt / pi3 / mapanything: random weights, offline (for trials "
                    "and tests; vggt, pi3 and mapanything are built small; for vggt and pi3 a nominal pinhole (focal = frame width) stands in for "
                    "the camera they cannot predict)")
-    s.add_argument("--input-size", type=int, help="model=vggt: the input width (default 518, upstream's); model=pi3: "
-                   "the input pixel limit (default 255000, upstream's); smaller runs faster")
+    s.add_argument("--input-size", type=int, help="the network's input size: model=da3: the longer side it resizes "
+                   "to (default 504, upstream's process_res); model=vggt: the input width (default 518, upstream's); "
+                   "model=pi3: the input pixel limit (default 255000, upstream's); smaller runs faster")
     s.add_argument("--heads", action="store_true",
                    help="also keep dynamic tokens out of the prediction heads (mask_dynamic(heads=True)): pooled poses "
                    "and per-pixel outputs at static pixels see static content only; off = the paper's method "
@@ -737,7 +786,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--fps", type=float, default=30.0, help="frame rate (> 0) for the TUM timestamps")
     s.add_argument("--noise", type=float, default=0.5, help="simulator noise (model=simulated)")
     s.add_argument("--outliers", type=float, default=0.0, help="simulator outlier-frame fraction (model=simulated)")
-    s.add_argument("--seed", type=int, default=0, help="simulator seed (model=simulated)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the simulator's noise (model=simulated) and of the "
+                   "random weights (--random-init)")
     s.add_argument("--no-resume", action="store_true", help="recompute every chunk; by default a chunk saved in --out is "
                    "reused only if it was made with the same model, settings, frames and masks")
     s.add_argument("--conf-quantile", type=float, default=0.1,
@@ -766,7 +816,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--gt", help="ground-truth TUM trajectory of the whole video (ATE / RPE)")
     s.add_argument("--synthetic", help="the `maskattn synth` folder: true poses and static geometry (fused-map scores)")
     s.add_argument("--tau", type=float, default=0.05, help="fused-map threshold τ (ground-truth units)")
-    s.add_argument("--max-points", type=int, default=100000, help="per-chunk cloud subsample for (A) and (C)")
+    s.add_argument("--max-chunk-points", type=int, default=100000, help="subsample each chunk's cloud to at most this "
+                   "many points for metrics (A) and (C) (was --max-points, deprecated)")
+    s.add_argument("--max-points", dest="max_chunk_points", type=int, action=_Deprecated, new="--max-chunk-points")
     s.add_argument("--units", default="chunk", choices=("chunk", "global"),
                    help="e_cen and B: chunk c's units (the paper) or the stitched frame's")
     s.add_argument("--rho-eps", default="absolute", choices=("absolute", "relative"),
@@ -778,7 +830,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = cmd("compare", "several evaluated runs side by side (markdown + JSON + PNG)")
     s.add_argument("runs", nargs="+", help="run folders, each evaluated with `maskattn eval`")
-    s.add_argument("--out", help="write the markdown to this file (and .json / .png beside it)")
+    s.add_argument("--out", help="the folder to write compare.md, compare.json and compare.png into (default: print "
+                   "the markdown only; the old form, a FILE.md, is deprecated)")
     s.set_defaults(func=cmd_compare)
 
     s = cmd("view", "a run as a rerun recording (.rrd): clouds, cameras, images, depth, masks")
@@ -788,14 +841,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--spawn", action="store_true", help="then open it in the rerun viewer, where there is a display")
     s.add_argument("--gt", help="ground-truth TUM trajectory of the whole video")
     s.add_argument("--masks", help="the prior to overlay (folder of PNGs or .safetensors)")
-    s.add_argument("--max-points", type=int, default=500000, help="subsample the fused cloud to at most this many")
+    s.add_argument("--max-points", type=int, default=1000000, help="write at most this many points of the fused map "
+                   "(subsampled evenly)")
     s.set_defaults(func=cmd_view)
 
     s = cmd("export", "a run as a GLB (cloud + camera frustums) and / or a COLMAP text model")
     s.add_argument("run", help="a run folder written by `maskattn reconstruct`")
     s.add_argument("--glb", help="write a binary glTF here")
     s.add_argument("--colmap", help="write a COLMAP model here (images/ and sparse/0/*.txt)")
-    s.add_argument("--max-points", type=int, default=1000000, help="COLMAP points3D: subsample to at most this many")
+    s.add_argument("--max-points", type=int, default=1000000, help="write at most this many points of the fused map "
+                   "(subsampled evenly) into the COLMAP points3D")
     s.add_argument("--opencv", action="store_true",
                    help="GLB in the run's OpenCV frame (default: the first camera's, y-up for glTF viewers)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing --glb file and --colmap folder")
@@ -806,7 +861,8 @@ def build_parser() -> argparse.ArgumentParser:
                       "also if any output at static pixels moved)")
     s.add_argument("--model", required=True, choices=["standin", "vggt", "pi3", "da3", "mapanything"],
                    help="the family to build small with random weights (GitHub-only code: see the README)")
-    s.add_argument("--frames", type=int, default=3, help="views per forward")
+    s.add_argument("--num-frames", type=int, default=3, help="views per forward (was --frames, deprecated)")
+    s.add_argument("--frames", dest="num_frames", type=int, action=_Deprecated, new="--num-frames")
     s.add_argument("--size", type=int, nargs=2, default=[56, 70], metavar=("H", "W"), help="image size")
     s.add_argument("--seeds", type=int, default=2, help="noise draws for the masked pixels")
     s.add_argument("--seed", type=int, default=0, help="weights and inputs")
@@ -828,8 +884,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "shapes, ids and files are real, the masks meaningless)")
     s.add_argument("--config", help="model=sam2: the package's config the checkpoint was trained with "
                    "(sam2.1_hiera_t / _s / _b+ / _l, sam2_hiera_*; default: sam2.1_hiera_t)")
-    s.add_argument("--image-size", type=int, help="model=sam2: the network's input size, a multiple of 32 (default: "
-                   "the config's 1024; smaller is quicker, for random-init trials)")
+    s.add_argument("--input-size", type=int, help="model=sam2: the network's input size, a multiple of 32 (default: "
+                   "the config's 1024; smaller is quicker, for random-init trials; was --image-size, deprecated)")
+    s.add_argument("--image-size", dest="input_size", type=int, action=_Deprecated, new="--input-size")
     s.add_argument("--bpe", help="model=sam3: its text vocabulary bpe_simple_vocab_16e6.txt.gz (the wheel lacks it; "
                    "default: the package's assets, or a byte-level one with --random-init)")
     s.add_argument("--device", help="torch device (default: cuda if available, else cpu)")

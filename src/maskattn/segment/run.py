@@ -54,7 +54,7 @@ def segment_video(frames, prompts, out, model: str = "sam2", checkpoint=None, ra
                             got=f"prompted objects with ids {[o.id for o in spec.prompted]} in {where}",
                             fix="use --model sam2 for points / boxes, or give these objects a text")
     if model == "sam3":
-        for flag, value in (("--config", config), ("--image-size", image_size), ("--device", device)):
+        for flag, value in (("--config", config), ("--input-size", image_size), ("--device", device)):
             if value is not None:
                 raise MaskAttnError(f"no {flag} with --model sam3 (one architecture, image size 1008, on CUDA)",
                                     got=f"{flag} {value}", fix=f"leave out {flag}")
