@@ -109,7 +109,7 @@ What ran what:
     reprojection.png shows). Centre alignment is flagged where it is doubtful (pure rotation, standstill,
     near-collinear overlaps) and falls back to dense points (see 'flagged transitions' and ATE; a transition
     is degenerate only where no sound evidence was left to fall back to).
-  * To run it on MapAnything (GPU, weights): maskattn reconstruct --frames VIDEO (default --model da3, with --checkpoint FILE)
+  * To run it on your video: maskattn reconstruct --frames VIDEO --checkpoint DA3_WEIGHTS (default --model da3)
     --masks PRIOR_DIR --variant cumulative --out RUN   (see README).
 
 Files: {out}/synthetic (frames, masks, ground truth) · {out}/prior (D_t PNGs, contact sheet) ·

@@ -1,4 +1,5 @@
-"""The README's "pipeline on your own data" block runs as written (parsed from the README, so it cannot drift)."""
+"""The README's blocks run as written (parsed from the README, so they cannot drift): the quick start at its top on
+a synthetic clip made into an MP4, and the synthetic block that tells the ghost-rate story (issue 24 point 1)."""
 
 from __future__ import annotations
 
@@ -8,18 +9,21 @@ import re
 import shlex
 from pathlib import Path
 
+import pytest
+
 from maskattn.cli import main
 
 ROOT = Path(__file__).parents[1]
-SECTION = "## The pipeline on your own data"
+SECTION = "## The story on a synthetic clip: ghost trails vs a clean map"
+QUICK = "## Quick start: your video → a static map"
 TEST_SIZE = ["32", "40"]  # the README says the test runs the block at this --size
 
 
-def readme_block() -> list[list[str]]:
-    """The commands of the first ```bash block of SECTION, continuation lines joined, comments dropped."""
+def readme_block(section: str = SECTION) -> list[list[str]]:
+    """The commands of the first ```bash block of ``section``, continuation lines joined, comments dropped."""
     text = (ROOT / "README.md").read_text()
-    assert SECTION in text, f"README lost its section {SECTION!r}"
-    after = text[text.index(SECTION):]
+    assert section in text, f"README lost its section {section!r}"
+    after = text[text.index(section):]
     m = re.search(r"```bash\n(.*?)```", after, re.S)
     assert m, f"no ```bash block under {SECTION!r}"
     joined = re.sub(r"\\\n\s*", " ", m.group(1))
@@ -71,7 +75,103 @@ def test_readme_pipeline_block_runs_as_written(tmp_path, monkeypatch):
         assert m["table2"]["e_cen_mean"] is not None
     assert Path("data/prior-cumulative/cumulative").is_dir() and Path("data/prior-dynamic/dynamic").is_dir()
     assert Path("runs/compare/compare.md").exists()
+    # the story the project exists to tell (issue 24: the block omitted --synthetic, so it never appeared): the
+    # baseline fuses the hands' trails, the masked run does not
+    ghost = {run: _strict(f"runs/{run}/metrics.json")["fused_map"]["ghost_rate"] for run in ("none", "cum")}
+    assert ghost["cum"] < ghost["none"], ghost
     if have["view"]:
         assert Path("runs/cum.rrd").stat().st_size > 0
     if have["export"]:
         assert Path("runs/cum.glb").exists() and Path("runs/cum-colmap/sparse/0/images.txt").exists()
+
+
+def _mp4(frames_dir: Path, path: Path) -> Path:
+    """The synthetic clip's frames as an MP4, as a user's camera would give it."""
+    import cv2
+
+    files = sorted(frames_dir.iterdir(), key=lambda p: int(re.findall(r"\d+", p.stem)[-1]))
+    first = cv2.imread(str(files[0]))
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30, (first.shape[1], first.shape[0]))
+    assert writer.isOpened(), "OpenCV cannot write MP4 here"
+    for f in files:
+        writer.write(cv2.imread(str(f)))
+    writer.release()
+    return path
+
+
+def _extract(cmd: list[str]) -> None:
+    """The README's ffmpeg step: with ffmpeg where there is one, else the same frames decoded by OpenCV."""
+    import shutil
+    import subprocess
+
+    import cv2
+
+    assert "-start_number" in cmd and cmd[cmd.index("-start_number") + 1] == "0", "frames must be numbered from 0"
+    if shutil.which("ffmpeg"):
+        subprocess.run(cmd, check=True, capture_output=True)
+        return
+    pattern, video = cmd[-1], cv2.VideoCapture(cmd[cmd.index("-i") + 1])
+    i = 0
+    while True:
+        ok, frame = video.read()
+        if not ok:
+            break
+        assert cv2.imwrite(pattern % i, frame), f"cannot write {pattern % i}: its folder must exist"
+        i += 1
+    assert i > 0
+
+
+def test_readme_starts_with_the_quick_start():
+    text = (ROOT / "README.md").read_text()
+    first = re.search(r"^## .*$", text, re.M).group(0)
+    assert first == QUICK, f"the README must open with the quick start, not {first!r}"
+    cmds = readme_block(QUICK)
+    assert len(cmds) <= 10
+    steps = [c[1] if c[0] == "maskattn" else c[0] for c in cmds]
+    assert steps == ["source", "mkdir", "ffmpeg", "segment", "prior", "reconstruct", "eval", "view"]
+    # issue 24: ffmpeg wrote into a folder nothing had made
+    assert cmds[1][:2] == ["mkdir", "-p"] and str(Path(cmds[2][-1]).parent) in cmds[1][2:]
+    # what to open afterwards, and the paper by its title
+    assert "Then open" in text[:text.index("## The story")] and "rerun runs/kitchen.rrd" in text
+    assert "*Static Scene Reconstruction from Dynamic Egocentric Videos*" in text
+
+
+@pytest.mark.skipif(importlib.util.find_spec("sam2") is None or importlib.util.find_spec("iopath") is None,
+                    reason="sam2 not installed: pip install 'maskattn[segment]' (make installs it)")
+@pytest.mark.skipif(importlib.util.find_spec("depth_anything_3") is None, reason="depth-anything-3 not installed (make installs it)")
+def test_readme_quick_start_runs_as_written_on_a_video(tmp_path, monkeypatch):
+    """Every command of the quick start, in order, from the repository root of a fresh clone, on an MP4."""
+    from maskattn.testing.prompts import prompts_from_truth
+
+    cmds = readme_block(QUICK)
+    monkeypatch.chdir(tmp_path)
+    # fewer frames: DA3 runs at 504 pixels whatever the clip's size
+    assert main(["synth", "--out", "clip", "--num-frames", "4", "--size", "32", "40"]) == 0
+    for cmd in cmds[1:]:
+        if cmd[0] == "mkdir":
+            for folder in cmd[2:]:
+                Path(folder).mkdir(parents=True, exist_ok=True)
+            continue
+        if cmd[0] == "ffmpeg":
+            _mp4(Path("clip/frames"), Path(cmd[cmd.index("-i") + 1]))
+            _extract(cmd)
+            continue
+        args = list(cmd[1:])
+        if "--checkpoint" in args:  # no weights offline: the same architecture with random weights
+            i = args.index("--checkpoint")
+            args[i:i + 2] = ["--random-init"]
+        if args[0] == "segment":
+            Path(args[args.index("--prompts") + 1]).write_text(json.dumps(prompts_from_truth("clip")))
+            args += ["--input-size", "128"]
+        if args[0] == "view" and importlib.util.find_spec("rerun") is None:
+            continue  # the optional extra is missing here; test_viewer skips with the reason
+        assert main(args) == 0, f"README command failed: {shlex.join(cmd)}"
+    run = Path("runs/kitchen")
+    summary = _strict(run / "summary.json")
+    assert summary["reconstructor"] == "da3" and (run / "fused.ply").is_file() and (run / "reprojection.png").is_file()
+    m = _strict(run / "metrics.json")
+    # issue 24: without evaluation masks Table 3 was empty with no reason; every null has one
+    nulls = [f"table3.{k}" for k, v in (m.get("table3") or {}).items() if v is None]
+    undefined = m.get("undefined", {})
+    assert all(any(n == u or n.startswith(u + ".") or u.startswith(n) for u in undefined) for n in nulls), \
+        (nulls, sorted(undefined))

@@ -11,7 +11,6 @@ from __future__ import annotations
 import importlib.util
 import json
 import re
-import shlex
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +23,8 @@ from maskattn.errors import MaskAttnError
 from maskattn.prior.io import read_instances, read_prior_pngs, read_sam3
 from maskattn.prior.prompts import to_sam3_requests
 from maskattn.segment import parse_prompts, segment_video
+from maskattn.testing.prompts import prompts_from_truth
 
-ROOT = Path(__file__).parents[1]
 T, H, W = 6, 32, 40
 HAVE_SAM2 = importlib.util.find_spec("sam2") is not None and importlib.util.find_spec("iopath") is not None
 needs_sam2 = pytest.mark.skipif(not HAVE_SAM2, reason="sam2 not installed: pip install 'maskattn[segment]' (the "
@@ -43,26 +42,7 @@ def _synth(d: Path, frames: int = T) -> Path:
     return d
 
 
-def _prompts_from_truth(synth: Path) -> dict:
-    """Prompts a user would click on the synthetic clip: each object's centre (hands) or box + centre, at its first frame."""
-    gt = read_instances(synth / "instances")
-    names = json.loads((synth / "names.json").read_text())
-    objects = []
-    for tid in gt.track_ids:
-        # from frame 1 on, so SAM2's backward pass to frame 0 runs too
-        t = next((t for t in range(1, gt.num_frames) if gt.get(t, tid) is not None and gt.get(t, tid).any()), None)
-        if t is None:
-            continue  # not in view after frame 0
-        ys, xs = np.nonzero(gt.get(t, tid))
-        prompt = {"frame": t, "points": [[float(xs.mean()), float(ys.mean())]]}
-        obj = {"id": tid, "name": names[str(tid)], "prompts": [prompt]}
-        if "hand" in names[str(tid)]:
-            obj["hand"] = True
-        else:
-            prompt["box"] = [float(xs.min()), float(ys.min()), float(np.ptp(xs) + 1), float(np.ptp(ys) + 1)]
-            obj["onset"] = 2
-        objects.append(obj)
-    return {"objects": objects}
+_prompts_from_truth = prompts_from_truth  # moved to maskattn.testing.prompts (the README test uses it too)
 
 
 @pytest.fixture(scope="module")
@@ -518,59 +498,6 @@ def test_sam3_random_init_feeds_prior_unchanged(clip, tmp_path):
         assert main(["prior", "--instances", str(out / "instances"), "--hands", ",".join(map(str, info["hands"])),
                      "--onsets", str(out / "onsets.json"), "--frames", str(synth / "frames"), "--out", str(tmp_path / "p")]) == 0
         assert read_prior_pngs(tmp_path / "p" / "cumulative").shape == (T, H, W)
-
-
-# ------------------------------------------------------------------ the README walk-through runs as written
-WALK = "## From a raw video to a static map, with real models"
-
-
-def _walkthrough():
-    text = (ROOT / "README.md").read_text()
-    assert WALK in text, f"README lost its section {WALK!r}"
-    after = text[text.index(WALK):]
-    bash = re.search(r"```bash\n(.*?)```", after, re.S).group(1)
-    joined = re.sub(r"\\\n\s*", " ", bash)
-    cmds = [shlex.split(ln) for ln in joined.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    example = json.loads(re.search(r"```json\n(.*?)```", after, re.S).group(1))
-    return cmds, example
-
-
-def test_readme_prompts_example_is_valid():
-    _, example = _walkthrough()
-    spec = parse_prompts(example)
-    assert spec.hand_ids and any(o.onset is not None for o in spec.prompted)
-
-
-@needs_sam2
-@pytest.mark.skipif(importlib.util.find_spec("depth_anything_3") is None, reason="depth-anything-3 not installed (make installs it)")
-def test_readme_walkthrough_runs_as_written(tmp_path, monkeypatch):
-    """Every step of the block, in order, from the repository root of a fresh clone: one command per step."""
-    import shutil
-
-    cmds, _ = _walkthrough()
-    assert cmds[0] == ["source", ".venv/bin/activate"]
-    steps = [c[1] if c[0] == "maskattn" else c[0] for c in cmds[1:]]
-    assert steps == ["ffmpeg", "segment", "prior", "reconstruct", "eval", "view"]
-    monkeypatch.chdir(tmp_path)
-    synth = _synth(tmp_path / "clip", frames=4)  # fewer frames: DA3 runs at 504 pixels whatever the clip's size
-    for cmd in cmds[1:]:
-        if cmd[0] == "ffmpeg":  # the frames a user's video gives: the synthetic clip's, numbered from 0
-            assert "-start_number" in cmd and cmd[cmd.index("-start_number") + 1] == "0"
-            shutil.copytree(synth / "frames", Path(cmd[-1]).parent)
-            continue
-        args = list(cmd[1:])
-        if "--checkpoint" in args:  # no weights offline: the same architecture with random weights
-            i = args.index("--checkpoint")
-            args[i:i + 2] = ["--random-init"]
-        if args[0] == "segment":
-            Path(args[args.index("--prompts") + 1]).write_text(json.dumps(_prompts_from_truth(synth)))
-            args += ["--input-size", "128"]
-        if args[0] == "view" and importlib.util.find_spec("rerun") is None:
-            continue  # the optional extra is missing here; test_viewer skips with the reason
-        assert main(args) == 0, f"README command failed: {shlex.join(cmd)}"
-    run = Path("runs/kitchen")
-    summary = json.loads((run / "summary.json").read_text())
-    assert summary["reconstructor"] == "da3" and (run / "fused.ply").is_file() and (run / "metrics.json").is_file()
 
 
 @needs_sam2
