@@ -156,8 +156,8 @@ def test_cli_cuda_without_cuda_exits_2_and_writes_nothing(frames, tmp_path, caps
 
 
 def test_cli_device_with_the_simulator_is_refused(frames, tmp_path, capsys):
-    assert main(["reconstruct", "--frames", str(frames), "--variant", "none", "--chunk", "8", "--overlap", "4",
-                 "--out", str(tmp_path / "run"), "--device", "cpu"]) == 2
+    assert main(["reconstruct", "--frames", str(frames), "--model", "simulated", "--variant", "none", "--chunk", "8",
+                 "--overlap", "4", "--out", str(tmp_path / "run"), "--device", "cpu"]) == 2
     assert "only with a network --model" in capsys.readouterr().err
 
 
