@@ -149,7 +149,7 @@ def test_resume_reuses_untouched_chunks(made, tmp_path, capsys):
 @pytest.mark.parametrize("command", ["eval", "export"])
 def test_readers_refuse_a_tampered_chunk(made, tmp_path, capsys, command):
     run = _copy(made, tmp_path)
-    argv = [command, str(run)] + (["--glb", str(tmp_path / "x.glb")] if command == "export" else [])
+    argv = [command, str(run)] + (["--glb", str(tmp_path / "x.glb"), "--overwrite"] if command == "export" else [])
     assert main(argv) == 0  # twin: the untouched run is read
     _flip(run / "chunks" / "chunk_000.safetensors")
     capsys.readouterr()

@@ -403,13 +403,20 @@ def cmd_reconstruct(args) -> int | None:
 
 
 def _reconstruct_one(args, executor) -> None:
+    from maskattn.recon.runlock import run_lock
+
+    _check_fps(args.fps)
+    _check_out(args.out)
+    with run_lock(args.out):  # one writer per run folder, from before the model loads until summary.json is final
+        _reconstruct_locked(args, executor)
+
+
+def _reconstruct_locked(args, executor) -> None:
     from maskattn.recon.frames import FrameSource
     from maskattn.recon.pipeline import run_pipeline
     from maskattn.recon.stitch import transitions_line
     from maskattn.testing import StandinReconstructor
 
-    _check_fps(args.fps)
-    _check_out(args.out)
     if args.input_size is not None and args.model not in ("vggt", "pi3"):
         raise MaskAttnError("--input-size only with --model vggt or pi3", got=f"--model {args.model}",
                             fix="drop --input-size")

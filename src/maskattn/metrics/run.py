@@ -19,7 +19,6 @@ Example::
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -32,32 +31,10 @@ PROVENANCE = ("reconstructor", "is_network", "checkpoint", "variant", "suppressi
               "stride", "num_frames", "num_chunks")
 
 
-def _read_json(path: Path, what: str, fix: str) -> dict:
-    if not path.is_file():
-        raise MaskAttnError(f"{what} at {path}", got="no such file", fix=fix)
-    try:
-        data = json.loads(path.read_text())
-    except (ValueError, UnicodeDecodeError) as err:
-        raise MaskAttnError(f"{what} as complete JSON", got=f"{path}: {err} (truncated or not JSON)", fix=fix) from err
-    if not isinstance(data, dict):
-        raise MaskAttnError(f"{what} as a JSON object", got=f"{type(data).__name__} in {path}", fix=fix)
-    return data
-
-
 def _summary(run: Path) -> dict:
-    fix = "rerun `maskattn reconstruct` into this folder (it resumes from its chunks)"
-    if not run.is_dir():
-        raise MaskAttnError("a run folder written by `maskattn reconstruct`", got=f"{run} (not a folder)")
-    s = _read_json(run / "summary.json", "the run's summary.json", fix)
-    try:
-        n, c = int(s["num_frames"]), int(s["num_chunks"])
-        sims = s["stitch"]["sims"]
-        if n < 1 or c < 1 or len(sims) != c:
-            raise ValueError(f"{n} frames, {c} chunks, {len(sims)} Sim(3)s")
-    except (KeyError, TypeError, ValueError) as err:
-        raise MaskAttnError("summary.json with num_frames, num_chunks and one stitch Sim(3) per chunk",
-                            got=f"{err!r} in {run / 'summary.json'}", fix=fix) from err
-    return s
+    from maskattn.recon.runfiles import read_summary
+
+    return read_summary(run)
 
 
 def provenance(summary: dict, run) -> dict:
@@ -107,8 +84,8 @@ def evaluate_run(run, *, instantaneous=None, footprint=None, gt_poses=None, synt
     ``SyntheticSequence`` (or ``maskattn synth`` folder) — true poses and static geometry (fused-map scores
     at ``tau``, ghost points in the picture). ``show_frames``: the frames of the picture (default: 3 spread)."""
     from maskattn.metrics.evaluate import evaluate
-    from maskattn.recon.export import read_ply, read_poses
     from maskattn.recon.pipeline import load_run
+    from maskattn.recon.runfiles import read_fused, read_trajectory
 
     run = Path(run)
     if isinstance(max_points, bool) or not isinstance(max_points, (int, np.integer)) or max_points < 1:
@@ -117,17 +94,7 @@ def evaluate_run(run, *, instantaneous=None, footprint=None, gt_poses=None, synt
     summary = _summary(run)
     outputs, sims, _ = load_run(run, lazy=True)  # every metric reads one chunk (or two overlaps) at a time
     n = int(summary["num_frames"])
-    try:
-        frames, cam = read_poses(run / "trajectory.safetensors")
-        frames, cam = np.asarray(frames), np.asarray(cam, float)
-        if cam.shape != (len(frames), 4, 4) or len(frames) == 0:
-            raise ValueError(f"cam2world {cam.shape} for {len(frames)} frames")
-    except MaskAttnError:
-        raise
-    except Exception as err:  # safetensors raises its own error types on a truncated file
-        raise MaskAttnError("a readable trajectory.safetensors (cam2world, frames)",
-                            got=f"{run / 'trajectory.safetensors'}: {err}",
-                            fix="rerun `maskattn reconstruct` into this folder (it resumes from its chunks)") from err
+    frames, cam = read_trajectory(run)
     seq = None
     if synthetic is not None:
         if isinstance(synthetic, (str, Path)):
@@ -146,11 +113,7 @@ def evaluate_run(run, *, instantaneous=None, footprint=None, gt_poses=None, synt
                             fix="pass the ground-truth trajectory of the whole video (--gt)")
     fused = None
     if seq is not None or write:
-        try:
-            fused = read_ply(run / "fused.ply")
-        except Exception as err:
-            raise MaskAttnError("a readable fused.ply", got=f"{run / 'fused.ply'}: {err}",
-                                fix="rerun `maskattn reconstruct` into this folder") from err
+        fused = read_fused(run)
     m = evaluate(outputs, sims, instantaneous=instantaneous, footprint=footprint, static_from=static_from,
                  gt=gt_poses, frames=frames, cam2world=cam, max_points=max_points, progress=progress, units=units,
                  rho_eps_mode=rho_eps_mode)
@@ -216,10 +179,10 @@ def _picture(run, m, outputs, frames, cam, fused, dist, tau, show_frames):
 
 
 def load_metrics(run) -> dict:
-    """A run's metrics.json, checked."""
-    run = Path(run)
-    return _read_json(run / "metrics.json", f"the metrics of run {run} (metrics.json from `maskattn eval`)",
-                      f"run `maskattn eval {run}` (again)")
+    """A run's metrics.json, checked (``maskattn.recon.runfiles.read_metrics``)."""
+    from maskattn.recon.runfiles import read_metrics
+
+    return read_metrics(run)
 
 
 def run_names(paths) -> list:

@@ -75,12 +75,12 @@ class RunCameras:
 
 def run_cameras(run) -> RunCameras:
     """Read a run folder written by ``run_pipeline`` / ``maskattn reconstruct`` (chunk files stay on disk)."""
-    from maskattn.recon.export import read_poses
     from maskattn.recon.pipeline import load_run
+    from maskattn.recon.runfiles import read_trajectory
 
     run = Path(run)
     outputs, sims, summary = load_run(run, lazy=True)
-    frames, cam2world = read_poses(run / "trajectory.safetensors")
+    frames, cam2world = read_trajectory(run)
     sizes = {tuple(o.size) for o in outputs}
     if len(sizes) != 1:
         raise MaskAttnError("every chunk at one image size", got=str(sorted(sizes)),

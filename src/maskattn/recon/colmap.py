@@ -43,13 +43,13 @@ def write_colmap(out, run, *, max_points: int = 1_000_000, images: bool = True, 
 
     from maskattn.geometry import quat_from_matrix
     from maskattn.recon.cameras import run_cameras
-    from maskattn.recon.export import read_ply
+    from maskattn.recon.runfiles import read_fused
 
     run = Path(run)
     if not max_points >= 1:
         raise MaskAttnError("max_points ≥ 1", got=repr(max_points))
     cams = run_cameras(run)
-    pts, cols = read_ply(run / "fused.ply")
+    pts, cols = read_fused(run)
     if len(pts) > max_points:
         keep = np.linspace(0, len(pts) - 1, max_points).round().astype(int)
         pts, cols = pts[keep], None if cols is None else cols[keep]

@@ -50,14 +50,14 @@ def write_glb(path, run, *, max_cameras: int = 300, frustum: float = 0.15, openc
     at ``frustum`` × that frame's median depth). At most ``max_cameras``, evenly spaced. Returns
     ``{"points": n, "cameras": [frames], "transform": the 4×4 applied to every coordinate}``."""
     from maskattn.recon.cameras import frustum_corners, run_cameras
-    from maskattn.recon.export import read_ply
+    from maskattn.recon.runfiles import read_fused
 
     trimesh = _trimesh()
     run = Path(run)
     if not max_cameras >= 1:
         raise MaskAttnError("max_cameras ≥ 1", got=repr(max_cameras))
     cams = run_cameras(run)
-    pts, cols = read_ply(run / "fused.ply")
+    pts, cols = read_fused(run)
     M = np.eye(4)
     if not opencv:
         M[:3, :3] = OPENCV_TO_GLTF

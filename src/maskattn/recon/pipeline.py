@@ -252,7 +252,8 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
     ``conf_quantile``: see ``fuse_chunks``. Writes ``chunks/``, ``trajectory.txt`` (TUM),
     ``trajectory.safetensors``, ``fused.ply``, ``summary.json`` and, with matplotlib, ``overlaps.png`` and
     ``trajectory.png``. ``executor``: where chunk inference runs (``reconstruct_chunks``; e.g. a
-    ``RayExecutor``); the files are the same whichever runs it.
+    ``RayExecutor``); the files are the same whichever runs it. The folder is locked while it is written
+    (``maskattn.recon.runlock``): a second writer is refused at once, and readers refuse it until it is done.
     """
     if variant not in VARIANTS:
         raise MaskAttnError(f"variant in {tuple(VARIANTS)}", got=repr(variant))
@@ -281,8 +282,20 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
     check_stitchable(chunks, stitch_method, prior)  # before any chunk runs, and before anything is written
     if hasattr(source, "check"):
         source.check()  # one resolution for every frame (stitching needs it), from the headers
+    from maskattn.recon.runlock import run_lock
+
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    with run_lock(out_dir):  # the folder is made and locked once every argument has been checked
+        return _write_run(reconstructor, source, chunks, n=n, chunk=chunk, overlap=overlap, stride=stride,
+                          variant=variant, suppression=suppression, prior=prior, stitch_method=stitch_method,
+                          out_dir=out_dir, gt=gt, fps=fps, voxel=voxel, conf_quantile=conf_quantile, resume=resume,
+                          progress=progress, plots=plots, executor=executor)
+
+
+def _write_run(reconstructor, source, chunks, *, n, chunk, overlap, stride, variant, suppression, prior,
+               stitch_method, out_dir: Path, gt, fps, voxel, conf_quantile, resume, progress, plots,
+               executor) -> RunResult:
+    """``run_pipeline`` after its checks, under the folder's writer lock."""
     t0 = time.perf_counter()
     resumed: dict = {}
     outputs = reconstruct_chunks(reconstructor, source, chunks, suppression=suppression, masks=prior,
@@ -338,14 +351,12 @@ def load_run(run_dir, lazy: bool = False):
     ``lazy``: ``ChunkHandle``s instead of loaded ``ChunkOutput``s. Colours that were not stored are read from
     the frames folder the summary names; where it is gone those chunks load without colours (with a warning).
     """
-    import json
     import warnings
 
+    from maskattn.recon.runfiles import read_summary
+
     run_dir = Path(run_dir)
-    path = run_dir / "summary.json"
-    if not path.exists():
-        raise MaskAttnError("a run folder with summary.json (from `maskattn reconstruct`)", got=str(run_dir))
-    summary = json.loads(path.read_text())
+    summary = read_summary(run_dir)  # checked, and refused while a reconstruct writes the folder
     frames = None
     if summary.get("frames"):
         from maskattn.recon.frames import FrameSource

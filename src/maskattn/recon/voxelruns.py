@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
 import tempfile
 import weakref
 from pathlib import Path
@@ -29,11 +28,12 @@ from pathlib import Path
 import numpy as np
 
 from maskattn.errors import MaskAttnError
+from maskattn.owner import owner_gone, owner_line, read_owner
 
 __all__ = ["VoxelRuns"]
 
 _SAMPLE = 256  # every 256th key of a run is kept in memory, to cut the key range into slabs of equal size
-_OWNER = "owner"  # "<host> <pid>" of the process whose fusion the folder holds
+_OWNER = "owner"  # the owner record (maskattn.owner) of the process whose fusion the folder holds
 
 
 class VoxelRuns:
@@ -43,7 +43,7 @@ class VoxelRuns:
         folder = self.check_folder(folder)
         try:
             self.dir = Path(tempfile.mkdtemp(prefix=".fusion-runs-", dir=folder))
-            (self.dir / _OWNER).write_text(f"{socket.gethostname()} {os.getpid()}\n")
+            (self.dir / _OWNER).write_text(owner_line())
         except OSError as err:
             raise _unwritable(folder, err) from err
         self._cleanup = weakref.finalize(self, shutil.rmtree, str(self.dir), True)
@@ -159,18 +159,5 @@ def _gone(why) -> MaskAttnError:
 
 
 def _orphaned(folder: Path) -> bool:
-    """Whether the process that made this runs folder is known to be gone."""
-    try:
-        host, pid = (folder / _OWNER).read_text().split()
-        pid = int(pid)
-    except (OSError, ValueError):
-        return True  # no owner recorded: a folder this version did not make, or one cut short while made
-    if host != socket.gethostname():
-        return False  # another machine's (a shared disk): whether it runs cannot be told from here
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    except PermissionError:
-        return False  # alive, another user's
-    return False
+    """Whether the process that made this runs folder is known to be gone (``maskattn.owner``'s rule)."""
+    return owner_gone(read_owner(folder / _OWNER))
