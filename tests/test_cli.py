@@ -24,7 +24,7 @@ def synth(tmp_path_factory):
 def test_synth_prior_reconstruct_eval_compare(synth, capsys):
     d = synth
     s = d / "s"
-    assert sorted(p.name for p in s.iterdir()) == ["depth.safetensors", "frames", "hands.json", "instances",
+    assert sorted(p.name for p in s.iterdir()) == [".maskattn-output", "depth.safetensors", "frames", "hands.json", "instances",
                                                   "intrinsics.json", "names.json", "onsets.json", "trajectory_gt.txt"]
     assert main(["prior", "--instances", str(s / "instances"), "--hands", "hand", "--onsets", str(s / "onsets.json"),
                  "--frames", str(s / "frames"), "--out", str(d / "p")]) == 0

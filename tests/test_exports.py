@@ -205,9 +205,16 @@ def test_export_checks_every_output_before_writing_any(run, capsys):
     glb.write_bytes(b"mine")
     assert main(["export", str(run / "run"), "--glb", str(glb)]) == 2
     assert glb.read_bytes() == b"mine"
-    # twin: --overwrite replaces both
-    assert main(["export", str(run / "run"), "--glb", str(glb), "--colmap", str(taken), "--overwrite"]) in (0, None)
-    assert glb.read_bytes()[:4] == b"glTF" and (taken / "sparse" / "0" / "images.txt").exists()
+    # a folder of the user's own is not replaced even with --overwrite (issue 28): only an earlier export's
+    assert main(["export", str(run / "run"), "--glb", str(glb), "--colmap", str(taken), "--overwrite"]) == 2
+    assert "maskattn replaces only a folder it wrote" in capsys.readouterr().err
+    assert glb.read_bytes() == b"mine" and [p.name for p in taken.iterdir()] == ["mine.txt"]
+    # twin: --overwrite replaces both where both came from export
+    ours = run / "ours"
+    assert main(["export", str(run / "run"), "--colmap", str(ours)]) in (0, None)
+    (ours / "sparse" / "0" / "images.txt").write_text("stale")
+    assert main(["export", str(run / "run"), "--glb", str(glb), "--colmap", str(ours), "--overwrite"]) in (0, None)
+    assert glb.read_bytes()[:4] == b"glTF" and (ours / "sparse" / "0" / "images.txt").read_text() != "stale"
 
 
 def test_export_leaves_the_glb_alone_when_the_colmap_model_fails(run, monkeypatch):

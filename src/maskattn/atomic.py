@@ -26,9 +26,38 @@ from pathlib import Path
 
 from maskattn.errors import MaskAttnError
 
-__all__ = ["atomic_path", "atomic_dir", "current_umask", "remove_stale_parts"]
+__all__ = ["atomic_path", "atomic_dir", "check_replaceable", "current_umask", "remove_stale_parts", "MARKER"]
 
 _umask_lock = threading.Lock()
+
+MARKER = ".maskattn-output"  # in a folder output: the command that wrote it (only that command replaces it)
+
+
+def check_replaceable(path, kind: str) -> None:
+    """Refuse to replace ``path`` unless it is new, empty, or a folder that ``kind`` wrote before (its marker
+    file ``.maskattn-output`` says so): a folder output never replaces anything else.
+
+    >>> import tempfile, pathlib
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> _ = (d / "notes.txt").write_text("mine")
+    >>> try:
+    ...     check_replaceable(d, "maskattn synth")
+    ... except MaskAttnError as err:
+    ...     print(err.expected)
+    a folder that maskattn synth wrote before (with its .maskattn-output marker), to replace it
+    """
+    path = Path(path)
+    if not path.is_dir() or not any(path.iterdir()):
+        return
+    try:
+        mark = (path / MARKER).read_text().strip()
+    except (OSError, UnicodeDecodeError):
+        mark = None
+    if mark != kind:
+        raise MaskAttnError(f"a folder that {kind} wrote before (with its {MARKER} marker), to replace it",
+                            got=f"{path}, " + (f"written by {mark}" if mark else "which no maskattn command of its kind "
+                                               "wrote (files of your own, or an input)"),
+                            fix="choose a new or empty output folder; maskattn replaces only a folder it wrote")
 
 
 def current_umask() -> int:
@@ -86,11 +115,12 @@ def atomic_path(path):
 
 
 @contextmanager
-def atomic_dir(path, overwrite: bool = False):
+def atomic_dir(path, overwrite: bool = False, marker: str | None = None):
     """Yield a temporary folder beside ``path``; on success it becomes ``path``, on error it is removed.
 
     An existing non-empty ``path`` is refused unless ``overwrite``; then it is replaced only after the new
-    folder is complete.
+    folder is complete. ``marker``: the writer's name, recorded in the folder (``MARKER``); with it, an
+    existing folder is replaced only when it holds that same marker (``check_replaceable``).
     """
     path = Path(path)
     if path.exists() and not path.is_dir():
@@ -98,11 +128,15 @@ def atomic_dir(path, overwrite: bool = False):
     if path.exists() and any(path.iterdir()) and not overwrite:
         raise MaskAttnError("an empty or new output folder", got=f"{path} with files in it",
                             fix="choose another output folder, or pass overwrite=True")
+    if marker is not None:
+        check_replaceable(path, marker)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_parts(path)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent))
     try:
         yield tmp
+        if marker is not None:
+            (tmp / MARKER).write_text(marker + "\n")
         _chmod_tree(tmp, current_umask())
         if path.exists():
             old = path.with_name(f".{path.name}.old")

@@ -72,6 +72,10 @@ def cmd_synth(args) -> None:
 
     _check_fps(args.fps)
     _check_out(args.out)
+    if args.overwrite:
+        from maskattn.atomic import check_replaceable
+
+        check_replaceable(args.out, "maskattn synth")
     seq = synthetic_sequence(args.frames, tuple(args.size), seed=args.seed, motion=args.motion, fps=args.fps)
     write_synthetic(seq, args.out, overwrite=args.overwrite)
     print(f"wrote {seq.num_frames} frames of {args.size[0]}×{args.size[1]} ({args.motion}) with ground truth to {args.out}")
@@ -143,8 +147,12 @@ def cmd_prior(args) -> None:
     from maskattn.prior.io import read_instances, write_prior_pngs, write_prior_safetensors
     from maskattn.prior.sheet import contact_sheet
 
+    from maskattn.guards import check_apart
+
     _check_fps(args.fps)
     out = _check_out(args.out)
+    check_apart([("--out", out)], [("--instances", args.instances), ("--onsets", args.onsets), ("--names", args.names),
+                                   ("--frames", args.frames)])
     near = _near_hand(args.near_hand)
     inst = read_instances(args.instances, _load_names(args))
     hands = inst.resolve([h.strip() for h in args.hands.split(",") if h.strip()])
@@ -373,6 +381,7 @@ def _manifest_runs(args) -> list:
         if not Path(run.frames).exists():
             raise MaskAttnError(f"run {i}: frames that exist", got=str(run.frames))
         out.append(run)
+    _recon_apart(out)
     return out
 
 
@@ -402,11 +411,25 @@ def cmd_reconstruct(args) -> int | None:
     return None
 
 
+def _recon_apart(runs) -> None:
+    """Every run's --out apart from every run's inputs and outside every other run folder (before any work)."""
+    from maskattn.guards import check_apart, check_not_inside_a_run
+
+    inputs = []
+    for r in runs:
+        local = r.checkpoint if r.checkpoint != _MAPANYTHING_HUB and Path(r.checkpoint).exists() else None
+        inputs += [("--frames", r.frames), ("--masks", r.masks), ("--gt", r.gt), ("--checkpoint", local)]
+    for r in runs:
+        check_apart([("--out", r.out)], inputs + [(f"the --out of another run", o.out) for o in runs if o is not r])
+        check_not_inside_a_run(r.out)
+
+
 def _reconstruct_one(args, executor) -> None:
     from maskattn.recon.runlock import run_lock
 
     _check_fps(args.fps)
     _check_out(args.out)
+    _recon_apart([args])
     with run_lock(args.out):  # one writer per run folder, from before the model loads until summary.json is final
         _reconstruct_locked(args, executor)
 
@@ -517,6 +540,11 @@ def cmd_compare(args) -> None:
     if out is not None and (out.is_dir() or args.out.endswith(("/", "\\"))):
         raise MaskAttnError("--out a file name for the markdown (e.g. runs/compare.md)", got=f"{args.out} (a folder)",
                             fix=f"pass {out / 'compare.md'}")
+    if out is not None:
+        from maskattn.guards import check_apart
+
+        check_apart([("--out", out), ("--out's .json", out.with_suffix(".json")), ("--out's .png", out.with_suffix(".png"))],
+                    [("the run", r) for r in args.runs])
     names = run_names(args.runs)
     runs = {name: load_metrics(path) for name, path in zip(names, args.runs)}
     md = format_tables(runs) + "\n\n" + _provenance_table(runs)
@@ -560,6 +588,9 @@ def cmd_view(args) -> None:
     from maskattn.recon.pipeline import load_run
     from maskattn.viewer import spawn_viewer, write_rrd
 
+    from maskattn.guards import check_apart
+
+    check_apart([("--rrd", args.rrd)], [("the run", args.run), ("--gt", args.gt), ("--masks", args.masks)])
     if Path(args.rrd).exists() and not args.overwrite:
         raise MaskAttnError("an --rrd that does not exist yet", got=f"{args.rrd} already there",
                             fix="choose another --rrd, or pass --overwrite to replace it")
@@ -582,6 +613,10 @@ def cmd_export(args) -> None:
 
     if not (args.glb or args.colmap):
         raise MaskAttnError("--glb FILE and / or --colmap DIR", got="neither", fix="say what to export")
+    from maskattn.guards import check_apart
+
+    check_apart([("--glb", args.glb), ("--colmap", args.colmap)], [("the run", args.run)])
+    check_apart([("--glb", args.glb)], [("--colmap", args.colmap)])  # the COLMAP folder replaced would take it along
     taken = ([f"--glb {args.glb}"] if args.glb and Path(args.glb).exists() else []) + \
             ([f"--colmap {args.colmap}"] if args.colmap and Path(args.colmap).exists()
              and (not Path(args.colmap).is_dir() or any(Path(args.colmap).iterdir())) else [])
@@ -590,6 +625,11 @@ def cmd_export(args) -> None:
                             fix="choose other --glb / --colmap paths, or pass --overwrite to replace them")
     if args.colmap and Path(args.colmap).exists() and not Path(args.colmap).is_dir():
         raise MaskAttnError("--colmap a folder", got=f"{args.colmap}, which is a file", fix="choose another --colmap")
+    if args.colmap and args.overwrite:
+        from maskattn.atomic import check_replaceable
+        from maskattn.recon.colmap import COLMAP_MARKER
+
+        check_replaceable(args.colmap, COLMAP_MARKER)  # only an earlier export's COLMAP folder, never anything else
     lines = []
     with ExitStack() as stack:
         if args.glb:
@@ -650,8 +690,11 @@ def cmd_verify(args) -> int:
 
 
 def cmd_segment(args) -> None:
+    from maskattn.guards import check_apart
     from maskattn.segment import segment_video
 
+    check_apart([("--out", args.out)], [("--frames", args.frames), ("--prompts", args.prompts),
+                                        ("--checkpoint", args.checkpoint), ("--bpe", args.bpe)])
     info = segment_video(args.frames, args.prompts, args.out, model=args.model, checkpoint=args.checkpoint,
                          random_init=args.random_init, config=args.config, image_size=args.image_size, bpe=args.bpe,
                          device=args.device, seed=args.seed, overwrite=args.overwrite)

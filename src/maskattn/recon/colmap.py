@@ -28,7 +28,9 @@ import numpy as np
 from maskattn.atomic import atomic_dir
 from maskattn.errors import MaskAttnError
 
-__all__ = ["write_colmap"]
+COLMAP_MARKER = "maskattn export --colmap"  # the marker of the folders it writes (maskattn.atomic.check_replaceable)
+
+__all__ = ["write_colmap", "COLMAP_MARKER"]
 
 
 def _fmt(v) -> str:
@@ -75,7 +77,7 @@ def write_colmap(out, run, *, max_points: int = 1_000_000, images: bool = True, 
     pt_lines = [f"{i + 1} " + " ".join(_fmt(v) for v in p) + " " + " ".join(str(int(c)) for c in col) + " 0"
                 for i, (p, col) in enumerate(zip(pts, cols))]
     write_images = images and cams.has_rgb
-    with atomic_dir(out, overwrite=overwrite) as tmp:
+    with atomic_dir(out, overwrite=overwrite, marker=COLMAP_MARKER) as tmp:
         sparse = tmp / "sparse" / "0"
         sparse.mkdir(parents=True)
         (sparse / "cameras.txt").write_text(

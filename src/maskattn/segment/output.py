@@ -32,7 +32,9 @@ import numpy as np
 from maskattn.atomic import atomic_dir
 from maskattn.errors import MaskAttnError
 
-__all__ = ["write_segmentation"]
+SEGMENT_MARKER = "maskattn segment"  # the marker of the folders it writes (maskattn.atomic.check_replaceable)
+
+__all__ = ["write_segmentation", "SEGMENT_MARKER"]
 
 
 def write_segmentation(out, masks: dict, names: dict, hands, onsets: dict, info: dict, size, overwrite: bool = False) -> None:
@@ -41,7 +43,7 @@ def write_segmentation(out, masks: dict, names: dict, hands, onsets: dict, info:
     if sorted(masks) != list(range(T)):
         raise MaskAttnError("masks for frames 0..T-1", got=f"frames {sorted(masks)[:5]}…")
     H, W = size
-    with atomic_dir(out, overwrite) as tmp:
+    with atomic_dir(out, overwrite, marker=SEGMENT_MARKER) as tmp:
         inst = tmp / "instances"
         inst.mkdir()
         for t in range(T):

@@ -34,6 +34,10 @@ def _check_out(out, overwrite: bool) -> Path:
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise MaskAttnError("--out a new or empty folder", got=f"{out} with files in it",
                             fix="choose another --out, or pass --overwrite")
+    from maskattn.atomic import check_replaceable
+    from maskattn.segment.output import SEGMENT_MARKER
+
+    check_replaceable(out, SEGMENT_MARKER)  # --overwrite replaces only an earlier segment's folder, before any work
     return out
 
 

@@ -45,7 +45,7 @@ def write_synthetic(seq, folder, overwrite: bool = False) -> None:
     from maskattn.prior.io import write_davis
     from maskattn.recon.export import write_tum
 
-    with atomic_dir(folder, overwrite) as tmp:
+    with atomic_dir(folder, overwrite, marker="maskattn synth") as tmp:
         (tmp / "frames").mkdir()
         for t, img in enumerate(seq.rgb):
             Image.fromarray(img).save(tmp / "frames" / f"{t:05d}.png")
