@@ -363,11 +363,7 @@ def _manifest_runs(args) -> list:
                     raise MaskAttnError(f"run {i}: {key} true or false", got=repr(value))
                 setattr(run, dest, value)
                 continue
-            try:
-                value = action.type(value) if action.type is not None and value is not None else value
-            except (TypeError, ValueError) as err:
-                raise MaskAttnError(f"run {i}: {key} as {getattr(action.type, '__name__', 'a value')}",
-                                    got=repr(value)) from err
+            value = _exact(value, action.type, f"run {i}: {key}")
             if action.choices is not None and value not in action.choices:
                 raise MaskAttnError(f"run {i}: {key} in {tuple(action.choices)}", got=repr(value))
             setattr(run, dest, value if value is None or action.type is not None else str(value))
@@ -380,9 +376,40 @@ def _manifest_runs(args) -> list:
         _check_out(run.out)
         if not Path(run.frames).exists():
             raise MaskAttnError(f"run {i}: frames that exist", got=str(run.frames))
+        _plan_up_front(run, i)
         out.append(run)
     _recon_apart(out)
     return out
+
+
+def _exact(value, kind, where: str):
+    """A manifest value of exactly the option's type: no float cut to an int, no bool taken as a number."""
+    if value is None or kind is None:
+        if value is not None and not isinstance(value, str):
+            raise MaskAttnError(f"{where} as a string", got=f"{value!r} ({type(value).__name__})")
+        return value
+    if kind in (int, float):
+        ok = not isinstance(value, bool) and (isinstance(value, int) or (kind is float and isinstance(value, float)))
+        if not ok:
+            raise MaskAttnError(f"{where} as {'an integer' if kind is int else 'a number'}",
+                                got=f"{value!r} ({type(value).__name__})",
+                                fix="write the number itself, e.g. 180, not 180.5, \"180\" or true")
+        return value
+    try:
+        return kind(value)
+    except (TypeError, ValueError) as err:
+        raise MaskAttnError(f"{where} as {getattr(kind, '__name__', 'a value')}", got=repr(value)) from err
+
+
+def _plan_up_front(run, i: int) -> None:
+    """What the chunk plan can refuse (chunk, overlap, stride against the frames), before any run starts."""
+    from maskattn.recon.chunks import plan_chunks
+    from maskattn.recon.frames import FrameSource
+
+    try:
+        plan_chunks(len(FrameSource(run.frames)), run.chunk, run.overlap, run.stride)
+    except MaskAttnError as err:
+        raise MaskAttnError(f"run {i} ({run.out}): {err.expected}", got=err.got, fix=err.fix) from err
 
 
 def cmd_reconstruct(args) -> int | None:
@@ -664,6 +691,11 @@ def cmd_verify(args) -> int:
     from maskattn import verify
     from maskattn.families import build
 
+    for flag, value, least in (("--frames", args.frames, 1), ("--seeds", args.seeds, 1)):
+        if value < least:
+            raise MaskAttnError(f"{flag} >= {least}", got=str(value), fix=f"e.g. {flag} 2")
+    if min(args.size) < 1:
+        raise MaskAttnError("--size H W, both positive", got=" ".join(map(str, args.size)), fix="e.g. --size 56 70")
     if args.model == "standin":
         from maskattn.testing import TinyReconstructor
 

@@ -122,6 +122,11 @@ def verify(model: torch.nn.Module, inputs, masks, *, call=None, seeds: int = 2, 
     """
     if not isinstance(seeds, int) or seeds < 1:
         raise MaskAttnError("seeds as a positive int", got=repr(seeds))
+    meta = [n for n, t in [*model.named_parameters(), *model.named_buffers()] if t.is_meta]
+    if meta:
+        raise MaskAttnError("a model whose weights hold values (verification runs it)",
+                            got=f"{len(meta)} tensors on the meta device, e.g. {meta[0]}",
+                            fix="materialise the model (load its weights, or build it on cpu / cuda) before verify")
     pix = as_bool_masks(masks)
     pix4 = pix.unsqueeze(0) if pix.ndim == 3 else pix
     if pix4.ndim != 4:
