@@ -138,3 +138,22 @@ def test_twin_manifest_numbers_of_the_right_type_are_taken(made, tmp_path):
     (tmp_path / "m.json").write_text(json.dumps({"runs": runs}))
     assert main(["reconstruct", "--manifest", str(tmp_path / "m.json"), "--variant", "none"]) == 0
     assert json.loads((tmp_path / "a" / "summary.json").read_text())["chunk"] == 6
+
+
+def test_a_ray_address_that_does_not_answer_is_refused_naming_it(monkeypatch):
+    """A closed local port: refused at once, naming the address (it hung past 300 s). Twin: a listening port
+    passes the check (what Ray then makes of it is Ray's)."""
+    import socket
+
+    from maskattn.recon import executors
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed once the block ends
+    with pytest.raises(MaskAttnError, match=f"127.0.0.1:{port}"):
+        executors._check_answers(f"ray://127.0.0.1:{port}", timeout=5)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        executors._check_answers(f"127.0.0.1:{s.getsockname()[1]}", timeout=5)
+    executors._check_answers("auto")  # not HOST:PORT: left to Ray

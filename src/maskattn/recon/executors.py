@@ -105,6 +105,7 @@ class RayExecutor:
             if address is None:
                 kwargs["num_cpus"] = num_cpus or os.cpu_count() or 1
             else:
+                _check_answers(address)
                 kwargs["address"] = address
             try:
                 ray.init(**kwargs)
@@ -190,3 +191,29 @@ def executor_from(name: str, **options):
     if name == "ray":
         return RayExecutor(**options)
     raise MaskAttnError(f"an executor in {EXECUTORS}", got=repr(name))
+
+
+ANSWER_TIMEOUT = 10.0  # seconds a cluster address gets to accept a connection before it is refused
+
+
+def _check_answers(address: str, timeout: float = ANSWER_TIMEOUT) -> None:
+    """Refuse a ``HOST:PORT`` (or ``ray://HOST:PORT``) Ray address that accepts no connection within ``timeout``
+    seconds: ``ray.init`` would otherwise retry it for minutes. ``auto`` and other forms are left to Ray."""
+    import socket
+    from urllib.parse import urlsplit
+
+    parsed = urlsplit(address if "://" in address else f"ray://{address}")
+    try:
+        host, port = parsed.hostname, parsed.port
+    except ValueError:  # a port that is not a number
+        host, port = None, None
+    if not host or port is None:
+        return
+    try:
+        socket.create_connection((host, port), timeout=timeout).close()
+    except OSError as err:
+        raise MaskAttnError("a Ray cluster that answers at --address", got=f"{address}: {err or 'no answer'} "
+                            f"(tried for up to {timeout:g} s)",
+                            fix="start the cluster (ray start --head), check HOST:PORT (ray://HOST:10001), or leave "
+                                "--address out for a local instance") from err
+
