@@ -133,7 +133,7 @@ def test_cli_manifest_many_videos_on_ray_as_each_alone(tmp_path, executor, capsy
     ([{"frames": "F", "out": "o1", "chunk_size": 3}], "options of `maskattn reconstruct` as keys"),
     ([{"frames": "F", "out": "o1"}, {"frames": "F", "out": "o1"}], "one out folder per run"),
     ([{"frames": "F", "out": "o1", "variant": "blur"}], "variant in"),
-    ([{"frames": "F", "out": "o1", "chunk": "ten"}], "chunk as int"),
+    ([{"frames": "F", "out": "o1", "chunk": "ten"}], "chunk as an integer"),
     ([{"frames": "F", "out": "o1", "executor": "ray"}], "the executor is set once"),
     ([{"frames": "nowhere", "out": "o1"}], "frames that exist"),
     ([{"out": "o1"}], "with frames and out"),

@@ -376,8 +376,9 @@ def _manifest_runs(args) -> list:
         _check_out(run.out)
         if not Path(run.frames).exists():
             raise MaskAttnError(f"run {i}: frames that exist", got=str(run.frames))
-        _plan_up_front(run, i)
         out.append(run)
+    for i, run in enumerate(out):  # once every run's options are known good
+        _plan_up_front(run, i)
     _recon_apart(out)
     return out
 
