@@ -10,12 +10,16 @@ files may belong to two different runs.
     >>> import tempfile, pathlib
     >>> run = pathlib.Path(tempfile.mkdtemp())
     >>> with run_lock(run):
-    ...     try:
-    ...         check_not_written(run)
-    ...     except MaskAttnError as err:
-    ...         print(err.expected)
+    ...     (run / LOCK_NAME).exists()
+    True
+    >>> (run / LOCK_NAME).exists()  # released
+    False
+    >>> _ = (run / LOCK_NAME).write_text("")  # a lock a cut-short write left (no owner recorded)
+    >>> try:
+    ...     check_not_written(run)
+    ... except MaskAttnError as err:
+    ...     print(err.expected)
     a run folder no `maskattn reconstruct` is writing
-    >>> check_not_written(run)  # released
 """
 
 from __future__ import annotations
