@@ -43,7 +43,7 @@ import numpy as np
 from maskattn.geometry import backproject, project
 from maskattn.metrics._common import check_masks, frame_mask, subsample
 
-__all__ = ["contamination", "multi_surface_ratio", "chunk_cloud"]
+__all__ = ["contamination", "multi_surface_ratio", "ghosting", "chunk_cloud"]
 
 EPS_POINTS = 1.0
 
@@ -76,86 +76,104 @@ def _check_max_points(max_points):
 
 def contamination(outputs, masks, *, max_points: int = 100000, od_eps: float = EPS_POINTS) -> dict:
     """C_den, C_occ, C_od and the naive fraction, for evaluation ``masks`` (N, H, W) True = dynamic."""
+    return ghosting(outputs, {"m": masks}, max_points=max_points, od_eps=od_eps, rho=False)["m"][0]
+
+
+def multi_surface_ratio(outputs, masks, *, eps: float = 0.05, eps_mode: str = "absolute", dilation: int = 3,
+                        max_points: int = 100000) -> dict:
+    """ρ_dyn, ρ_static and A_all (every pixel) as defined in the module docstring (auxiliary ghosting proxy)."""
+    return ghosting(outputs, {"m": masks}, max_points=max_points, eps=eps, eps_mode=eps_mode, dilation=dilation,
+                    contamination=False)["m"][1]
+
+
+def ghosting(outputs, masks_by_name: dict, *, max_points: int = 100000, od_eps: float = EPS_POINTS, rho: bool = True,
+             eps: float = 0.05, eps_mode: str = "absolute", dilation: int = 3, contamination: bool = True) -> dict:
+    """``{name: (contamination(...), multi_surface_ratio(...))}`` for several evaluation masks in one pass: each chunk
+    is read, its cloud built and projected into each frame once, and the per-pixel counts (hits, gated hits,
+    their depth span) are shared by every mask — only the region sums differ. The same numbers as one call
+    per mask and metric (a disabled metric is None)."""
+    from maskattn.errors import MaskAttnError
+
+    if eps_mode not in ("absolute", "relative"):
+        raise MaskAttnError('eps_mode "absolute" (the paper) or "relative"', got=repr(eps_mode))
     _check_max_points(max_points)
-    masks = check_masks(masks, outputs, "evaluation masks")
-    dens_d, dens_s, occ_d, occ_s, od_d, od_s = [], [], [], [], [], []
-    n_dyn_total = n_st_total = 0
+    masks_by_name = {name: check_masks(m, outputs, "evaluation masks") for name, m in masks_by_name.items()}
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilation + 1, 2 * dilation + 1))
+    acc = {name: {"dens_d": [], "dens_s": [], "occ_d": [], "occ_s": [], "od_d": [], "od_s": [], "n_dyn": 0, "n_st": 0,
+                  "num": {"dyn": 0, "static": 0}, "den": {"dyn": 0, "static": 0}} for name in masks_by_name}
     for c, out in enumerate(outputs):
         out = out.load(colours=False)  # a lazy chunk is read once, and goes with the next
         cloud = chunk_cloud(out, max_points, seed=c)
         H, W = out.size
+        if rho:
+            valid = out.valid()
+            tol = eps if eps_mode == "absolute" else eps * (float(np.median(out.depth[valid])) if valid.any() else 1.0)
         for k, f in enumerate(out.frames):
-            dyn = frame_mask(masks, int(f), out.size, "evaluation masks").reshape(-1)
-            pix, _ = _project(cloud, out, k)
-            counts = np.bincount(pix, minlength=H * W)
-            hit = counts > 0
-            for region, dens, occ, od in ((dyn, dens_d, occ_d, od_d), (~dyn, dens_s, occ_s, od_s)):
-                area = int(region.sum())
-                if area == 0:
-                    continue
-                N, Hh = int(counts[region].sum()), int(hit[region].sum())
-                dens.append(N / area)
-                occ.append(Hh / area)
-                od.append(N / (Hh + od_eps))
-            n_dyn_total += int(counts[dyn].sum())
-            n_st_total += int(counts[~dyn].sum())
+            pix, z = _project(cloud, out, k)
+            if contamination:
+                counts = np.bincount(pix, minlength=H * W)
+                hit = counts > 0
+            if rho:
+                depth = out.depth[k].reshape(-1)
+                gated = np.isfinite(depth[pix]) & (z <= depth[pix] + tol)
+                gpix, gz = pix[gated], z[gated]
+                cnt = np.bincount(gpix, minlength=H * W)
+                zmin = np.full(H * W, np.inf)
+                zmax = np.full(H * W, -np.inf)
+                np.minimum.at(zmin, gpix, gz)
+                np.maximum.at(zmax, gpix, gz)
+                multi = cnt >= 2
+                spread = multi & (zmax - zmin > tol)
+            for name, masks in masks_by_name.items():
+                a = acc[name]
+                frame_dyn = frame_mask(masks, int(f), out.size, "evaluation masks")
+                if contamination:
+                    dyn = frame_dyn.reshape(-1)
+                    for region, dens, occ, od in ((dyn, a["dens_d"], a["occ_d"], a["od_d"]),
+                                                  (~dyn, a["dens_s"], a["occ_s"], a["od_s"])):
+                        area = int(region.sum())
+                        if area == 0:
+                            continue
+                        N, Hh = int(counts[region].sum()), int(hit[region].sum())
+                        dens.append(N / area)
+                        occ.append(Hh / area)
+                        od.append(N / (Hh + od_eps))
+                    a["n_dyn"] += int(counts[dyn].sum())
+                    a["n_st"] += int(counts[~dyn].sum())
+                if rho:
+                    dil = (cv2.dilate(frame_dyn.astype(np.uint8), kernel) > 0).reshape(-1)
+                    for region_name, region in (("dyn", dil), ("static", ~dil)):
+                        a["den"][region_name] += int((multi & region).sum())
+                        a["num"][region_name] += int((spread & region).sum())
+    return {name: (_contamination_result(acc[name], masks_by_name[name], outputs, od_eps) if contamination else None,
+                   _rho_result(acc[name], eps, eps_mode) if rho else None) for name in masks_by_name}
 
+
+def _contamination_result(a, masks, outputs, od_eps) -> dict:
     undefined = {}
 
-    def ratio(name, a, b):
-        if not a:
+    def ratio(name, num, den):
+        if not num:
             undefined[name] = "no frame has a dynamic region under this mask"
-        elif not b:
+        elif not den:
             undefined[name] = "no frame has a static region under this mask"
-        elif np.mean(b) <= 0:
+        elif np.mean(den) <= 0:
             undefined[name] = "no projected point lands in the static region"
         else:
-            return float(np.mean(a) / np.mean(b))
+            return float(np.mean(num) / np.mean(den))
         return None
 
-    result = {"C_den": ratio("C_den", dens_d, dens_s), "C_occ": ratio("C_occ", occ_d, occ_s),
-              "C_od": ratio("C_od", od_d, od_s), "od_eps": od_eps,
-              "naive_fraction": n_dyn_total / max(n_dyn_total + n_st_total, 1),
+    result = {"C_den": ratio("C_den", a["dens_d"], a["dens_s"]), "C_occ": ratio("C_occ", a["occ_d"], a["occ_s"]),
+              "C_od": ratio("C_od", a["od_d"], a["od_s"]), "od_eps": od_eps,
+              "naive_fraction": a["n_dyn"] / max(a["n_dyn"] + a["n_st"], 1),
               "coverage": float(np.mean([np.asarray(masks[int(f)]).mean() for o in outputs for f in o.frames]))}
     if undefined:
         result["undefined"] = undefined
     return result
 
 
-def multi_surface_ratio(outputs, masks, *, eps: float = 0.05, eps_mode: str = "absolute", dilation: int = 3,
-                        max_points: int = 100000) -> dict:
-    """ρ_dyn, ρ_static and A_all (every pixel) as defined in the module docstring (auxiliary ghosting proxy)."""
-    from maskattn.errors import MaskAttnError
-
-    if eps_mode not in ("absolute", "relative"):
-        raise MaskAttnError('eps_mode "absolute" (the paper) or "relative"', got=repr(eps_mode))
-    _check_max_points(max_points)
-    masks = check_masks(masks, outputs, "evaluation masks")
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilation + 1, 2 * dilation + 1))
-    num = {"dyn": 0, "static": 0}
-    den = {"dyn": 0, "static": 0}
-    for c, out in enumerate(outputs):
-        out = out.load(colours=False)
-        cloud = chunk_cloud(out, max_points, seed=c)
-        H, W = out.size
-        valid = out.valid()
-        tol = eps if eps_mode == "absolute" else eps * (float(np.median(out.depth[valid])) if valid.any() else 1.0)
-        for k, f in enumerate(out.frames):
-            dyn = cv2.dilate(frame_mask(masks, int(f), out.size, "evaluation masks").astype(np.uint8), kernel) > 0
-            pix, z = _project(cloud, out, k)
-            depth = out.depth[k].reshape(-1)
-            gated = np.isfinite(depth[pix]) & (z <= depth[pix] + tol)
-            pix, z = pix[gated], z[gated]
-            cnt = np.bincount(pix, minlength=H * W)
-            zmin = np.full(H * W, np.inf)
-            zmax = np.full(H * W, -np.inf)
-            np.minimum.at(zmin, pix, z)
-            np.maximum.at(zmax, pix, z)
-            multi = cnt >= 2
-            spread = multi & (zmax - zmin > tol)
-            for name, region in (("dyn", dyn.reshape(-1)), ("static", ~dyn.reshape(-1))):
-                den[name] += int((multi & region).sum())
-                num[name] += int((spread & region).sum())
+def _rho_result(a, eps, eps_mode) -> dict:
+    num, den = dict(a["num"]), dict(a["den"])
     num["all"], den["all"] = num["dyn"] + num["static"], den["dyn"] + den["static"]
     result = {f"rho_{k}": (num[k] / den[k] if den[k] else None) for k in num}
     result["A_all"] = result.pop("rho_all")

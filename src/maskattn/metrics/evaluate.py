@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from maskattn.metrics.contamination import contamination, multi_surface_ratio
+from maskattn.metrics.contamination import ghosting
 from maskattn.metrics.coverage import depth_coverage
 from maskattn.metrics.overlap import centre_residuals, geometry_consistency, scale_stability
 
@@ -56,13 +56,15 @@ def evaluate(outputs, sims, *, instantaneous=None, footprint=None, static_from: 
     steps = [("E", lambda: centre_residuals(outputs, sims, units=units)),
              ("B", lambda: geometry_consistency(outputs, sims, static_masks, max_points=overlap_points, units=units)),
              ("D", lambda: depth_coverage(outputs, static_masks))]
-    for name, masks in (("instantaneous", instantaneous), ("footprint", footprint)):
-        if masks is not None:
-            steps.append((f"C {name}", lambda m=masks: contamination(outputs, m, max_points=max_points)))
-            if rho:
-                steps.append((f"A {name}", lambda m=masks: multi_surface_ratio(outputs, m, max_points=max_points,
-                                                                               eps_mode=rho_eps_mode)))
+    given = {name: m for name, m in (("instantaneous", instantaneous), ("footprint", footprint)) if m is not None}
+    if given:  # Table 3 for every mask in one pass over the chunks (the projections are shared)
+        steps.append(("C" + (" A" if rho else ""), lambda: ghosting(outputs, given, max_points=max_points, rho=rho,
+                                                                   eps_mode=rho_eps_mode)))
     got = {name: fn() for name, fn in (steps if progress is None else progress(steps))}
+    for name, (c, a) in got.pop("C A" if rho else "C", {}).items():
+        got[f"C {name}"] = c
+        if a is not None:
+            got[f"A {name}"] = a
     e, b, d = got["E"], got["B"], got["D"]
     undefined = {}
     table2 = {"e_cen_mean": e["mean"], "e_cen_median": e["median"], "B_all": b["B_all"],
