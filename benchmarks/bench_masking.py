@@ -1,0 +1,195 @@
+"""What a user's masked forward costs (issue 27): the call as ``reconstruct`` and the README make it.
+
+    python benchmarks/bench_masking.py [--quick] [--write]
+
+Rows, each A/B interleaved in one process (medians of per-round ratios to the unmasked forward):
+- the stand-in (16 frames of 16×16 patches, dim 384, 17 % masked), ``auto``: a block opened per forward
+  (``with mask_dynamic(model, masks): model(images)``, set-up included), a block held open over 5 forwards,
+  and both again beside a CPU-bound process on each core (at load);
+- the block's set-up alone (enter + exit, no forward) and the per-forward view-order check alone, each as a
+  share of the unmasked forward;
+- the real families' small builds (``maskattn.families``) at S = 8 frames of 224×224, f ≈ 0.15: ``auto``, each
+  backend and ``heads=True``, a block per forward; a family whose code is not importable here says so.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import interleaved, machine, put_block  # noqa: E402
+
+from maskattn import mask_dynamic  # noqa: E402
+from maskattn.masking import images as order  # noqa: E402
+
+START, END = "<!-- masking:start -->", "<!-- masking:end -->"
+HELD = 5  # forwards per held-open block
+
+
+def _hog(stop):
+    x = 0
+    while not stop.is_set():
+        x = (x * 31 + 7) % 1000003
+
+
+class Load:
+    """A CPU-bound process per core for the duration of the block (the benchmark at load)."""
+
+    def __enter__(self):
+        self.stop = mp.Event()
+        self.procs = [mp.Process(target=_hog, args=(self.stop,), daemon=True) for _ in range(os.cpu_count() or 1)]
+        for p in self.procs:
+            p.start()
+        time.sleep(1.0)
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        for p in self.procs:
+            p.join(5)
+
+
+def _standin():
+    from maskattn.testing import TinyReconstructor
+
+    torch.manual_seed(0)
+    model = TinyReconstructor(patch_size=14, dim=384, heads=6, depth=2, global_tokens=1).eval()
+    images = torch.rand(1, 16, 3, 224, 224)
+    tok = torch.rand(1, 16, 16, 16, generator=torch.Generator().manual_seed(1)) < 0.17
+    return model, images, tok.repeat_interleave(14, 2).repeat_interleave(14, 3)
+
+
+def _calls(model, images, masks, run=lambda m, x: m(x)):
+    def plain():
+        with torch.no_grad():
+            run(model, images)
+
+    def per_forward(**kw):
+        def f():
+            with torch.no_grad(), mask_dynamic(model, masks, **kw):
+                run(model, images)
+        return f
+
+    def held():  # one block, HELD forwards: the time per forward is reported
+        with torch.no_grad(), mask_dynamic(model, masks):
+            for _ in range(HELD):
+                run(model, images)
+    return plain, per_forward, held
+
+
+def standin_rows(repeats: int) -> dict:
+    model, images, masks = _standin()
+    plain, per_forward, held = _calls(model, images, masks)
+
+    def plain_held():
+        for _ in range(HELD):
+            plain()
+
+    out = {}
+    for label, ctx in (("idle", None), ("at load", Load)):
+        if ctx is None:
+            res = interleaved({"unmasked": plain, "auto, block per forward": per_forward(),
+                               "unmasked x5": plain_held, "auto, block held over 5": held}, repeats=repeats)
+        else:
+            with ctx():
+                res = interleaved({"unmasked": plain, "auto, block per forward": per_forward(),
+                                   "unmasked x5": plain_held, "auto, block held over 5": held}, repeats=repeats)
+        held_ratio = _paired(res["auto, block held over 5"], res["unmasked x5"])
+        out[label] = {"unmasked_s": res["unmasked"]["median_s"], "per_forward": res["auto, block per forward"]["ratio"],
+                      "held": held_ratio, "load": os.getloadavg()[0]}
+
+    def setup():
+        with mask_dynamic(model, masks):
+            pass
+
+    consumed = ((images.flatten(0, 1) - 0.5) / 0.25)  # a normalised copy: the fingerprint path
+    frames = order.frames_of([images], 1, 16)
+    check = lambda: order.check_order(consumed, frames, "bs", "bench")  # noqa: E731
+    same = lambda: order.check_order(images.flatten(0, 1), frames, "bs", "bench")  # noqa: E731
+    parts = interleaved({"unmasked": plain, "set-up": setup, "order check (fingerprints)": check,
+                         "order check (the input itself)": same}, repeats=repeats)
+    out["parts"] = {k: parts[k]["ratio"] for k in parts if k != "unmasked"}
+    with Load():
+        loaded = interleaved({"unmasked": plain, "order check (fingerprints)": check}, repeats=repeats)
+    out["parts"]["order check (fingerprints), at load"] = loaded["order check (fingerprints)"]["ratio"]
+    return out
+
+
+def _paired(a, b):
+    import statistics
+
+    return statistics.median(x / y for x, y in zip(a["times"], b["times"]))
+
+
+def family_rows(repeats: int, frames: int = 8, size: int = 224, f: float = 0.15) -> list[dict]:
+    from maskattn.families import FAMILIES, availability, build
+
+    rows, avail = [], availability()
+    for name in FAMILIES:
+        if avail[name] is not None:
+            rows.append({"family": name, "skipped": "code not importable here"})
+            continue
+        fam = build(name, seed=0)
+        images = fam.example(frames=frames, height=size, width=size)
+        P = 14
+        g = torch.Generator().manual_seed(2)
+        tok = torch.rand(1, frames, size // P, size // P, generator=g) < f
+        masks = tok.repeat_interleave(P, 2).repeat_interleave(P, 3)
+        plain, per_forward, _ = _calls(fam.model, images, masks, fam.run)
+        fns = {"unmasked": plain, "auto": per_forward(), "bias": per_forward(backend="bias"),
+               "compact": per_forward(backend="compact"), "heads=True": per_forward(heads=True)}
+        try:
+            res = interleaved(fns, repeats=repeats, warmup=1)
+        except Exception as err:  # a family the benchmark cannot run is a row saying why, not a crash
+            rows.append({"family": name, "skipped": f"{type(err).__name__}: {str(err).splitlines()[0][:120]}"})
+            continue
+        rows.append({"family": name, "unmasked_s": res["unmasked"]["median_s"], "masked": float(tok.float().mean()),
+                     **{k: res[k]["ratio"] for k in fns if k != "unmasked"}})
+    return rows
+
+
+def table(res: dict) -> str:
+    m = res["machine"]
+    lines = [f"Machine: {m['machine']}, {m['cpus']} CPU threads, Python {m['python']}, torch {m['torch']}; run {m['date']}; "
+             f"{res['repeats']} rounds. Ratios: masked ÷ unmasked forward, medians of per-round ratios.", "",
+             "| stand-in, auto | unmasked s | block per forward | block held over 5 forwards | 1-min load |", "|---|---|---|---|---|"]
+    for label in ("idle", "at load"):
+        r = res["standin"][label]
+        lines.append(f"| {label} | {r['unmasked_s']:.3f} | {r['per_forward']:.3f}× | {r['held']:.3f}× | {r['load']:.1f} |")
+    lines += ["", "| part of a masked forward (stand-in) | ÷ unmasked forward |", "|---|---|"]
+    lines += [f"| {k} | {100 * v:.2f} % |" for k, v in res["standin"]["parts"].items()]
+    lines += ["", f"| family (small build, S = 8, 224², f ≈ 0.15) | unmasked s | auto | bias | compact | heads=True |",
+              "|---|---|---|---|---|---|"]
+    for r in res["families"]:
+        if "skipped" in r:
+            lines.append(f"| {r['family']} | not measured: {r['skipped']} | | | | |")
+        else:
+            lines.append(f"| {r['family']} | {r['unmasked_s']:.3f} | {r['auto']:.3f}× | {r['bias']:.3f}× | "
+                         f"{r['compact']:.3f}× | {r['heads=True']:.3f}× |")
+    return "\n".join(lines)
+
+
+def main(quick: bool = False) -> dict:
+    repeats = 3 if quick else 9
+    return {"machine": machine(), "repeats": repeats, "standin": standin_rows(repeats),
+            "families": family_rows(max(3, repeats - 4))}
+
+
+if __name__ == "__main__":
+    res = main("--quick" in sys.argv)
+    print(table(res))
+    if "--write" in sys.argv:
+        readme = Path(__file__).with_name("README.md")
+        readme.write_text(put_block(readme.read_text(), START, END, table(res),
+                                    heading="### What a user's masked forward costs (`bench_masking.py`)\n\n"))
+        results = Path(__file__).with_name("results.json")
+        data = json.loads(results.read_text()) if results.exists() else {}
+        data["masking"] = res
+        results.write_text(json.dumps(data, indent=1) + "\n")
