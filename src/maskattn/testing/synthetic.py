@@ -23,7 +23,7 @@ import numpy as np
 from maskattn.errors import MaskAttnError
 from maskattn.geometry import look_at, rotation_about
 
-__all__ = ["SyntheticSequence", "synthetic_sequence", "MOTIONS"]
+__all__ = ["SyntheticSequence", "synthetic_sequence", "MOTIONS", "Scene", "KITCHEN"]
 
 MOTIONS = ("walk", "rotate", "mixed")
 ROOM = (np.array([-2.5, -1.2, -3.0]), np.array([2.5, 1.4, 3.0]))  # y is down: floor at y = 1.4
@@ -155,8 +155,8 @@ def _hit_ellipsoid(o, d, centre, radii):
     return np.where((disc >= 0) & (t > 1e-6), t, np.inf)
 
 
-def _hit_room(o, d):
-    lo, hi = ROOM
+def _hit_room(o, d, room=ROOM):
+    lo, hi = room
     with np.errstate(divide="ignore"):
         t_exit = np.where(d > 0, (hi - o) / d, (lo - o) / d)
     t_exit = np.where(d == 0, np.inf, t_exit)
@@ -170,33 +170,71 @@ _COLOURS = np.array([[0.78, 0.72, 0.62], [0.55, 0.6, 0.68], [0.62, 0.5, 0.42],  
                      [0.9, 0.15, 0.15], [0.15, 0.35, 0.9]])                       # cup, box
 
 
-def _texture(p: np.ndarray, material: np.ndarray) -> np.ndarray:
+@dataclass(frozen=True)
+class Scene:
+    """The static world a clip is rendered in: a room box, static boxes and ellipsoids, their looks, the light.
+
+    Materials are numbered room faces (x, y, z walls) 0–2, then ``boxes``, then ``ellipsoids``; the dynamic
+    tracks 1–4 follow them. ``colours`` has a row per material (static ones first, then the four tracks');
+    ``frequencies`` the texture frequency per material (None: the kitchen's ``2 + 0.9·(material mod 5)``);
+    ``phases`` shift the texture's waves per material; ``light``: None (unlit, the kitchen) or
+    (position (3,), intensity, ambient) of a point light whose brightness falls with distance.
+    ``KITCHEN`` is the default scene; ``maskattn.testing.worlds.random_scene`` draws others from a seed.
+    """
+
+    room: tuple = ROOM
+    boxes: tuple = tuple(STATIC_BOXES)
+    ellipsoids: tuple = tuple(STATIC_ELLIPSOIDS)
+    colours: np.ndarray = None
+    frequencies: np.ndarray | None = None
+    phases: np.ndarray | None = None
+    light: tuple | None = None
+
+    @property
+    def n_static(self) -> int:
+        return 3 + len(self.boxes) + len(self.ellipsoids)
+
+
+KITCHEN = Scene(colours=_COLOURS)
+
+
+def _texture(p: np.ndarray, material: np.ndarray, scene: Scene = KITCHEN) -> np.ndarray:
     """Procedural 3-D texture: checkers, stripes and blobs that differ per material."""
-    f = 2.0 + (material % 5)[..., None] * 0.9
+    if scene.frequencies is None:
+        f = 2.0 + (material % 5)[..., None] * 0.9
+    else:
+        f = scene.frequencies[material][..., None]
     q = p * f
+    phase = 0.0 if scene.phases is None else scene.phases[material]
     checker = (np.floor(q[..., 0]) + np.floor(q[..., 1]) + np.floor(q[..., 2])) % 2
-    waves = np.sin(3.1 * q[..., 0] + 1.7 * q[..., 2]) * np.sin(2.3 * q[..., 1] - 1.3 * q[..., 0])
-    fine = np.sin(17 * p[..., 0] + 11 * p[..., 1] + 13 * p[..., 2])
+    waves = np.sin(3.1 * q[..., 0] + 1.7 * q[..., 2] + phase) * np.sin(2.3 * q[..., 1] - 1.3 * q[..., 0])
+    fine = np.sin(17 * p[..., 0] + 11 * p[..., 1] + 13 * p[..., 2] + phase)
     shade = 0.55 + 0.25 * checker + 0.13 * waves + 0.07 * fine
-    return np.clip(_COLOURS[material] * shade[..., None], 0, 1)
+    if scene.light is not None:
+        position, intensity, ambient = scene.light
+        dist2 = ((p - position) ** 2).sum(-1)
+        shade = shade * (ambient + intensity / (1.0 + dist2))
+    return np.clip(scene.colours[material] * shade[..., None], 0, 1)
 
 
-def _render(cam2world, K, H, W, hands_t, objects_t):
+def _render(cam2world, K, H, W, hands_t, objects_t, scene: Scene = KITCHEN):
     u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
     d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
     d = d_cam @ cam2world[:3, :3].T  # unnormalised: the hit parameter t *is* the z-depth
     o = np.broadcast_to(cam2world[:3, 3], d.shape)
-    t_room, face = _hit_room(o, d)
+    t_room, face = _hit_room(o, d, scene.room)
     depth, material, track = t_room.copy(), face.copy(), np.zeros((H, W), int)
-    candidates = [(_hit_box(o, d, lo, hi), 3 + k, 0) for k, (lo, hi) in enumerate(STATIC_BOXES)]
-    candidates += [(_hit_ellipsoid(o, d, c, r), 6, 0) for c, r in STATIC_ELLIPSOIDS]
-    candidates += [(_hit_ellipsoid(o, d, hands_t[i], HAND_RADII), 6 + i, i) for i in (1, 2)]
-    candidates += [(_hit_box(o, d, objects_t[i] - OBJECT_HALF[i], objects_t[i] + OBJECT_HALF[i]), 6 + i, i) for i in (3, 4)]
+    n_boxes, dyn = len(scene.boxes), scene.n_static - 1  # track i has material n_static - 1 + i
+    candidates = [(_hit_box(o, d, lo, hi), 3 + k, 0) for k, (lo, hi) in enumerate(scene.boxes)]
+    candidates += [(_hit_ellipsoid(o, d, c, r), 3 + n_boxes + k, 0) for k, (c, r) in enumerate(scene.ellipsoids)]
+    candidates += [(_hit_ellipsoid(o, d, hands_t[i], HAND_RADII), dyn + i, i) for i in hands_t]
+    candidates += [(_hit_box(o, d, objects_t[i] - OBJECT_HALF[i], objects_t[i] + OBJECT_HALF[i]), dyn + i, i)
+                   for i in objects_t]
     for t_hit, mat, tid in candidates:
         closer = t_hit < depth
         depth[closer], material[closer], track[closer] = t_hit[closer], mat, tid
     points = o + d * depth[..., None]
-    rgb = _texture(points, material)
+    rgb = _texture(points, material, scene)
     return (rgb * 255 + 0.5).astype(np.uint8), depth.astype(np.float32), track
 
 

@@ -1,0 +1,9 @@
+"""Networks maskattn ships with weights: ``LearnedReconstructor``, a small VGGT-shaped model trained on the synthetic world.
+
+Training (``python -m maskattn.models.train``) and evaluation (``python -m maskattn.models.evaluate``)
+are commands; this package's import pulls torch only.
+"""
+
+from maskattn.models.learned import LearnedConfig, LearnedReconstructor
+
+__all__ = ["LearnedConfig", "LearnedReconstructor"]

@@ -1,0 +1,214 @@
+"""LearnedReconstructor — a small VGGT-shaped multi-view network, trained on the synthetic world (``maskattn.models.train``).
+
+The shape follows VGGT (``/work/shared/reference/MODEL-FACTS.md``) at a size that trains on two CPU
+cores: a DINO-style patch embedding (a convolution whose kernel is its stride), per frame
+``[camera, register×4, patches]`` (frame 0 has its own camera and register tokens, as VGGT's reference
+frame does), alternating frame attention (B·S rows of one frame's tokens) and global attention (B rows
+of all frames' tokens), every attention through ``F.scaled_dot_product_attention`` with no mask
+argument. Two heads read the tokens:
+
+- ``camera_head`` pools the frame's patch tokens beside its camera token and regresses the
+  cam2world pose relative to frame 0 (translation + 6-D rotation) and the focal length (in image widths);
+- ``depth_head`` takes the patch tokens of several blocks (as a DPT head does), mixes neighbouring
+  tokens with 3×3 convolutions and upsamples them by convolution to per-pixel depth and confidence.
+
+Both heads mix tokens across the frame, so a static pixel's depth and every pose see dynamic tokens
+unless ``mask_dynamic(..., heads=True)`` neutralises them (``maskattn.masking.heads``).
+
+Example::
+
+    >>> import torch
+    >>> model = LearnedReconstructor()
+    >>> out = model(torch.rand(1, 3, 3, 64, 80))
+    >>> tuple(out["depth"].shape), tuple(out["cam2world"].shape), tuple(out["focal"].shape)
+    ((1, 3, 64, 80), (1, 3, 4, 4), (1, 3))
+    >>> bool((out["cam2world"][0, 0] == torch.eye(4)).all())      # poses are relative to frame 0
+    True
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from einops import rearrange
+from torch import nn
+
+from maskattn.errors import MaskAttnError
+
+__all__ = ["LearnedConfig", "LearnedReconstructor", "rotation_from_6d"]
+
+
+@dataclass(frozen=True)
+class LearnedConfig:
+    """The architecture; stored in the weights file's metadata so a checkpoint rebuilds its own network."""
+
+    dim: int = 128
+    depth: int = 4            # frame + global block pairs
+    num_heads: int = 4
+    patch_size: int = 8       # a power of two: the depth head upsamples by 2 per stage
+    n_register: int = 4
+    head_dim: int = 64        # channels of the depth head
+    head_layers: tuple = (1, 3)  # blocks (0-based pair index) whose tokens the depth head reads
+    max_grid: int = 32        # largest token grid side the position embedding covers
+
+    def as_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "LearnedConfig":
+        known = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in cls.__dataclass_fields__}
+        return cls(**known)
+
+
+class Attention(nn.Module):
+    """Self-attention with q/k normalisation (as VGGT's), through SDPA, no mask argument."""
+
+    def __init__(self, dim: int, num_heads: int):
+        super().__init__()
+        self.num_heads = num_heads
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.q_norm = nn.LayerNorm(dim // num_heads)
+        self.k_norm = nn.LayerNorm(dim // num_heads)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        q, k, v = rearrange(self.qkv(x), "b n (three h d) -> three b h n d", three=3, h=self.num_heads)
+        out = F.scaled_dot_product_attention(self.q_norm(q), self.k_norm(k), v)
+        return self.proj(rearrange(out, "b h n d -> b n (h d)"))
+
+
+class Block(nn.Module):
+    def __init__(self, dim: int, num_heads: int):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim)
+        self.attn = Attention(dim, num_heads)
+        self.norm2 = nn.LayerNorm(dim)
+        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x + self.attn(self.norm1(x))
+        return x + self.mlp(self.norm2(x))
+
+
+def rotation_from_6d(r: torch.Tensor) -> torch.Tensor:
+    """(…, 6) → (…, 3, 3) rotation by Gram–Schmidt of two columns (Zhou et al. 2019).
+
+    >>> R = rotation_from_6d(torch.tensor([[1.0, 0, 0, 0, 1, 0]]))
+    >>> bool(torch.allclose(R, torch.eye(3)))
+    True
+    """
+    a, b = r[..., :3], r[..., 3:]
+    x = F.normalize(a, dim=-1)
+    y = F.normalize(b - (x * b).sum(-1, keepdim=True) * x, dim=-1)
+    return torch.stack([x, y, torch.cross(x, y, dim=-1)], dim=-1)
+
+
+class CameraHead(nn.Module):
+    """(B·S, T, C) tokens → (B·S, 10): translation (3), 6-D rotation (6), log focal in image widths (1).
+
+    Reads the camera token and the mean of the patch tokens (a pooled head, as π³'s and MapAnything's are)."""
+
+    def __init__(self, dim: int, patch_start: int):
+        super().__init__()
+        self.patch_start = patch_start
+        self.norm = nn.LayerNorm(dim)
+        self.mlp = nn.Sequential(nn.Linear(2 * dim, dim), nn.GELU(), nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, 10))
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        x = self.norm(tokens)
+        pooled = torch.cat([x[:, 0], x[:, self.patch_start:].mean(dim=1)], dim=-1)
+        return self.mlp(pooled)
+
+
+class DepthHead(nn.Module):
+    """[(B·S, T, C) tokens of several blocks] → (B·S, 2, H, W): raw depth and raw confidence, by conv upsampling."""
+
+    def __init__(self, dim: int, channels: int, n_inputs: int, patch_start: int, patch_size: int):
+        super().__init__()
+        self.patch_start = patch_start
+        self.norms = nn.ModuleList(nn.LayerNorm(dim) for _ in range(n_inputs))
+        self.projs = nn.ModuleList(nn.Linear(dim, channels) for _ in range(n_inputs))
+        self.mix = nn.Sequential(nn.Conv2d(channels, channels, 3, padding=1), nn.GELU())
+        stages, c = [], channels
+        for _ in range(int(math.log2(patch_size))):
+            stages.append(nn.Sequential(nn.Upsample(scale_factor=2, mode="bilinear", align_corners=False),
+                                        nn.Conv2d(c, c // 2, 3, padding=1), nn.GELU()))
+            c //= 2
+        self.up = nn.Sequential(*stages)
+        self.out = nn.Conv2d(c, 2, 3, padding=1)
+
+    def forward(self, tokens: list, h: int, w: int) -> torch.Tensor:
+        feats = sum(proj(norm(t[:, self.patch_start:])) for t, norm, proj in zip(tokens, self.norms, self.projs))
+        x = rearrange(feats, "bs (h w) c -> bs c h w", h=h, w=w)
+        return self.out(self.up(self.mix(x)))
+
+
+class LearnedReconstructor(nn.Module):
+    """A small VGGT-shaped reconstructor: images (B, S, 3, H, W) in [0, 1] → depth, confidence, poses, focal.
+
+    Outputs: ``depth`` and ``depth_conf`` (B, S, H, W; depth in the units of its translations, conf ≥ 1),
+    ``cam2world`` (B, S, 4, 4, OpenCV, frame 0 = identity), ``focal`` (B, S) in pixels of the input width,
+    ``patch_tokens`` (B, S, h, w, C) and ``special_tokens`` (B, S, 1 + n_register, C).
+    H and W must be multiples of ``patch_size``.
+    """
+
+    def __init__(self, config: LearnedConfig | None = None, seed: int = 0):
+        super().__init__()
+        cfg = self.config = config or LearnedConfig()
+        P = cfg.patch_size
+        if P < 2 or P & (P - 1):
+            raise MaskAttnError("patch_size a power of two ≥ 2", got=repr(P))
+        if cfg.dim % cfg.num_heads or any(not 0 <= i < cfg.depth for i in cfg.head_layers):
+            raise MaskAttnError("dim divisible by num_heads and head_layers within depth", got=repr(cfg))
+        self.patch_size, self.patch_start = P, 1 + cfg.n_register
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.patch_embed = nn.Conv2d(3, cfg.dim, kernel_size=P, stride=P)
+            self.row_embed = nn.Parameter(torch.randn(cfg.max_grid, cfg.dim) * 0.02)
+            self.col_embed = nn.Parameter(torch.randn(cfg.max_grid, cfg.dim) * 0.02)
+            # [camera, register×n] for frame 0 and for every other frame.
+            self.special_tokens = nn.Parameter(torch.randn(2, self.patch_start, cfg.dim) * 0.02)
+            self.frame_blocks = nn.ModuleList(Block(cfg.dim, cfg.num_heads) for _ in range(cfg.depth))
+            self.global_blocks = nn.ModuleList(Block(cfg.dim, cfg.num_heads) for _ in range(cfg.depth))
+            self.camera_head = CameraHead(cfg.dim, self.patch_start)
+            self.depth_head = DepthHead(cfg.dim, cfg.head_dim, len(cfg.head_layers), self.patch_start, P)
+        self.eval()
+
+    def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
+        if images.ndim != 5 or images.shape[2] != 3:
+            raise MaskAttnError("images (B, S, 3, H, W)", got=f"shape {tuple(images.shape)}")
+        B, S, _, H, W = images.shape
+        P, C, k = self.patch_size, self.config.dim, self.patch_start
+        h, w = H // P, W // P
+        if H % P or W % P or max(h, w) > self.config.max_grid:
+            raise MaskAttnError(f"H and W multiples of {P}, at most {P * self.config.max_grid}",
+                                got=f"{H}×{W}", fix=f"resize the frames, e.g. to {8 * P}×{10 * P}")
+        x = self.patch_embed(rearrange(images, "b s c hh ww -> (b s) c hh ww") * 4 - 2)
+        pos = (self.row_embed[:h, None] + self.col_embed[None, :w]).reshape(h * w, C)
+        x = rearrange(x, "bs c h w -> bs (h w) c") + pos
+        special = torch.cat([self.special_tokens[:1], self.special_tokens[1:].expand(S - 1, -1, -1)])
+        special = special.unsqueeze(0).expand(B, -1, -1, -1).reshape(B * S, k, C)
+        x = torch.cat([special, x], dim=1)  # (B·S, T, C)
+        T, taps = x.shape[1], []
+        for i, (frame_block, global_block) in enumerate(zip(self.frame_blocks, self.global_blocks)):
+            x = frame_block(x)
+            x = global_block(x.reshape(B, S * T, C)).reshape(B * S, T, C)
+            if i in self.config.head_layers:
+                taps.append(x)
+        cam = self.camera_head(x).reshape(B, S, 10)
+        dense = self.depth_head(taps, h, w)
+        dense = rearrange(dense, "(b s) two hh ww -> two b s hh ww", b=B)
+        pose = torch.eye(4, dtype=cam.dtype).repeat(B, S, 1, 1)
+        rot = rotation_from_6d(cam[..., 3:9] + torch.tensor([1.0, 0, 0, 0, 1, 0], dtype=cam.dtype))
+        pose[:, 1:, :3, :3], pose[:, 1:, :3, 3] = rot[:, 1:], cam[:, 1:, :3]
+        return {
+            "depth": torch.exp(dense[0].clamp(-8, 8)),
+            "depth_conf": 1 + torch.exp(dense[1].clamp(-8, 8)),
+            "cam2world": pose,
+            "focal": torch.exp(cam[..., 9]) * W,
+            "patch_tokens": rearrange(x[:, k:], "(b s) (h w) c -> b s h w c", b=B, h=h),
+            "special_tokens": x[:, :k].reshape(B, S, k, C),
+        }

@@ -1,0 +1,126 @@
+"""Varied static worlds for training: rooms, furniture, textures, light and camera paths drawn from a seed.
+
+``synthetic_sequence`` renders one kitchen; a network trained on it would learn that room. Here every
+seed draws its own ``Scene`` (room size, 2–5 furniture boxes and 0–3 ellipsoids of random size and
+position, per-material colours, texture frequencies and phases, a point light) and its own camera
+path through the free space of that room: ``"walk"`` (the head moves and turns), ``"rotate"`` (it turns
+about its own centre) or ``"stand"`` (it holds still), with a focal length of 0.6–1.0 image widths.
+Scenes are static: no hands and no moved objects (every pixel is static).
+
+Seeds are ``numpy.random.SeedSequence`` entropy: ``static_clip((0, 7, 3))`` and ``static_clip(5)`` are
+different, reproducible clips, so a training split and a held-out split can never share a clip.
+
+Example::
+
+    >>> clip = static_clip(seed=(1, 0), num_frames=4, size=(32, 40), motion="walk")
+    >>> clip.rgb.shape, bool(clip.static.all()), clip.hands, clip.motion
+    ((4, 32, 40, 3), True, set(), 'walk')
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from maskattn.errors import MaskAttnError
+from maskattn.geometry import look_at
+from maskattn.testing.synthetic import Scene, SyntheticSequence, _render
+
+__all__ = ["PATHS", "random_scene", "camera_path", "static_clip"]
+
+PATHS = ("walk", "rotate", "stand")
+PATH_ODDS = (0.6, 0.25, 0.15)  # how often static_clip(motion=None) draws each path
+EYE_MARGIN = 0.35  # metres the camera keeps from walls and furniture
+
+
+def random_scene(rng: np.random.Generator) -> Scene:
+    """A room with furniture and a light, drawn from ``rng`` (y points down; the floor is the room's largest y)."""
+    hx, hz = rng.uniform(1.8, 3.5), rng.uniform(2.0, 4.0)
+    ceiling, floor = -rng.uniform(1.0, 1.6), rng.uniform(1.2, 1.6)
+    room = (np.array([-hx, ceiling, -hz]), np.array([hx, floor, hz]))
+    boxes = []
+    for _ in range(rng.integers(2, 6)):
+        half = np.array([rng.uniform(0.15, 0.8), 0.0, rng.uniform(0.15, 0.8)])
+        height = rng.uniform(0.3, 1.6)
+        if rng.random() < 0.6:  # against a wall
+            axis, side = (0, 2)[rng.integers(2)], rng.choice([-1.0, 1.0])
+            centre = np.array([rng.uniform(-hx + half[0], hx - half[0]), 0.0, rng.uniform(-hz + half[2], hz - half[2])])
+            centre[axis] = side * ((hx, 0, hz)[axis] - half[axis])
+        else:
+            centre = np.array([rng.uniform(-hx + half[0], hx - half[0]), 0.0, rng.uniform(-hz + half[2], hz - half[2])])
+        lo = np.array([centre[0] - half[0], floor - height, centre[2] - half[2]])
+        hi = np.array([centre[0] + half[0], floor, centre[2] + half[2]])
+        boxes.append((lo, hi))
+    ellipsoids = []
+    for _ in range(rng.integers(0, 4)):
+        radii = rng.uniform(0.08, 0.35, size=3)
+        if boxes and rng.random() < 0.6:  # resting on a piece of furniture
+            lo, hi = boxes[rng.integers(len(boxes))]
+            base = np.array([rng.uniform(lo[0], hi[0]), lo[1], rng.uniform(lo[2], hi[2])])
+        else:
+            base = np.array([rng.uniform(-hx + radii[0], hx - radii[0]), floor, rng.uniform(-hz + radii[2], hz - radii[2])])
+        ellipsoids.append((base - np.array([0.0, radii[1], 0.0]), radii))
+    n_materials = 3 + len(boxes) + len(ellipsoids) + 4  # + the four dynamic tracks' materials (unused here)
+    light = (np.array([rng.uniform(-hx, hx), ceiling + 0.3, rng.uniform(-hz, hz)]), rng.uniform(0.5, 2.5),
+             rng.uniform(0.35, 0.8))
+    return Scene(room=room, boxes=tuple(boxes), ellipsoids=tuple(ellipsoids),
+                 colours=rng.uniform(0.15, 0.95, size=(n_materials, 3)),
+                 frequencies=rng.uniform(1.2, 6.0, size=n_materials), phases=rng.uniform(0, 2 * np.pi, size=n_materials),
+                 light=light)
+
+
+def _free(p: np.ndarray, scene: Scene) -> bool:
+    lo, hi = scene.room
+    if np.any(p < lo + EYE_MARGIN) or np.any(p > hi - EYE_MARGIN):
+        return False
+    if any(np.all(p > blo - EYE_MARGIN) and np.all(p < bhi + EYE_MARGIN) for blo, bhi in scene.boxes):
+        return False
+    return not any(np.linalg.norm((p - c) / (r + EYE_MARGIN)) < 1 for c, r in scene.ellipsoids)
+
+
+def _pose(eye, yaw, pitch):
+    forward = np.array([np.sin(yaw) * np.cos(pitch), np.sin(pitch), np.cos(yaw) * np.cos(pitch)])
+    return look_at(eye, eye + forward)
+
+
+def camera_path(T: int, motion: str, scene: Scene, rng: np.random.Generator, tries: int = 200) -> np.ndarray:
+    """cam2world (T, 4, 4) of a ``"walk"``, ``"rotate"`` or ``"stand"`` path that stays in the scene's free space."""
+    if motion not in PATHS:
+        raise MaskAttnError(f"motion in {PATHS}", got=repr(motion))
+    lo, hi = scene.room
+    for _ in range(tries):
+        eye = np.array([rng.uniform(lo[0], hi[0]), rng.uniform(-0.3, 0.5), rng.uniform(lo[2], hi[2])])
+        yaw, pitch = rng.uniform(-np.pi, np.pi), rng.uniform(-0.1, 0.45)
+        if motion == "walk":
+            heading = yaw + rng.uniform(-0.6, 0.6)
+            speed, turn = rng.uniform(0.05, 0.14), rng.uniform(-0.06, 0.06)
+            step = speed * np.array([np.sin(heading), rng.uniform(-0.08, 0.08), np.cos(heading)])
+            eyes = eye + np.arange(T)[:, None] * step
+            yaws, pitches = yaw + turn * np.arange(T), pitch + rng.uniform(-0.02, 0.02) * np.arange(T)
+        elif motion == "rotate":
+            rate = rng.choice([-1.0, 1.0]) * rng.uniform(0.03, 0.1)
+            eyes, yaws, pitches = np.repeat(eye[None], T, 0), yaw + rate * np.arange(T), np.full(T, pitch)
+        else:
+            eyes, yaws, pitches = np.repeat(eye[None], T, 0), np.full(T, yaw), np.full(T, pitch)
+        if all(_free(e, scene) for e in eyes):
+            return np.stack([_pose(e, y, p) for e, y, p in zip(eyes, yaws, pitches)])
+    raise MaskAttnError(f"a {motion} path of {T} frames in the room's free space", got=f"none in {tries} tries",
+                        fix="use fewer frames or another seed")
+
+
+def static_clip(seed, num_frames: int = 6, size: tuple[int, int] = (64, 80), motion: str | None = None) -> SyntheticSequence:
+    """Render a static clip of a random room (``random_scene``) along a random path; ``motion=None`` draws the path kind."""
+    if num_frames < 2 or min(size) < 8:
+        raise MaskAttnError("at least 2 frames of at least 8×8 pixels", got=f"{num_frames} frames of {size}")
+    entropy = list(seed) if isinstance(seed, (tuple, list)) else [seed]
+    rng = np.random.default_rng(np.random.SeedSequence(entropy))
+    scene = random_scene(rng)
+    if motion is None:
+        motion = PATHS[rng.choice(len(PATHS), p=PATH_ODDS)]
+    H, W = size
+    f = rng.uniform(0.6, 1.0) * W
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+    cam2world = camera_path(num_frames, motion, scene, rng)
+    rgb, depth = zip(*[_render(c, K, H, W, {}, {}, scene)[:2] for c in cam2world])
+    depth = np.stack(depth)
+    return SyntheticSequence(np.stack(rgb), depth, cam2world, K, {t: {} for t in range(num_frames)}, set(), {}, {},
+                             np.isfinite(depth), motion=motion)
