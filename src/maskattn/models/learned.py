@@ -19,9 +19,9 @@ Example::
 
     >>> import torch
     >>> model = LearnedReconstructor()
-    >>> out = model(torch.rand(1, 3, 3, 64, 80))
+    >>> out = model(torch.rand(1, 3, 3, 48, 64))
     >>> tuple(out["depth"].shape), tuple(out["cam2world"].shape), tuple(out["focal"].shape)
-    ((1, 3, 64, 80), (1, 3, 4, 4), (1, 3))
+    ((1, 3, 48, 64), (1, 3, 4, 4), (1, 3))
     >>> bool((out["cam2world"][0, 0] == torch.eye(4)).all())      # poses are relative to frame 0
     True
 """
@@ -45,13 +45,13 @@ __all__ = ["LearnedConfig", "LearnedReconstructor", "rotation_from_6d"]
 class LearnedConfig:
     """The architecture; stored in the weights file's metadata so a checkpoint rebuilds its own network."""
 
-    dim: int = 128
-    depth: int = 4            # frame + global block pairs
+    dim: int = 96
+    depth: int = 3            # frame + global block pairs
     num_heads: int = 4
     patch_size: int = 8       # a power of two: the depth head upsamples by 2 per stage
     n_register: int = 4
-    head_dim: int = 64        # channels of the depth head
-    head_layers: tuple = (1, 3)  # blocks (0-based pair index) whose tokens the depth head reads
+    head_dim: int = 48        # channels of the depth head
+    head_layers: tuple = (0, 2)  # blocks (0-based pair index) whose tokens the depth head reads
     max_grid: int = 32        # largest token grid side the position embedding covers
 
     def as_dict(self) -> dict:
