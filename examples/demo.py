@@ -4,9 +4,10 @@
 2. build the dynamic prior D_t (cumulative and dynamic-only) and the evaluation masks (instantaneous, footprint);
 3. prove the masking on a real network: maskattn's random-weight stand-in model (examples/quickstart.py);
 4. reconstruct in overlapping chunks with the chunk simulator, for each variant (none, blackout, dynamic,
-   cumulative), stitch (centres and dense), fuse a PLY, evaluate (Tables 2 and 3, ATE), compare.
+   cumulative), stitch (dense; with ``--full`` also by centres), fuse a PLY, evaluate (Tables 2 and 3, ATE,
+   the fused map against the true static scene), compare.
 
-    python examples/demo.py [--out runs/demo] [--tiny]
+    python examples/demo.py [--out runs/demo] [--tiny] [--full]
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import argparse
 import runpy
 import time
+import warnings
 from pathlib import Path
 
 
@@ -36,6 +38,7 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="runs/demo")
     ap.add_argument("--tiny", action="store_true", help="a few seconds' version (used by the tests)")
+    ap.add_argument("--full", action="store_true", help="also stitch every variant by camera centres (8 runs, not 4)")
     args = ap.parse_args(argv)
     from maskattn.metrics import format_tables
     from maskattn.metrics.run import evaluate_run
@@ -46,6 +49,7 @@ def main(argv=None) -> dict:
     from maskattn.recon.export import write_json
     from maskattn.recon.pipeline import run_pipeline
     from maskattn.recon.reconstructors import VARIANTS
+    from maskattn.recon.stitch import StitchWarning
     from maskattn.testing import SimulatedReconstructor
     from maskattn.testing import synthetic_sequence
     from maskattn.testing.synthetic_io import write_synthetic
@@ -72,15 +76,21 @@ def main(argv=None) -> dict:
     print(f"\n[4/4] chunked reconstruction (K={chunk}, O={overlap}) with the chunk simulator, per variant")
     results = {}
     recon = SimulatedReconstructor(seq, noise=0.5, seed=1)
-    runs = [(v, p, m) for v, (_, p) in VARIANTS.items() for m in ("centers", "dense")]
+    methods = ("centers", "dense") if args.full else ("dense",)
+    runs = [(v, p, m) for v, (_, p) in VARIANTS.items() for m in methods]
     for k, (variant, prior_mode, method) in enumerate(runs, 1):
         name = f"{variant}-{method}"
         masks = None if prior_mode is None else priors[prior_mode]
         t_run = time.perf_counter()
         print(f"      [{k}/{len(runs)}] {name}: reconstruct, stitch, fuse …", end="", flush=True)
-        run = run_pipeline(recon, seq.rgb, chunk=chunk, overlap=overlap, variant=variant, masks=masks,
-                           stitch_method=method, out_dir=out / "runs" / name, gt=seq.cam2world, fps=seq.fps,
-                           progress=False, resume=False)
+        with warnings.catch_warnings(record=True) as doubts:  # each doubtful transition: listed in the table below
+            warnings.simplefilter("always", StitchWarning)
+            run = run_pipeline(recon, seq.rgb, chunk=chunk, overlap=overlap, variant=variant, masks=masks,
+                               stitch_method=method, out_dir=out / "runs" / name, gt=seq.cam2world, fps=seq.fps,
+                               progress=False, resume=False)
+        for w in doubts:
+            if not issubclass(w.category, StitchWarning):
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
         print(f" {time.perf_counter() - t_run:.1f} s", flush=True)
         # metrics.json and reprojection.png in the run folder; the fused map is scored against the static truth
         m = evaluate_run(out / "runs" / name, instantaneous=ev["instantaneous"], footprint=ev["footprint"],
@@ -106,7 +116,7 @@ What ran what:
     the paper) is the same for every variant here. What the variants change in step 4 is where the pipeline
     itself uses the prior: dense stitching uses static pixels only and fusion drops points under D_t
     (see 'fused points', and the fused-map ghost rate against the static ground truth, which each run's
-    reprojection.png shows). Centre alignment is flagged where it is doubtful (pure rotation, standstill,
+    reprojection.png shows). With --full, centre alignment runs too: it is flagged where it is doubtful (pure rotation, standstill,
     near-collinear overlaps) and falls back to dense points (see 'flagged transitions' and ATE; a transition
     is degenerate only where no sound evidence was left to fall back to).
   * To run it on your video: maskattn reconstruct --frames VIDEO --checkpoint DA3_WEIGHTS (default --model da3)
