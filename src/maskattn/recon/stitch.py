@@ -169,8 +169,11 @@ def _dense_sim3(X, Y, w, centres_Y, frame_of, frames, robust, iters, delta):
     """Weighted Umeyama + robust IRLS; threshold = delta × median viewing distance of Y.
 
     Returns (sim, median residual, robust RMS residual of the inliers, viewing distance)."""
-    cam = dict(zip(frames, centres_Y))
-    view = float(np.median(np.linalg.norm(Y - np.stack([cam[f] for f in frame_of]), axis=1)))
+    frames = np.asarray(frames)
+    at = np.searchsorted(frames, frame_of)  # frames are sorted (np.intersect1d); each point's frame is among them
+    if not (at < len(frames)).all() or not np.array_equal(frames[np.minimum(at, len(frames) - 1)], frame_of):
+        raise MaskAttnError("correspondences on the overlap frames", got="a point of another frame")
+    view = float(np.median(np.linalg.norm(Y - np.asarray(centres_Y)[at], axis=1)))
     thresh = delta * view
     sim = umeyama(X, Y, weights=w)
     inlier = np.ones(len(X), bool)
