@@ -134,11 +134,42 @@ class WeightSpy(torch.overrides.TorchFunctionMode):
         from maskattn.masking import state
 
         assert not state.sessions(), "enter the WeightSpy outside the mask_dynamic block"
+        self._watch_flex()
         return super().__enter__()
+
+    def __exit__(self, *exc):
+        from torch.nn.attention import flex_attention as fa
+
+        fa.flex_attention = self._flex
+        return super().__exit__(*exc)
+
+    def _watch_flex(self):
+        """flex_attention is no torch function a mode sees: wrap it while the spy is entered, and recompute
+        the weights from what it is handed (q, k and the block mask's own mask_mod, evaluated densely)."""
+        from torch.nn.attention import flex_attention as fa
+
+        self._flex = original = fa.flex_attention
+
+        def spied(q, k, v, *args, block_mask=None, scale=None, **kwargs):
+            self._inside_flex = True  # its eager implementation's ops, and the spy's own, are no attention calls
+            try:
+                out = original(q, k, v, *args, block_mask=block_mask, scale=scale, **kwargs)
+                logits = (q.float() @ k.float().transpose(-2, -1)) * (scale or 1 / q.shape[-1] ** 0.5)
+                if block_mask is not None:
+                    keep = fa.create_mask(block_mask.mask_mod, q.shape[0], 1, q.shape[-2], k.shape[-2], q.device)
+                    logits = logits.masked_fill(~keep, float("-inf"))
+                self._record(logits.softmax(-1))
+            finally:
+                self._inside_flex = False
+            return out
+
+        fa.flex_attention = spied
 
     def __torch_function__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
         out = func(*args, **kwargs)
+        if getattr(self, "_inside_flex", False):
+            return out
         if func in self.SDPA:
             q, k = args[0], args[1]
             mask = kwargs.get("attn_mask", args[3] if len(args) > 3 else None)

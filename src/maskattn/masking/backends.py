@@ -1,30 +1,49 @@
-"""How a key mask reaches SDPA: ``bias`` (a broadcast (rows, 1, 1, N) mask) or ``compact`` (drop masked keys).
+"""How a key mask reaches the attention kernel: ``bias``, ``compact`` or ``flex``; ``auto`` picks per call.
 
-Both give masked keys exactly zero weight. ``bias`` keeps the kernel's shapes and adds an O(N) mask;
-``compact`` gathers the kept keys and values first, so the attention costs in proportion to what is
-kept — it wins for long global sequences and loses to the gather's cost on short frame rows.
-``auto`` picks per call (``choose``).
+All give masked keys exactly zero weight. ``bias`` keeps the kernel's shapes and hands SDPA a
+broadcast (rows, 1, 1, N) mask; ``compact`` gathers the kept keys and values first, so the attention
+costs in proportion to what is kept — it wins for long global sequences and loses to the gather's
+cost on short frame rows; ``flex`` runs ``torch.nn.attention.flex_attention`` with a block mask built
+once per block and key-mask layout (``flex_block_mask``), so blocks of keys that are all masked are
+skipped. ``auto`` picks from the device's calibration table (``maskattn.masking.calibration``).
+
+The mask SDPA gets is boolean wherever the model's own mask is absent or boolean — at every door:
+the SDPA intercept passes the key mask's ``keep`` view (or its combination with the model's boolean
+mask), and the keyword doors (timm ``attn_mask``, Hugging Face ``attention_mask``) hand the module an
+additive 0 / −inf bias, which a manual softmax path adds to its logits and which is swapped for its
+boolean twin where the module passes it on to SDPA unchanged (``bool_twin``). SDPA converts a boolean
+mask to the query's dtype itself, so on CUDA the memory-efficient kernel keeps the call; an additive
+mask in another dtype (a float32 bias beside bfloat16 queries under autocast) would send it to the
+math kernel. Only a model's own float mask reaches SDPA as a float mask.
+
+``flex`` runs where flex_attention can take the call: 3- or 4-d (rows, [heads,] L, D) tensors with
+one batch row per key-mask row, no mask of the model's own, no dropout; ``scale`` and ``enable_gqa``
+are passed on. Anything else is refused (``MaskAttnError``; fix: ``backend="auto"``), never computed
+some other way. On CUDA it runs compiled (``torch.compile(flex_attention)``: the fused kernel, compiled
+once per shape); on the CPU it runs torch's unfused eager implementation — exact but slower than SDPA,
+and compiling it on the CPU costs tens of seconds per shape — so ``auto`` never picks it there.
 """
 
 from __future__ import annotations
 
 import torch
 
-BACKENDS = ("auto", "bias", "compact")
+from maskattn.errors import MaskAttnError
+from maskattn.masking import calibration
 
-# Calibrated by benchmarks/bench_sdpa.py on CPU (see benchmarks/README.md): dropping keys pays off for
-# long key sequences with a sizeable masked fraction; short frame rows are dominated by the gather.
-COMPACT_MIN_KEYS = 2048
-COMPACT_MIN_FRACTION = 0.10
+BACKENDS = ("auto", "bias", "compact", "flex")
+FLEX_BLOCK = 128  # flex_attention's default sparse block (queries × keys)
 
 
-def choose(backend: str, n_keys: int, masked_fraction: float, model_mask: bool) -> str:
-    """The backend to use for one call: ``compact`` only where it is both valid and faster."""
+def choose(backend: str, n_keys: int, masked_fraction: float, model_mask: bool, device_type: str = "cpu") -> str:
+    """The backend to use for one call: ``compact`` only where it is valid, ``auto`` from the device's table.
+
+    ``flex`` asked for is returned as it is (a call it cannot take is refused by the caller)."""
     if backend != "auto":
         return "bias" if (backend == "compact" and model_mask) else backend
     if model_mask:
         return "bias"
-    return "compact" if (n_keys >= COMPACT_MIN_KEYS and masked_fraction >= COMPACT_MIN_FRACTION) else "bias"
+    return calibration.pick(device_type, n_keys, masked_fraction)
 
 
 def combine(keep: torch.Tensor, attn_mask, is_causal: bool, q: torch.Tensor, k: torch.Tensor):
@@ -80,3 +99,96 @@ def compact_sdpa(func, q, k, v, keymask: torch.Tensor, **kw):
         return func(q, k, v, **kw)
     pad_keep = torch.arange(n_max, device=k.device).unsqueeze(0) < counts.unsqueeze(1)
     return func(q, k, v, attn_mask=pad_keep.view((rows,) + (1,) * (k.ndim - 3) + (1, n_max)), **kw)
+
+
+def bool_twin(sent: torch.Tensor, twin: torch.Tensor | None, mask) -> torch.Tensor | None:
+    """The boolean mask equal to ``mask`` where ``mask`` is ``sent`` (an additive 0 / −inf mask a door
+    handed a module) or a view of it (a slice, an expand) that reaches SDPA; None where it is not.
+
+    ``twin`` is ``sent``'s boolean equivalent (True = attend), of the same shape, both contiguous: the
+    same strides and offset over ``twin`` give the same view of it."""
+    if (twin is None or not isinstance(mask, torch.Tensor) or mask.dtype != sent.dtype
+            or mask.device != sent.device or twin.shape != sent.shape
+            or not (sent.is_contiguous() and twin.is_contiguous())
+            or mask.untyped_storage().data_ptr() != sent.untyped_storage().data_ptr()):
+        return None
+    return twin.as_strided(mask.shape, mask.stride(), mask.storage_offset() - sent.storage_offset())
+
+
+def flex_refusal(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, call: dict, model_mask: bool) -> str | None:
+    """Why flex_attention cannot take this SDPA call as maskattn runs it (None: it can)."""
+    if model_mask:
+        return "the model's own attn_mask / is_causal (flex here carries only the key mask)"
+    if call.get("dropout_p"):
+        return f"dropout_p={call['dropout_p']} (flex_attention has no dropout)"
+    if not (q.ndim == k.ndim == v.ndim and q.ndim in (3, 4)):
+        return f"query / key / value of {q.ndim} / {k.ndim} / {v.ndim} dims (flex takes (rows, [heads,] L, D))"
+    if q.shape[0] != k.shape[0] or k.shape[0] != v.shape[0]:
+        return f"batch rows {q.shape[0]} / {k.shape[0]} / {v.shape[0]} (broadcast batches)"
+    if q.ndim == 4 and q.shape[1] != k.shape[1] and not call.get("enable_gqa"):
+        return f"{q.shape[1]} query heads over {k.shape[1]} key heads without enable_gqa (broadcast heads)"
+    if q.device.type == "cpu" and torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or v.requires_grad):
+        return "gradients on the CPU (flex_attention has no CPU backward)"
+    return None
+
+
+def flex_block_mask(keep: torch.Tensor, q_len: int):
+    """The flex ``BlockMask`` of a key keep-mask ``keep`` (rows, N) bool (True = attend) for ``q_len`` queries.
+
+    The mask does not depend on the query, so each key block is classified once from ``keep`` (full:
+    every key kept; partial: some; empty: none, skipped) and the classification is repeated for every
+    query block; a last query block shorter than the block size marks its blocks partial, as
+    ``create_block_mask`` does. Costs O(rows · N), never the (rows, L, N) dense mask that
+    ``create_block_mask`` materialises. The mask_mod reads ``keep`` itself, so partial blocks are exact."""
+    from torch.nn.attention.flex_attention import BlockMask
+
+    rows, n = keep.shape
+    n_kv, n_q = -(-n // FLEX_BLOCK), -(-q_len // FLEX_BLOCK)
+    padded = torch.zeros(rows, n_kv * FLEX_BLOCK, dtype=torch.bool, device=keep.device)
+    padded[:, :n] = keep
+    count = padded.view(rows, n_kv, FLEX_BLOCK).sum(-1)
+    full = (count == FLEX_BLOCK).view(rows, 1, 1, n_kv).expand(rows, 1, n_q, n_kv).clone()
+    partial = ((count > 0) & (count < FLEX_BLOCK)).view(rows, 1, 1, n_kv).expand(rows, 1, n_q, n_kv).clone()
+    if q_len % FLEX_BLOCK:
+        partial[:, :, -1] |= full[:, :, -1]
+        full[:, :, -1] = False
+
+    def ordered(dense):
+        dense = dense.to(torch.int32)
+        return dense.sum(-1).to(torch.int32), torch.argsort(dense, dim=-1, descending=True, stable=True).to(torch.int32)
+
+    def keep_key(b, h, q_idx, kv_idx):
+        return keep[b, kv_idx]
+
+    return BlockMask.from_kv_blocks(*ordered(partial), *ordered(full), BLOCK_SIZE=FLEX_BLOCK, mask_mod=keep_key,
+                                    seq_lengths=(q_len, n))
+
+
+_COMPILED = {}
+
+
+def _flex_function(device_type: str):
+    from torch.nn.attention import flex_attention as fa
+
+    if device_type != "cuda":
+        return fa.flex_attention  # looked up per call: the eager (unfused) implementation
+    if "cuda" not in _COMPILED:
+        _COMPILED["cuda"] = torch.compile(fa.flex_attention)
+    return _COMPILED["cuda"]
+
+
+def flex_sdpa(q, k, v, block_mask, *, scale=None, enable_gqa=False, where: str = "attention"):
+    """flex_attention of q, k, v (rows, [heads,] L, D) under ``block_mask``; torch's own refusal of the call
+    (a head dim or dtype its kernel does not take) becomes a ``MaskAttnError`` naming ``backend="auto"``."""
+    three = q.ndim == 3
+    if three:
+        q, k, v = q.unsqueeze(1), k.unsqueeze(1), v.unsqueeze(1)
+    try:
+        out = _flex_function(q.device.type)(q, k, v, block_mask=block_mask, scale=scale, enable_gqa=bool(enable_gqa))
+    except torch.OutOfMemoryError:
+        raise
+    except (RuntimeError, ValueError, NotImplementedError, AssertionError) as err:
+        raise MaskAttnError(f"{where}: an attention call flex_attention can run",
+                            got=f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"[:300],
+                            fix='pass backend="auto" (or "bias")') from err
+    return out.squeeze(1) if three else out

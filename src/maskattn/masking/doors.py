@@ -1,7 +1,9 @@
 """Mask doors a module already has: a keyword that carries a mask into its attention.
 
 - ``attn_mask`` (timm ``Attention``) and ``attention_mask`` (Hugging Face attention modules): an
-  additive (rows, 1, 1, N) bias, −inf on dynamic patch keys, combined with any mask the caller passes.
+  additive (rows, 1, 1, N) bias, −inf on dynamic patch keys, combined with any mask the caller passes
+  (a manual path adds it to its logits); where the module passes it on to SDPA unchanged, SDPA gets
+  its boolean twin instead (``backends.bool_twin``; the rule is in ``maskattn.masking.backends``).
 - ``key_padding_mask`` (``nn.MultiheadAttention``, also inside ``nn.TransformerEncoderLayer``):
   (rows, N) bool, True = ignore, OR-ed with the caller's own; a row the combination would leave with
   no key keeps the caller's mask. While a block runs, PyTorch's fused fast paths of these modules are
@@ -34,12 +36,14 @@ def open_door(session, site, args, kwargs, record):
     record.entry = entry
     if entry is None or entry.keymask is None:
         return None
-    bias = entry.view(4, "bias", x.dtype)
+    bias, twin = entry.view(4, "bias", x.dtype), entry.view(4, "keep")
     given = kwargs.get(site.mask_arg)
     if given is not None:  # always additive here: timm's manual path adds the mask to its logits
+        twin = backends.combine(twin, given, False, None, None) if given.dtype == torch.bool else None
         if not given.is_floating_point():
             given = torch.zeros_like(given, dtype=x.dtype).masked_fill(~given, float("-inf"))
         bias = backends.combine(entry.view(4, "keep"), given, False, None, None)
+    record.sent = (bias, twin, given is not None)  # SDPA gets the boolean twin (backends.bool_twin)
     session.stats[site.name].backends.add(f"bias({site.mask_arg})")
     return args, {**kwargs, site.mask_arg: bias}
 
@@ -59,6 +63,9 @@ def _key_padding(session, site, args, kwargs, record):
     record.entry = entry
     if entry is None or entry.keymask is None:
         return None
+    if session.backend == "flex":
+        raise session._flex_refused(site, "nn.MultiheadAttention's key_padding_mask door (its attention is no "
+                                          "SDPA call of ours to run as flex)")
     ours = entry.keymask if key.ndim == 3 else entry.keymask[0]
     positional = len(args) > 3
     given = args[3] if positional else kwargs.get("key_padding_mask")

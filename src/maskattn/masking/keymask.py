@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import torch
 
 from maskattn.errors import MaskAttnError
+from maskattn.masking import backends
 
 FULL_FRAME_POLICIES = ("unmask", "raise")
 
@@ -42,6 +43,15 @@ class KeyMask:
                 v = torch.zeros(m.shape, dtype=dtype, device=m.device).masked_fill_(m, float("-inf"))
             self.views[k] = v
         return v
+
+    def block_mask(self, q_len: int):
+        """The flex_attention ``BlockMask`` of this key mask for ``q_len`` queries: built once, then reused by
+        every call of this layout in the block (``backends.flex_block_mask``)."""
+        k = ("flex", q_len)
+        bm = self.views.get(k)
+        if bm is None:
+            bm = self.views[k] = backends.flex_block_mask(~self.keymask, q_len)
+        return bm
 
 
 def build(label: str, keymask: torch.Tensor, device, *, where: str, policy: str, seen_warnings: list) -> KeyMask:

@@ -70,6 +70,7 @@ class _Call:
     inputs: list  # only where the layout must be established on the call (else empty)
     seen: int = 0
     entry: object = None
+    sent: tuple | None = None  # (mask, its boolean twin or None, model mask given) that a keyword door handed the module
 
 
 class MaskSession:
@@ -427,11 +428,7 @@ class MaskSession:
     def sdpa(self, site: Site, func, call: dict, record: _Call):
         q, k, v = call.pop("query"), call.pop("key"), call.pop("value")
         if site.door in doors.KWARG_DOORS:  # the mask came in by keyword already
-            entry = record.entry
-            mask = call.get("attn_mask")
-            if self.audit and entry is not None and entry.keymask is not None and mask is not None:
-                self._audit_sdpa(site, q, k, mask, entry.keymask, call)
-            return func(q, k, v, **call)
+            return self._sdpa_behind_door(site, func, q, k, v, call, record)
         entry = self.entry(site, k.shape[0], k.shape[-2], k.device, record)
         if entry is None or entry.keymask is None:
             return func(q, k, v, **call)
@@ -440,7 +437,15 @@ class MaskSession:
         if attn_mask is not None and attn_mask.is_floating_point() and attn_mask.dtype != q.dtype:
             attn_mask = attn_mask.to(q.dtype)  # judge rows left without a key in the dtype the kernel adds (autocast)
         model_mask = attn_mask is not None or is_causal
-        chosen = backends.choose(self.backend, k.shape[-2], entry.fraction, model_mask)
+        chosen = backends.choose(self.backend, k.shape[-2], entry.fraction, model_mask, k.device.type)
+        if chosen == "flex":
+            reason = backends.flex_refusal(q, k, v, call, model_mask)
+            if reason is not None and self.backend == "auto":
+                chosen = "bias"  # the table's flex where flex cannot take the call: the bias path is exact too
+            elif reason is not None:
+                raise self._flex_refused(site, reason)
+        if chosen == "flex":
+            return self._flex(site, q, k, v, entry, call)
         self.stats[site.name].backends.add(chosen)
         keep = entry.view(k.ndim, "keep")
         if chosen == "compact":
@@ -451,6 +456,41 @@ class MaskSession:
         if self.audit:
             self._audit_sdpa(site, q, k, mask, keymask, call)
         return func(q, k, v, attn_mask=mask, is_causal=False, **call)
+
+    def _sdpa_behind_door(self, site, func, q, k, v, call, record):
+        """SDPA inside a module whose keyword door carried the mask: the door's additive mask, where it reaches
+        SDPA as it was handed (or a view of it), is swapped for its boolean twin (``backends.bool_twin``),
+        or — with ``backend="flex"`` — replaced by flex attention over the key mask."""
+        entry, mask = record.entry, call.get("attn_mask")
+        if entry is None or entry.keymask is None:
+            return func(q, k, v, **call)
+        twin = backends.bool_twin(record.sent[0], record.sent[1], mask) if record.sent and mask is not None else None
+        if self.backend == "flex":
+            sent, _, given = record.sent or (None, None, True)
+            whole = twin is not None and mask.shape == sent.shape and mask.stride() == sent.stride()
+            rest = {n: a for n, a in call.items() if n != "attn_mask"}
+            reason = ("an attention mask that is not maskattn's key mask as the door handed it to the module"
+                      if not whole or given else backends.flex_refusal(q, k, v, rest, bool(rest.get("is_causal"))))
+            if reason is not None:
+                raise self._flex_refused(site, reason)
+            rest.pop("is_causal", None)
+            return self._flex(site, q, k, v, entry, rest)
+        if twin is not None:
+            call = {**call, "attn_mask": twin}
+        if self.audit and call.get("attn_mask") is not None:
+            self._audit_sdpa(site, q, k, call["attn_mask"], entry.keymask, call)
+        return func(q, k, v, **call)
+
+    def _flex(self, site, q, k, v, entry, call):
+        self.stats[site.name].backends.add("flex")
+        if self.audit:
+            self._audit_sdpa(site, q, k, entry.view(k.ndim, "keep"), entry.keymask, call)
+        return backends.flex_sdpa(q, k, v, entry.block_mask(q.shape[-2]), scale=call.get("scale"),
+                                  enable_gqa=call.get("enable_gqa", False), where=site.name)
+
+    def _flex_refused(self, site, reason) -> MaskAttnError:
+        return MaskAttnError(f"{site.name}: an attention call that flex_attention can take (backend='flex')",
+                             got=reason, fix='pass backend="auto" (or "bias"), which masks this call exactly')
 
     def softmax(self, site: Site, func, args, kwargs, record: _Call):
         x = args[0] if args else kwargs["input"]
@@ -463,14 +503,18 @@ class MaskSession:
                 got=f"softmax over dim={dim} of shape {tuple(getattr(x, 'shape', ()))}",
                 fix=f"pass skip=['{site.name}'] if this module is not attention, or report the model")
         if site.door in doors.KWARG_DOORS:
-            weights = func(*args, **kwargs)
             entry = record.entry
+            if entry is not None and entry.keymask is not None and self.backend == "flex":
+                raise self._flex_refused(site, "attention written as a softmax over q·kᵀ (no SDPA call to run as flex)")
+            weights = func(*args, **kwargs)
             if entry is not None and entry.keymask is not None:
                 self._audit_weights(site, weights, entry.keymask)
             return weights
         entry = self.entry(site, x.shape[0], x.shape[-1], x.device, record)
         if entry is None or entry.keymask is None:
             return func(*args, **kwargs)
+        if self.backend == "flex":
+            raise self._flex_refused(site, "attention written as a softmax over q·kᵀ (no SDPA call to run as flex)")
         view = entry.view(x.ndim, "masked")
         rest = args[1:] if args else ()
         kwargs = {k: v for k, v in kwargs.items() if k != "input"}
@@ -543,8 +587,9 @@ def mask_dynamic(model: torch.nn.Module, masks, *, patch_size: int | None = None
     resolution of the images the model tokenizes; a token is dynamic if any pixel of its patch is.
     ``patch_size`` — read from the module that consumes the images when left out; ``1`` means the masks
     are token grids already. ``layout`` — a ``TokenLayout`` (or {role / module-name pattern: TokenLayout})
-    for a model whose special tokens cannot be followed. ``backend`` — ``"bias"``, ``"compact"`` or
-    ``"auto"``. ``skip`` — module-name patterns to leave unmasked on purpose. ``full_frame`` — what to do
+    for a model whose special tokens cannot be followed. ``backend`` — ``"bias"``, ``"compact"``, ``"flex"``
+    (``flex_attention``; a call it cannot take is refused, see ``maskattn.masking.backends``) or ``"auto"``
+    (per call, from the device's calibration table). ``skip`` — module-name patterns to leave unmasked on purpose. ``full_frame`` — what to do
     where a row would have every key masked: ``"unmask"`` (leave that row's keys unmasked in that
     layer, warn) or ``"raise"``. ``audit`` — recompute attention weights to record the largest weight on
     a masked key (slow; for proofs; see also ``maskattn.verify``). ``heads`` — ``True`` (the heads the
