@@ -221,12 +221,18 @@ def _faults(clip):
          "--bpe only with --model sam3"),
         ("cuda without a gpu", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--random-init", "--device", "cuda"],
          "--device cuda on a machine with a CUDA GPU"),
+        ("fp16 on the cpu", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--random-init", "--device", "cpu",
+                             "--precision", "fp16"], "--precision fp32 or bf16 on the CPU"),
+        ("unknown device", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--random-init", "--device", "mps"],
+         "--device auto, cpu, cuda or cuda:N"),
+        ("precision for sam3", ["--frames", frames, "--prompts", write("p3.json", {"objects": [{"text": "cup"}]}),
+                                "--model", "sam3", "--random-init", "--precision", "bf16"], "no --precision with --model sam3"),
     ]
 
 
 FAULTS = ["missing file", "bad json", "schema", "outside", "late frame", "text for sam2", "points for sam3", "no frames",
           "no weights", "missing checkpoint", "garbage checkpoint", "bad config", "bad image size", "config for sam3", "bpe for sam2",
-          "cuda without a gpu"]
+          "cuda without a gpu", "fp16 on the cpu", "unknown device", "precision for sam3"]
 
 
 @pytest.mark.parametrize("row", FAULTS)
@@ -271,7 +277,19 @@ def test_sam2_writes_every_prompted_id_on_every_frame(segmented):
     info = json.loads((out / "segment.json").read_text())
     assert info["hands"] == sorted(o["id"] for o in prompts["objects"] if o.get("hand"))
     assert info["model"] == "sam2" and info["random_init"] and info["frames"] == T and info["size"] == [H, W]
+    assert info["precision"] == "bf16"  # --precision auto: SAM2's own bfloat16 autocast, on the CPU too
     assert json.loads((out / "onsets.json").read_text()) == {str(o["id"]): 2 for o in prompts["objects"] if "onset" in o}
+
+
+@needs_sam2
+def test_sam2_runs_on_an_explicit_cpu_in_float32(clip, tmp_path):
+    """--device cpu --precision fp32 through the shared placement (the refusal of cuda without CUDA is a fault row)."""
+    d, synth, prompts = clip
+    out = tmp_path / "seg"
+    assert main(["segment", "--frames", str(synth / "frames"), "--prompts", str(d / "prompts.json"), "--out", str(out),
+                 "--random-init", "--image-size", "64", "--device", "cpu", "--precision", "fp32"]) == 0
+    assert json.loads((out / "segment.json").read_text())["precision"] == "fp32"
+    assert len(list((out / "instances").glob("*.npz"))) == T
 
 
 @needs_sam2

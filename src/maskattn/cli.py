@@ -684,7 +684,7 @@ def cmd_segment(args) -> None:
 
     info = segment_video(args.frames, args.prompts, args.out, model=args.model, checkpoint=args.checkpoint,
                          random_init=args.random_init, config=args.config, image_size=args.image_size, bpe=args.bpe,
-                         device=args.device, seed=args.seed, overwrite=args.overwrite)
+                         device=args.device, precision=args.precision, seed=args.seed, overwrite=args.overwrite)
     out = Path(args.out)
     hands = ",".join(str(h) for h in info["hands"]) or "<hand ids>"
     print(f"segment ({args.model}{', random weights' if args.random_init else ''}): {info['frames']} frames of "
@@ -868,7 +868,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "the config's 1024; smaller is quicker, for random-init trials)")
     s.add_argument("--bpe", help="model=sam3: its text vocabulary bpe_simple_vocab_16e6.txt.gz (the wheel lacks it; "
                    "default: the package's assets, or a byte-level one with --random-init)")
-    s.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
+    s.add_argument("--device", help="model=sam2: auto (default: cuda if available, else cpu), cpu, cuda or cuda:N")
+    s.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), help="model=sam2: autocast precision "
+                   "(default auto: bf16 as SAM2's demo, fp16 on a GPU without bf16; fp16 needs CUDA)")
     s.add_argument("--seed", type=int, default=0, help="seed of the random weights (--random-init)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out")
     s.set_defaults(func=cmd_segment)

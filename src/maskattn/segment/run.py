@@ -39,7 +39,7 @@ def _check_out(out, overwrite: bool) -> Path:
 
 def segment_video(frames, prompts, out, model: str = "sam2", checkpoint=None, random_init: bool = False,
                   config: str | None = None, image_size: int | None = None, bpe=None, device: str | None = None,
-                  seed: int = 0, overwrite: bool = False) -> dict:
+                  seed: int = 0, overwrite: bool = False, precision: str | None = None) -> dict:
     """Segment ``frames`` (folder or video) from ``prompts`` (a file or a ``PromptSpec``) into ``out``; returns segment.json."""
     if model not in MODELS:
         raise MaskAttnError(f"--model in {MODELS}", got=repr(model))
@@ -54,7 +54,8 @@ def segment_video(frames, prompts, out, model: str = "sam2", checkpoint=None, ra
                             got=f"prompted objects with ids {[o.id for o in spec.prompted]} in {where}",
                             fix="use --model sam2 for points / boxes, or give these objects a text")
     if model == "sam3":
-        for flag, value in (("--config", config), ("--image-size", image_size), ("--device", device)):
+        for flag, value in (("--config", config), ("--image-size", image_size), ("--device", device),
+                            ("--precision", precision)):
             if value is not None:
                 raise MaskAttnError(f"no {flag} with --model sam3 (one architecture, image size 1008, on CUDA)",
                                     got=f"{flag} {value}", fix=f"leave out {flag}")
@@ -67,14 +68,19 @@ def segment_video(frames, prompts, out, model: str = "sam2", checkpoint=None, ra
     spec.check_frames(T, size, where)
     if checkpoint is not None:
         checkpoint = Path(checkpoint)
+    where = None
+    if model == "sam2":
+        from maskattn.segment.sam2 import placement
+
+        where = placement(device, precision)  # refused (--device cuda without CUDA) before anything is read
     with tempfile.TemporaryDirectory(prefix="maskattn-segment-") as tmp:
         if model == "sam2":
             from maskattn.segment.sam2 import build_sam2, run_sam2
 
             predictor = build_sam2(config, checkpoint=checkpoint, random_init=random_init, image_size=image_size,
-                                   device=device, seed=seed)
+                                   device=where.device, seed=seed)
             stage_jpegs(src, tmp)
-            masks = run_sam2(predictor, tmp, spec, T)
+            masks = run_sam2(predictor, tmp, spec, T, where)
             names = {o.id: o.name for o in spec.prompted}
             hands = spec.hand_ids
             onsets = {o.id: o.onset for o in spec.prompted if o.onset is not None}
@@ -93,6 +99,7 @@ def segment_video(frames, prompts, out, model: str = "sam2", checkpoint=None, ra
     info = {"model": model, "config": config if model == "sam2" else "sam3 (build_sam3_video_model)",
             "image_size": image_size, "checkpoint": str(checkpoint) if checkpoint else None,
             "random_init": bool(random_init), "seed": seed,
+            "precision": where.precision if model == "sam2" else "sam3 (its own)",
             "prompts_sha256": None if isinstance(prompts, PromptSpec) else hashlib.sha256(Path(prompts).read_bytes()).hexdigest(),
             "table": table}
     write_segmentation(out, masks, names=names, hands=hands, onsets=onsets, info=info, size=size, overwrite=overwrite)

@@ -77,15 +77,7 @@ def build_sam2(config: str = "sam2.1_hiera_t", checkpoint=None, random_init: boo
                                 fix="download it first (e.g. sam2.1_hiera_tiny.pt from the SAM2 release)")
         sam2_config(config)  # an unknown --config is refused before the file is read
         state = read_weights(checkpoint, "SAM2", config)  # checked here; sam2 itself never reads the file
-    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(device)
-    except RuntimeError as err:
-        raise MaskAttnError("--device a torch device (cpu, cuda, cuda:1)", got=repr(device)) from err
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise MaskAttnError("--device cuda on a machine with a CUDA GPU", got="no CUDA device", fix="pass --device cpu")
-    if dev.type not in ("cpu", "cuda"):
-        raise MaskAttnError("--device cpu or cuda (SAM2 runs under bfloat16 autocast on these)", got=repr(device))
+    device = placement(device, "fp32").device  # the shared --device rule and refusal (maskattn.recon.device)
     overrides = [f"++model.image_size={image_size}"] if image_size else []
     from hydra import initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
@@ -107,8 +99,24 @@ def build_sam2(config: str = "sam2.1_hiera_t", checkpoint=None, random_init: boo
     return predictor
 
 
-def run_sam2(predictor, jpeg_folder, spec, num_frames: int) -> dict:
-    """``{frame: {track id: bool (H, W)}}`` for every frame and every prompted object of ``spec``."""
+def placement(device: str | None = None, precision: str | None = None):
+    """Where and in which precision SAM2 runs: ``--device`` as for ``reconstruct``; ``--precision auto`` is
+    bfloat16 autocast — SAM2's own demo precision, on the CPU too — or float16 on a CUDA GPU without bfloat16.
+
+    >>> placement("cpu").precision, placement("cpu", "fp32").precision
+    ('bf16', 'fp32')
+    """
+    from maskattn.recon.device import Placement, resolve
+
+    where = resolve(device or "auto", precision or "auto")
+    if (precision or "auto") == "auto" and where.type == "cpu":
+        where = Placement(where.device, "bf16")
+    return where
+
+
+def run_sam2(predictor, jpeg_folder, spec, num_frames: int, where=None) -> dict:
+    """``{frame: {track id: bool (H, W)}}`` for every frame and every prompted object of ``spec``, under
+    ``where``'s autocast (a ``placement``; default: bfloat16 on the predictor's device)."""
     import torch
 
     objects = spec.prompted
@@ -119,7 +127,7 @@ def run_sam2(predictor, jpeg_folder, spec, num_frames: int) -> dict:
     if not objects:
         raise MaskAttnError("at least one prompted object for --model sam2", got="none")
     device = next(predictor.parameters()).device
-    autocast = torch.autocast(device.type, dtype=torch.bfloat16)  # SAM2 keeps its memory features in bfloat16
+    autocast = where.autocast() if where is not None else torch.autocast(device.type, dtype=torch.bfloat16)
     out: dict[int, dict[int, np.ndarray]] = {}
     with torch.inference_mode(), autocast:
         state = predictor.init_state(str(jpeg_folder), offload_video_to_cpu=device.type != "cuda")
