@@ -114,3 +114,16 @@ def test_outline_is_the_mask_pixels_with_a_neighbour_outside(H, W, seed, density
             nbrs = [(y + dy, x + dx) for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1))
                     if 0 <= y + dy < H and 0 <= x + dx < W]  # the image border is not "outside"
             assert edge[y, x] == (m[y, x] and any(not m[p] for p in nbrs))
+
+
+def test_compare_picture_calls_an_uncomputed_metric_not_computed_never_identical(tmp_path):
+    """Issue 24: compare.png's footer called F-score and ghost rate "identical in every run" for runs evaluated
+    without --synthetic, where they were never computed. The twin: two runs with the same F-score are identical."""
+    from maskattn.metrics.plots import not_computed, panels
+
+    without_truth = [{"table2": {"B_static": 0.1}}, {"table2": {"B_static": 0.2}}]
+    keep, same = panels(without_truth)
+    assert "F-score" not in same and "ghost rate" not in same
+    assert {"F-score", "ghost rate"} <= set(not_computed(without_truth))
+    with_truth = [{"fused_map": {"f_score": 0.8}}, {"fused_map": {"f_score": 0.8}}]
+    assert "F-score" in panels(with_truth)[1] and "F-score" not in not_computed(with_truth)

@@ -1,8 +1,9 @@
 """A bar chart of several runs' key metrics side by side: one panel per metric that differs between the runs.
 
 Each bar is labelled with its value; each panel title says whether lower (↓) or higher (↑) is better.
-Panels whose value is the same for every run (or missing everywhere) are left out and named in a note at
-the bottom, so that identical panels do not look like evidence.
+Panels whose value is the same for every run are left out and named in a note at the bottom, so that
+identical panels do not look like evidence; metrics no run computed (no ground truth, no evaluation masks)
+are named apart as "not computed", never as identical.
 
 Example::
 
@@ -11,6 +12,8 @@ Example::
     ([], True)
     >>> [label for label, _, _ in panels([{"table2": {"B_static": 0.1}}, {"table2": {"B_static": 0.2}}])[0]]
     ['B_static']
+    >>> "F-score" in panels([{}, {}])[1], "F-score" in not_computed([{}, {}])
+    (False, True)
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import numpy as np
 
 from maskattn.atomic import atomic_path
 
-__all__ = ["plot_comparison", "panels", "KEYS"]
+__all__ = ["plot_comparison", "panels", "not_computed", "KEYS"]
 
 # (label, path into metrics.json, lower is better)
 KEYS = [("ATE sim3", ("trajectory", "ate_sim3", "rmse"), True), ("RPE trans", ("trajectory", "rpe", "trans", "rmse"), True),
@@ -39,16 +42,22 @@ def _get(m, path):
 
 
 def panels(metrics: list):
-    """(the KEYS whose values differ between runs, the labels of those that do not)."""
+    """(the KEYS whose values differ between runs, the labels of those that some run computed and that do not
+    differ); a metric no run computed is in neither (``not_computed``)."""
     keep, same = [], []
     for label, path, lower in KEYS:
         vals = [_get(m, path) for m in metrics]
         present = [v for v in vals if v is not None]
         if present and (len(present) < len(vals) or not np.allclose(present, present[0], rtol=1e-9, atol=0)):
             keep.append((label, path, lower))
-        else:
+        elif present:
             same.append(label)
     return keep, same
+
+
+def not_computed(metrics: list) -> list[str]:
+    """The labels of the KEYS that no run has a value for."""
+    return [label for label, path, _ in KEYS if all(_get(m, path) is None for m in metrics)]
 
 
 def plot_comparison(path, runs: dict) -> None:
@@ -77,10 +86,13 @@ def plot_comparison(path, runs: dict) -> None:
         ax.set_title(f"{label}  {'↓ lower' if lower else '↑ higher'} is better", fontsize=8)
         ax.tick_params(axis="y", labelsize=6)
         ax.margins(y=0.15)
+    missing = not_computed(list(runs.values()))
     if not keep:
-        axes.ravel()[0].text(0.5, 0.5, "every metric is identical across these runs", ha="center", va="center")
-    if same:
-        fig.text(0.01, 0.005, "identical in every run (not drawn): " + ", ".join(same), fontsize=6)
+        axes.ravel()[0].text(0.5, 0.5, "no computed metric differs between these runs", ha="center", va="center")
+    notes = ([f"identical in every run (not drawn): {', '.join(same)}"] if same else []) + (
+        [f"not computed in these runs: {', '.join(missing)}"] if missing else [])
+    if notes:
+        fig.text(0.01, 0.005, "   ·   ".join(notes), fontsize=6)
     fig.tight_layout(rect=(0, 0.03, 1, 1))
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
