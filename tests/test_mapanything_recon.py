@@ -7,16 +7,18 @@ import os
 
 import numpy as np
 import pytest
+import torch
 
 from maskattn.masking.adapters.mapanything import fixed_mapping_size
 from maskattn.recon.reconstructors import MapAnythingReconstructor
 
 
-class FakeMapAnything:
+class FakeMapAnything(torch.nn.Module):  # a module, as the placement moves the model it is given
     """``infer`` giving, per view, depth = 1 + row + col/1000 at the network's pixels, a known pinhole in
     MapAnything's convention (pixel centres at u = 0 … w−1) and pts3d its unprojection."""
 
     def __init__(self):
+        super().__init__()
         self.seen = None
 
     def infer(self, views, **kw):

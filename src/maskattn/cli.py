@@ -779,7 +779,7 @@ def cmd_verify(args) -> int:
     from maskattn import verify
     from maskattn.families import build
 
-    for flag, value, least in (("--frames", args.frames, 1), ("--seeds", args.seeds, 1)):
+    for flag, value, least in (("--num-frames", args.num_frames, 1), ("--seeds", args.seeds, 1)):
         if value < least:
             raise MaskAttnError(f"{flag} >= {least}", got=str(value), fix=f"e.g. {flag} 2")
     if min(args.size) < 1:
