@@ -79,6 +79,23 @@ def test_twin_the_checker_sees_lazy_relative_and_aliased_imports():
     assert not _hits(imported_modules(doc, "maskattn.recon.x"), "maskattn.testing")  # an example is no import
 
 
+def _loads_testing(code: str) -> bool:
+    import subprocess
+    import sys
+
+    probe = code + "\nimport sys\nprint('maskattn.testing' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    return out.stdout.strip().splitlines()[-1] == "True"
+
+
+def test_the_learned_reconstructor_loads_no_testing_module():
+    # recon/learned.py imports maskattn.models (whose training data does come from maskattn.testing): building
+    # the reconstructor with its shipped weights must not pull that in, even indirectly
+    assert not _loads_testing("from maskattn.recon.learned import learned_reconstructor\nlearned_reconstructor()")
+    assert _loads_testing("import maskattn.models.data")  # twin: the probe sees an indirect import
+
+
 def test_the_moved_reconstructors_are_importable_from_testing():
     from maskattn.testing import SimulatedReconstructor, StandinReconstructor
 

@@ -71,10 +71,11 @@ class InputGeometry:
     pad_value: float = 1.0
 
     def steps(self) -> list:
-        """The mask replay: ``maskattn.tokens`` steps, in upstream's order."""
+        """The mask replay: ``maskattn.tokens`` steps, in upstream's order (no resize where the size stays)."""
         from maskattn.tokens import CenterCrop, Pad, Resize
 
-        steps = [Resize(self.resized, self.interpolation)]
+        # PIL's resize to the image's own size returns it unchanged: the masks then stay exactly as they are
+        steps = [] if self.resized == self.frame else [Resize(self.resized, self.interpolation)]
         if self.network[0] < self.resized[0]:
             steps.append(CenterCrop((self.network[0], self.resized[1])))  # top = (h1 - h) // 2 = crop_top
         if any(self.pad):

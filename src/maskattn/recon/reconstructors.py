@@ -10,7 +10,8 @@ attributes, its ``checkpoint``, ``heads`` and ``provenance()`` identify it in ev
 
 - ``MapAnythingReconstructor``: ``model.infer`` on MapAnything (cam2world OpenCV poses, pts3d, conf,
   intrinsics), needs the ``mapanything`` package;
-- ``DA3Reconstructor``: Depth Anything 3 (PyPI ``depth-anything-3``).
+- ``DA3Reconstructor``: Depth Anything 3 (PyPI ``depth-anything-3``);
+- ``LearnedChunkReconstructor``: the small model maskattn ships with weights (``maskattn.recon.learned``).
 
 Things to test with live beside what they wrap, in ``maskattn.testing`` (``recon`` never imports it):
 ``StandinReconstructor`` (the random-weight stand-in network) and ``SimulatedReconstructor`` (the chunk
@@ -253,7 +254,8 @@ class DA3Reconstructor:
         return ChunkOutput(frames, depth.astype(np.float32), K, cam, pts, conf.astype(np.float32), images)
 
 
-# VGGT and π³ live in their own module (recon/networks.py); re-exported here beside the others.
+# VGGT and π³ live in their own module (recon/networks.py), the learned model in recon/learned.py; re-exported here.
+from maskattn.recon.learned import LearnedChunkReconstructor  # noqa: E402
 from maskattn.recon.networks import Pi3Reconstructor, VGGTReconstructor  # noqa: E402
 
-__all__ += ["VGGTReconstructor", "Pi3Reconstructor"]
+__all__ += ["VGGTReconstructor", "Pi3Reconstructor", "LearnedChunkReconstructor"]
