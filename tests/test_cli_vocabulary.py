@@ -141,15 +141,22 @@ def test_error_suggestions_name_installed_models_only(video, tmp_path, capsys, m
     err = capsys.readouterr().err
     named = {f for f in families.FAMILIES if f"--model {f}" in err}
     assert named <= ready and named == ready  # every installed network, and none that is not
+    assert "--model learned" in err  # shipped with the package, weights included: always there
     # twin: the same call where only da3 is installed names da3 alone, where none is, says how to get one
     monkeypatch.setattr(families, "availability", lambda: {f: None if f == "da3" else "not here" for f in families.FAMILIES})
     assert main(argv) == 2
     err = capsys.readouterr().err
-    assert "--model da3" in err and "--model mapanything" not in err
+    assert "--model da3" in err and "--model mapanything" not in err and "--model learned" in err
     monkeypatch.setattr(families, "availability", lambda: {f: "not here" for f in families.FAMILIES})
     assert main(argv) == 2
     err = capsys.readouterr().err
-    assert "no network is installed" in err and not any(f"--model {f}" in err for f in families.FAMILIES)
+    assert "no other network is installed" in err and not any(f"--model {f}" in err for f in families.FAMILIES)
+    assert "--model learned" in err
+
+
+def test_reconstruct_help_names_the_learned_model():
+    assert "learned" in _sub("reconstruct")._option_string_actions["--model"].choices
+    assert "learned" in _help("reconstruct")["--model"] and "learned" in _help("reconstruct")["--checkpoint"]
 
 
 @pytest.fixture(scope="module")

@@ -268,11 +268,12 @@ def _real_models_hint() -> str:
     """The --model values that run on a real video here (their code importable), for an error's fix."""
     from maskattn.families import availability
 
+    shipped = "--model learned (the small network shipped with its weights, trained on synthetic rooms only)"
     ready = [f for f in ("da3", "mapanything", "vggt", "pi3") if availability()[f] is None]
     if not ready:
-        return ("--model standin (random weights, a smoke test); no network is installed: `make demo` installs "
-                "da3 (see README)")
-    return " or ".join(f"--model {f}" for f in ready) + " (--checkpoint FILE of its weights, or --random-init)"
+        return (f"{shipped}, or --model standin (random weights, a smoke test); no other network is installed: "
+                "`make demo` installs da3 (see README)")
+    return f"{shipped}, or " + " or ".join(f"--model {f}" for f in ready) + " (--checkpoint FILE of its weights, or --random-init)"
 
 
 def _paired_masks(args, src):
@@ -332,6 +333,16 @@ def _da3(args):
                             intrinsics=None if ckpt else "nominal", placement=_placement(args), **size)
 
 
+def _learned(args):
+    """The learned model: its shipped weights, a retrained file (--checkpoint FILE) or untrained ones (--random-init)."""
+    from maskattn.recon.learned import learned_reconstructor
+
+    placement = _placement(args)  # before reading the weights
+    ckpt = None if args.checkpoint == _MAPANYTHING_HUB else args.checkpoint
+    return learned_reconstructor(ckpt, random_init=args.random_init, seed=args.seed, heads=args.heads,
+                                 placement=placement)
+
+
 def _mapanything_class():
     try:
         from mapanything.models import MapAnything
@@ -369,7 +380,7 @@ def _placement(args):
     if args.model == "simulated":
         if args.device != "auto" or args.precision != "auto":
             raise MaskAttnError("--device / --precision only with a network --model", got="--model simulated (no network)",
-                                fix="drop them, or pass --model standin / da3 / vggt / pi3 / mapanything")
+                                fix="drop them, or pass --model learned / standin / da3 / vggt / pi3 / mapanything")
         return None
     if args.executor != "ray":
         return resolve(args.device, args.precision)
@@ -555,6 +566,8 @@ def _reconstruct_locked(args, executor) -> None:
         recon = _da3(args)
     elif args.model in ("vggt", "pi3"):
         recon = _network(args, src)
+    elif args.model == "learned":
+        recon = _learned(args)
     elif args.random_init:  # MapAnything's own code built small from its hydra configs, random weights
         from maskattn.recon.reconstructors import MapAnythingReconstructor
         from maskattn.families import build
@@ -873,16 +886,19 @@ def build_parser() -> argparse.ArgumentParser:
                    "gaps) or a video file (required unless --manifest)")
     s.add_argument("--masks", help="the prior for the variant: a folder of 0/255 PNGs naming the same frame numbers as "
                    "--frames, or a .safetensors stack (required unless --variant none)")
-    s.add_argument("--model", default="da3", choices=("da3", "mapanything", "vggt", "pi3", "simulated", "standin"),
+    s.add_argument("--model", default="da3", choices=("da3", "mapanything", "vggt", "pi3", "learned", "simulated",
+                                                      "standin"),
                    help="da3 (the default: installed with maskattn) / mapanything / vggt / pi3: real networks, each "
                    "needing its weights (--checkpoint FILE) or --random-init (random weights: runs, meaningless "
                    "maps); mapanything, vggt, pi3 need their upstream code (MASKATTN_MAPANYTHING_PATH / "
                    "MASKATTN_VGGT_PATH / MASKATTN_PI3_PATH, see README); simulated: the chunk simulator replaying a "
-                   "`maskattn synth` folder (not a model); standin: the random-weight stand-in network")
+                   "`maskattn synth` folder (not a model); standin: the random-weight stand-in network; "
+                   "learned: the small network shipped with its weights (trained on synthetic rooms; maskattn/models/MODEL.md)")
     s.add_argument("--checkpoint", default=_MAPANYTHING_HUB,
                    help="model=mapanything: its checkpoint (default: facebook/map-anything); model=da3: a local "
-                   "state-dict file; model=vggt / pi3: a local state dict of the full-size released model")
-    s.add_argument("--random-init", action="store_true", help="model=da3 / vggt / pi3 / mapanything: random weights, offline (for trials "
+                   "state-dict file; model=vggt / pi3: a local state dict of the full-size released model; "
+                   "model=learned: weights written by `python -m maskattn.models.train` (default: the shipped ones)")
+    s.add_argument("--random-init", action="store_true", help="model=da3 / vggt / pi3 / mapanything / learned: random weights, offline (for trials "
                    "and tests; vggt, pi3 and mapanything are built small; for every model a nominal pinhole (focal = frame width) stands in for "
                    "the camera random weights cannot predict; summary.json records checkpoint random-init and intrinsics_source nominal)")
     s.add_argument("--input-size", type=int, help="the network's input size: model=da3: the longer side it resizes "
