@@ -250,3 +250,30 @@ def test_geometry_refuses_what_the_network_cannot_take():
         learned_geometry((4, 640), (48, 64))  # height rounds to no patch
     with pytest.raises(MaskAttnError):
         learned_geometry((48, 64), (50, 64))  # not a multiple of the patch
+
+
+def test_the_forward_keeps_every_tensor_on_the_inputs_device():
+    # the meta device stands in for CUDA here: a tensor the forward made on the CPU would not mix with it
+    from maskattn.models import LearnedReconstructor
+
+    model = LearnedReconstructor().to("meta")
+    out = model(torch.rand(1, 3, 3, 48, 64, device="meta"))
+    assert {v.device.type for v in out.values()} == {"meta"}
+
+    class MakesACpuTensor(torch.nn.Module):  # twin: the probe catches what the forward did before
+        def forward(self, x):
+            return x + torch.tensor([1.0, 0.0, 0.0])
+
+    with pytest.raises(RuntimeError):
+        MakesACpuTensor()(torch.rand(2, 3, device="meta"))
+
+
+def test_bf16_on_the_cpu_gives_finite_outputs_close_to_fp32():
+    from maskattn.recon.device import resolve
+
+    idx, rgb, _ = _clip((48, 64))
+    a = learned_reconstructor()(idx, rgb, None)
+    b = learned_reconstructor(placement=resolve("cpu", "bf16"))(idx, rgb, None)
+    assert b.depth.dtype == np.float32 and np.isfinite(b.depth).all() and np.isfinite(b.intrinsics).all()
+    assert not np.array_equal(a.depth, b.depth)  # the precision did change the forward
+    assert np.median(np.abs(b.depth / a.depth - 1)) < 0.05

@@ -201,8 +201,8 @@ class LearnedReconstructor(nn.Module):
         cam = self.camera_head(x).reshape(B, S, 10)
         dense = self.depth_head(taps, h, w)
         dense = rearrange(dense, "(b s) two hh ww -> two b s hh ww", b=B)
-        pose = torch.eye(4, dtype=cam.dtype).repeat(B, S, 1, 1)
-        rot = rotation_from_6d(cam[..., 3:9] + torch.tensor([1.0, 0, 0, 0, 1, 0], dtype=cam.dtype))
+        pose = torch.eye(4, dtype=cam.dtype, device=cam.device).repeat(B, S, 1, 1)  # on the input's device (CUDA)
+        rot = rotation_from_6d(cam[..., 3:9] + torch.tensor([1.0, 0, 0, 0, 1, 0], dtype=cam.dtype, device=cam.device))
         pose[:, 1:, :3, :3], pose[:, 1:, :3, 3] = rot[:, 1:], cam[:, 1:, :3]
         return {
             "depth": torch.exp(dense[0].clamp(-8, 8)),
