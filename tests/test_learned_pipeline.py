@@ -277,3 +277,20 @@ def test_bf16_on_the_cpu_gives_finite_outputs_close_to_fp32():
     assert b.depth.dtype == np.float32 and np.isfinite(b.depth).all() and np.isfinite(b.intrinsics).all()
     assert not np.array_equal(a.depth, b.depth)  # the precision did change the forward
     assert np.median(np.abs(b.depth / a.depth - 1)) < 0.05
+
+
+def test_a_non_finite_focal_is_refused_and_given_intrinsics_replace_it():
+    from maskattn.errors import MaskAttnError
+    from maskattn.models import LearnedReconstructor
+    from maskattn.recon.learned import LearnedChunkReconstructor
+
+    model = LearnedReconstructor()
+    with torch.no_grad():
+        model.camera_head.mlp[4].bias[9] = float("inf")  # log focal → focal = inf
+    idx, rgb, _ = _clip((48, 64))
+    with pytest.raises(MaskAttnError, match="focal"):
+        LearnedChunkReconstructor(model, (48, 64))(idx, rgb, None)
+    # twin: the same network with the frames' K given runs, and records that K
+    K = np.array([[50.0, 0, 32], [0, 50, 24], [0, 0, 1]])
+    out = LearnedChunkReconstructor(model, (48, 64), intrinsics=K)(idx, rgb, None)
+    assert np.array_equal(out.intrinsics, np.broadcast_to(K, (4, 3, 3)))
