@@ -10,7 +10,6 @@ static output bit-identical when the masked pixels change, at the training size 
 from __future__ import annotations
 
 import json
-import shutil
 
 import numpy as np
 import pytest
@@ -103,15 +102,10 @@ def test_resume_reuses_chunks_and_a_changed_checkpoint_recomputes_them(baseline,
     # twin: the same file again reuses every chunk
     assert _reconstruct(clip, baseline, "--checkpoint", str(changed)) == 0
     assert _summary(baseline)["resume"]["reused"] == 5
-
-
-def test_the_same_path_with_other_contents_recomputes(clip, tmp_path):
-    run, ckpt = tmp_path / "run", tmp_path / "w.safetensors"
-    shutil.copyfile(SHIPPED, ckpt)
-    assert _reconstruct(clip, run, "--checkpoint", str(ckpt)) == 0
-    _with_one_tensor_changed(ckpt, name="camera_head.mlp.4.bias", by=0.01)  # rewritten in place, same name
-    assert _reconstruct(clip, run, "--checkpoint", str(ckpt)) == 0
-    s = _summary(run)
+    # the same path rewritten in place with other contents: its digest differs, every chunk is recomputed
+    _with_one_tensor_changed(changed, name="camera_head.mlp.4.bias", by=0.01)
+    assert _reconstruct(clip, baseline, "--checkpoint", str(changed)) == 0
+    s = _summary(baseline)
     assert s["resume"]["reused"] == 0
     assert all("checkpoint_sha256" in r["reason"] for r in s["resume"]["recomputed"]), s["resume"]
 
