@@ -16,6 +16,7 @@ Example::
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import stat
@@ -26,7 +27,8 @@ from pathlib import Path
 
 from maskattn.errors import MaskAttnError
 
-__all__ = ["atomic_path", "atomic_dir", "check_replaceable", "current_umask", "remove_stale_parts", "MARKER"]
+__all__ = ["atomic_path", "atomic_dir", "check_replaceable", "current_umask", "remove_stale_parts", "write_failed",
+           "is_write_failure", "WRITE_ERRNOS", "MARKER"]
 
 _umask_lock = threading.Lock()
 
@@ -58,6 +60,48 @@ def check_replaceable(path, kind: str) -> None:
                             got=f"{path}, " + (f"written by {mark}" if mark else "which no maskattn command of its kind "
                                                "wrote (files of your own, or an input)"),
                             fix="choose a new or empty output folder; maskattn replaces only a folder it wrote")
+
+
+# what the OS answers when a write cannot go on (disk full, quota, file too large, read-only, I/O): with a path, the
+# command-line error names it and its free space (maskattn.cli.main)
+WRITE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EIO})
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if n < 1024 or unit == "TiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+
+
+def is_write_failure(err: BaseException) -> bool:
+    """Whether ``err`` is the OS refusing a write: an ``OSError``, or safetensors' ``SafetensorError`` wrapping
+    one (its save reports a full disk as ``IoError(Os { code: 28, … })``)."""
+    if isinstance(err, OSError):
+        return True
+    return type(err).__name__ == "SafetensorError" and "IoError" in str(err)
+
+
+def write_failed(path, err: BaseException) -> MaskAttnError:
+    """The ``MaskAttnError`` of a write of ``path`` that the OS refused, naming the free space of its filesystem.
+
+    >>> import errno, tempfile, pathlib
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> e = write_failed(d / "fused.ply", OSError(errno.ENOSPC, "No space left on device"))
+    >>> e.expected.startswith(f"a write of {d / 'fused.ply'}"), "free of" in e.got
+    (True, True)
+    """
+    path = Path(path)
+    where = next((p for p in (path, *path.parents) if p.exists()), None)
+    try:
+        usage = shutil.disk_usage(where if where is not None else ".")
+        free = f"{_size(usage.free)} free of {_size(usage.total)} on its filesystem"
+    except OSError:
+        free = "the free space of its filesystem unknown"
+    return MaskAttnError(f"a write of {path} that the filesystem accepts (the previous output, if any, is kept as it was)",
+                         got=f"{err} ({free})",
+                         fix="free space there, or check that the folder is writable, or choose another output path; "
+                             "then rerun the same command")
 
 
 def current_umask() -> int:
@@ -99,9 +143,12 @@ def _chmod_tree(root: Path, umask: int) -> None:
 def atomic_path(path):
     """Yield a temporary path beside ``path``; on success it replaces ``path``, on error it is deleted."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_parts(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part" + path.suffix, dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_parts(path)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part" + path.suffix, dir=path.parent)
+    except OSError as err:
+        raise write_failed(path, err) from err
     os.close(fd)
     tmp = Path(tmp)
     try:
@@ -109,6 +156,10 @@ def atomic_path(path):
         if tmp.exists():
             os.chmod(tmp, 0o666 & ~current_umask())
         os.replace(tmp, path)
+    except Exception as err:
+        if is_write_failure(err):
+            raise write_failed(path, err) from err
+        raise
     finally:
         if tmp.exists():
             tmp.unlink()
@@ -130,9 +181,12 @@ def atomic_dir(path, overwrite: bool = False, marker: str | None = None):
                             fix="choose another output folder, or pass overwrite=True")
     if marker is not None:
         check_replaceable(path, marker)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_parts(path)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_parts(path)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent))
+    except OSError as err:
+        raise write_failed(path, err) from err
     try:
         yield tmp
         if marker is not None:
@@ -142,10 +196,18 @@ def atomic_dir(path, overwrite: bool = False, marker: str | None = None):
             old = path.with_name(f".{path.name}.old")
             shutil.rmtree(old, ignore_errors=True)
             os.replace(path, old)
-            os.replace(tmp, path)
+            try:
+                os.replace(tmp, path)
+            except OSError:
+                os.replace(old, path)  # put the previous folder back
+                raise
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, path)
+    except Exception as err:
+        if is_write_failure(err):
+            raise write_failed(path, err) from err
+        raise
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

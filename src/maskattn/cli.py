@@ -1030,9 +1030,12 @@ def main(argv=None) -> int:
         print(f"maskattn {args.command}: {err}", file=sys.stderr)
         return 2
     except OSError as err:  # a path the checks could not foresee (permissions, a full disk, a vanished file)
-        print(f"maskattn {args.command}: " + str(MaskAttnError("paths that can be read and written", got=str(err),
-                                                               fix="check the path, its permissions and free space")),
-              file=sys.stderr)
+        from maskattn.atomic import WRITE_ERRNOS, write_failed
+
+        fault = (write_failed(err.filename, err) if err.errno in WRITE_ERRNOS and err.filename else
+                 MaskAttnError("paths that can be read and written", got=str(err),
+                               fix="check the path, its permissions and free space"))
+        print(f"maskattn {args.command}: {fault}", file=sys.stderr)
         return 2
     return rc or 0
 
