@@ -181,3 +181,15 @@ def test_other_errors_inside_a_write_pass_unchanged(tmp_path):
     with pytest.raises(MaskAttnError, match="free of"):
         with atomic_path(tmp_path / "x.txt"):
             raise OSError(errno.EROFS, "Read-only file system")
+
+
+def test_the_write_error_is_also_an_oserror_with_its_errno(tmp_path):
+    """Code that caught the OSError of a full disk keeps catching it."""
+    from maskattn.atomic import atomic_path
+    from maskattn.errors import WriteError
+
+    with pytest.raises(OSError) as err:
+        with atomic_path(tmp_path / "x.txt"):
+            raise OSError(errno.ENOSPC, "No space left on device")
+    assert isinstance(err.value, WriteError) and isinstance(err.value, MaskAttnError)
+    assert err.value.errno == errno.ENOSPC and err.value.filename == str(tmp_path / "x.txt")

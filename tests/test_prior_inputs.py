@@ -142,3 +142,49 @@ def test_object_folders_may_end_before_the_video_but_davis_may_not(synth, tmp_pa
             "--onsets", str(synth / "onsets.json"), "--frames", str(synth / "frames"), "--out", str(tmp_path / "p")]
     assert main(argv) == 0
     assert len(read_prior_pngs(tmp_path / "p" / "cumulative")) == last + 1
+
+
+# ------------------------------------------------------------------ unknown keys are refused, naming the known ones
+@pytest.mark.parametrize("bad, good, fragment", [
+    ({"onest": [[2, 6]]}, {"cup": [[2, 6]]}, "use one of ['box', 'cup', 'left hand', 'right hand']"),  # a name key
+    ({"7": [[2, 6]]}, {"3": [[2, 6]]}, "known tracks: [1, 2, 3, 4]"),  # an id key
+    ([{"start": 2, "end": 6, "predicate": "take", "object": "cup", "onest": 2}],
+     [{"start": 2, "end": 6, "predicate": "take", "object": "cup", "subject": "hand"}],
+     "keys among ['start', 'end', 'subject', 'predicate', 'object']"),  # an S-P-O clip
+])
+def test_an_onsets_file_with_an_unknown_key_is_refused_and_its_twin_runs(synth, tmp_path, capsys, bad, good, fragment):
+    capsys.readouterr()
+    assert _prior(synth, tmp_path / "bad", bad) == 2
+    err = capsys.readouterr().err
+    assert fragment in err and "Traceback" not in err, err
+    assert not (tmp_path / "bad").exists()
+    assert _prior(synth, tmp_path / "good", good) == 0
+
+
+def test_a_names_file_naming_a_track_the_masks_lack_is_refused_and_its_twin_runs(synth, tmp_path, capsys):
+    names = json.loads((synth / "names.json").read_text())  # {"1": "left hand", …, "4": "box"}
+    wrong = {**{k: v for k, v in names.items() if k != "2"}, "9": names["2"]}  # right hand's id misspelled
+    (tmp_path / "wrong.json").write_text(json.dumps(wrong))
+    (tmp_path / "right.json").write_text(json.dumps(names))
+    capsys.readouterr()
+    assert _prior(synth, tmp_path / "bad", {"3": [[2, 6]]}, "--names", str(tmp_path / "wrong.json")) == 2
+    err = capsys.readouterr().err
+    assert "unknown track id(s) [9]" in err and "known track ids: [1, 2, 3, 4]" in err, err
+    assert _prior(synth, tmp_path / "good", {"3": [[2, 6]]}, "--names", str(tmp_path / "right.json")) == 0
+
+
+@pytest.mark.parametrize("key", ["onest", "Onset", "hands"])
+def test_a_prompts_file_with_an_unknown_key_is_refused_and_its_twin_parses(key):
+    from maskattn.prior.prompts import validate_prompts
+    from maskattn.segment.prompts import parse_prompts
+
+    obj = {"id": 3, "name": "cup", "prompts": [{"frame": 0, "box": [1, 1, 2, 2]}]}
+    with pytest.raises(MaskAttnError, match=r"fields among \['hand', 'id', 'name', 'onset', 'prompts'\]"):
+        parse_prompts({"objects": [{**obj, key: 4}]})
+    assert parse_prompts({"objects": [{**obj, "onset": 4}]}).objects[0].onset == 4
+    with pytest.raises(MaskAttnError, match=r"fields among \['frame', 'hand', 'onset', 'text'\]"):
+        parse_prompts({"objects": [{"text": "mug", key: 4}]})
+    rec = {"track_id": 3, "name": "cup", "box": [1, 1, 2, 2]}
+    with pytest.raises(MaskAttnError, match="among track_id, name, box, points, frame"):
+        validate_prompts([{**rec, key: 4}])
+    assert validate_prompts([rec])[0]["track_id"] == 3

@@ -25,7 +25,7 @@ import threading
 from contextlib import contextmanager
 from pathlib import Path
 
-from maskattn.errors import MaskAttnError
+from maskattn.errors import MaskAttnError, WriteError
 
 __all__ = ["atomic_path", "atomic_dir", "check_replaceable", "current_umask", "remove_stale_parts", "write_failed",
            "is_write_failure", "WRITE_ERRNOS", "MARKER"]
@@ -82,8 +82,8 @@ def is_write_failure(err: BaseException) -> bool:
     return type(err).__name__ == "SafetensorError" and "IoError" in str(err)
 
 
-def write_failed(path, err: BaseException) -> MaskAttnError:
-    """The ``MaskAttnError`` of a write of ``path`` that the OS refused, naming the free space of its filesystem.
+def write_failed(path, err: BaseException) -> WriteError:
+    """The ``WriteError`` (a ``MaskAttnError``) of a write of ``path`` that the OS refused, naming the free space of its filesystem.
 
     >>> import errno, tempfile, pathlib
     >>> d = pathlib.Path(tempfile.mkdtemp())
@@ -98,10 +98,12 @@ def write_failed(path, err: BaseException) -> MaskAttnError:
         free = f"{_size(usage.free)} free of {_size(usage.total)} on its filesystem"
     except OSError:
         free = "the free space of its filesystem unknown"
-    return MaskAttnError(f"a write of {path} that the filesystem accepts (the previous output, if any, is kept as it was)",
-                         got=f"{err} ({free})",
-                         fix="free space there, or check that the folder is writable, or choose another output path; "
-                             "then rerun the same command")
+    fault = WriteError(f"a write of {path} that the filesystem accepts (the previous output, if any, is kept as it was)",
+                       got=f"{err} ({free})",
+                       fix="free space there, or check that the folder is writable, or choose another output path; "
+                           "then rerun the same command")
+    fault.errno, fault.filename = getattr(err, "errno", None), str(path)
+    return fault
 
 
 def current_umask() -> int:
@@ -157,7 +159,7 @@ def atomic_path(path):
             os.chmod(tmp, 0o666 & ~current_umask())
         os.replace(tmp, path)
     except Exception as err:
-        if is_write_failure(err):
+        if is_write_failure(err) and not isinstance(err, MaskAttnError):  # an inner writer's WriteError passes as it is
             raise write_failed(path, err) from err
         raise
     finally:
@@ -205,7 +207,7 @@ def atomic_dir(path, overwrite: bool = False, marker: str | None = None):
         else:
             os.replace(tmp, path)
     except Exception as err:
-        if is_write_failure(err):
+        if is_write_failure(err) and not isinstance(err, MaskAttnError):  # an inner writer's WriteError passes as it is
             raise write_failed(path, err) from err
         raise
     finally:

@@ -178,7 +178,9 @@ def cmd_prior(args) -> None:
     check_apart([("--out", out)], [("--instances", args.instances), ("--onsets", args.onsets), ("--names", args.names),
                                    ("--frames", args.frames)])
     near = _near_hand(args.near_hand)
-    inst = read_instances(args.instances, _load_names(args))
+    names = _load_names(args)
+    inst = read_instances(args.instances, names)
+    inst.check_names(names, args.names or str(Path(args.instances).parent / "names.json"))
     hands = inst.resolve([h.strip() for h in args.hands.split(",") if h.strip()])
     onsets = _load_onsets(args.onsets, inst, args.fps)
     frames = None

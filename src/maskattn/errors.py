@@ -38,3 +38,12 @@ class LayoutError(MaskAttnError):
 
 class UnmaskableAttentionError(MaskAttnError):
     """An attention module ran, but maskattn saw no attention computation in it that it could mask."""
+
+
+class WriteError(MaskAttnError, OSError):
+    """A write the operating system refused (disk full, read-only, quota): names the path and the free space of its
+    filesystem (``maskattn.atomic.write_failed``). Also an ``OSError`` (with its ``errno``), so code that catches
+    those keeps working."""
+
+    def __str__(self) -> str:  # the message, not OSError's "[Errno …] strerror: filename"
+        return BaseException.__str__(self)

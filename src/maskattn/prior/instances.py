@@ -73,6 +73,20 @@ class InstanceMasks:
     def track_ids(self) -> list[int]:
         return sorted({tid for tracks in self.masks.values() for tid in tracks})
 
+    def check_names(self, names: dict, where: str) -> None:
+        """Refuse names (``{track id: name}``, e.g. of a names.json) for ids that no mask has: a misspelled id
+        leaves its real track unnamed, so ``--hands hand`` or a name-keyed onset silently misses it.
+
+        >>> InstanceMasks({0: {1: np.ones((2, 2), bool)}}).check_names({2: "hand"}, "names.json")
+        Traceback (most recent call last):
+        ...
+        maskattn.errors.MaskAttnError: names of the tracks in the masks; got unknown track id(s) [2] in names.json. Fix: known track ids: [1]; remove or correct the others
+        """
+        unknown = sorted(set(int(k) for k in names) - set(self.track_ids))
+        if unknown:
+            raise MaskAttnError("names of the tracks in the masks", got=f"unknown track id(s) {unknown} in {where}",
+                                fix=f"known track ids: {self.track_ids}; remove or correct the others")
+
     def get(self, t: int, tid: int) -> np.ndarray | None:
         return self.masks.get(t, {}).get(tid)
 

@@ -22,7 +22,9 @@ import numpy as np
 
 from maskattn.errors import MaskAttnError
 
-__all__ = ["MOTION_PREDICATES", "onsets_from_spo"]
+__all__ = ["MOTION_PREDICATES", "CLIP_KEYS", "onsets_from_spo"]
+
+CLIP_KEYS = ("start", "end", "subject", "predicate", "object")  # the keys a clip record may have
 
 MOTION_PREDICATES = frozenset({
     "pick_up", "pickup", "take", "grab", "lift", "place", "put", "put_down", "put_back", "move", "carry",
@@ -81,6 +83,10 @@ def onsets_from_spo(clips, names: dict, *, predicates=MOTION_PREDICATES, fps: fl
         for key in ("start", "end", "predicate", "object"):
             if key not in clip:
                 raise MaskAttnError("clip records with start, end, predicate, object", got=f"clip {k} without {key!r}")
+        unknown = sorted(set(clip) - set(CLIP_KEYS), key=str)
+        if unknown:  # a misspelled key is never read: its clip would count without what it meant to say
+            raise MaskAttnError(f"clip records with keys among {list(CLIP_KEYS)}", got=f"clip {k}: unknown key(s) {unknown}",
+                                fix="rename or remove them")
         if _norm(clip["predicate"]) not in wanted:
             continue
         scale = fps if units == "seconds" else 1
