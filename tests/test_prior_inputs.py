@@ -94,19 +94,65 @@ def test_name_keyed_onsets_resolve_to_their_tracks(synth, tmp_path):
     assert np.array_equal(read_prior_pngs(tmp_path / "a" / "cumulative"), read_prior_pngs(tmp_path / "b" / "cumulative"))
 
 
-def test_a_second_mode_into_the_same_out_works_and_a_failing_one_leaves_nothing(synth, tmp_path, capsys):
+def _tree(out):
+    return {str(p.relative_to(out)): p.read_bytes() if p.is_file() else None for p in sorted(out.rglob("*"))}
+
+
+def test_a_second_mode_is_refused_naming_the_first_or_replaces_it_whole(synth, tmp_path, capsys):
     out = tmp_path / "p"
     assert _prior(synth, out, {"3": [[2, 6]]}) == 0
-    before = {p.relative_to(out): p.stat().st_mtime_ns for p in out.rglob("*")}
-    assert _prior(synth, out, {"3": [[2, 6]]}, "--mode", "dynamic") == 0  # identical evaluation masks are kept
-    assert (out / "dynamic").is_dir() and (out / "dynamic.safetensors").exists()
-    # a third mode whose evaluation masks differ from those in --out is refused, and writes nothing
-    now = {p.relative_to(out): p.stat().st_mtime_ns for p in out.rglob("*")}
-    assert _prior(synth, out, {"3": [[2, 9]]}, "--mode", "all") == 2
-    assert "different masks already there" in capsys.readouterr().err
-    assert {p.relative_to(out): p.stat().st_mtime_ns for p in out.rglob("*")} == now
-    assert all(now[k] == v for k, v in before.items())
-    assert not any(p.name.startswith(".") for p in out.iterdir())
+    before = _tree(out)
+    capsys.readouterr()
+    assert _prior(synth, out, {"3": [[2, 6]]}, "--mode", "dynamic") == 2
+    err = capsys.readouterr().err
+    assert "cumulative, cumulative.safetensors, cumulative_sheet.png, instantaneous, footprint" in err, err
+    assert "--overwrite" in err and _tree(out) == before
+    # the twin: with --overwrite the new mode takes the place of all of the old outputs, none is left beside it
+    assert _prior(synth, out, {"3": [[2, 9]]}, "--mode", "dynamic", "--overwrite") == 0
+    assert sorted(p.name for p in out.iterdir()) == ["dynamic", "dynamic.safetensors", "dynamic_sheet.png", "footprint",
+                                                     "instantaneous"]
+    assert _tree(out / "instantaneous") != {k[len("instantaneous/"):]: v for k, v in before.items()
+                                           if k.startswith("instantaneous/")}  # the new windows' masks
+
+
+def test_overwrite_with_windowless_onsets_leaves_no_old_evaluation_masks(synth, tmp_path):
+    out = tmp_path / "p"
+    assert _prior(synth, out, {"3": [[2, 6]]}) == 0
+    assert (out / "footprint").is_dir()
+    assert _prior(synth, out, {"3": 2}, "--overwrite") == 0  # an onset only: no evaluation masks can be made
+    assert sorted(p.name for p in out.iterdir()) == ["cumulative", "cumulative.safetensors", "cumulative_sheet.png"]
+
+
+def test_overwrite_never_removes_a_mask_folder_prior_did_not_write(synth, tmp_path, capsys):
+    out = tmp_path / "p"
+    (out / "footprint").mkdir(parents=True)
+    (out / "footprint" / "mine.png").write_bytes(b"my own file")
+    capsys.readouterr()
+    assert _prior(synth, out, {"3": [[2, 6]]}, "--overwrite") == 2
+    assert "which no maskattn command of its kind wrote" in capsys.readouterr().err
+    assert (out / "footprint" / "mine.png").read_bytes() == b"my own file" and not (out / "cumulative").exists()
+    # the twin: a footprint/ that an earlier prior wrote (its marker) is replaced
+    (out / "footprint" / ".maskattn-output").write_text("maskattn prior\n")
+    assert _prior(synth, out, {"3": [[2, 6]]}, "--overwrite") == 0
+    assert not (out / "footprint" / "mine.png").exists() and len(read_prior_pngs(out / "footprint")) == 12
+
+
+def test_a_failing_overwrite_leaves_the_old_outputs(synth, tmp_path, monkeypatch, capsys):
+    import errno
+
+    import maskattn.prior.sheet as sheet
+
+    out = tmp_path / "p"
+    assert _prior(synth, out, {"3": [[2, 6]]}) == 0
+    before = _tree(out)
+    monkeypatch.setattr(sheet, "contact_sheet", lambda *a, **k: (_ for _ in ()).throw(OSError(errno.ENOSPC, "No space left on device")))
+    capsys.readouterr()
+    assert _prior(synth, out, {"3": [[2, 9]]}, "--mode", "all", "--overwrite") == 2
+    assert "No space left on device" in capsys.readouterr().err
+    assert _tree(out) == before and not any(p.name.startswith(".") for p in out.iterdir())
+    monkeypatch.undo()
+    assert _prior(synth, out, {"3": [[2, 9]]}, "--mode", "all", "--overwrite") == 0  # the twin
+    assert _tree(out) != before
 
 
 def test_every_option_has_help_text_and_shows_its_default():

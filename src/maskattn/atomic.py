@@ -28,7 +28,7 @@ from pathlib import Path
 from maskattn.errors import MaskAttnError, WriteError
 
 __all__ = ["atomic_path", "atomic_dir", "check_replaceable", "current_umask", "remove_stale_parts", "write_failed",
-           "is_write_failure", "WRITE_ERRNOS", "MARKER"]
+           "is_write_failure", "replace_entries", "WRITE_ERRNOS", "MARKER"]
 
 _umask_lock = threading.Lock()
 
@@ -213,3 +213,37 @@ def atomic_dir(path, overwrite: bool = False, marker: str | None = None):
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def replace_entries(folder, stage, new, old) -> None:
+    """Move the entries ``new`` of the folder ``stage`` into ``folder``, after moving its entries ``old`` (names, all
+    of the same filesystem) aside; if any move fails, what was there is put back. Folders among ``old`` must be
+    replaceable by ``check_replaceable`` (the caller checks, before any work).
+
+    >>> import tempfile, pathlib
+    >>> d = pathlib.Path(tempfile.mkdtemp()); s = d / ".stage"; s.mkdir()
+    >>> _ = (d / "a.txt").write_text("old a"); _ = (d / "b.txt").write_text("old b"); _ = (s / "a.txt").write_text("new a")
+    >>> replace_entries(d, s, ["a.txt"], ["a.txt", "b.txt"])
+    >>> sorted((p.name, p.read_text()) for p in d.iterdir() if p.is_file())
+    [('a.txt', 'new a')]
+    """
+    folder, stage = Path(folder), Path(stage)
+    aside = Path(tempfile.mkdtemp(prefix=".aside.", suffix=".part", dir=folder))
+    moved, placed = [], []
+    try:
+        for name in old:
+            if (folder / name).exists() or (folder / name).is_symlink():
+                os.replace(folder / name, aside / name)
+                moved.append(name)
+        for name in new:
+            os.replace(stage / name, folder / name)
+            placed.append(name)
+    except OSError as err:
+        for name in placed:  # undo: the new entries out, the old ones back
+            target = folder / name
+            shutil.rmtree(target) if target.is_dir() and not target.is_symlink() else target.unlink(missing_ok=True)
+        for name in moved:
+            os.replace(aside / name, folder / name)
+        shutil.rmtree(aside, ignore_errors=True)
+        raise write_failed(folder, err) from err
+    shutil.rmtree(aside, ignore_errors=True)

@@ -153,23 +153,10 @@ def _near_hand(text):
     return r, tau
 
 
-def _same_masks(folder, masks) -> bool:
-    from maskattn.prior.io import read_prior_pngs
-
-    try:
-        old = read_prior_pngs(folder)
-    except MaskAttnError:
-        return False
-    return old.shape == masks.shape and bool(np.array_equal(old, masks))
-
-
 def cmd_prior(args) -> None:
-    import shutil
-    import tempfile
-
     from maskattn.prior import dynamic_prior, evaluation_masks, normalise_onsets
-    from maskattn.prior.io import read_instances, write_prior_pngs, write_prior_safetensors
-    from maskattn.prior.sheet import contact_sheet
+    from maskattn.prior.io import read_instances
+    from maskattn.prior.output import check_prior_out, write_prior_outputs
 
     from maskattn.guards import check_apart
 
@@ -196,40 +183,12 @@ def cmd_prior(args) -> None:
         if src.size != tuple(inst.size):
             raise MaskAttnError(f"frames of the masks' size {inst.size}", got=f"{src.size} in {args.frames}")
         frames = src.stack(range(len(src)))
-    # everything is computed before anything is written, and written beside --out first:
-    # a failure leaves --out as it was
+    check_prior_out(out, args.overwrite)  # before any work: earlier outputs are refused, or all replaced
     D = dynamic_prior(inst, hands, onsets, mode=args.mode, near_hand=near, progress=_progress("prior"))
     windows = normalise_onsets(onsets)
     has_windows = all(end is not None for ws in windows.values() for _, end in ws)
     evals = evaluation_masks(inst, hands, onsets) if has_windows else {}
-    exists = lambda t: (out / t).is_file() or ((out / t).is_dir() and any((out / t).iterdir()))  # noqa: E731
-    for name in [n for n in evals if exists(n) and not args.overwrite]:
-        # the evaluation masks do not depend on --mode: a second mode into the same --out keeps identical ones
-        if not _same_masks(out / name, evals[name]):
-            raise MaskAttnError(f"{name}/ in {out} equal to the evaluation masks of these inputs",
-                                got="different masks already there", fix="choose another --out, or pass --overwrite")
-        del evals[name]
-    targets = [args.mode, f"{args.mode}.safetensors", f"{args.mode}_sheet.png", *evals]
-    taken = [t for t in targets if exists(t)]
-    if taken and not args.overwrite:
-        raise MaskAttnError("outputs that do not exist yet", got=f"{', '.join(taken)} already in {out}",
-                            fix="choose another --out, or pass --overwrite")
-    out.mkdir(parents=True, exist_ok=True)
-    for old in out.glob(".prior.*.part"):  # what a killed earlier run left
-        shutil.rmtree(old, ignore_errors=True)
-    stage = Path(tempfile.mkdtemp(prefix=".prior.", suffix=".part", dir=out))
-    try:
-        write_prior_pngs(D, stage / args.mode)
-        write_prior_safetensors(D, stage / f"{args.mode}.safetensors")
-        for name, m in evals.items():
-            write_prior_pngs(m, stage / name)
-        contact_sheet(stage / f"{args.mode}_sheet.png", D, frames)
-        for t in targets:
-            if (out / t).is_dir():
-                shutil.rmtree(out / t)
-            os.replace(stage / t, out / t)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
+    write_prior_outputs(out, args.mode, D, evals, frames, overwrite=args.overwrite)  # all or nothing
     print(f"prior ({args.mode}): {len(D)} frames, {100 * D.mean():.1f}% dynamic; hands {sorted(hands)}; wrote {out}")
     from maskattn.signals import emit, run_checks, unmasked_tracks
 
@@ -866,8 +825,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", help="the video's frames folder: checked to name the same frames as the instances, and "
                    "shown in the contact sheet (default: no check, sheet without frames)")
     s.add_argument("--out", required=True, help="the folder to write <mode>/, <mode>.safetensors, <mode>_sheet.png and, "
-                   "with windows, instantaneous/ and footprint/ into (other modes' outputs may already be there)")
-    s.add_argument("--overwrite", action="store_true", help="replace this mode's existing outputs in --out")
+                   "with windows, instantaneous/ and footprint/ into (one mode per --out)")
+    s.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier prior in --out, every "
+                   "mode's (modes never mix in one --out)")
     s.set_defaults(func=cmd_prior)
 
     s = cmd("reconstruct", "chunked reconstruction under the masks, stitching, fusion")

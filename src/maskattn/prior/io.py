@@ -283,13 +283,14 @@ def write_coco_rle(inst: InstanceMasks, path) -> None:
         tmp.write_text(json.dumps(payload))
 
 
-def write_prior_pngs(D: np.ndarray, folder, overwrite: bool = False, num_digits: int = 5) -> None:
-    """D (T, H, W) bool → ``<frame>.png`` with strict 0/255 values (the paper's export)."""
+def write_prior_pngs(D: np.ndarray, folder, overwrite: bool = False, num_digits: int = 5, marker: str | None = None) -> None:
+    """D (T, H, W) bool → ``<frame>.png`` with strict 0/255 values (the paper's export); ``marker``: the writer
+    recorded in the folder (``maskattn.atomic.atomic_dir``)."""
     Image = _pil()
     D = np.asarray(D)
     if D.ndim != 3 or D.dtype != bool:
         raise MaskAttnError("a bool prior of shape (T, H, W)", got=f"{D.dtype} {D.shape}")
-    with atomic_dir(folder, overwrite) as tmp:
+    with atomic_dir(folder, overwrite, marker=marker) as tmp:
         for t, m in enumerate(D):
             Image.fromarray(m.astype(np.uint8) * 255).save(tmp / f"{t:0{num_digits}d}.png")
 
