@@ -175,12 +175,22 @@ def _faults(clip):
     outside["objects"][0]["prompts"][0]["points"] = [[W + 3, 1]]
     late = json.loads(json.dumps(prompts))
     late["objects"][0]["prompts"][0]["frame"] = T
+    huge_id = json.loads(json.dumps(prompts))
+    huge_id["objects"][0]["id"] = 2 ** 64
+    late_onset = json.loads(json.dumps(prompts))
+    obj = next(o for o in late_onset["objects"] if not o.get("hand"))
+    obj["onset"] = T
     return [
         ("missing file", ["--frames", frames, "--prompts", str(d / "nope.json")], "--prompts as a JSON file"),
         ("bad json", ["--frames", frames, "--prompts", write("bad.json", "{objects: [")], "--prompts as valid JSON"),
         ("schema", ["--frames", frames, "--prompts", write("s.json", {"objects": [{"id": 1}]})], "object 0: name"),
         ("outside", ["--frames", frames, "--prompts", write("o.json", outside)], "inside the 40×32 frames"),
         ("late frame", ["--frames", frames, "--prompts", write("l.json", late)], f"prompt frames in 0..{T - 1}"),
+        ("huge id", ["--frames", frames, "--prompts", write("h.json", huge_id), "--random-init"], "≤ 2147483647"),
+        ("late onset", ["--frames", frames, "--prompts", write("lo.json", late_onset), "--random-init"],
+         f"an onset and windows within the video's frames 0..{T - 1}"),
+        ("huge input size", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--random-init", "--input-size",
+                             str(2 ** 40)], "from 64 to 2048"),
         ("text for sam2", ["--frames", frames, "--prompts", write("t.json", {"objects": [{"text": "cup"}]})],
          "--model sam2 with prompted objects only"),
         ("points for sam3", ["--frames", frames, "--prompts", str(d / "prompts.json"), "--model", "sam3"],
@@ -204,7 +214,8 @@ def _faults(clip):
     ]
 
 
-FAULTS = ["missing file", "bad json", "schema", "outside", "late frame", "text for sam2", "points for sam3", "no frames",
+FAULTS = ["missing file", "bad json", "schema", "outside", "late frame", "huge id", "late onset", "huge input size",
+          "text for sam2", "points for sam3", "no frames",
           "no weights", "missing checkpoint", "garbage checkpoint", "bad config", "bad image size", "config for sam3", "bpe for sam2",
           "cuda without a gpu"]
 
@@ -222,6 +233,24 @@ def test_bad_segment_input_exits_2_with_a_message_and_writes_nothing(clip, tmp_p
     err = capsys.readouterr().err
     assert fragment in err and "Traceback" not in err, err
     assert not out.exists()
+
+
+def test_the_refused_ids_onsets_and_sizes_have_twins_that_pass():
+    from maskattn.segment.prompts import MAX_ID
+    from maskattn.segment.sam2 import MAX_INPUT_SIZE, check_input_size
+
+    def spec(tid, onset):
+        return parse_prompts({"objects": [{"id": tid, "name": "cup", "onset": onset,
+                                           "prompts": [{"frame": 0, "box": [1, 1, 2, 2]}]}]})
+    spec(MAX_ID, T - 1).check_frames(T, (H, W))  # the largest id, an onset on the last frame
+    spec(1, [[0, T - 1]]).check_frames(T, (H, W))
+    with pytest.raises(MaskAttnError, match="≤ 2147483647"):
+        spec(MAX_ID + 1, None)
+    with pytest.raises(MaskAttnError, match="within the video"):
+        spec(1, [[0, T]]).check_frames(T, (H, W))
+    check_input_size(MAX_INPUT_SIZE)
+    with pytest.raises(MaskAttnError, match="from 64 to"):
+        check_input_size(MAX_INPUT_SIZE + 32)
 
 
 # ------------------------------------------------------------------ SAM2 end to end: synth → segment → prior

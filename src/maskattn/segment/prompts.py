@@ -106,6 +106,14 @@ class PromptSpec:
                 if f >= num_frames:
                     raise MaskAttnError(f"object {k} ({o.name!r}): prompt frames in 0..{num_frames - 1} (the video's "
                                         f"frames)", got=f"frame {f} in {where}", fix="prompt a frame the video has")
+            if o.onset is not None:
+                from maskattn.prior.activation import normalise_onsets
+
+                last = max(max(s, e if e is not None else s) for s, e in normalise_onsets({0: o.onset})[0])
+                if last >= num_frames:
+                    raise MaskAttnError(f"object {k} ({o.name!r}): an onset and windows within the video's frames "
+                                        f"0..{num_frames - 1}", got=f"onset {o.onset!r} in {where}",
+                                        fix="give the frame the object starts to move in this video")
             for p in o.prompts:
                 xs = [x for x, _ in p.points] + ([p.box[0], p.box[0] + p.box[2]] if p.box else [])
                 ys = [y for _, y in p.points] + ([p.box[1], p.box[1] + p.box[3]] if p.box else [])
@@ -121,9 +129,12 @@ def _bad(where, expected, got, fix=None):
                          fix=fix or f"write the prompts file as {SCHEMA_HINT}")
 
 
-def _int(value, where, what, low):
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise _bad(where, f"{what} as an integer ≥ {low}", value)
+MAX_ID = 2 ** 31 - 1  # track ids are stored as integers (int64 arrays, JSON keys); no video needs more
+
+
+def _int(value, where, what, low, high=None):
+    if isinstance(value, bool) or not isinstance(value, int) or value < low or (high is not None and value > high):
+        raise _bad(where, f"{what} as an integer ≥ {low}" + (f" and ≤ {high}" if high is not None else ""), value)
     return value
 
 
@@ -215,7 +226,7 @@ def parse_prompts(data, where: str = "prompts") -> PromptSpec:
         unknown = set(raw) - _PROMPTED
         if unknown:
             raise _bad(at, f"a prompted object with fields among {sorted(_PROMPTED)}", f"{sorted(unknown)}")
-        tid = _int(raw.get("id"), at, "id", 1)
+        tid = _int(raw.get("id"), at, "id", 1, MAX_ID)
         if tid in ids:
             raise _bad(at, "a unique id per object", f"id {tid} also used by object {ids[tid]}")
         ids[tid] = k

@@ -64,6 +64,10 @@ def segment_video(frames, prompts, out, model: str = "sam2", checkpoint=None, ra
                                     got=f"{flag} {value}", fix=f"leave out {flag}")
     elif bpe is not None:
         raise MaskAttnError("--bpe only with --model sam3 (SAM2 reads no text)", got=f"--bpe {bpe}", fix="leave out --bpe")
+    else:
+        from maskattn.segment.sam2 import check_input_size
+
+        check_input_size(image_size)  # before any work, whether sam2 is installed or not
     config = config or "sam2.1_hiera_t"
     out = _check_out(out, overwrite)
     src = video_frames(frames)

@@ -54,6 +54,25 @@ def sam2_config(name: str) -> str:
     return f"configs/{family}/{short}.yaml"
 
 
+MAX_INPUT_SIZE = 2048  # twice the 1024 of SAM2's configs; its image encoder's memory grows with the square
+
+
+def check_input_size(size: int | None) -> None:
+    """Refuse an ``--input-size`` SAM2 cannot take: not a multiple of 32 (its backbone strides), below 64, or above
+    ``MAX_INPUT_SIZE``.
+
+    >>> check_input_size(10 ** 9)
+    Traceback (most recent call last):
+    ...
+    maskattn.errors.MaskAttnError: --input-size a multiple of 32 from 64 to 2048 (SAM2's backbone strides; its configs use 1024); got 1000000000. Fix: e.g. --input-size 1024, or leave it out
+    """
+    if size is None:
+        return
+    if isinstance(size, bool) or not isinstance(size, int) or size < 64 or size % 32 or size > MAX_INPUT_SIZE:
+        raise MaskAttnError(f"--input-size a multiple of 32 from 64 to {MAX_INPUT_SIZE} (SAM2's backbone strides; its "
+                            "configs use 1024)", got=repr(size), fix="e.g. --input-size 1024, or leave it out")
+
+
 def build_sam2(config: str = "sam2.1_hiera_t", checkpoint=None, random_init: bool = False,
                image_size: int | None = None, device: str | None = None, seed: int = 0):
     """SAM2's ``SAM2VideoPredictor`` from its own config, with a local checkpoint or random weights."""
@@ -64,8 +83,7 @@ def build_sam2(config: str = "sam2.1_hiera_t", checkpoint=None, random_init: boo
         raise MaskAttnError("--model sam2 with exactly one of --checkpoint FILE (a SAM2 .pt) and --random-init",
                             got="both" if checkpoint else "neither",
                             fix="pass --checkpoint sam2.1_hiera_tiny.pt (with --config sam2.1_hiera_t), or --random-init")
-    if image_size is not None and (image_size < 64 or image_size % 32):
-        raise MaskAttnError("--image-size a multiple of 32, at least 64 (SAM2's backbone strides)", got=repr(image_size))
+    check_input_size(image_size)
     state = None
     if checkpoint is not None:
         from pathlib import Path
