@@ -27,7 +27,7 @@ def made(tmp_path_factory):
     (d / "onsets.json").write_text(json.dumps({"3": [[2, 6]]}))
     assert main(["prior", "--instances", str(d / "s" / "instances"), "--hands", "hand", "--onsets",
                  str(d / "onsets.json"), "--out", str(d / "p")]) == 0
-    assert main(["reconstruct", "--frames", str(d / "s" / "frames"), "--variant", "none", "--chunk", "8", "--overlap",
+    assert main(["reconstruct", "--model", "simulated", "--frames", str(d / "s" / "frames"), "--variant", "none", "--chunk", "8", "--overlap",
                  "4", "--out", str(d / "run")]) == 0
     assert main(["eval", str(d / "run")]) == 0
     return d
@@ -38,7 +38,7 @@ def snapshot(folder: Path) -> dict:
 
 
 def _recon(d, out, *extra):
-    return ["reconstruct", "--frames", str(d / "s" / "frames"), "--variant", "none", "--chunk", "8", "--overlap", "4",
+    return ["reconstruct", "--model", "simulated", "--frames", str(d / "s" / "frames"), "--variant", "none", "--chunk", "8", "--overlap", "4",
             "--out", str(out), *extra]
 
 
@@ -54,10 +54,10 @@ ROWS = [
                                                  "--overwrite"], "run", "--glb {t}/run/fused.ply lies inside the run"),
     ("view --rrd RUN/trajectory.txt", lambda t, d: ["view", str(t / "run"), "--rrd", str(t / "run" / "trajectory.txt"),
                                                     "--overwrite"], "run", "--rrd {t}/run/trajectory.txt lies inside"),
-    ("compare --out RUN/summary.json", lambda t, d: ["compare", str(t / "run"), "--out", str(t / "run" / "summary.json")],
+    ("compare --out RUN (its compare.* would land among the run's files)",
+     lambda t, d: ["compare", str(t / "run"), "--out", str(t / "run")], "run", "lies inside the run"),
+    ("compare --out RUN/chunks", lambda t, d: ["compare", str(t / "run"), "--out", str(t / "run" / "chunks")],
      "run", "lies inside the run"),
-    ("compare --out RUN/metrics.md (its .json is metrics.json)",
-     lambda t, d: ["compare", str(t / "run"), "--out", str(t / "run" / "metrics.md")], "run", "lies inside the run"),
     ("segment --out FRAMES", lambda t, d: ["segment", "--frames", str(t / "s" / "frames"), "--prompts",
                                            str(t / "prompts.json"), "--out", str(t / "s" / "frames"), "--random-init",
                                            "--overwrite"], "s", "--out {t}/s/frames is --frames"),
@@ -108,7 +108,7 @@ def test_manifest_runs_are_checked_against_each_others_inputs_before_the_first(m
     runs = [{"frames": str(t / "s" / "frames"), "out": str(t / "a")},
             {"frames": str(t / "s" / "frames"), "out": str(t / "a" / "nested")}]
     (t / "m.json").write_text(json.dumps({"runs": runs}))
-    assert main(["reconstruct", "--manifest", str(t / "m.json"), "--variant", "none", "--chunk", "8",
+    assert main(["reconstruct", "--model", "simulated", "--manifest", str(t / "m.json"), "--variant", "none", "--chunk", "8",
                  "--overlap", "4"]) == 2
     assert "contains the --out of another run" in capsys.readouterr().err
     assert not (t / "a").exists()  # run 0 did not start

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+
 import json
 import subprocess
 import sys
@@ -161,8 +163,8 @@ def test_every_option_has_help_text_and_shows_its_default():
     for name, sub in subs.items():
         text = " ".join(sub.format_help().split())
         for action in sub._actions:
-            if action.dest == "help":
-                continue
+            if action.dest == "help" or action.help == argparse.SUPPRESS:
+                continue  # a deprecated spelling, hidden from the help on purpose (it says so when used)
             assert action.help, f"{name} {action.option_strings or action.dest} has no help"
             if action.option_strings and action.default is not None and action.default is not False:
                 assert f"default: {action.default}" in text or "default" in action.help, \

@@ -23,7 +23,7 @@ from maskattn.errors import MaskAttnError
 def made(tmp_path_factory):
     d = tmp_path_factory.mktemp("readers")
     assert main(["synth", "--out", str(d / "s"), "--frames", "12", "--size", "16", "24"]) == 0
-    assert main(["reconstruct", "--frames", str(d / "s" / "frames"), "--variant", "none", "--chunk", "8", "--overlap",
+    assert main(["reconstruct", "--model", "simulated", "--frames", str(d / "s" / "frames"), "--variant", "none", "--chunk", "8", "--overlap",
                  "4", "--out", str(d / "run")]) == 0
     assert main(["eval", str(d / "run")]) == 0
     return d
@@ -89,7 +89,9 @@ def test_compare_refuses_a_foreign_metrics_json(made, tmp_path, capsys, metrics,
 
 
 @pytest.mark.parametrize("argv, fragment", [
-    (["--frames", "-1"], "--frames >= 1"), (["--frames", "0"], "--frames >= 1"), (["--seeds", "0"], "--seeds >= 1"),
+    (["--num-frames", "-1"], "--num-frames >= 1"), (["--num-frames", "0"], "--num-frames >= 1"),
+    (["--frames", "0"], "--num-frames >= 1"),  # the deprecated spelling is checked the same way
+    (["--seeds", "0"], "--seeds >= 1"),
     (["--size", "0", "0"], "both positive"), (["--size", "-14", "14"], "both positive"),
 ])
 def test_verify_refuses_impossible_sizes(capsys, argv, fragment):
@@ -123,7 +125,7 @@ def test_manifest_runs_are_checked_in_full_before_the_first_starts(made, tmp_pat
     good = {"frames": str(made / "s" / "frames"), "out": str(tmp_path / "a")}
     runs = [good, {"frames": str(made / "s" / "frames"), "out": str(tmp_path / "b"), **bad}]
     (tmp_path / "m.json").write_text(json.dumps({"runs": runs}))
-    argv = ["reconstruct", "--manifest", str(tmp_path / "m.json"), "--variant", "none", "--chunk", "8", "--overlap", "4"]
+    argv = ["reconstruct", "--model", "simulated", "--manifest", str(tmp_path / "m.json"), "--variant", "none", "--chunk", "8", "--overlap", "4"]
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert "run 1" in err and fragment in err, err
@@ -136,7 +138,7 @@ def test_twin_manifest_numbers_of_the_right_type_are_taken(made, tmp_path):
     runs = [{"frames": str(made / "s" / "frames"), "out": str(tmp_path / "a"), "chunk": 6, "overlap": 3,
              "noise": 0, "no_resume": True}]
     (tmp_path / "m.json").write_text(json.dumps({"runs": runs}))
-    assert main(["reconstruct", "--manifest", str(tmp_path / "m.json"), "--variant", "none"]) == 0
+    assert main(["reconstruct", "--model", "simulated", "--manifest", str(tmp_path / "m.json"), "--variant", "none"]) == 0
     assert json.loads((tmp_path / "a" / "summary.json").read_text())["chunk"] == 6
 
 

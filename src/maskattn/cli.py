@@ -682,8 +682,14 @@ def cmd_view(args) -> None:
     n = load_run(args.run)[2]["num_frames"]
     if (Path(args.run) / "metrics.json").exists():  # beside the recording it would be read as this run's
         from maskattn.metrics.run import load_metrics
+        from maskattn.recon.runfiles import read_fused, read_trajectory
 
-        load_metrics(args.run)
+        try:
+            load_metrics(args.run)
+        except MaskAttnError:
+            read_trajectory(args.run)  # a broken run file is the fault to name (and fix) first, not stale metrics
+            read_fused(args.run)
+            raise
     gt = read_tum(args.gt)[1] if args.gt else None
     masks = _masks_from(args.masks, n) if args.masks else None
     info = write_rrd(args.rrd, args.run, gt=gt, masks=masks, max_points=args.max_points, progress=_progress("frames"))
