@@ -15,6 +15,7 @@ from contextlib import contextmanager
 
 import numpy as np
 import torch
+import pytest
 from hypothesis import HealthCheck, settings
 
 # Derandomised so CI is reproducible; the example budget is sized for a 2-core machine.
@@ -28,6 +29,17 @@ if LAYOUT not in ("contiguous", "channels_last"):
     raise ValueError(f"MASKATTN_TEST_LAYOUT in ('contiguous', 'channels_last'); got {LAYOUT!r}")
 if os.environ.get("MASKATTN_TEST_THREADS"):
     torch.set_num_threads(int(os.environ["MASKATTN_TEST_THREADS"]))
+
+
+@pytest.fixture(autouse=True)
+def _grad_mode_is_left_as_found():
+    """A test, or the code it ran, that leaves torch's grad mode switched would break every later test that trains
+    (and a user's training after a maskattn call): it fails here, named, and the mode is put back."""
+    before = torch.is_grad_enabled()
+    yield
+    after = torch.is_grad_enabled()
+    torch.set_grad_enabled(before)
+    assert after == before, f"torch's grad mode was {before} before this test and {after} after it"
 
 
 def as_test_layout(x):
