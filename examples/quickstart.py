@@ -38,8 +38,8 @@ def static_change(a: dict, b: dict, static_tokens: torch.Tensor) -> float:
     return float(max(parts))
 
 
+@torch.no_grad()  # not torch.set_grad_enabled(False): the demo runs this file in its own process, and would keep it
 def main() -> None:
-    torch.set_grad_enabled(False)
     model = TinyReconstructor(global_tokens=1, seed=0)
     images, masks = moving_hand_clip()
     P = model.patch_size
