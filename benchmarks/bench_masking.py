@@ -93,7 +93,7 @@ def standin_rows(repeats: int) -> dict:
             plain()
 
     out = {}
-    for label, ctx in (("idle", None), ("at load", Load)):
+    for label, ctx in (("no added load", None), ("beside a CPU hog per core", Load)):
         if ctx is None:
             res = interleaved({"unmasked": plain, "auto, block per forward": per_forward(),
                                "unmasked x5": plain_held, "auto, block held over 5": held}, repeats=repeats)
@@ -160,7 +160,7 @@ def table(res: dict) -> str:
     lines = [f"Machine: {m['machine']}, {m['cpus']} CPU threads, Python {m['python']}, torch {m['torch']}; run {m['date']}; "
              f"{res['repeats']} rounds. Ratios: masked ÷ unmasked forward, medians of per-round ratios.", "",
              "| stand-in, auto | unmasked s | block per forward | block held over 5 forwards | 1-min load |", "|---|---|---|---|---|"]
-    for label in ("idle", "at load"):
+    for label in ("no added load", "beside a CPU hog per core"):
         r = res["standin"][label]
         lines.append(f"| {label} | {r['unmasked_s']:.3f} | {r['per_forward']:.3f}× | {r['held']:.3f}× | {r['load']:.1f} |")
     lines += ["", "| part of a masked forward (stand-in) | ÷ unmasked forward |", "|---|---|"]
