@@ -127,3 +127,32 @@ def test_compare_picture_calls_an_uncomputed_metric_not_computed_never_identical
     assert {"F-score", "ghost rate"} <= set(not_computed(without_truth))
     with_truth = [{"fused_map": {"f_score": 0.8}}, {"fused_map": {"f_score": 0.8}}]
     assert "F-score" in panels(with_truth)[1] and "F-score" not in not_computed(with_truth)
+
+
+def test_compare_labels_runs_by_what_made_them():
+    """Issue 24: runs were labelled by folder name alone; the label now says the variant and stitcher, unless the
+    name already does (the twin: a name that says both stays as it is)."""
+    from maskattn.metrics.plots import run_labels
+
+    runs = {"runs/a": {"provenance": {"variant": "cumulative", "stitcher": "dense"}},
+            "cumulative-dense": {"provenance": {"variant": "cumulative", "stitcher": "dense"}}}
+    assert run_labels(runs) == ["runs/a · cumulative, dense", "cumulative-dense"]
+
+
+def test_compare_picture_leads_with_the_metric_that_differs_most(tmp_path, monkeypatch):
+    """The ghost rate (0.08 vs 0.01) leads, ATE (0.0090 vs 0.0093) follows: panels are ordered by relative
+    difference (the twin: reversing the differences reverses the order)."""
+    import matplotlib.axes
+    from maskattn.metrics.plots import plot_comparison
+
+    titles = []
+    monkeypatch.setattr(matplotlib.axes.Axes, "set_title", lambda self, t, **kw: titles.append(t.split()[0]))
+
+    def run(ghost, ate):
+        return {"fused_map": {"ghost_rate": ghost}, "trajectory": {"ate_sim3": {"rmse": ate}}}
+
+    plot_comparison(tmp_path / "a.png", {"none": run(0.08, 0.0090), "cum": run(0.01, 0.0093)})
+    assert titles[:2] == ["ghost", "ATE"]
+    titles.clear()
+    plot_comparison(tmp_path / "b.png", {"none": run(0.080, 0.009), "cum": run(0.081, 0.05)})
+    assert titles[:2] == ["ATE", "ghost"]

@@ -22,7 +22,7 @@ import numpy as np
 
 from maskattn.atomic import atomic_path
 
-__all__ = ["plot_comparison", "panels", "not_computed", "KEYS"]
+__all__ = ["plot_comparison", "panels", "not_computed", "run_labels", "KEYS"]
 
 # (label, path into metrics.json, lower is better)
 KEYS = [("ATE sim3", ("trajectory", "ate_sim3", "rmse"), True), ("RPE trans", ("trajectory", "rpe", "trans", "rmse"), True),
@@ -55,9 +55,33 @@ def panels(metrics: list):
     return keep, same
 
 
+def _spread(vals) -> float:
+    """How far apart the runs are on one metric, relative to its size (a run without it: the most)."""
+    present = [v for v in vals if v is not None]
+    if len(present) < len(vals):
+        return float("inf")
+    scale = max(abs(float(np.mean(present))), 1e-12)
+    return (max(present) - min(present)) / scale
+
+
 def not_computed(metrics: list) -> list[str]:
     """The labels of the KEYS that no run has a value for."""
     return [label for label, path, _ in KEYS if all(_get(m, path) is None for m in metrics)]
+
+
+def run_labels(runs: dict) -> list[str]:
+    """Each run's name with the variant and stitcher that made it (from its metrics' provenance), unless the name
+    already says them: ``runs/a`` and ``runs/b`` are told apart by what they are, not by where they lie.
+
+        >>> run_labels({"a": {"provenance": {"variant": "none", "stitcher": "dense"}}, "none-dense": {}})
+        ['a · none, dense', 'none-dense']
+    """
+    labels = []
+    for name, m in runs.items():
+        p = (m or {}).get("provenance") or {}
+        said = [str(p[k]) for k in ("variant", "stitcher") if p.get(k) and str(p[k]) not in name]
+        labels.append(f"{name} · {', '.join(said)}" if said else name)
+    return labels
 
 
 def plot_comparison(path, runs: dict) -> None:
@@ -69,6 +93,7 @@ def plot_comparison(path, runs: dict) -> None:
 
     names = list(runs)
     keep, same = panels(list(runs.values()))
+    keep.sort(key=lambda k: -_spread([_get(runs[r], k[1]) for r in names]))  # the metrics that differ most lead
     n = max(len(keep), 1)
     cols = min(n, 4)
     rows = int(np.ceil(n / cols))
@@ -82,7 +107,7 @@ def plot_comparison(path, runs: dict) -> None:
         for b, v in zip(bars, vals):
             ax.annotate("n/a" if v is None else f"{v:.3g}", (b.get_x() + b.get_width() / 2, b.get_height()),
                         ha="center", va="bottom", fontsize=6, xytext=(0, 1), textcoords="offset points")
-        ax.set_xticks(range(len(names)), names, rotation=35, fontsize=6, ha="right")
+        ax.set_xticks(range(len(names)), run_labels(runs), rotation=35, fontsize=6, ha="right")
         ax.set_title(f"{label}  {'↓ lower' if lower else '↑ higher'} is better", fontsize=8)
         ax.tick_params(axis="y", labelsize=6)
         ax.margins(y=0.15)
