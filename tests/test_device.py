@@ -104,7 +104,7 @@ def test_to_host_keeps_integer_tensors_and_structure():
 @pytest.fixture(scope="module")
 def frames(tmp_path_factory):
     d = tmp_path_factory.mktemp("dev")
-    assert main(["synth", "--out", str(d / "s"), "--frames", "12", "--size", "28", "28"]) == 0
+    assert main(["synth", "--out", str(d / "s"), "--num-frames", "12", "--size", "28", "28"]) == 0
     return d / "s" / "frames"
 
 

@@ -23,7 +23,7 @@ from maskattn.cli import main
 def made(tmp_path_factory):
     """A synth folder, its prior and one evaluated run (read-only for the rows: each copies what it may touch)."""
     d = tmp_path_factory.mktemp("apart")
-    assert main(["synth", "--out", str(d / "s"), "--frames", "12", "--size", "16", "24"]) == 0
+    assert main(["synth", "--out", str(d / "s"), "--num-frames", "12", "--size", "16", "24"]) == 0
     (d / "onsets.json").write_text(json.dumps({"3": [[2, 6]]}))
     assert main(["prior", "--instances", str(d / "s" / "instances"), "--hands", "hand", "--onsets",
                  str(d / "onsets.json"), "--out", str(d / "p")]) == 0
@@ -147,7 +147,7 @@ def test_twin_outputs_beside_their_inputs_are_written(made, tmp_path):
 
 # ------------------------------------------------------------------ folder outputs replace only their own
 @pytest.mark.parametrize("argv", [
-    lambda t: ["synth", "--out", str(t), "--frames", "6", "--size", "16", "24", "--overwrite"],
+    lambda t: ["synth", "--out", str(t), "--num-frames", "6", "--size", "16", "24", "--overwrite"],
     lambda t: ["export", str(t.parent / "run"), "--colmap", str(t), "--overwrite"],
 ], ids=["synth", "export --colmap"])
 def test_overwrite_replaces_only_a_folder_the_command_wrote(made, tmp_path, capsys, argv):

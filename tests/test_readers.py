@@ -22,7 +22,7 @@ from maskattn.errors import MaskAttnError
 @pytest.fixture(scope="module")
 def made(tmp_path_factory):
     d = tmp_path_factory.mktemp("readers")
-    assert main(["synth", "--out", str(d / "s"), "--frames", "12", "--size", "16", "24"]) == 0
+    assert main(["synth", "--out", str(d / "s"), "--num-frames", "12", "--size", "16", "24"]) == 0
     assert main(["reconstruct", "--model", "simulated", "--frames", str(d / "s" / "frames"), "--variant", "none", "--chunk", "8", "--overlap",
                  "4", "--out", str(d / "run")]) == 0
     assert main(["eval", str(d / "run")]) == 0

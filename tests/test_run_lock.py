@@ -32,7 +32,7 @@ SRC = str(Path(maskattn.__file__).parents[1])
 def made(tmp_path_factory):
     """A synth folder and one finished, evaluated run of it."""
     d = tmp_path_factory.mktemp("lock")
-    assert main(["synth", "--out", str(d / "s"), "--frames", "12", "--size", "16", "24"]) == 0
+    assert main(["synth", "--out", str(d / "s"), "--num-frames", "12", "--size", "16", "24"]) == 0
     argv = ["reconstruct", "--model", "simulated", "--frames", str(d / "s" / "frames"), "--variant", "none", "--chunk", "8", "--overlap", "4"]
     assert main(argv + ["--out", str(d / "run")]) == 0
     assert main(["eval", str(d / "run")]) == 0
