@@ -814,7 +814,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def cmd(name, help):
-        return sub.add_parser(name, help=help, description=help, formatter_class=_Help)
+        from maskattn.quiet import VERBOSE_HELP
+
+        parser = sub.add_parser(name, help=help, description=help, formatter_class=_Help)
+        parser.add_argument("--verbose", action="store_true", help=VERBOSE_HELP)  # every command, one spelling
+        return parser
 
     s = cmd("synth", "write a synthetic egocentric sequence with ground truth")
     s.add_argument("--out", required=True, help="the folder to write (frames/, instances/, names.json, onsets.json, …)")
@@ -1009,9 +1013,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from maskattn.quiet import quiet
+
     args = build_parser().parse_args(argv)
     try:
-        rc = args.func(args)
+        with quiet(args.verbose):  # third-party chatter held back and counted (maskattn.quiet)
+            rc = args.func(args)
     except MaskAttnError as err:
         print(f"maskattn {args.command}: {err}", file=sys.stderr)
         return 2
