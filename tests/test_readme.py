@@ -75,6 +75,7 @@ def test_readme_pipeline_block_runs_as_written(tmp_path, monkeypatch):
         assert m["table2"]["e_cen_mean"] is not None
     assert Path("data/prior-cumulative/cumulative").is_dir() and Path("data/prior-dynamic/dynamic").is_dir()
     assert Path("runs/compare/compare.md").exists()
+    assert Path("runs/compare/compare_renders.png").exists()  # the side-by-side picture the story paragraph names
     # the story the project exists to tell (issue 24: the block omitted --synthetic, so it never appeared): the
     # baseline fuses the hands' trails, the masked run does not
     ghost = {run: _strict(f"runs/{run}/metrics.json")["fused_map"]["ghost_rate"] for run in ("none", "cum")}

@@ -627,11 +627,17 @@ def cmd_compare(args) -> None:
     if out is not None:
         from maskattn.guards import check_apart
 
-        check_apart([("--out", out), ("--out's .json", out.with_suffix(".json")), ("--out's .png", out.with_suffix(".png"))],
+        check_apart([("--out", out), ("--out's .json", out.with_suffix(".json")), ("--out's .png", out.with_suffix(".png")),
+                     ("--out's _renders.png", out.with_name(f"{out.stem}_renders.png"))],
                     [("the run", r) for r in args.runs])
     names = run_names(args.runs)
     runs = {name: load_metrics(path) for name, path in zip(names, args.runs)}
     md = format_tables(runs) + "\n\n" + _provenance_table(runs)
+    views = None
+    if out is not None:  # the renders, checked (ghost flags, shared frames) before anything is written
+        from maskattn.metrics.side_by_side import side_by_side_views
+
+        views = side_by_side_views(dict(zip(names, args.runs)), runs)
     print(md)
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -643,9 +649,12 @@ def cmd_compare(args) -> None:
             from maskattn.metrics.plots import plot_comparison
 
             plot_comparison(out.with_suffix(".png"), runs)
+            from maskattn.metrics.side_by_side import plot_side_by_side  # the runs' renders, ghosts in red
+
+            plot_side_by_side(out.with_name(f"{out.stem}_renders.png"), dict(zip(names, args.runs)), runs, views=views)
         except ImportError:  # pragma: no cover
             pass
-        print(f"wrote {out}, {out.with_suffix('.json')} and {out.with_suffix('.png')}")
+        print(f"wrote {out}, {out.with_suffix('.json')}, {out.with_suffix('.png')} and {out.with_name(f'{out.stem}_renders.png')}")
 
 
 def _provenance_table(runs: dict) -> str:

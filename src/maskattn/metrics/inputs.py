@@ -35,7 +35,7 @@ from maskattn.errors import MaskAttnError
 __all__ = ["RUN_FILES", "METRICS_OUTPUTS", "run_inputs", "mask_digest", "check_current", "retire_metrics"]
 
 RUN_FILES = ("summary.json", "trajectory.safetensors", "fused.ply")
-METRICS_OUTPUTS = ("metrics.json", "reprojection.png")  # what `maskattn eval` writes into a run folder
+METRICS_OUTPUTS = ("metrics.json", "reprojection.png", "ghosts.npy")  # what `maskattn eval` writes into a run folder
 
 
 def _sha256(path: Path) -> str | None:

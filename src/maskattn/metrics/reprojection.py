@@ -24,7 +24,7 @@ import numpy as np
 from maskattn.atomic import atomic_path
 from maskattn.geometry import project
 
-__all__ = ["render_points", "plot_reprojection", "pick_frames"]
+__all__ = ["render_points", "plot_reprojection", "pick_frames", "chunk_of"]
 
 
 def render_points(points, colors, K, cam2world, size, background=(0, 0, 0)):
@@ -39,6 +39,17 @@ def render_points(points, colors, K, cam2world, size, background=(0, 0, 0)):
     idx = (y[ok].astype(np.int64) * W + x[ok].astype(np.int64))[order]
     img.reshape(-1, 3)[idx] = np.asarray(colors)[ok][order]
     return img
+
+
+def chunk_of(outputs, frame):
+    """``(chunk output, index in it)`` of the first chunk holding ``frame`` (chunks in order, frames sorted)."""
+    from maskattn.errors import MaskAttnError
+
+    for o in outputs:
+        k = int(np.searchsorted(o.frames, frame))
+        if k < len(o.frames) and o.frames[k] == frame:
+            return o, k
+    raise MaskAttnError(f"frame {frame} in a chunk", got="none")  # pragma: no cover (frames come from the chunks)
 
 
 def pick_frames(frames, n: int = 3):

@@ -143,6 +143,12 @@ def evaluate_run(run, *, instantaneous=None, footprint=None, gt_poses=None, synt
     m["inputs"] = inputs
     if write:
         _picture(run, m, outputs, frames, cam, fused, dist, tau, show_frames)
+        if dist is not None:  # which points are ghosts, for `maskattn compare`'s side-by-side renders
+            from maskattn.metrics.ghosts import write_ghosts
+
+            m["ghosts"] = write_ghosts(run, dist >= tau, tau)
+        else:
+            (run / "ghosts.npy").unlink(missing_ok=True)  # an earlier eval's flags belong to no metrics now
         from maskattn.recon.export import write_json
 
         write_json(run / "metrics.json", m)
@@ -162,12 +168,10 @@ def _picture(run, m, outputs, frames, cam, fused, dist, tau, show_frames):
         raise MaskAttnError(f"frames to show among the stitched frames 0..{int(frames.max())}", got=str(missing))
     pose = dict(zip(frames.tolist(), cam))
 
+    from maskattn.metrics.reprojection import chunk_of
+
     def where(f):
-        for o in outputs:
-            k = int(np.searchsorted(o.frames, f))
-            if k < len(o.frames) and o.frames[k] == f:
-                return o, k
-        raise MaskAttnError(f"frame {f} in a chunk", got="none")  # pragma: no cover (frames come from the chunks)
+        return chunk_of(outputs, f)
 
     ghost = None
     pts, cols = fused
