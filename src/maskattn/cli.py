@@ -602,7 +602,8 @@ def cmd_eval(args) -> None:
                                 fix="pass the ground-truth trajectory of the whole video")
     m = evaluate_run(run, instantaneous=inst, footprint=foot, gt_poses=gt, synthetic=args.synthetic, tau=args.tau,
                      max_points=args.max_chunk_points, units=args.units, rho_eps_mode=args.rho_eps,
-                     static_from=args.static_from, show_frames=args.show, progress=_progress("metrics"))
+                     static_from=args.static_from, show_frames=args.show, progress=_progress("metrics"),
+                     loops=_progress)  # every long loop with its bar and ETA, the fused map's included
     print(format_tables({run.name: m}))
     if m["stitch"]["flagged"]:
         print(f"flagged transitions: {m['stitch']['flagged']}; degenerate {m['stitch']['degenerate']} "

@@ -87,11 +87,12 @@ def multi_surface_ratio(outputs, masks, *, eps: float = 0.05, eps_mode: str = "a
 
 
 def ghosting(outputs, masks_by_name: dict, *, max_points: int = 100000, od_eps: float = EPS_POINTS, rho: bool = True,
-             eps: float = 0.05, eps_mode: str = "absolute", dilation: int = 3, contamination: bool = True) -> dict:
+             eps: float = 0.05, eps_mode: str = "absolute", dilation: int = 3, contamination: bool = True,
+             progress=None) -> dict:
     """``{name: (contamination(...), multi_surface_ratio(...))}`` for several evaluation masks in one pass: each chunk
     is read, its cloud built and projected into each frame once, and the per-pixel counts (hits, gated hits,
     their depth span) are shared by every mask — only the region sums differ. The same numbers as one call
-    per mask and metric (a disabled metric is None)."""
+    per mask and metric (a disabled metric is None). ``progress``: an optional wrapper (e.g. tqdm) around the chunks."""
     from maskattn.errors import MaskAttnError
 
     if eps_mode not in ("absolute", "relative"):
@@ -101,7 +102,8 @@ def ghosting(outputs, masks_by_name: dict, *, max_points: int = 100000, od_eps: 
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilation + 1, 2 * dilation + 1))
     acc = {name: {"dens_d": [], "dens_s": [], "occ_d": [], "occ_s": [], "od_d": [], "od_s": [], "n_dyn": 0, "n_st": 0,
                   "num": {"dyn": 0, "static": 0}, "den": {"dyn": 0, "static": 0}} for name in masks_by_name}
-    for c, out in enumerate(outputs):
+    chunks = list(enumerate(outputs))
+    for c, out in (chunks if progress is None else progress(chunks)):
         out = out.load(colours=False)  # a lazy chunk is read once, and goes with the next
         cloud = chunk_cloud(out, max_points, seed=c)
         H, W = out.size

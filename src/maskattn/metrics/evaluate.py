@@ -44,10 +44,11 @@ FUSED = ("accuracy", "completeness", "precision", "recall", "f_score", "ghost_ra
 def evaluate(outputs, sims, *, instantaneous=None, footprint=None, static_from: str = "footprint", gt=None,
              frames=None, cam2world=None, rho: bool = True, max_points: int = 100000, progress=None,
              units: str = "chunk", rho_eps_mode: str = "absolute", overlap_points: int | None = 2000,
-             fused_map=None) -> dict:
+             fused_map=None, loops=None) -> dict:
     """Every metric of one run. ``gt`` (N, 4, 4) with the stitched ``frames`` / ``cam2world`` adds ATE / RPE.
     ``fused_map``: optional ``(points, synthetic_sequence, tau)`` adds the fused-map scores.
-    ``progress``: an optional wrapper (e.g. tqdm) around the metric steps."""
+    ``progress``: an optional wrapper (e.g. tqdm) around the metric steps; ``loops``: an optional factory
+    ``description → wrapper`` for the long loops inside them (Table 3's chunks, the fused map's queries)."""
     from maskattn.errors import MaskAttnError
 
     if static_from not in ("footprint", "instantaneous"):
@@ -59,7 +60,8 @@ def evaluate(outputs, sims, *, instantaneous=None, footprint=None, static_from: 
     given = {name: m for name, m in (("instantaneous", instantaneous), ("footprint", footprint)) if m is not None}
     if given:  # Table 3 for every mask in one pass over the chunks (the projections are shared)
         steps.append(("C" + (" A" if rho else ""), lambda: ghosting(outputs, given, max_points=max_points, rho=rho,
-                                                                   eps_mode=rho_eps_mode)))
+                                                                   eps_mode=rho_eps_mode,
+                                                                   progress=loops and loops("Table 3 chunks"))))
     got = {name: fn() for name, fn in (steps if progress is None else progress(steps))}
     for name, (c, a) in got.pop("C A" if rho else "C", {}).items():
         got[f"C {name}"] = c
@@ -107,7 +109,7 @@ def evaluate(outputs, sims, *, instantaneous=None, footprint=None, static_from: 
         from maskattn.metrics.fused_map import evaluate_fused_map
 
         points, seq, tau = fused_map
-        fm = evaluate_fused_map(points, frames, cam2world, seq, tau=tau)
+        fm = evaluate_fused_map(points, frames, cam2world, seq, tau=tau, progress=loops)
         undefined.update({f"fused_map.{k}": r for k, r in fm.pop("undefined", {}).items()})
         result["fused_map"] = fm
     if undefined:

@@ -41,7 +41,7 @@ __all__ = ["fused_map_scores", "static_surface", "align_to_gt", "evaluate_fused_
 
 
 def static_surface(depth, intrinsics, cam2world, static, *, spacing: float | None = None, max_upsample: int = 8,
-                   max_points: int | None = None, seed: int = 0) -> np.ndarray:
+                   max_points: int | None = None, seed: int = 0, progress=None) -> np.ndarray:
     """Ground-truth static points: every valid static pixel of ``depth`` (T, H, W) back-projected with the true
     ``cam2world`` (T, 4, 4) and ``intrinsics`` ((3, 3) or (T, 3, 3)); ``static`` (T, H, W) bool.
 
@@ -50,13 +50,13 @@ def static_surface(depth, intrinsics, cam2world, static, *, spacing: float | Non
     ``max_upsample`` ×) until its footprint at the median depth is below ``spacing``, only where all four
     neighbours are valid, static and agree with the nearest sample within 1 % (no points across depth
     edges), and the result is thinned to one point per ``spacing`` voxel. ``max_points``: optional random
-    subsample (deterministic)."""
+    subsample (deterministic). ``progress``: an optional wrapper (e.g. tqdm) around the frame loop."""
     import cv2
 
     depth = np.asarray(depth, float)
     K = np.asarray(intrinsics, float)
     pts = []
-    for t in range(len(depth)):
+    for t in (range(len(depth)) if progress is None else progress(range(len(depth)))):
         ok = np.isfinite(depth[t]) & (depth[t] > 0) & np.asarray(static[t], bool)
         if not ok.any():
             continue
@@ -117,8 +117,18 @@ def fused_map_scores(points, gt_points, *, tau: float) -> dict:
     return _scores_and_distances(points, gt_points, tau)[0]
 
 
-def _scores_and_distances(points, gt_points, tau: float):
-    """``fused_map_scores`` and d(f, G) for every fused point f (the ghost distances), from one query each way."""
+def _nearest(tree, points, progress=None, blocks: int = 40) -> np.ndarray:
+    """``tree.query(points)``'s distances, in about ``blocks`` blocks (each point's query is independent: the
+    same distances as one call) so that ``progress`` (an optional wrapper, e.g. tqdm) can count them."""
+    step = max(50_000, -(-len(points) // blocks))
+    starts = range(0, len(points), step)
+    parts = [tree.query(points[i:i + step], workers=-1)[0] for i in (starts if progress is None else progress(starts))]
+    return np.concatenate(parts) if parts else np.zeros(0)
+
+
+def _scores_and_distances(points, gt_points, tau: float, progress=None):
+    """``fused_map_scores`` and d(f, G) for every fused point f (the ghost distances), from one query each way;
+    ``progress``: an optional factory ``description → wrapper`` (e.g. tqdm's) for the two queries."""
     from scipy.spatial import cKDTree
 
     if not (isinstance(tau, (int, float)) and np.isfinite(tau) and tau > 0):
@@ -131,8 +141,8 @@ def _scores_and_distances(points, gt_points, tau: float):
                 "f_score": None, "ghost_rate": None, "fused_points": 0, "gt_points": len(G),
                 "undefined": {k: "the fused map is empty" for k in ("accuracy", "completeness", "precision",
                                                                    "f_score", "ghost_rate")}}, np.zeros(0)
-    d_f = cKDTree(G).query(F, workers=-1)[0]
-    d_g = cKDTree(F).query(G, workers=-1)[0]
+    d_f = _nearest(cKDTree(G), F, progress and progress("fused points → truth"))
+    d_g = _nearest(cKDTree(F), G, progress and progress("truth → fused points"))
     P, R = float((d_f < tau).mean()), float((d_g < tau).mean())
     out = {"tau": float(tau), "accuracy": float(d_f.mean()), "completeness": float(d_g.mean()), "precision": P,
            "recall": R, "f_score": (2 * P * R / (P + R)) if P + R > 0 else 0.0, "ghost_rate": 1.0 - P,
@@ -141,18 +151,19 @@ def _scores_and_distances(points, gt_points, tau: float):
 
 
 def evaluate_fused_map(points, est_frames, est_cam2world, gt, *, tau: float = 0.05, max_gt_points: int | None = None,
-                       return_distances: bool = False):
+                       return_distances: bool = False, progress=None):
     """Everything above for a run: ``points`` the fused cloud in the stitched frame; ``est_frames`` /
     ``est_cam2world`` the stitched trajectory; ``gt`` a ``SyntheticSequence`` (depth, intrinsics, cam2world,
-    static). Returns the scores plus the alignment used (``sim_to_gt``)."""
+    static). Returns the scores plus the alignment used (``sim_to_gt``). ``progress``: an optional factory
+    ``description → wrapper`` (e.g. ``lambda d: lambda it: tqdm(it, desc=d)``) for its long loops."""
     frames = np.asarray(est_frames, int)
     if frames.max() >= len(gt.depth):
         raise MaskAttnError(f"ground truth for every stitched frame (up to {frames.max()})",
                             got=f"{len(gt.depth)} frames", fix="pass the synthetic folder the run was made from")
     sim = align_to_gt(est_cam2world, gt.cam2world[frames])
-    G = _surface_of(gt, tau / 4, max_gt_points)
+    G = _surface_of(gt, tau / 4, max_gt_points, progress and progress("truth surface"))
     aligned = apply_sim3(sim, np.asarray(points, float)).reshape(-1, 3)
-    scores, d_f = _scores_and_distances(aligned, G, tau)
+    scores, d_f = _scores_and_distances(aligned, G, tau, progress)
     spread = np.linalg.svd(gt.cam2world[frames][:, :3, 3] - gt.cam2world[frames][:, :3, 3].mean(0), compute_uv=False)
     if spread[1] < 1e-3 * max(spread[0], 1e-12) or spread[0] < 1e-9:
         scores["alignment_warning"] = ("the true camera centres are (near-)collinear or coincident: the Sim(3) to "
@@ -166,7 +177,7 @@ def evaluate_fused_map(points, est_frames, est_cam2world, gt, *, tau: float = 0.
 _SURFACES: dict = {}
 
 
-def _surface_of(gt, spacing: float, max_points: int | None) -> np.ndarray:
+def _surface_of(gt, spacing: float, max_points: int | None, progress=None) -> np.ndarray:
     """``static_surface`` of a ground truth, built once per content and setting: evaluating several runs of one
     synthetic video (the demo's eight) builds it once. The key is a digest of the ground truth's arrays, so a
     changed ground truth is never served an old surface; the result is read-only."""
@@ -179,7 +190,8 @@ def _surface_of(gt, spacing: float, max_points: int | None) -> np.ndarray:
         h.update(a.view(np.uint8).reshape(-1))
     key = (h.hexdigest(), float(spacing), max_points)
     if key not in _SURFACES:
-        G = static_surface(gt.depth, gt.intrinsics, gt.cam2world, gt.static, spacing=spacing, max_points=max_points)
+        G = static_surface(gt.depth, gt.intrinsics, gt.cam2world, gt.static, spacing=spacing, max_points=max_points,
+                           progress=progress)
         G.setflags(write=False)
         while len(_SURFACES) >= 2:  # one video's at a time, or two: bounded memory
             _SURFACES.pop(next(iter(_SURFACES)))

@@ -59,10 +59,10 @@ def pick_frames(frames, n: int = 3):
 
 
 def plot_reprojection(path, points, colors, frames, cam2world_of, K_of, rgb_of, *, ghost=None, tau=None,
-                      title: str = "") -> None:
+                      title: str = "", progress=None) -> None:
     """Write the picture: one row per frame in ``frames``; ``cam2world_of`` / ``K_of`` / ``rgb_of``: frame → its
     stitched pose, intrinsics and RGB (or None); ``ghost``: optional bool per point (farther than ``tau`` from
-    the static ground truth)."""
+    the static ground truth); ``progress``: an optional wrapper (e.g. tqdm) around the rows."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -72,7 +72,8 @@ def plot_reprojection(path, points, colors, frames, cam2world_of, K_of, rgb_of, 
     colors = np.full((len(points), 3), 180, np.uint8) if colors is None else np.asarray(colors, np.uint8)
     cols = 3 if ghost is not None else 2
     fig, axes = plt.subplots(len(frames), cols, figsize=(3.2 * cols, 2.5 * len(frames)), squeeze=False)
-    for row, f in zip(axes, frames):
+    rows = list(zip(axes, frames))
+    for row, f in (rows if progress is None else progress(rows)):
         K, pose, rgb = K_of(f), cam2world_of(f), rgb_of(f)
         size = rgb.shape[:2] if rgb is not None else (int(round(2 * K[1, 2])), int(round(2 * K[0, 2])))
         row[0].imshow(rgb if rgb is not None else np.zeros(size + (3,), np.uint8))

@@ -78,12 +78,16 @@ def stitch_flags(summary: dict) -> dict:
 
 def evaluate_run(run, *, instantaneous=None, footprint=None, gt_poses=None, synthetic=None, tau: float = 0.05,
                  max_points: int = 100000, units: str = "chunk", rho_eps_mode: str = "absolute",
-                 static_from: str = "footprint", show_frames=None, progress=None, write: bool = True) -> dict:
+                 static_from: str = "footprint", show_frames=None, progress=None, write: bool = True,
+                 loops=None) -> dict:
     """Every metric of the run folder ``run``; writes metrics.json and reprojection.png there (``write``).
 
     ``gt_poses`` (N, 4, 4): true cam2world of the whole video (ATE / RPE). ``synthetic``: a
     ``SyntheticSequence`` (or ``maskattn synth`` folder) — true poses and static geometry (fused-map scores
-    at ``tau``, ghost points in the picture). ``show_frames``: the frames of the picture (default: 3 spread)."""
+    at ``tau``, ghost points in the picture). ``show_frames``: the frames of the picture (default: 3 spread).
+    ``progress``: a wrapper around the metric steps (``evaluate``); ``loops``: a factory ``description →
+    wrapper`` (e.g. ``lambda d: lambda it: tqdm(it, desc=d)``) for every long loop beside and inside them —
+    Table 3's chunks, the truth surface's frames, the distance queries, the picture's rows."""
     from maskattn.metrics.evaluate import evaluate
     from maskattn.recon.pipeline import load_run
     from maskattn.recon.runfiles import read_fused, read_trajectory
@@ -120,13 +124,13 @@ def evaluate_run(run, *, instantaneous=None, footprint=None, gt_poses=None, synt
         fused = read_fused(run)
     m = evaluate(outputs, sims, instantaneous=instantaneous, footprint=footprint, static_from=static_from,
                  gt=gt_poses, frames=frames, cam2world=cam, max_points=max_points, progress=progress, units=units,
-                 rho_eps_mode=rho_eps_mode)
+                 rho_eps_mode=rho_eps_mode, loops=loops)
     undefined = m.setdefault("undefined", {})
     dist = None
     if seq is not None:
         from maskattn.metrics.fused_map import evaluate_fused_map
 
-        fm, dist = evaluate_fused_map(fused[0], frames, cam, seq, tau=tau, return_distances=True)
+        fm, dist = evaluate_fused_map(fused[0], frames, cam, seq, tau=tau, return_distances=True, progress=loops)
         undefined.update({f"fused_map.{k}": r for k, r in fm.pop("undefined", {}).items()})
         m["fused_map"] = fm
     if seq is None:
@@ -142,7 +146,7 @@ def evaluate_run(run, *, instantaneous=None, footprint=None, gt_poses=None, synt
     m["stitch"] = stitch_flags(summary)
     m["inputs"] = inputs
     if write:
-        _picture(run, m, outputs, frames, cam, fused, dist, tau, show_frames)
+        _picture(run, m, outputs, frames, cam, fused, dist, tau, show_frames, loops and loops("picture"))
         if dist is not None:  # which points are ghosts, for `maskattn compare`'s side-by-side renders
             from maskattn.metrics.ghosts import write_ghosts
 
@@ -155,7 +159,7 @@ def evaluate_run(run, *, instantaneous=None, footprint=None, gt_poses=None, synt
     return m
 
 
-def _picture(run, m, outputs, frames, cam, fused, dist, tau, show_frames):
+def _picture(run, m, outputs, frames, cam, fused, dist, tau, show_frames, progress=None):
     try:
         import matplotlib  # noqa: F401
     except ImportError:  # pragma: no cover
@@ -184,7 +188,7 @@ def _picture(run, m, outputs, frames, cam, fused, dist, tau, show_frames):
     plot_reprojection(Path(run) / "reprojection.png", pts, cols, chosen, lambda f: pose[f],
                       lambda f: where(f)[0].intrinsics[where(f)[1]],
                       lambda f: None if where(f)[0].rgb is None else where(f)[0].rgb[where(f)[1]],
-                      ghost=ghost, tau=tau, title=title)
+                      ghost=ghost, tau=tau, title=title, progress=progress)
 
 
 def load_metrics(run, current: bool = True) -> dict:
