@@ -1017,7 +1017,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), help="model=sam2: autocast precision "
                    "(default auto: bf16 as SAM2's demo, fp16 on a GPU without bf16; fp16 needs CUDA)")
     s.add_argument("--seed", type=int, default=0, help="seed of the random weights (--random-init)")
-    s.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out, and start afresh "
+                   "rather than continue an interrupted run into it (a rerun without it continues one: model=sam2)")
     s.set_defaults(func=cmd_segment)
     return p
 

@@ -2,7 +2,8 @@
 
 It checks the prompts against the video (frames, coordinates) and every option before any network is
 built, stages the frames as the JPEG folder both predictors load, runs the predictor, and writes
-``--out`` atomically (``maskattn.segment.output``).
+``--out`` atomically (``maskattn.segment.output``). SAM2 runs keep each frame as it comes and a rerun
+continues an interrupted one (``maskattn.segment.resume``); SAM3's run is written at its end.
 
 Example (needs ``sam2``; ``tests/test_segment.py`` runs it on a synthetic clip)::
 
@@ -39,6 +40,20 @@ def _check_out(out, overwrite: bool) -> Path:
 
     check_replaceable(out, SEGMENT_MARKER)  # --overwrite replaces only an earlier segment's folder, before any work
     return out
+
+
+def _settings(jpegs, spec, config, image_size, checkpoint, random_init, seed, where) -> dict:
+    """What an interrupted SAM2 run must share with the rerun that continues it (``maskattn.segment.resume``)."""
+    import json
+
+    from maskattn.recon.weights import checkpoint_digest
+    from maskattn.segment.resume import frames_digest
+
+    prompts = [{"id": o.id, "prompts": [[p.frame, p.points, p.labels, p.box] for p in o.prompts]} for o in spec.prompted]
+    return {"model": "sam2", "config": config, "input_size": image_size, "random_init": bool(random_init), "seed": seed,
+            "checkpoint": checkpoint_digest(checkpoint) if checkpoint is not None else None,
+            "precision": where.precision, "device": where.type,
+            "prompts": json.loads(json.dumps(prompts, default=str)), "frames": frames_digest(jpegs)}
 
 
 def segment_video(frames, prompts, out, model: str = "sam2", checkpoint=None, random_init: bool = False,
@@ -83,12 +98,22 @@ def segment_video(frames, prompts, out, model: str = "sam2", checkpoint=None, ra
         where = placement(device, precision)  # refused (--device cuda without CUDA) before anything is read
     with tempfile.TemporaryDirectory(prefix="maskattn-segment-") as tmp:
         if model == "sam2":
+            from maskattn.recon.runlock import run_lock
+            from maskattn.segment.resume import Staging
             from maskattn.segment.sam2 import build_sam2, run_sam2
 
-            predictor = build_sam2(config, checkpoint=checkpoint, random_init=random_init, image_size=image_size,
-                                   device=where.device, seed=seed)
             stage_jpegs(src, tmp)
-            masks = run_sam2(predictor, tmp, spec, T, where)
+            staging = Staging(out, _settings(tmp, spec, config, image_size, checkpoint, random_init, seed, where))
+            try:
+                with run_lock(staging.dir):  # one writer; its frames kept as they come, continued by a rerun
+                    staging.open(overwrite)  # other settings than an interrupted run's: refused before any work
+                    predictor = build_sam2(config, checkpoint=checkpoint, random_init=random_init,
+                                           image_size=image_size, device=where.device, seed=seed)
+                    masks = run_sam2(predictor, tmp, spec, T, where, staging=staging)
+            except BaseException:
+                if not staging.holds_frames():
+                    staging.finish()  # nothing to continue from: no trace
+                raise
             names = {o.id: o.name for o in spec.prompted}
             hands = spec.hand_ids
             onsets = {o.id: o.onset for o in spec.prompted if o.onset is not None}
@@ -111,4 +136,6 @@ def segment_video(frames, prompts, out, model: str = "sam2", checkpoint=None, ra
             "prompts_sha256": None if isinstance(prompts, PromptSpec) else hashlib.sha256(Path(prompts).read_bytes()).hexdigest(),
             "table": table}
     write_segmentation(out, masks, names=names, hands=hands, onsets=onsets, info=info, size=size, overwrite=overwrite)
+    if model == "sam2":
+        staging.finish()
     return {**info, "frames": T, "size": list(size), "hands": hands, "tracks": {str(k): v for k, v in sorted(names.items())}}

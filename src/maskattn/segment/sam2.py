@@ -132,10 +132,14 @@ def placement(device: str | None = None, precision: str | None = None):
     return where
 
 
-def run_sam2(predictor, jpeg_folder, spec, num_frames: int, where=None) -> dict:
+def run_sam2(predictor, jpeg_folder, spec, num_frames: int, where=None, staging=None) -> dict:
     """``{frame: {track id: bool (H, W)}}`` for every frame and every prompted object of ``spec``, under
-    ``where``'s autocast (a ``placement``; default: bfloat16 on the predictor's device)."""
+    ``where``'s autocast (a ``placement``; default: bfloat16 on the predictor's device). ``staging``: a
+    ``maskattn.segment.resume.Staging`` that gets each frame as it comes and checkpoints of the tracker's
+    memory, and whose last checkpoint, if any, the propagation continues from."""
     import torch
+
+    from maskattn.segment.resume import EVERY
 
     objects = spec.prompted
     if spec.named:
@@ -162,14 +166,93 @@ def run_sam2(predictor, jpeg_folder, spec, num_frames: int, where=None) -> dict:
                 predictor.add_new_points_or_box(state, frame_idx=p.frame, obj_id=o.id, **kwargs)
         start = min(p.frame for o in objects for p in o.prompts)
         passes = [False] + ([True] if start > 0 else [])
-        for reverse in passes:
-            for t, obj_ids, logits in predictor.propagate_in_video(state, start_frame_idx=start, reverse=reverse):
+        first_pass, first_frame = 0, start
+        saved = staging.read_checkpoint() if staging is not None else None
+        if saved is not None:
+            meta, tensors = saved
+            predictor.propagate_in_video_preflight(state)  # the prompts' frames, as propagate_in_video makes them
+            _restore_memory(state, meta, tensors)
+            out = staging.read_frames(meta["frames"])
+            first_pass, first_frame = meta["pass"], meta["next"]
+        window = _memory_window(predictor)
+        for k, reverse in enumerate(passes):
+            if k < first_pass:
+                continue
+            begin = first_frame if k == first_pass else start
+            if not 0 <= begin < num_frames:
+                continue  # that pass was done when the run stopped
+            since = 0
+            for t, obj_ids, logits in predictor.propagate_in_video(state, start_frame_idx=begin, reverse=reverse):
                 if reverse and t == start:
                     continue  # the forward pass gave it
                 m = (logits[:, 0] > 0).cpu().numpy()
-                out[int(t)] = {int(i): m[k] for k, i in enumerate(obj_ids)}
+                out[int(t)] = {int(i): m[j] for j, i in enumerate(obj_ids)}
+                if staging is None:
+                    continue
+                staging.write_frame(int(t), out[int(t)], m.shape[1:])
+                since += 1
+                if since >= EVERY:
+                    _checkpoint(staging, state, k, int(t), reverse, start, window, out)
+                    since = 0
         predictor.reset_state(state)
     missing = [t for t in range(num_frames) if t not in out]
     if missing:
         raise MaskAttnError("a mask for every frame from SAM2's propagation", got=f"none for frames {missing[:5]}")
     return out
+
+
+def _memory_window(predictor) -> int:
+    """How many earlier frames of a pass SAM2 attends to: its memory frames and its object pointers."""
+    stride = int(getattr(predictor, "memory_temporal_stride_for_eval", 1))
+    return max(int(predictor.num_maskmem) * stride, int(predictor.max_obj_ptrs_in_encoder)) + 1
+
+
+def _checkpoint(staging, state, k: int, t: int, reverse: bool, start: int, window: int, out: dict) -> None:
+    """Save the outputs SAM2 will attend to after frame ``t`` of pass ``k``: the last ``window`` frames of the
+    pass and the first ``window`` after ``start`` (the backward pass attends to them)."""
+    import torch
+
+    tail = range(t, t + window) if reverse else range(t - window + 1, t + 1)
+    keep = set(tail) | set(range(start + 1, start + window + 1))
+    tensors, devices, nones = {}, {}, []
+    for obj_idx, per in state["output_dict_per_obj"].items():
+        for f, entry in per["non_cond_frame_outputs"].items():
+            if f not in keep:
+                continue
+            for key, value in entry.items():
+                if value is None:
+                    nones.append(f"{obj_idx}/{f}/{key}")
+                values = value if isinstance(value, (list, tuple)) else [value]
+                for i, v in enumerate(values):
+                    if isinstance(v, torch.Tensor):
+                        name = f"{obj_idx}/{f}/{key}" + (f"/{i}" if isinstance(value, (list, tuple)) else "")
+                        tensors[name], devices[name] = v, str(v.device)
+    meta = {"pass": k, "next": t - 1 if reverse else t + 1, "frames": sorted(out), "obj_ids": list(state["obj_ids"]),
+            "devices": devices, "nones": nones}
+    staging.checkpoint(tensors, meta)
+
+
+def _restore_memory(state, meta: dict, tensors: dict) -> None:
+    import torch
+
+    if list(state["obj_ids"]) != meta["obj_ids"]:
+        raise MaskAttnError(f"the objects of the interrupted run ({meta['obj_ids']})", got=str(list(state["obj_ids"])),
+                            fix="pass --overwrite to start afresh")
+    entries: dict = {}
+    for name, v in tensors.items():
+        obj_idx, f, key, *i = name.split("/")
+        v = v.to(torch.device(meta["devices"][name]))
+        entry = entries.setdefault((int(obj_idx), int(f)), {})
+        if i:
+            entry.setdefault(key, {})[int(i[0])] = v
+        else:
+            entry[key] = v
+    for (obj_idx, f), entry in entries.items():
+        for key, v in entry.items():
+            if isinstance(v, dict):
+                entry[key] = [v[i] for i in sorted(v)]
+    for name in meta["nones"]:
+        obj_idx, f, key = name.split("/")
+        entries.setdefault((int(obj_idx), int(f)), {})[key] = None
+    for (obj_idx, f), entry in entries.items():
+        state["output_dict_per_obj"][obj_idx]["non_cond_frame_outputs"][f] = entry
