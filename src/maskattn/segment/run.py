@@ -51,7 +51,7 @@ def _settings(jpegs, spec, config, image_size, checkpoint, random_init, seed, wh
 
     prompts = [{"id": o.id, "prompts": [[p.frame, p.points, p.labels, p.box] for p in o.prompts]} for o in spec.prompted]
     return {"model": "sam2", "config": config, "input_size": image_size, "random_init": bool(random_init), "seed": seed,
-            "checkpoint": checkpoint_digest(checkpoint) if checkpoint is not None else None,
+            "checkpoint": checkpoint_digest(checkpoint) if checkpoint is not None and Path(checkpoint).is_file() else None,
             "precision": where.precision, "device": where.type,
             "prompts": json.loads(json.dumps(prompts, default=str)), "frames": frames_digest(jpegs)}
 
