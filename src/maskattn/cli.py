@@ -602,7 +602,8 @@ def cmd_eval(args) -> None:
                                 fix="pass the ground-truth trajectory of the whole video")
     m = evaluate_run(run, instantaneous=inst, footprint=foot, gt_poses=gt, synthetic=args.synthetic, tau=args.tau,
                      max_points=args.max_chunk_points, units=args.units, rho_eps_mode=args.rho_eps,
-                     static_from=args.static_from, show_frames=args.show, progress=_progress("metrics"))
+                     static_from=args.static_from, show_frames=args.show, progress=_progress("metrics"),
+                     loops=_progress)  # every long loop with its bar and ETA, the fused map's included
     print(format_tables({run.name: m}))
     if m["stitch"]["flagged"]:
         print(f"flagged transitions: {m['stitch']['flagged']}; degenerate {m['stitch']['degenerate']} "
@@ -627,11 +628,17 @@ def cmd_compare(args) -> None:
     if out is not None:
         from maskattn.guards import check_apart
 
-        check_apart([("--out", out), ("--out's .json", out.with_suffix(".json")), ("--out's .png", out.with_suffix(".png"))],
+        check_apart([("--out", out), ("--out's .json", out.with_suffix(".json")), ("--out's .png", out.with_suffix(".png")),
+                     ("--out's _renders.png", out.with_name(f"{out.stem}_renders.png"))],
                     [("the run", r) for r in args.runs])
     names = run_names(args.runs)
     runs = {name: load_metrics(path) for name, path in zip(names, args.runs)}
     md = format_tables(runs) + "\n\n" + _provenance_table(runs)
+    views = None
+    if out is not None:  # the renders, checked (ghost flags, shared frames) before anything is written
+        from maskattn.metrics.side_by_side import side_by_side_views
+
+        views = side_by_side_views(dict(zip(names, args.runs)), runs)
     print(md)
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -643,9 +650,12 @@ def cmd_compare(args) -> None:
             from maskattn.metrics.plots import plot_comparison
 
             plot_comparison(out.with_suffix(".png"), runs)
+            from maskattn.metrics.side_by_side import plot_side_by_side  # the runs' renders, ghosts in red
+
+            plot_side_by_side(out.with_name(f"{out.stem}_renders.png"), dict(zip(names, args.runs)), runs, views=views)
         except ImportError:  # pragma: no cover
             pass
-        print(f"wrote {out}, {out.with_suffix('.json')} and {out.with_suffix('.png')}")
+        print(f"wrote {out}, {out.with_suffix('.json')}, {out.with_suffix('.png')} and {out.with_name(f'{out.stem}_renders.png')}")
 
 
 def _provenance_table(runs: dict) -> str:
@@ -814,7 +824,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def cmd(name, help):
-        return sub.add_parser(name, help=help, description=help, formatter_class=_Help)
+        from maskattn.quiet import VERBOSE_HELP
+
+        parser = sub.add_parser(name, help=help, description=help, formatter_class=_Help)
+        parser.add_argument("--verbose", action="store_true", help=VERBOSE_HELP)  # every command, one spelling
+        return parser
 
     s = cmd("synth", "write a synthetic egocentric sequence with ground truth")
     s.add_argument("--out", required=True, help="the folder to write (frames/, instances/, names.json, onsets.json, …)")
@@ -1003,15 +1017,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), help="model=sam2: autocast precision "
                    "(default auto: bf16 as SAM2's demo, fp16 on a GPU without bf16; fp16 needs CUDA)")
     s.add_argument("--seed", type=int, default=0, help="seed of the random weights (--random-init)")
-    s.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out, and start afresh "
+                   "rather than continue an interrupted run into it (a rerun without it continues one: model=sam2)")
     s.set_defaults(func=cmd_segment)
     return p
 
 
 def main(argv=None) -> int:
+    from maskattn.quiet import quiet
+
     args = build_parser().parse_args(argv)
     try:
-        rc = args.func(args)
+        with quiet(args.verbose):  # third-party chatter held back and counted (maskattn.quiet)
+            rc = args.func(args)
     except MaskAttnError as err:
         print(f"maskattn {args.command}: {err}", file=sys.stderr)
         return 2
