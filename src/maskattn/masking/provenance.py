@@ -115,6 +115,7 @@ def start(batch: int | None = None, frames: int | None = None) -> None:
     _TLS.on = True
     if batch is not None:
         _TLS.frames = (int(batch), int(frames))
+        _TLS.canon = {}  # canonical spellings depend on the frames
 
 
 def active() -> bool:
@@ -136,6 +137,7 @@ def reset() -> None:
     _TLS.table = {}
     _TLS.on = False
     _TLS.frames = None
+    _TLS.canon = {}
     _TLS.limit = 4096
 
 
@@ -162,9 +164,26 @@ def _label(a: str, B, S) -> str:
 
 
 def _canon(span):
-    """One spelling per meaning: single-element batch / view axes are "1", so equal spans compare equal."""
+    """One spelling per meaning: single-element batch / view axes are "1", so equal spans compare equal.
+
+    Remembered per span object until the frames change (most ops hand their input's span on unchanged)."""
     if span is LOST:
         return span
+    memo = getattr(_TLS, "canon", None)
+    if memo is None:
+        memo = _TLS.canon = {}
+    hit = memo.get(id(span))
+    if hit is not None and hit[0] is span:
+        return hit[1]
+    out = _spell(span)
+    if len(memo) > 8192:
+        memo.clear()
+    memo[id(span)] = (span, out)  # holds the span, so its id is not reused while remembered
+    memo[id(out)] = (out, out)  # a canonical span is its own spelling
+    return out
+
+
+def _spell(span):
     B, S = _frames()
     if B is not None and (B == 1 or S == 1):
         axes = tuple(_label(a, B, S) for a in span.axes)
@@ -190,8 +209,8 @@ def carry(t: torch.Tensor, span) -> None:
     _put(t, span)
 
 
-def _entry(t):
-    hit = _table().get(id(t)) if isinstance(t, torch.Tensor) else None
+def _entry(t, table=None):
+    hit = (table if table is not None else _table()).get(id(t)) if isinstance(t, torch.Tensor) else None
     if hit is None or hit[0]() is not t:
         return None
     return hit[1]
@@ -215,7 +234,7 @@ def _name(func) -> str:
 def follow(func, args, kwargs, out) -> None:
     """Carry the span of a tracked input of ``func(*args, **kwargs)`` to ``out`` where the op keeps token positions;
     mark ``out`` lost where it was computed from patch tokens otherwise."""
-    hits = [(a, s) for a in _tensors(args, kwargs) if (s := _entry(a)) is not None]
+    hits = _hits(_table(), args, kwargs)
     if not hits:
         return
     name = _name(func)
@@ -248,6 +267,26 @@ def follow(func, args, kwargs, out) -> None:
         for o in outs:
             if isinstance(o, torch.Tensor):
                 _put(o, LOST)
+
+
+def _hits(table, args, kwargs) -> list:
+    """[(tensor, its entry)] of the tracked tensors among ``args`` and ``kwargs`` (as ``_tensors`` walks them)."""
+    hits = []
+    if not table:
+        return hits
+    for group in (args, kwargs.values()):
+        for a in group:
+            if isinstance(a, torch.Tensor):
+                hit = table.get(id(a))
+                if hit is not None and hit[0]() is a:
+                    hits.append((a, hit[1]))
+            elif isinstance(a, (list, tuple)):
+                for x in a:
+                    if isinstance(x, torch.Tensor):
+                        hit = table.get(id(x))
+                        if hit is not None and hit[0]() is x:
+                            hits.append((x, hit[1]))
+    return hits
 
 
 def _tensors(args, kwargs):
