@@ -101,3 +101,31 @@ def test_auto_uses_compact_for_long_global_sequences_and_bias_for_short():
             ref = model(x)
         assert session.report()[0]["backends"] == [expect]
         assert torch.allclose(out, ref, rtol=1e-5, atol=1e-5)
+
+
+def _layouts(rows=3, H=2, N=7, D=4):
+    g = torch.Generator().manual_seed(1)
+    yield "contiguous", torch.randn(rows, H, N, D, generator=g)
+    yield "split from one qkv", torch.randn(rows, N, 3, H, D, generator=g).permute(2, 0, 3, 1, 4)[1]
+    yield "3-d", torch.randn(rows, N, D, generator=g)
+    yield "neither (head dim strided)", torch.randn(rows, H, D, N, generator=g).transpose(-1, -2)
+
+
+def test_compact_takes_the_same_keys_whatever_the_memory_layout():
+    keymask = torch.tensor([[1, 0, 0, 1, 0, 0, 0], [0, 0, 0, 0, 0, 0, 1], [1, 1, 0, 1, 1, 1, 0]], dtype=torch.bool)
+    _, order, _ = backends.compact_plan(keymask)
+    for name, t in _layouts():
+        index = order.view((3,) + (1,) * (t.ndim - 3) + (order.shape[1], 1)).expand(*t.shape[:-2], order.shape[1], t.shape[-1])
+        assert torch.equal(backends._gather_keys(t, order), t.gather(-2, index)), name
+        assert not torch.equal(backends._gather_keys(t, order.flip(1)), t.gather(-2, index)), name  # the check can fail
+
+
+def test_a_prepared_compact_plan_gives_what_compact_sdpa_gives():
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(3, 2, 7, 4, generator=g) for _ in range(3))
+    for keymask in (torch.tensor([[1, 0, 0, 1, 0, 0, 0], [0, 0, 0, 0, 0, 0, 1], [1, 1, 1, 1, 1, 1, 0]], dtype=torch.bool),
+                    torch.tensor([[1, 0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0, 1], [0, 0, 1, 0, 0, 0, 0]], dtype=torch.bool)):
+        plan = backends.compact_plan(keymask)
+        assert (plan[2] is None) == bool(((~keymask).sum(1) == (~keymask).sum(1).max()).all())
+        ref = F.scaled_dot_product_attention(q, k, v, attn_mask=~keymask[:, None, None, :])
+        assert torch.allclose(backends.compact_with(plan, F.scaled_dot_product_attention, q, k, v), ref, atol=1e-6)

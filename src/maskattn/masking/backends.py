@@ -26,6 +26,8 @@ and compiling it on the CPU costs tens of seconds per shape — so ``auto`` neve
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from maskattn.errors import MaskAttnError
@@ -73,10 +75,33 @@ def _as_keep(mask: torch.Tensor) -> torch.Tensor:
 
 
 def _gather_keys(t: torch.Tensor, order: torch.Tensor) -> torch.Tensor:
-    """t (rows, …, N, D) → (rows, …, n, D) at key indices ``order`` (rows, n)."""
+    """t (rows, …, N, D) → (rows, …, n, D) at key indices ``order`` (rows, n).
+
+    Where the key axis can be merged with the rows (t laid out as (rows, N, …, D) in memory, as models that
+    split one qkv projection hand it over) or every leading axis with the keys (t contiguous), the keys are
+    taken with one ``index_select`` of whole rows of memory; else with ``gather``. The same values either way."""
     rows, n = order.shape
+    N, mid = t.shape[-2], t.shape[1:-2]
+    moved = t.movedim(-2, 1)  # (rows, N, …, D)
+    if _viewable(moved, 2):  # (rows·N, …·D): each kept key one contiguous row of memory
+        flat = (order + torch.arange(rows, device=order.device).unsqueeze(1) * N).reshape(-1)
+        picked = moved.reshape(rows * N, -1).index_select(0, flat)
+        return picked.view(rows, n, *mid, t.shape[-1]).movedim(1, -2)
+    if t.is_contiguous():
+        m = math.prod(mid)
+        base = (torch.arange(rows * m, device=order.device) * N).view(rows, m, 1)
+        flat = (base + order.unsqueeze(1)).reshape(-1)
+        return t.reshape(-1, t.shape[-1]).index_select(0, flat).view(*t.shape[:-2], n, t.shape[-1])
     index = order.view((rows,) + (1,) * (t.ndim - 3) + (n, 1)).expand(*t.shape[:-2], n, t.shape[-1])
     return t.gather(-2, index)
+
+
+def _viewable(t: torch.Tensor, split: int) -> bool:
+    """Whether t's first ``split`` axes, and separately the rest, merge into one axis each without a copy."""
+    def merges(dims):
+        return all(t.stride(a) == t.stride(a + 1) * t.shape[a + 1] or t.shape[a + 1] == 1 or t.shape[a] == 1
+                   for a in dims)
+    return merges(range(split - 1)) and merges(range(split, t.ndim - 1))
 
 
 def compact_sdpa(func, q, k, v, keymask: torch.Tensor, **kw):
@@ -86,18 +111,34 @@ def compact_sdpa(func, q, k, v, keymask: torch.Tensor, **kw):
     that keep different counts, every row is padded to the largest kept count and only the padding is
     masked. Kept keys stay in their original order.
     """
+    return compact_with(compact_plan(keymask), func, q, k, v, **kw)
+
+
+def compact_plan(keymask: torch.Tensor) -> tuple:
+    """What ``compact`` needs of a (rows, N) key mask, computed once per key mask (``KeyMask.compact``):
+    ("one", kept indices) for one row; ("rows", order (rows, n_max), padding keep-mask (rows, n_max) or None)."""
     rows, N = keymask.shape
     keep = ~keymask
     if rows == 1:
-        idx = keep[0].nonzero().squeeze(1)
-        return func(q, k.index_select(-2, idx), v.index_select(-2, idx), **kw)
+        return ("one", keep[0].nonzero().squeeze(1))
     counts = keep.sum(dim=1)
     n_max = int(counts.max())
     order = torch.argsort(keymask.to(torch.int8), dim=1, stable=True)[:, :n_max]
-    k, v = _gather_keys(k, order), _gather_keys(v, order)
     if bool((counts == n_max).all()):
+        return ("rows", order, None)
+    return ("rows", order, torch.arange(n_max, device=keymask.device).unsqueeze(0) < counts.unsqueeze(1))
+
+
+def compact_with(plan: tuple, func, q, k, v, **kw):
+    """``compact_sdpa`` from a prepared ``compact_plan``."""
+    if plan[0] == "one":
+        idx = plan[1]
+        return func(q, k.index_select(-2, idx), v.index_select(-2, idx), **kw)
+    _, order, pad_keep = plan
+    k, v = _gather_keys(k, order), _gather_keys(v, order)
+    if pad_keep is None:
         return func(q, k, v, **kw)
-    pad_keep = torch.arange(n_max, device=k.device).unsqueeze(0) < counts.unsqueeze(1)
+    rows, n_max = pad_keep.shape
     return func(q, k, v, attn_mask=pad_keep.view((rows,) + (1,) * (k.ndim - 3) + (1, n_max)), **kw)
 
 

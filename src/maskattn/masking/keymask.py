@@ -44,6 +44,13 @@ class KeyMask:
             self.views[k] = v
         return v
 
+    def compact(self) -> tuple:
+        """The kept-key indices of this key mask for ``compact`` (``backends.compact_plan``): made once, then reused."""
+        plan = self.views.get("compact")
+        if plan is None:
+            plan = self.views["compact"] = backends.compact_plan(self.keymask)
+        return plan
+
     def block_mask(self, q_len: int):
         """The flex_attention ``BlockMask`` of this key mask for ``q_len`` queries: built once, then reused by
         every call of this layout in the block (``backends.flex_block_mask``)."""

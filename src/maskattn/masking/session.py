@@ -451,7 +451,7 @@ class MaskSession:
         if chosen == "compact":
             if self.audit:
                 self._audit_sdpa(site, q, k, keep, keymask, call)
-            return backends.compact_sdpa(func, q, k, v, keymask, **call)
+            return backends.compact_with(entry.compact(), func, q, k, v, **call)
         mask = backends.combine(keep, attn_mask, is_causal, q, k) if model_mask else keep
         if self.audit:
             self._audit_sdpa(site, q, k, mask, keymask, call)
