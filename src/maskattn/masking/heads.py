@@ -128,8 +128,7 @@ def _replace(session, name, path, t: torch.Tensor, span) -> torch.Tensor:
         frame = s_idx + f if s_idx is not None else None
         dyn = tokens[b_idx, frame if frame is not None else span.view + f]  # (rows…, hw) broadcast over t's other axes
         dyn = _place(dyn, t.ndim, d)
-        piece = t.narrow(d, a, hw)
-        out.narrow(d, a, hw).copy_(_mean_fill(piece, dyn, d))
+        _mean_fill(out.narrow(d, a, hw), dyn, d)  # ``out`` is a copy of ``t``: its dynamic tokens rewritten in place
     return out
 
 
@@ -185,11 +184,13 @@ def _cannot(name, path, t, span):
 
 
 def _mean_fill(x: torch.Tensor, dyn: torch.Tensor, d: int) -> torch.Tensor:
-    """x with token axis ``d``; dyn bool broadcastable to x → dynamic tokens replaced by the mean of the static ones
-    along ``d`` (0 where a frame has none). Dynamic values never enter the sum (``where``, not a product), so the
-    mean is bit-identical whatever they are."""
+    """x with token axis ``d``; dyn bool broadcastable to x → x's dynamic tokens replaced, in place, by the mean of
+    the static ones along ``d`` (0 where a frame has none); returns x. Dynamic values never enter the sum
+    (``where``, not a product), so the mean is bit-identical whatever they are."""
     static = ~dyn
     n = static.sum(d, keepdim=True)
     total = torch.where(static, x.float(), torch.zeros((), dtype=torch.float32, device=x.device)).sum(d, keepdim=True)
     mean = torch.where(n > 0, total / n.clamp_min(1), torch.zeros((), dtype=torch.float32, device=x.device)).to(x.dtype)
-    return torch.where(dyn, mean, x)
+    if torch.is_grad_enabled() and x.requires_grad:  # out= takes no gradient: the same values through a copy
+        return x.copy_(torch.where(dyn, mean, x))
+    return torch.where(dyn, mean, x, out=x)  # elementwise onto itself: no full-size temporary, no second copy
