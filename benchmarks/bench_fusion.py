@@ -35,7 +35,7 @@ sys.path.insert(0, str(HERE))
 from common import machine, put_block  # noqa: E402
 
 from maskattn.geometry import backproject  # noqa: E402
-from maskattn.recon.fusion import VoxelFusion  # noqa: E402
+from maskattn.recon.fusion.voxel import VoxelFusion  # noqa: E402
 from maskattn.testing import synthetic_sequence  # noqa: E402
 
 START, END = "<!-- fusion:start -->", "<!-- fusion:end -->"
@@ -158,7 +158,7 @@ def table(res) -> str:
 
 
 def write(res) -> None:
-    import run_all
+    import results_table
 
     md = table(res)
     readme = HERE / "README.md"
@@ -169,8 +169,8 @@ def write(res) -> None:
         saved = json.loads(results.read_text())
         saved["pipeline"]["fusion"] = res
         results.write_text(json.dumps(saved, indent=1))
-        block = run_all.table(saved["attention"], saved["pipeline"])
-        text = put_block(text, run_all.TABLE_START, run_all.TABLE_END, block)
+        block = results_table.table(saved["attention"], saved["pipeline"])
+        text = put_block(text, results_table.TABLE_START, results_table.TABLE_END, block)
     readme.write_text(text)
 
 

@@ -8,7 +8,7 @@ Rows, each A/B interleaved in one process (medians of per-round ratios to the un
   and both again beside a CPU-bound process on each core (at load);
 - the block's set-up alone (enter + exit, no forward) and the per-forward view-order check alone, each as a
   share of the unmasked forward;
-- the real families' small builds (``maskattn.families``) at S = 8 frames of 224×224, f ≈ 0.15: ``auto``, each
+- the real families' small builds (``maskattn.models.upstream``) at S = 8 frames of 224×224, f ≈ 0.15: ``auto``, each
   backend and ``heads=True``, a block per forward; a family whose code is not importable here says so.
 """
 
@@ -129,7 +129,7 @@ def _paired(a, b):
 
 
 def family_rows(repeats: int, frames: int = 8, size: int = 224, f: float = 0.15) -> list[dict]:
-    from maskattn.families import FAMILIES, availability, build
+    from maskattn.models.upstream import FAMILIES, availability, build
 
     rows, avail = [], availability()
     for name in FAMILIES:

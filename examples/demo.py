@@ -46,10 +46,10 @@ def main(argv=None) -> dict:
     from maskattn.prior import dynamic_prior, evaluation_masks
     from maskattn.prior.io import write_prior_pngs
     from maskattn.prior.sheet import contact_sheet
-    from maskattn.recon.export import write_json
+    from maskattn.io.export import write_json
     from maskattn.recon.pipeline import run_pipeline
-    from maskattn.recon.reconstructors import VARIANTS
-    from maskattn.recon.stitch import StitchWarning
+    from maskattn.models.protocol import VARIANTS
+    from maskattn.recon.stitching.sequential import StitchWarning
     from maskattn.testing import SimulatedReconstructor
     from maskattn.testing import synthetic_sequence
     from maskattn.testing.synthetic_io import write_synthetic

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from maskattn.cli import main
+from maskattn.cli.main import main
 from maskattn.errors import MaskAttnError
-from maskattn.recon.chunkfile import ChunkHandle, write_chunk
+from maskattn.io.chunkfile import ChunkHandle, write_chunk
 from maskattn.recon.pipeline import load_run
 from maskattn.testing import simulate_chunk_outputs, synthetic_sequence
 

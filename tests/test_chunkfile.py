@@ -16,13 +16,13 @@ import pytest
 
 from maskattn.errors import MaskAttnError
 from maskattn.metrics import ate, evaluate_fused_map, rpe
-from maskattn.recon.chunkfile import CHUNK_FORMAT, ChunkHandle, rebuild_points, write_chunk
-from maskattn.recon.chunks import plan_chunks
-from maskattn.recon.export import load_chunk, read_chunk_provenance
-from maskattn.recon.frames import FrameSource
-from maskattn.recon.fusion import fuse_chunks
+from maskattn.io.chunkfile import CHUNK_FORMAT, ChunkHandle, rebuild_points, write_chunk
+from maskattn.recon.plan.chunks import plan_chunks
+from maskattn.io.export import load_chunk, read_chunk_provenance
+from maskattn.recon.plan.frames import FrameSource
+from maskattn.recon.fusion.voxel import fuse_chunks
 from maskattn.recon.pipeline import load_run, reconstruct_chunks, run_pipeline
-from maskattn.recon.stitching import stitch
+from maskattn.recon.stitching.dispatch import stitch
 from maskattn.recon.types import ChunkOutput
 from maskattn.testing import SimulatedReconstructor, simulate_chunk_outputs, synthetic_sequence
 

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from maskattn.cli import main
+from maskattn.cli.main import main
 from maskattn.prior.io import read_prior_pngs
-from maskattn.recon.export import read_ply, read_tum
+from maskattn.io.export import read_ply, read_tum
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from maskattn.cli import main
+from maskattn.cli.main import main
 
 N, H, W = 12, 16, 24
 
@@ -262,10 +262,10 @@ def test_a_frame_of_another_size_is_refused_before_any_chunk_runs(base, tmp_path
 @pytest.mark.parametrize("command", ["synth", "prior", "reconstruct"])
 def test_an_unwritable_out_is_refused(base, tmp_path, capsys, monkeypatch, command):
     """As root every folder is writable, so the permission answer is simulated; the check itself is real."""
-    import maskattn.cli as cli
+    from maskattn.cli import args
 
     argv = {"synth": ["synth", "--out", str(tmp_path / "s"), "--num-frames", "4"], "prior": _prior(base, tmp_path),
             "reconstruct": _recon(base, tmp_path)}[command]
-    monkeypatch.setattr(cli.os, "access", lambda path, mode: False)
+    monkeypatch.setattr(args.os, "access", lambda path, mode: False)
     assert main(argv) == 2
     assert "is not writable" in capsys.readouterr().err

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from maskattn.cli import main
-from maskattn.recon.export import read_ply
+from maskattn.cli.main import main
+from maskattn.io.export import read_ply
 from maskattn.recon.pipeline import load_run
 
 

@@ -11,7 +11,7 @@ import shutil
 import pytest
 
 import maskattn
-from maskattn.cli import build_parser, main
+from maskattn.cli.main import build_parser, main
 
 
 def _sub(name) -> argparse.ArgumentParser:
@@ -98,11 +98,11 @@ def test_seed_help_says_what_it_seeds():
 
 
 def test_da3_takes_the_input_size():
-    from maskattn.families import availability
+    from maskattn.models.upstream import availability
 
     if availability()["da3"] is not None:
         pytest.skip(availability()["da3"])
-    from maskattn.cli import _da3
+    from maskattn.cli.reconstruct import _da3
 
     p = build_parser()
     args = p.parse_args(["reconstruct", "--random-init", "--input-size", "112"])
@@ -132,25 +132,25 @@ def test_the_default_model_is_the_installed_network_and_says_what_it_needs(video
 
 def test_error_suggestions_name_installed_models_only(video, tmp_path, capsys, monkeypatch):
     # issue 24: with a video file, the error suggested mapanything, which is not installed
-    import maskattn.families as families
+    from maskattn.models import upstream
 
     argv = ["reconstruct", "--model", "simulated", "--frames", str(video / "video" / "frames"), "--variant", "none",
             "--out", str(tmp_path / "r")]
-    ready = {f for f, why in families.availability().items() if why is None}
+    ready = {f for f, why in upstream.availability().items() if why is None}
     assert main(argv) == 2
     err = capsys.readouterr().err
-    named = {f for f in families.FAMILIES if f"--model {f}" in err}
+    named = {f for f in upstream.FAMILIES if f"--model {f}" in err}
     assert named <= ready and named == ready  # every installed network, and none that is not
     assert "--model learned" in err  # shipped with the package, weights included: always there
     # twin: the same call where only da3 is installed names da3 alone, where none is, says how to get one
-    monkeypatch.setattr(families, "availability", lambda: {f: None if f == "da3" else "not here" for f in families.FAMILIES})
+    monkeypatch.setattr(upstream, "availability", lambda: {f: None if f == "da3" else "not here" for f in upstream.FAMILIES})
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert "--model da3" in err and "--model mapanything" not in err and "--model learned" in err
-    monkeypatch.setattr(families, "availability", lambda: {f: "not here" for f in families.FAMILIES})
+    monkeypatch.setattr(upstream, "availability", lambda: {f: "not here" for f in upstream.FAMILIES})
     assert main(argv) == 2
     err = capsys.readouterr().err
-    assert "no other network is installed" in err and not any(f"--model {f}" in err for f in families.FAMILIES)
+    assert "no other network is installed" in err and not any(f"--model {f}" in err for f in upstream.FAMILIES)
     assert "--model learned" in err
 
 

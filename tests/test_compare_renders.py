@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from maskattn.cli import main
+from maskattn.cli.main import main
 from maskattn.errors import MaskAttnError
 from maskattn.metrics.ghosts import GHOSTS_FILE
 from maskattn.metrics.run import evaluate_run, load_metrics

@@ -41,7 +41,7 @@ class _Net(torch.nn.Module):
 
 
 def _run(H, W, res, seed=0):
-    from maskattn.recon.reconstructors import DA3Reconstructor
+    from maskattn.models.da3 import DA3Reconstructor
 
     images = np.random.default_rng(seed).integers(0, 256, (2, H, W, 3), dtype=np.uint8)
     recon = DA3Reconstructor(_Net(seed), process_res=res)
@@ -76,7 +76,7 @@ def test_da3_depth_conf_and_points_are_da3s_geometry(H, W, res):
 
 
 def test_da3_points_are_unproject_depth_when_frames_are_the_network_size():
-    from maskattn.recon.reconstructors import DA3Reconstructor
+    from maskattn.models.da3 import DA3Reconstructor
 
     images = np.random.default_rng(3).integers(0, 256, (2, 42, 56, 3), dtype=np.uint8)  # 56 = process_res: no resize
     recon = DA3Reconstructor(_Net(3), process_res=56)
@@ -124,7 +124,7 @@ def _upstream_input(images, res) -> torch.Tensor:
 
 @pytest.mark.parametrize("size", [(48, 64), (64, 48), (37, 90)])
 def test_da3_input_is_input_processors_bit_for_bit_and_stride_for_stride(size):
-    from maskattn.recon.reconstructors import DA3Reconstructor
+    from maskattn.models.da3 import DA3Reconstructor
 
     images = np.random.default_rng(1).integers(0, 256, (3,) + size + (3,), dtype=np.uint8)
     ours, theirs = DA3Reconstructor(_Net(), process_res=56).inputs(images), _upstream_input(images, 56)
@@ -133,7 +133,7 @@ def test_da3_input_is_input_processors_bit_for_bit_and_stride_for_stride(size):
 
 
 def test_channels_last_input_is_told_apart():  # twin: the old construction has InputProcessor's values, not its layout
-    from maskattn.recon.reconstructors import DA3Reconstructor
+    from maskattn.models.da3 import DA3Reconstructor
 
     images = np.random.default_rng(1).integers(0, 256, (3, 48, 64, 3), dtype=np.uint8)
     recon = DA3Reconstructor(_Net(), process_res=56)
@@ -145,8 +145,8 @@ def test_channels_last_input_is_told_apart():  # twin: the old construction has 
 
 
 def test_da3_forward_is_da3s_own_forward_bit_for_bit():
-    from maskattn.families import build
-    from maskattn.recon.reconstructors import DA3Reconstructor
+    from maskattn.models.upstream import build
+    from maskattn.models.da3 import DA3Reconstructor
 
     images = np.random.default_rng(2).integers(0, 256, (3, 48, 64, 3), dtype=np.uint8)
     model = build("da3", seed=0).model

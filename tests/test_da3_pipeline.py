@@ -16,7 +16,7 @@ pytestmark = pytest.mark.skipif(availability()["da3"] is not None, reason=str(av
 
 
 def test_da3_reconstruct_and_eval_end_to_end(tmp_path):
-    from maskattn.cli import main
+    from maskattn.cli.main import main
 
     assert main(["synth", "--out", str(tmp_path / "s"), "--num-frames", "12", "--size", "48", "64"]) == 0
     assert main(["prior", "--instances", str(tmp_path / "s" / "instances"), "--hands", "hand", "--onsets",
@@ -37,7 +37,7 @@ def test_da3_reconstruct_and_eval_end_to_end(tmp_path):
 def test_da3_gating_verified_on_a_real_chunk_input():
     from maskattn import verify
     from maskattn.masking.adapters.da3 import da3_masks
-    from maskattn.recon.reconstructors import DA3Reconstructor
+    from maskattn.models.da3 import DA3Reconstructor
     from maskattn.testing import synthetic_sequence
     from maskattn.testing.families import build
 

@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 import torch
 
-from maskattn.cli import _placement, main
+from maskattn.cli.reconstruct import _placement
+from maskattn.cli.main import main
 from maskattn.errors import MaskAttnError
 from maskattn.recon.device import Placement, forward, resolve, to_host
-from maskattn.recon.export import read_chunk_provenance
+from maskattn.io.export import read_chunk_provenance
 from maskattn.testing import StandinReconstructor, TinyReconstructor
 
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from maskattn import MaskAttnError
-from maskattn.cli import main
+from maskattn.cli.main import main
 
 ENOSPC = OSError(errno.ENOSPC, "No space left on device")
 

@@ -9,7 +9,7 @@ import warnings
 
 import pytest
 
-from maskattn.cli import main
+from maskattn.cli.main import main
 
 
 @pytest.fixture(scope="module")

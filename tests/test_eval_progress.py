@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
-from maskattn.cli import main
+from maskattn.cli.main import main
 from maskattn.metrics.fused_map import _nearest
 
 FUSED_LOOPS = ("truth surface", "fused points → truth", "truth → fused points")

@@ -87,7 +87,7 @@ def test_da3_without_following_its_reordering_is_refused_not_mis_masked():
 
 
 def test_cli_verify_certifies_the_stand_in_and_a_pypi_family(capsys):
-    from maskattn.cli import main
+    from maskattn.cli.main import main
 
     assert main(["verify", "--model", "standin", "--num-frames", "2", "--size", "28", "28", "--seeds", "1"]) == 0
     assert "exact: True" in capsys.readouterr().out

@@ -42,13 +42,13 @@ class _MapAnything(torch.nn.Module):  # a module, as the placement moves the mod
 
 
 def _da3(focal, **kw):
-    from maskattn.recon.reconstructors import DA3Reconstructor
+    from maskattn.models.da3 import DA3Reconstructor
 
     return DA3Reconstructor(_DA3Net(focal), process_res=28, **kw)
 
 
 def _mapanything(focal, **kw):
-    from maskattn.recon.reconstructors import MapAnythingReconstructor
+    from maskattn.models.mapanything import MapAnythingReconstructor
 
     return MapAnythingReconstructor(_MapAnything(focal), resolution_set=518, **kw)
 
@@ -66,7 +66,7 @@ def test_a_family_refuses_a_bad_predicted_focal_length(family, focal):
 
 @pytest.mark.parametrize("family", sorted(FAMILIES))
 def test_a_good_focal_length_passes_and_nominal_or_given_replaces_a_bad_one(family):  # twin of the refusal
-    from maskattn.recon.networks import nominal_intrinsics
+    from maskattn.models.inputs import nominal_intrinsics
 
     assert FAMILIES[family](25.0)(np.array([5, 6]), IMAGES, None).intrinsics[:, 0, 0].min() > 0
     recon = FAMILIES[family](-0.0, intrinsics="nominal")
@@ -80,7 +80,7 @@ def test_a_good_focal_length_passes_and_nominal_or_given_replaces_a_bad_one(fami
 
 @pytest.mark.parametrize("focal", BAD)
 def test_pi3s_fit_is_refused_the_same_way(focal):
-    from maskattn.recon.networks import check_focal
+    from maskattn.models.inputs import check_focal
 
     K = np.array([[[focal, 0, 8], [0, 30.0, 6], [0, 0, 1]]] * 2)
     with pytest.raises(MaskAttnError, match=r"finite positive focal lengths.*; got fx=.* on frame 5\. Fix: pass intrinsics=K"):
@@ -89,8 +89,8 @@ def test_pi3s_fit_is_refused_the_same_way(focal):
 
 def test_pi3s_fit_to_mirrored_points_is_refused():  # the fit itself: points mirrored in x fit fx = −20
     from maskattn.geometry import backproject
-    from maskattn.recon.networks import Pi3Reconstructor
-    from maskattn.recon.networks import pi3_geometry
+    from maskattn.models.pi3 import Pi3Reconstructor
+    from maskattn.models.pi3 import pi3_geometry
 
     geo = pi3_geometry((24, 32), pixel_limit=14 * 14 * 4)
     pts = backproject(np.full(geo.network, 2.0), np.array([[20.0, 0, 14], [0, 20, 14], [0, 0, 1]]))

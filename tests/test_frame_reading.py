@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 from maskattn.errors import MaskAttnError
-from maskattn.recon.frames import FrameSource
+from maskattn.recon.plan.frames import FrameSource
 
 FAMILIES = ("vggt", "pi3", "da3", "mapanything")
 
@@ -95,7 +95,7 @@ def test_frames_from_files_are_what_da3s_input_processor_reads(tmp_path):
     import torch
     from depth_anything_3.utils.io.input_processor import InputProcessor
 
-    from maskattn.recon.reconstructors import DA3Reconstructor
+    from maskattn.models.da3 import DA3Reconstructor
 
     d = _exif_jpeg(tmp_path / "f", orientation=1)
     Image.fromarray(np.random.default_rng(2).integers(0, 256, (12, 16, 3), dtype=np.uint8)).save(d / "1.jpg")

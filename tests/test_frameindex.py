@@ -13,9 +13,9 @@ from hypothesis import strategies as st
 
 from maskattn import MaskAttnError
 from maskattn.frameindex import numbered
-from maskattn.cli import main
+from maskattn.cli.main import main
 from maskattn.prior.io import read_davis, read_prior_pngs, write_prior_pngs
-from maskattn.recon.frames import FrameSource
+from maskattn.recon.plan.frames import FrameSource
 
 N = 12
 

@@ -19,9 +19,9 @@ from hypothesis import strategies as st
 
 from maskattn import MaskAttnError
 from maskattn.recon import ChunkOutput
-from maskattn.recon import fusion as fusion_module
-from maskattn.recon.fusion import VoxelFusion, fuse_chunks
-from maskattn.recon.sim3 import apply_sim3, identity
+from maskattn.recon.fusion import voxel as fusion_module
+from maskattn.recon.fusion.voxel import VoxelFusion, fuse_chunks
+from maskattn.recon.stitching.sim3 import apply_sim3, identity
 from maskattn.testing import simulate_chunk_outputs, synthetic_sequence
 from maskattn.testing.simulate import random_rotation
 

@@ -16,10 +16,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from maskattn import MaskAttnError
-from maskattn.recon import export
-from maskattn.recon import fusion as fusion_module
-from maskattn.recon import voxelruns
-from maskattn.recon.fusion import VoxelFusion, fuse_chunks
+from maskattn.io import export
+from maskattn.recon.fusion import voxel as fusion_module
+from maskattn.recon.fusion import runs as voxelruns
+from maskattn.recon.fusion.voxel import VoxelFusion, fuse_chunks
 from maskattn.recon.pipeline import fuse_streaming
 from tests.test_fusion import clouds, random_chunks, reference, same
 

@@ -118,7 +118,7 @@ def test_heads_true_on_real_families(name, exact):
 def test_reconstruct_heads_flag_reaches_the_model_and_the_summary(tmp_path):
     import json
 
-    from maskattn.cli import main
+    from maskattn.cli.main import main
 
     assert main(["synth", "--out", str(tmp_path / "s"), "--num-frames", "12", "--size", "28", "28"]) == 0
     prior = ["prior", "--instances", str(tmp_path / "s" / "instances"), "--hands", "hand",
@@ -136,7 +136,7 @@ def test_cli_verify_heads_fails_when_an_output_moved(monkeypatch, capsys):
     """`maskattn verify --heads` exits 1 when an output at static pixels moved, though attention and tokens are exact;
     without --heads (the paper's method, heads read dynamic tokens) the same report passes."""
     import maskattn
-    from maskattn.cli import main
+    from maskattn.cli.main import main
 
     class Report:
         attention_exact = tokens_exact = True

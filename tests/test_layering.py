@@ -56,11 +56,11 @@ def test_recon_never_imports_testing():
 
 def test_stitch_and_graph_do_not_import_each_other():
     stitch, graph = ROOT / "recon" / "stitch.py", ROOT / "recon" / "graph.py"
-    assert not _hits(_imports_of(stitch), "maskattn.recon.graph")
-    assert not _hits(_imports_of(graph), "maskattn.recon.stitch")
+    assert not _hits(_imports_of(stitch), "maskattn.recon.stitching.graph")
+    assert not _hits(_imports_of(graph), "maskattn.recon.stitching.sequential")
     # both take what they share from one place
-    assert _hits(_imports_of(stitch), "maskattn.recon.correspond")
-    assert _hits(_imports_of(graph), "maskattn.recon.correspond")
+    assert _hits(_imports_of(stitch), "maskattn.recon.stitching.correspond")
+    assert _hits(_imports_of(graph), "maskattn.recon.stitching.correspond")
 
 
 def test_twin_the_checker_sees_lazy_relative_and_aliased_imports():
@@ -71,10 +71,10 @@ def test_twin_the_checker_sees_lazy_relative_and_aliased_imports():
     plain = "import maskattn.testing.simulate as sim\n"
     assert _hits(imported_modules(plain, "maskattn.recon.x"), "maskattn.testing")
     sibling = "from . import graph\n"
-    assert _hits(imported_modules(sibling, "maskattn.recon.stitch"), "maskattn.recon.graph")
+    assert _hits(imported_modules(sibling, "maskattn.recon.stitching.sequential"), "maskattn.recon.stitching.graph")
     # the layout before issue 15 broke both rules: the stitcher imported the pose graph inside stitch()
-    before = "def stitch():\n    if True:\n        from maskattn.recon.graph import refine_pose_graph\n"
-    assert _hits(imported_modules(before, "maskattn.recon.stitch"), "maskattn.recon.graph")
+    before = "def stitch():\n    if True:\n        from maskattn.recon.stitching.graph import refine_pose_graph\n"
+    assert _hits(imported_modules(before, "maskattn.recon.stitching.sequential"), "maskattn.recon.stitching.graph")
     doc = '"""\n>>> from maskattn.testing import synthetic_sequence\n"""\n'
     assert not _hits(imported_modules(doc, "maskattn.recon.x"), "maskattn.testing")  # an example is no import
 
@@ -90,9 +90,9 @@ def _loads_testing(code: str) -> bool:
 
 
 def test_the_learned_reconstructor_loads_no_testing_module():
-    # recon/learned.py imports maskattn.models (whose training data does come from maskattn.testing): building
+    # models/learned_reconstructor.py imports maskattn.models (whose training data does come from maskattn.testing): building
     # the reconstructor with its shipped weights must not pull that in, even indirectly
-    assert not _loads_testing("from maskattn.recon.learned import learned_reconstructor\nlearned_reconstructor()")
+    assert not _loads_testing("from maskattn.models.learned_reconstructor import learned_reconstructor\nlearned_reconstructor()")
     assert _loads_testing("import maskattn.models.data")  # twin: the probe sees an indirect import
 
 

@@ -2,7 +2,7 @@
 weights by default, ``--checkpoint FILE`` a retrained file through the checked loader, ``--random-init`` untrained
 ones; the weights' content digest decides resume; a bad file is a MaskAttnError (exit 2) and nothing in it runs.
 
-The wrapper (``maskattn.recon.learned.LearnedChunkReconstructor``) is checked against the network itself: at the
+The wrapper (``maskattn.models.learned_reconstructor.LearnedChunkReconstructor``) is checked against the network itself: at the
 training size the network gets the frames' very pixels and its outputs come back unchanged; gating keeps every
 static output bit-identical when the masked pixels change, at the training size and through a resize.
 """
@@ -18,9 +18,9 @@ from safetensors import safe_open
 from safetensors.numpy import load_file as load_numpy
 from safetensors.torch import load_file, save_file
 
-from maskattn.cli import main
+from maskattn.cli.main import main
 from maskattn.models.checkpoint import SHIPPED, load_learned
-from maskattn.recon.learned import SHIPPED_CHECKPOINT, learned_geometry, learned_reconstructor
+from maskattn.models.learned_reconstructor import SHIPPED_CHECKPOINT, learned_geometry, learned_reconstructor
 from maskattn.testing import synthetic_sequence
 
 CHUNKS = ["--chunk", "8", "--overlap", "4"]
@@ -276,7 +276,7 @@ def test_bf16_on_the_cpu_gives_finite_outputs_close_to_fp32():
 def test_a_non_finite_focal_is_refused_and_given_intrinsics_replace_it():
     from maskattn.errors import MaskAttnError
     from maskattn.models import LearnedReconstructor
-    from maskattn.recon.learned import LearnedChunkReconstructor
+    from maskattn.models.learned_reconstructor import LearnedChunkReconstructor
 
     model = LearnedReconstructor()
     with torch.no_grad():

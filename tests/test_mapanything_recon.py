@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from maskattn.masking.adapters.mapanything import fixed_mapping_size
-from maskattn.recon.reconstructors import MapAnythingReconstructor
+from maskattn.models.mapanything import MapAnythingReconstructor
 
 
 class FakeMapAnything(torch.nn.Module):  # a module, as the placement moves the model it is given
@@ -85,8 +85,8 @@ def test_cli_reconstruct_mapanything_random_init(tmp_path, capsys):
     """Every chunk through MapAnything's real code (built small, random weights) and saved at the frames'
     resolution. Random weights predict negative depth almost everywhere, so dense stitching then has no
     static correspondences and says so (exit 2) instead of stitching noise."""
-    from maskattn.cli import main
-    from maskattn.recon.chunkfile import ChunkHandle
+    from maskattn.cli.main import main
+    from maskattn.io.chunkfile import ChunkHandle
 
     s = tmp_path / "s"
     assert main(["synth", "--out", str(s), "--num-frames", "7", "--size", "48", "64", "--motion", "walk"]) == 0

@@ -11,7 +11,7 @@ from maskattn.geometry import backproject, look_at
 from maskattn.metrics import (ate, centre_residuals, contamination, depth_coverage, evaluate, format_tables,
                               geometry_consistency, multi_surface_ratio, rpe, scale_stability)
 from maskattn.recon import ChunkOutput, plan_chunks, stitch
-from maskattn.recon.sim3 import identity
+from maskattn.recon.stitching.sim3 import identity
 from maskattn.testing import simulate_chunk_outputs, synthetic_sequence
 
 K = np.array([[40.0, 0, 16], [0, 40.0, 12], [0, 0, 1]])
@@ -233,7 +233,7 @@ def test_max_points_must_be_positive():
 def test_write_json_is_strict_and_says_what_was_not_finite(tmp_path):
     import json
 
-    from maskattn.recon.export import write_json
+    from maskattn.io.export import write_json
 
     write_json(tmp_path / "m.json", {"x": np.float32("nan"), "y": {"z": np.inf}, "ok": np.int64(3),
                                      "undefined": {"w": "given reason"}})
@@ -261,7 +261,7 @@ def test_fused_map_scores_on_a_hand_built_cloud():
 def test_the_fused_map_of_the_baseline_has_more_ghosts(seq):
     """Fusing hand pixels (variant none) leaves points off every static surface; the prior removes them."""
     from maskattn.metrics.fused_map import evaluate_fused_map
-    from maskattn.recon.fusion import fuse_chunks
+    from maskattn.recon.fusion.voxel import fuse_chunks
 
     outs, _ = simulate_chunk_outputs(seq, plan_chunks(24, 12, 6), seed=2)
     res = stitch(outs, method="dense")
@@ -287,7 +287,7 @@ def test_write_json_output_is_always_strict_and_keeps_every_finite_value(tmp_pat
     import json
     import math
 
-    from maskattn.recon.export import write_json
+    from maskattn.io.export import write_json
 
     path = tmp_path_factory.mktemp("j") / "m.json"
     write_json(path, payload)

@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from maskattn.cli import main
+from maskattn.cli.main import main
 from maskattn.errors import MaskAttnError
 from maskattn.recon import weights
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from maskattn import guards
-from maskattn.cli import main
+from maskattn.cli.main import main
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from maskattn import MaskAttnError
-from maskattn.recon.chunks import check_plan, plan_chunks
+from maskattn.recon.plan.chunks import check_plan, plan_chunks
 from maskattn.recon.pipeline import run_pipeline
 
 

@@ -11,10 +11,10 @@ pytest.importorskip("matplotlib", reason="the plots need matplotlib (the io extr
 from PIL import Image  # noqa: E402
 
 from maskattn.metrics import ate  # noqa: E402
-from maskattn.recon.chunks import plan_chunks  # noqa: E402
+from maskattn.recon.plan.chunks import plan_chunks  # noqa: E402
 from maskattn.recon.plots import plot_overlaps, plot_trajectory, scale_collapse, scene_sizes  # noqa: E402
-from maskattn.recon.stitch import StitchResult  # noqa: E402
-from maskattn.recon.stitching import stitch  # noqa: E402
+from maskattn.recon.stitching.sequential import StitchResult  # noqa: E402
+from maskattn.recon.stitching.dispatch import stitch  # noqa: E402
 from maskattn.testing import simulate_chunk_outputs, synthetic_sequence  # noqa: E402
 
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from maskattn import MaskAttnError
-from maskattn.cli import build_parser, main
+from maskattn.cli.main import build_parser, main
 from maskattn.prior import InstanceMasks, dynamic_prior, normalise_onsets, onsets_from_spo
 from maskattn.prior.io import read_prior_pngs
 

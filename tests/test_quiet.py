@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from maskattn.cli import build_parser
+from maskattn.cli.main import build_parser
 
 SRC = str(Path(__file__).parents[1] / "src")
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from safetensors import safe_open
 
-from maskattn.cli import main
+from maskattn.cli.main import main
 from maskattn.prior.io import write_prior_pngs
 from maskattn.recon.pipeline import run_pipeline
 from maskattn.testing import SimulatedReconstructor, StandinReconstructor, synthetic_sequence

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from maskattn.cli import main
+from maskattn.cli.main import main
 
 ROOT = Path(__file__).parents[1]
 SECTION = "## The story on a synthetic clip: ghost trails vs a clean map"

@@ -10,8 +10,8 @@ import json
 import numpy as np
 import pytest
 
-from maskattn.cli import main
-from maskattn.recon.export import read_chunk_provenance, save_chunk
+from maskattn.cli.main import main
+from maskattn.io.export import read_chunk_provenance, save_chunk
 from maskattn.recon.pipeline import run_pipeline
 from maskattn.testing import SimulatedReconstructor, synthetic_sequence
 

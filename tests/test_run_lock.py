@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 import maskattn
-from maskattn.cli import main
+from maskattn.cli.main import main
 from maskattn.errors import MaskAttnError
 from maskattn.owner import owner_gone, read_owner
 from maskattn.recon import runlock
@@ -160,7 +160,7 @@ def test_readers_refuse_a_folder_whose_write_was_cut_short(made, tmp_path, capsy
 def test_owner_rule_is_the_one_the_fusion_runs_use(tmp_path):
     """The spill runs and the lock judge an owner by one function: a live local pid is alive, a dead one gone,
     another host's never gone, a missing or garbled record gone."""
-    from maskattn.recon import voxelruns
+    from maskattn.recon.fusion import runs as voxelruns
 
     assert voxelruns.owner_gone is owner_gone and runlock.owner_gone is owner_gone
     p = tmp_path / "owner"

@@ -18,7 +18,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from maskattn.cli import main
+from maskattn.cli.main import main
 from maskattn.errors import MaskAttnError
 from maskattn.prior.io import read_instances, read_prior_pngs, read_sam3
 from maskattn.prior.prompts import to_sam3_requests

@@ -34,7 +34,7 @@ class Killed(Exception):
 def clip(tmp_path_factory):
     global _REAL_BUILD
     import maskattn.segment.sam2 as s2
-    from maskattn.cli import main
+    from maskattn.cli.main import main
 
     _REAL_BUILD = s2.build_sam2
 

@@ -105,7 +105,7 @@ def test_a_fused_map_far_smaller_than_its_inputs_is_recorded(seq, tmp_path):
 
 def test_prior_warns_about_a_track_it_never_masks(tmp_path):
     """Issue 24: an object track with no onset was never masked, silently."""
-    from maskattn.cli import main
+    from maskattn.cli.main import main
 
     s = tmp_path / "s"
     assert main(["synth", "--out", str(s), "--num-frames", "8", "--size", "32", "40"]) == 0

@@ -10,7 +10,7 @@ import shutil
 
 import pytest
 
-from maskattn.cli import main
+from maskattn.cli.main import main
 
 
 @pytest.fixture(scope="module")

@@ -10,8 +10,8 @@ from hypothesis import strategies as st
 from maskattn import MaskAttnError
 from maskattn.metrics import ate
 from maskattn.recon import ChunkOutput, plan_chunks, stitch, umeyama
-from maskattn.recon.sim3 import compose, invert
-from maskattn.recon.stitch import StitchWarning
+from maskattn.recon.stitching.sim3 import compose, invert
+from maskattn.recon.stitching.sequential import StitchWarning
 from maskattn.testing import simulate_chunk_outputs, synthetic_sequence
 from maskattn.testing.simulate import random_rotation
 

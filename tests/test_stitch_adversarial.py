@@ -17,9 +17,9 @@ import pytest
 from maskattn.geometry import look_at
 from maskattn.metrics import ate
 from maskattn.recon import ChunkOutput, plan_chunks, stitch
-from maskattn.recon.graph import refine_pose_graph
-from maskattn.recon.sim3 import compose, invert
-from maskattn.recon.stitch import StitchWarning
+from maskattn.recon.stitching.graph import refine_pose_graph
+from maskattn.recon.stitching.sim3 import compose, invert
+from maskattn.recon.stitching.sequential import StitchWarning
 from maskattn.testing import simulate_chunk_outputs, synthetic_sequence
 from maskattn.testing.synthetic import _render
 
@@ -263,7 +263,7 @@ def test_a_healthy_dense_run_has_no_degenerate_transition_in_any_output(tmp_path
     summary.json's flagged_transitions was [], overlaps.png wrote DEGENERATE on every panel and
     trajectory.png ringed most of the path. Every output now uses ``Transition.status``."""
     from maskattn.recon.plots import plot_overlaps, plot_trajectory
-    from maskattn.recon.stitch import transitions_line
+    from maskattn.recon.stitching.sequential import transitions_line
 
     seq = _straight()
     outs, _ = simulate_chunk_outputs(seq, plan_chunks(60, 20, 10), seed=8, noise=NOISE)

@@ -17,12 +17,12 @@ import pytest
 
 from maskattn.errors import MaskAttnError
 from maskattn.prior.io import write_prior_pngs, write_prior_safetensors
-from maskattn.recon.chunkfile import ChunkHandle, rebuild_points
-from maskattn.recon.chunks import plan_chunks
-from maskattn.recon.fusion import fuse_chunks
-from maskattn.recon.masksource import MaskSource
+from maskattn.io.chunkfile import ChunkHandle, rebuild_points
+from maskattn.recon.plan.chunks import plan_chunks
+from maskattn.recon.fusion.voxel import fuse_chunks
+from maskattn.recon.plan.masksource import MaskSource
 from maskattn.recon.pipeline import reconstruct_chunks, run_pipeline
-from maskattn.recon.stitching import stitch
+from maskattn.recon.stitching.dispatch import stitch
 from maskattn.recon.types import ChunkOutput
 from maskattn.testing import SimulatedReconstructor, synthetic_sequence
 
@@ -164,7 +164,7 @@ def test_a_map_spilled_to_disk_writes_the_same_files_and_cleans_up(seq, tmp_path
     killed run left goes, and the run's own goes with its result."""
     import gc
 
-    from maskattn.recon import fusion as fusion_module
+    from maskattn.recon.fusion import voxel as fusion_module
     from maskattn.recon import pipeline
 
     masks = ~seq.static
@@ -221,7 +221,7 @@ def test_eval_reads_one_chunk_at_a_time_and_scores_as_if_all_were_loaded(seq, tm
     kw = dict(instantaneous=masks, footprint=masks, gt=seq.cam2world)
     lazy, sims, _ = load_run(tmp_path / "run", lazy=True)
     assert len(lazy) >= 4
-    from maskattn.recon.export import read_poses
+    from maskattn.io.export import read_poses
 
     frames, cam = read_poses(tmp_path / "run" / "trajectory.safetensors")
     got = evaluate(lazy, sims, frames=np.asarray(frames), cam2world=np.asarray(cam), **kw)
@@ -238,7 +238,7 @@ def test_exports_read_the_cameras_one_chunk_at_a_time(seq, tmp_path, monkeypatch
     the very rows of the loaded chunk — holding one chunk at a time; the COLMAP export with images (every
     camera's colours) never holds two. Twin: loading the run holds all of them, and the counter sees it."""
     from maskattn.recon.cameras import run_cameras
-    from maskattn.recon.colmap import write_colmap
+    from maskattn.io.colmap import write_colmap
     from maskattn.recon.pipeline import load_run
 
     _streamed(Canonical(seq, noise=0.5), seq, ~seq.static, "dense", tmp_path / "run")

@@ -42,7 +42,7 @@ def _quiet():
 # ------------------------------------------------------------------ the whole path, through the CLI
 @pytest.mark.parametrize("family", _families())
 def test_reconstruct_and_eval_end_to_end(tmp_path, family):
-    from maskattn.cli import main
+    from maskattn.cli.main import main
 
     assert main(["synth", "--out", str(tmp_path / "s"), "--num-frames", "12", "--size", "48", "64"]) == 0
     assert main(["prior", "--instances", str(tmp_path / "s" / "instances"), "--hands", "hand", "--onsets",
@@ -62,7 +62,7 @@ def test_reconstruct_and_eval_end_to_end(tmp_path, family):
 
 @pytest.mark.parametrize("family", ["vggt", "pi3"])
 def test_cli_says_which_variable_to_set_when_the_code_is_not_importable(tmp_path, capsys, monkeypatch, family):
-    from maskattn.cli import main
+    from maskattn.cli.main import main
 
     var = {"vggt": "MASKATTN_VGGT_PATH", "pi3": "MASKATTN_PI3_PATH"}[family]
     monkeypatch.setenv(var, str(tmp_path))  # a folder without the package
@@ -78,7 +78,7 @@ def test_cli_says_which_variable_to_set_when_the_code_is_not_importable(tmp_path
                                         (["--checkpoint", "/no/such/weights.pt"], "a local weights file"),
                                         (["--random-init", "--input-size", "100"], "multiple of 14")])
 def test_cli_refuses_bad_network_options(tmp_path, capsys, argv, says):
-    from maskattn.cli import main
+    from maskattn.cli.main import main
 
     if "100" in argv and AVAILABLE["vggt"] is not None:
         pytest.skip(AVAILABLE["vggt"])
@@ -92,7 +92,8 @@ def test_cli_refuses_bad_network_options(tmp_path, capsys, argv, says):
 @pytest.mark.parametrize("family", _families())
 def test_gating_verified_on_a_real_chunk_input(family):
     from maskattn import verify
-    from maskattn.recon.networks import Pi3Reconstructor, VGGTReconstructor
+    from maskattn.models.pi3 import Pi3Reconstructor
+    from maskattn.models.vggt import VGGTReconstructor
     from maskattn.testing import synthetic_sequence
     from maskattn.testing.families import build
 
@@ -116,7 +117,8 @@ def test_gating_verified_on_a_real_chunk_input(family):
 def test_the_reconstructor_keeps_poses_exact_when_masked_pixels_change(family):
     """End to end at the frames' resolution: the real resize blends masked pixels into their neighbours, so this holds
     only if the replayed masks cover every pixel the image resize reaches; ``heads=`` must reach mask_dynamic (π³)."""
-    from maskattn.recon.networks import Pi3Reconstructor, VGGTReconstructor
+    from maskattn.models.pi3 import Pi3Reconstructor
+    from maskattn.models.vggt import VGGTReconstructor
     from maskattn.testing import synthetic_sequence
     from maskattn.testing.families import build
 
@@ -146,7 +148,7 @@ def test_the_reconstructor_keeps_poses_exact_when_masked_pixels_change(family):
 @needs("vggt")
 def test_masks_at_the_wrong_resolution_are_refused_by_the_image_consumer():
     from maskattn import mask_dynamic
-    from maskattn.recon.networks import vggt_geometry
+    from maskattn.models.vggt import vggt_geometry
     from maskattn.testing.families import build
 
     fam = build("vggt", seed=0)
@@ -196,7 +198,7 @@ def _png(img, folder):
 @pytest.mark.parametrize("mode", ["crop", "pad"])
 @pytest.mark.parametrize("size", [(30, 44), (44, 30), (20, 44)])  # landscape, portrait (crop: centre crop), wide
 def test_vggt_mask_replay_matches_load_and_preprocess_images(tmp_path, mode, size):
-    from maskattn.recon.networks import vggt_geometry
+    from maskattn.models.vggt import vggt_geometry
     from maskattn.testing.families import _checkout, _import, _on_path
 
     _, (load_fn,) = _import("vggt", "vggt.utils.load_fn")
@@ -218,7 +220,7 @@ def test_vggt_mask_replay_matches_load_and_preprocess_images(tmp_path, mode, siz
 
 def test_the_replay_check_can_fail():
     """The twin of the check above: a naive nearest-neighbour replay misses pixels the bicubic resize reaches."""
-    from maskattn.recon.networks import vggt_geometry
+    from maskattn.models.vggt import vggt_geometry
     from maskattn.tokens import Resize, replay
 
     H, W = 30, 44
@@ -233,7 +235,7 @@ def test_the_replay_check_can_fail():
 @needs("pi3")
 @pytest.mark.parametrize("size, limit", [((30, 44), 255000), ((44, 30), 20000), ((48, 64), 10000)])
 def test_pi3_mask_replay_matches_load_images_as_tensor(tmp_path, size, limit):
-    from maskattn.recon.networks import pi3_geometry
+    from maskattn.models.pi3 import pi3_geometry
     from maskattn.testing.families import _checkout, _import, _on_path
 
     _, (basic,) = _import("pi3", "pi3.utils.basic")
@@ -259,7 +261,7 @@ def _known(S=3, size=(42, 56)):
 
 @needs("vggt")
 def test_vggt_cam2world_recovers_a_known_pose_through_upstreams_encoding():
-    from maskattn.recon.networks import vggt_cameras
+    from maskattn.models.vggt import vggt_cameras
     from maskattn.testing.families import _import
 
     _, (pe,) = _import("vggt", "vggt.utils.pose_enc")
@@ -275,7 +277,7 @@ def test_vggt_cam2world_recovers_a_known_pose_through_upstreams_encoding():
 @needs("vggt")
 def test_vggt_unprojection_equals_upstreams():
     """Our cameras + maskattn's backproject give the points upstream's unproject_depth_map_to_point_map gives."""
-    from maskattn.recon.networks import vggt_cameras
+    from maskattn.models.vggt import vggt_cameras
     from maskattn.testing.families import _import
 
     _, (pe, geom) = _import("vggt", "vggt.utils.pose_enc", "vggt.utils.geometry")
@@ -307,7 +309,7 @@ class _FakeVGGT(torch.nn.Module):
 
 @needs("vggt")
 def test_vggt_reconstructor_gives_the_known_cameras_and_depth_at_the_frames_resolution():
-    from maskattn.recon.networks import VGGTReconstructor
+    from maskattn.models.vggt import VGGTReconstructor
     from maskattn.testing.families import _import
 
     _, (pe,) = _import("vggt", "vggt.utils.pose_enc")
@@ -328,7 +330,7 @@ def test_vggt_reconstructor_gives_the_known_cameras_and_depth_at_the_frames_reso
 
 
 def test_vggt_crop_rows_come_back_invalid():
-    from maskattn.recon.networks import vggt_geometry
+    from maskattn.models.vggt import vggt_geometry
 
     geo = vggt_geometry((70, 28), "crop", target_size=56)  # portrait: resized 140×56, centre crop 56×56
     assert geo.resized == (140, 56) and geo.network == (56, 56) and geo.crop_top == 42
@@ -340,7 +342,7 @@ def test_vggt_crop_rows_come_back_invalid():
 
 
 def test_vggt_padding_is_cut_off_on_the_way_back():
-    from maskattn.recon.networks import vggt_geometry
+    from maskattn.models.vggt import vggt_geometry
 
     geo = vggt_geometry((28, 70), "pad", target_size=56)  # resized 28×56, padded 14 + 14 rows to 56×56
     assert geo.resized == (28, 56) and geo.network == (56, 56) and geo.pad == (14, 14, 0, 0)
@@ -367,7 +369,7 @@ class _FakePi3(torch.nn.Module):
 
 @pytest.mark.parametrize("limit, factor", [(2352, 1), (9408, 2)])  # 42×56 frames → network 42×56 or 84×112
 def test_pi3_reconstructor_recovers_known_cameras_and_intrinsics(limit, factor):
-    from maskattn.recon.networks import Pi3Reconstructor, pi3_geometry
+    from maskattn.models.pi3 import Pi3Reconstructor, pi3_geometry
 
     cam, K, depth, seq = _known()
     assert pi3_geometry((42, 56), limit).network == (42 * factor, 56 * factor)
@@ -386,7 +388,8 @@ def test_pi3_reconstructor_recovers_known_cameras_and_intrinsics(limit, factor):
 
 
 def test_pi3_refuses_a_fit_that_does_not_explain_its_points_and_warns_when_told_to_accept():
-    from maskattn.recon.networks import IntrinsicsFitWarning, Pi3Reconstructor
+    from maskattn.models.inputs import IntrinsicsFitWarning
+    from maskattn.models.pi3 import Pi3Reconstructor
 
     cam, K, depth, seq = _known()
     local = np.stack([backproject(d, K) for d in depth])
@@ -406,7 +409,7 @@ def test_pi3_refuses_a_fit_that_does_not_explain_its_points_and_warns_when_told_
 def test_pi3_cam2world_is_what_its_own_forward_applies():
     """On the real network: inv(cam2world) maps π³'s own ``points`` onto its local depth (upstream computes
     points = camera_poses · local_points), so the poses are used as cam2world, not inverted."""
-    from maskattn.recon.networks import Pi3Reconstructor
+    from maskattn.models.pi3 import Pi3Reconstructor
     from maskattn.recon.provenance import reconstructor_identity
     from maskattn.testing import synthetic_sequence
     from maskattn.testing.families import build
@@ -431,7 +434,7 @@ def test_checkpoint_loads_a_state_dict_and_is_recorded(tmp_path, monkeypatch, fa
 
     from safetensors.torch import save_file
 
-    from maskattn.recon.networks import network_reconstructor
+    from maskattn.models.networks import network_reconstructor
     from maskattn.recon.provenance import reconstructor_identity
     from maskattn.testing.families import _import, build
 

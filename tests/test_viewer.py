@@ -8,11 +8,11 @@ import pytest
 pytest.importorskip("rerun", reason="`maskattn view` needs rerun-sdk (the view extra)")
 from rerun.chunk import RrdReader  # noqa: E402
 
-from maskattn.cli import main  # noqa: E402
-from maskattn.recon.export import read_ply, read_poses  # noqa: E402
+from maskattn.cli.main import main  # noqa: E402
+from maskattn.io.export import read_ply, read_poses  # noqa: E402
 from maskattn.recon.pipeline import load_run, run_pipeline  # noqa: E402
 from maskattn.testing import SimulatedReconstructor  # noqa: E402
-from maskattn.recon.sim3 import apply_sim3  # noqa: E402
+from maskattn.recon.stitching.sim3 import apply_sim3  # noqa: E402
 from maskattn.testing import synthetic_sequence  # noqa: E402
 
 
@@ -48,7 +48,7 @@ def run(tmp_path_factory):
 
 
 def test_recording_holds_clouds_before_and_after_stitching_cameras_images_depth_masks(run):
-    from maskattn.viewer import write_rrd
+    from maskattn.io.rerun import write_rrd
 
     d, seq, masks = run
     info = write_rrd(d / "r.rrd", d / "run", gt=seq.cam2world, masks=masks, max_chunk_points=10**9)
@@ -84,7 +84,7 @@ def test_recording_holds_clouds_before_and_after_stitching_cameras_images_depth_
 
 
 def test_view_command_writes_the_recording_and_refuses_a_wrong_gt(run, tmp_path, capsys):
-    from maskattn.recon.export import write_tum
+    from maskattn.io.export import write_tum
 
     d, seq, masks = run
     gt = tmp_path / "gt.txt"
@@ -109,7 +109,7 @@ def test_view_refuses_an_existing_recording_unless_overwrite(run, tmp_path, caps
 
 
 def test_masks_of_another_size_are_not_overlaid_on_the_image(run, tmp_path):
-    from maskattn.viewer import write_rrd
+    from maskattn.io.rerun import write_rrd
 
     d, _, masks = run
     big = masks.repeat(2, 1).repeat(2, 2)  # the prior at the original resolution, the run at half of it
@@ -121,7 +121,7 @@ def test_masks_of_another_size_are_not_overlaid_on_the_image(run, tmp_path):
 def test_spawn_on_a_headless_machine_says_how_to_look(monkeypatch, tmp_path):
     import sys
 
-    from maskattn.viewer import spawn_viewer
+    from maskattn.io.rerun import spawn_viewer
 
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
@@ -131,7 +131,7 @@ def test_spawn_on_a_headless_machine_says_how_to_look(monkeypatch, tmp_path):
 
 
 def test_confidence_images_follow_the_chunk_confidence(run, tmp_path):
-    from maskattn.viewer import write_rrd
+    from maskattn.io.rerun import write_rrd
 
     d, _, _ = run
     write_rrd(tmp_path / "c.rrd", d / "run")

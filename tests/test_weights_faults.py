@@ -16,7 +16,7 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from maskattn.cli import main
+from maskattn.cli.main import main
 from maskattn.errors import MaskAttnError
 from maskattn.recon import weights
 from maskattn.recon.provenance import reconstructor_identity
@@ -162,7 +162,7 @@ def test_reconstruct_da3_with_a_broken_checkpoint_exits_2(tmp_path, frames, caps
 
 
 def _da3_state(seed):
-    from maskattn.families import build
+    from maskattn.models.upstream import build
 
     return build("da3", seed=seed).model.state_dict()
 

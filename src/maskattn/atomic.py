@@ -63,7 +63,7 @@ def check_replaceable(path, kind: str) -> None:
 
 
 # what the OS answers when a write cannot go on (disk full, quota, file too large, read-only, I/O): with a path, the
-# command-line error names it and its free space (maskattn.cli.main)
+# command-line error names it and its free space (maskattn.cli.main.main)
 WRITE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EIO})
 
 

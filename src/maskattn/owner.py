@@ -1,5 +1,5 @@
 """Who made a file, and whether that process is known to be gone: the one rule behind the fusion spill runs
-(``maskattn.recon.voxelruns``) and the run-folder lock (``maskattn.recon.runlock``).
+(``maskattn.recon.fusion.runs``) and the run-folder lock (``maskattn.recon.runlock``).
 
 An owner record is one line, ``<host> <pid> <since>`` (``since``: UTC, ISO 8601). Its owner is known gone
 only when the record names a process of this machine that no longer runs, or when there is no readable

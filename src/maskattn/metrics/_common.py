@@ -6,7 +6,7 @@ import numpy as np
 
 from maskattn.errors import MaskAttnError
 from maskattn.geometry import backproject
-from maskattn.recon.sim3 import apply_sim3
+from maskattn.recon.stitching.sim3 import apply_sim3
 
 
 def frame_mask(masks, frame: int, shape, name: str) -> np.ndarray:

@@ -35,7 +35,7 @@ import numpy as np
 
 from maskattn.errors import MaskAttnError
 from maskattn.geometry import backproject
-from maskattn.recon.sim3 import apply_sim3, umeyama
+from maskattn.recon.stitching.sim3 import apply_sim3, umeyama
 
 __all__ = ["fused_map_scores", "static_surface", "align_to_gt", "evaluate_fused_map", "ghost_distances"]
 

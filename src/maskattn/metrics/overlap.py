@@ -29,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 
 from maskattn.metrics._common import check_masks, frame_mask, global_points
-from maskattn.recon.sim3 import apply_sim3
+from maskattn.recon.stitching.sim3 import apply_sim3
 
 __all__ = ["centre_residuals", "scale_stability", "geometry_consistency", "symmetric_nn_distance"]
 

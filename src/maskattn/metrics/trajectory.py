@@ -22,7 +22,7 @@ import numpy as np
 
 from maskattn.errors import MaskAttnError
 from maskattn.geometry import check_poses
-from maskattn.recon.sim3 import align_poses
+from maskattn.recon.stitching.sim3 import align_poses
 
 __all__ = ["align_trajectory", "ate", "rpe"]
 

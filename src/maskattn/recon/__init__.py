@@ -7,10 +7,10 @@ Example::
     7
 """
 
-from maskattn.recon.chunks import overlap_frames, plan_chunks
-from maskattn.recon.sim3 import apply_sim3, apply_to_poses, umeyama
-from maskattn.recon.stitch import METHODS, StitchResult, Transition
-from maskattn.recon.stitching import stitch
+from maskattn.recon.plan.chunks import overlap_frames, plan_chunks
+from maskattn.recon.stitching.sim3 import apply_sim3, apply_to_poses, umeyama
+from maskattn.recon.stitching.sequential import METHODS, StitchResult, Transition
+from maskattn.recon.stitching.dispatch import stitch
 from maskattn.recon.types import ChunkOutput
 
 __all__ = ["ChunkOutput", "plan_chunks", "overlap_frames", "umeyama", "apply_sim3", "apply_to_poses", "stitch",

@@ -1,7 +1,7 @@
 """The whole of Module B on a video: chunks → reconstructor per chunk (under a variant) → stitch → fuse → files.
 
 Streaming, so memory is O(chunk) however long the video: each chunk's frames and prior slice are read
-(``FrameSource``, ``MaskSource`` or arrays), it is reconstructed, saved (``maskattn.recon.chunkfile``) and
+(``FrameSource``, ``MaskSource`` or arrays), it is reconstructed, saved (``maskattn.io.chunkfile``) and
 released; stitching then reads only the overlap frames of neighbouring chunks (and, for ``graph``, each
 chunk's depth once), fusion reads one chunk at a time, and the run keeps a ``ChunkHandle`` per chunk.
 Every later stage reads the saved chunks, so a fresh run and a resumed one compute from the same values.
@@ -28,14 +28,14 @@ from pathlib import Path
 import numpy as np
 
 from maskattn.errors import MaskAttnError
-from maskattn.recon import export
-from maskattn.recon.chunkfile import CHUNK_FORMAT, ChunkHandle, check_run_chunks
-from maskattn.recon.chunks import check_plan, plan_chunks
-from maskattn.recon.fusion import VoxelFusion, default_voxel
-from maskattn.recon.voxelruns import VoxelRuns
-from maskattn.recon.reconstructors import VARIANTS
-from maskattn.recon.stitch import METHODS
-from maskattn.recon.stitching import stitch
+from maskattn.io import export
+from maskattn.io.chunkfile import CHUNK_FORMAT, ChunkHandle, check_run_chunks
+from maskattn.recon.plan.chunks import check_plan, plan_chunks
+from maskattn.recon.fusion.voxel import VoxelFusion, default_voxel
+from maskattn.recon.fusion.runs import VoxelRuns
+from maskattn.models.protocol import VARIANTS
+from maskattn.recon.stitching.sequential import METHODS
+from maskattn.recon.stitching.dispatch import stitch
 from maskattn.signals import emit, run_checks
 
 __all__ = ["run_pipeline", "reconstruct_chunks", "check_stitchable", "RunResult", "load_run", "fuse_streaming"]
@@ -85,7 +85,7 @@ def _frames(source, idx):
 
 def _file_frames(source):
     """The ``FrameSource`` when frames come from files a later reader can open again, else None."""
-    from maskattn.recon.frames import FrameSource
+    from maskattn.recon.plan.frames import FrameSource
 
     return source if isinstance(source, FrameSource) else None
 
@@ -210,7 +210,7 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
 
 def fuse_streaming(outputs, sims, *, voxel: float | None = None, conf_quantile: float = 0.1, dynamic=None,
                    progress=None, spill_dir=None, memory_voxels: int = FUSION_VOXELS, report=None):
-    """``maskattn.recon.fusion.fuse_chunks`` reading one chunk at a time (``outputs``: ``ChunkOutput``s or
+    """``maskattn.recon.fusion.voxel.fuse_chunks`` reading one chunk at a time (``outputs``: ``ChunkOutput``s or
     ``ChunkHandle``s; ``dynamic``: an array or a ``MaskSource``, read per chunk): the same points, voxels and
     colours. Returns the ``VoxelFusion`` (``result()``, ``blocks()``, ``len``). In memory one chunk plus
     the voxel grid — or, with ``spill_dir``, plus at most ``memory_voxels`` voxels, the rest in sorted runs
@@ -365,7 +365,7 @@ def load_run(run_dir, lazy: bool = False):
     summary = read_summary(run_dir)  # checked, and refused while a reconstruct writes the folder
     frames = None
     if summary.get("frames"):
-        from maskattn.recon.frames import FrameSource
+        from maskattn.recon.plan.frames import FrameSource
 
         try:
             frames = FrameSource(summary["frames"])

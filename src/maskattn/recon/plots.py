@@ -13,8 +13,8 @@ Example::
 
     >>> import tempfile, pathlib
     >>> from maskattn.testing import synthetic_sequence, simulate_chunk_outputs
-    >>> from maskattn.recon.chunks import plan_chunks
-    >>> from maskattn.recon.stitching import stitch
+    >>> from maskattn.recon.plan.chunks import plan_chunks
+    >>> from maskattn.recon.stitching.dispatch import stitch
     >>> seq = synthetic_sequence(24, (24, 32), motion="walk")
     >>> outs, _ = simulate_chunk_outputs(seq, plan_chunks(24, 12, 6))
     >>> res = stitch(outs, method="centers")
@@ -32,7 +32,7 @@ import textwrap
 import numpy as np
 
 from maskattn.atomic import atomic_path
-from maskattn.recon.sim3 import apply_sim3
+from maskattn.recon.stitching.sim3 import apply_sim3
 
 __all__ = ["plot_overlaps", "plot_trajectory", "scene_sizes", "scale_collapse"]
 
@@ -181,7 +181,7 @@ def plot_trajectory(path, result, gt=None, outputs=None) -> dict:
     without ``gt``), ``collapsed`` (chunks whose scene shrank, see ``scale_collapse``), ``degenerate``
     (chunks whose incoming transition is degenerate, ``Transition.status``), ``advice`` (what the collapse
     box suggests, for this run's stitcher; None without a collapse)."""
-    from maskattn.recon.sim3 import align_poses
+    from maskattn.recon.stitching.sim3 import align_poses
 
     plt = _plt()
     chunks = None if outputs is None else [o.frames for o in outputs]

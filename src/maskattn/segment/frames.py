@@ -25,7 +25,7 @@ __all__ = ["video_frames", "stage_jpegs"]
 
 def video_frames(path):
     """A ``FrameSource`` whose frames are numbered 0, 1, … (what ``maskattn prior --frames`` pairs masks with)."""
-    from maskattn.recon.frames import FrameSource
+    from maskattn.recon.plan.frames import FrameSource
 
     src = FrameSource(path)
     if src.numbers and src.numbers[0] != 0:

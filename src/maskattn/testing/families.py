@@ -1,12 +1,11 @@
-"""``maskattn.families`` under its earlier name: every name of that module, re-exported.
+"""``maskattn.families`` under its earlier name (``maskattn.testing.families``): the same names.
 
-The small random-weight builds of the real families and the upstream-checkout helpers moved out of
-``testing`` because ``maskattn.recon`` (``--random-init`` reconstructors) uses them and ``recon`` never
-imports ``testing`` (issue 15). Patch ``maskattn.families`` itself, not this alias.
+The small upstream builds live in ``maskattn.models`` (``upstream.build``, one file per family);
+patch the module that defines a name, not this alias.
 """
 
 from maskattn import families as _families
 from maskattn.families import FAMILIES, Family, availability, build
 
-globals().update({k: v for k, v in vars(_families).items() if not k.startswith("__")})  # the private helpers too
+globals().update({k: v for k, v in vars(_families).items() if not k.startswith("__")})
 __all__ = ["FAMILIES", "Family", "availability", "build"]

@@ -43,7 +43,7 @@ def write_synthetic(seq, folder, overwrite: bool = False) -> None:
 
     from maskattn.prior.instances import InstanceMasks
     from maskattn.prior.io import write_davis
-    from maskattn.recon.export import write_tum
+    from maskattn.io.export import write_tum
 
     with atomic_dir(folder, overwrite, marker="maskattn synth") as tmp:
         (tmp / "frames").mkdir()
@@ -67,8 +67,8 @@ def read_synthetic(folder):
     from safetensors.numpy import load_file
 
     from maskattn.prior.io import read_davis
-    from maskattn.recon.export import read_tum
-    from maskattn.recon.frames import FrameSource
+    from maskattn.io.export import read_tum
+    from maskattn.recon.plan.frames import FrameSource
     from maskattn.testing.synthetic import SyntheticSequence
 
     folder = Path(folder)
@@ -120,8 +120,8 @@ class LazySynthetic:
     def __init__(self, folder):
         from safetensors import safe_open
 
-        from maskattn.recon.export import read_tum
-        from maskattn.recon.frames import FrameSource
+        from maskattn.io.export import read_tum
+        from maskattn.recon.plan.frames import FrameSource
 
         folder = Path(folder)
         if not (folder / "depth.safetensors").exists():

@@ -8,7 +8,7 @@ from maskattn.masking.layout import TokenLayout
 
 
 def matches(model) -> bool:
-    from maskattn.testing.standin import TinyReconstructor
+    from maskattn.models.standin import TinyReconstructor
 
     return isinstance(model, TinyReconstructor)
 

@@ -9,11 +9,11 @@
   absolute unit. It stays correct where the centres are degenerate (pure rotation, standstill).
 - ``graph``: ``dense`` to start, then one Sim(3) per chunk refined jointly over every pair of chunks that
   share frames (plus user-given loop constraints) by Levenberg–Marquardt with a robust kernel
-  (``maskattn.recon.graph``). The public entry for all three, ``maskattn.recon.stitch`` (the function),
-  lives in ``maskattn.recon.stitching``, so this module and the pose graph never import each other.
+  (``maskattn.recon.stitching.graph``). The public entry for all three, ``maskattn.recon.stitching.sequential`` (the function),
+  lives in ``maskattn.recon.stitching.dispatch``, so this module and the pose graph never import each other.
 
 Nothing fails silently. Each transition reports its scale, the overlap-centre RMSE before and after
-alignment (eq. 19), and two noise-aware conditioning tests (``maskattn.recon.correspond.conditioning``):
+alignment (eq. 19), and two noise-aware conditioning tests (``maskattn.recon.stitching.correspond.conditioning``):
 one on the overlap camera centres, one on the dense correspondences (count, spread against the fit's
 residual, and the residual against the viewing distance). A doubtful transition raises a
 ``StitchWarning``, is listed in ``flags`` and falls back where the other evidence is sound:
@@ -27,7 +27,7 @@ residual, and the residual against the viewing distance). A doubtful transition 
 Example::
 
     >>> from maskattn.testing import synthetic_sequence, simulate_chunk_outputs
-    >>> from maskattn.recon.chunks import plan_chunks
+    >>> from maskattn.recon.plan.chunks import plan_chunks
     >>> seq = synthetic_sequence(24, (24, 32), motion="walk")
     >>> outs, _ = simulate_chunk_outputs(seq, plan_chunks(24, 12, 6))
     >>> res = stitch_sequential(outs, method="centers")
@@ -43,9 +43,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from maskattn.errors import MaskAttnError
-from maskattn.recon.correspond import (MIN_POINTS, NOISE_FACTOR, conditioning, correspondences, index_of,
-                                       robust_weights)
-from maskattn.recon.sim3 import apply_sim3, apply_to_poses, identity, umeyama
+from maskattn.recon.stitching.correspond import MIN_POINTS, NOISE_FACTOR, conditioning, correspondences, index_of, robust_weights
+from maskattn.recon.stitching.sim3 import apply_sim3, apply_to_poses, identity, umeyama
 
 __all__ = ["stitch_sequential", "StitchResult", "Transition", "transitions_line", "METHODS", "robust_weights", "StitchWarning", "correspondences"]
 
@@ -196,9 +195,9 @@ def stitch_sequential(outputs, method: str = "centers", *, dynamic=None, robust:
                       delta: float = 0.05, max_points: int = 20000, noise_factor: float = NOISE_FACTOR,
                       min_points: int = MIN_POINTS, fallback: bool = True) -> StitchResult:
     """Chunk by chunk onto the stitched trajectory: ``centers`` or ``dense`` (``graph`` = ``dense`` here, the pose
-    graph's start; ``maskattn.recon.stitching.stitch`` then refines it). The arguments are ``stitch``'s.
+    graph's start; ``maskattn.recon.stitching.dispatch.stitch`` then refines it). The arguments are ``stitch``'s.
 
-    ``outputs``: ``ChunkOutput``s or lazy chunk handles (``maskattn.recon.chunkfile.ChunkHandle``): each
+    ``outputs``: ``ChunkOutput``s or lazy chunk handles (``maskattn.io.chunkfile.ChunkHandle``): each
     transition reads only the overlap frames of its two chunks (``select``), and the poses of the new one.
     """
     if method not in METHODS:

@@ -17,7 +17,7 @@ grows with the number of chunks, not with the number of points.
 
 **Never worse than its start.** The robust cost (with weights from the start) is evaluated before and
 after; if the refinement did not lower it, the start is returned (``report["kept_start"]``). Edges whose
-correspondences fail the conditioning test (``maskattn.recon.correspond``) are left out and listed
+correspondences fail the conditioning test (``maskattn.recon.stitching.correspond``) are left out and listed
 (``report["dropped_edges"]``), so a weak edge cannot pull the graph along its free directions; within an
 edge, correspondences beyond 3 × the edge's median residual at the start (wild frames) are left out.
 
@@ -37,8 +37,8 @@ from __future__ import annotations
 import numpy as np
 
 from maskattn.geometry import rotation_about
-from maskattn.recon.correspond import MIN_POINTS, NOISE_FACTOR, conditioning, correspondences, robust_weights
-from maskattn.recon.sim3 import apply_sim3
+from maskattn.recon.stitching.correspond import MIN_POINTS, NOISE_FACTOR, conditioning, correspondences, robust_weights
+from maskattn.recon.stitching.sim3 import apply_sim3
 
 __all__ = ["refine_pose_graph", "graph_edges"]
 

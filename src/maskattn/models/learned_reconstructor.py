@@ -32,7 +32,7 @@ import numpy as np
 
 from maskattn.errors import MaskAttnError
 from maskattn.geometry import backproject
-from maskattn.recon.networks import InputGeometry, check_focal, chosen_intrinsics, frames_intrinsics
+from maskattn.models.inputs import InputGeometry, check_focal, chosen_intrinsics, frames_intrinsics
 from maskattn.recon.types import ChunkOutput
 
 __all__ = ["SHIPPED_CHECKPOINT", "learned_geometry", "LearnedChunkReconstructor", "learned_reconstructor"]
@@ -102,7 +102,7 @@ class LearnedChunkReconstructor:
 
     def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
         from maskattn.recon.device import forward
-        from maskattn.recon.reconstructors import check_inputs, suppress
+        from maskattn.models.protocol import check_inputs, suppress
 
         check_inputs(images, masks, suppression)
         geo = self.geometry(images.shape[1:3])

@@ -1,13 +1,13 @@
 """``stitch``: the one entry to every stitching method, so the chain and the pose graph never import each other.
 
-``centers`` and ``dense`` align chunk by chunk (``maskattn.recon.stitch.stitch_sequential``); ``graph``
-starts from ``dense`` and refines one Sim(3) per chunk jointly (``maskattn.recon.graph``), then recomputes
+``centers`` and ``dense`` align chunk by chunk (``maskattn.recon.stitching.sequential.stitch_sequential``); ``graph``
+starts from ``dense`` and refines one Sim(3) per chunk jointly (``maskattn.recon.stitching.graph``), then recomputes
 the poses and each transition's scale and overlap-centre RMSE from the refined Sim(3)s.
 
 Example::
 
     >>> from maskattn.testing import synthetic_sequence, simulate_chunk_outputs
-    >>> from maskattn.recon.chunks import plan_chunks
+    >>> from maskattn.recon.plan.chunks import plan_chunks
     >>> seq = synthetic_sequence(24, (24, 32), motion="walk")
     >>> outs, _ = simulate_chunk_outputs(seq, plan_chunks(24, 12, 6))
     >>> res = stitch(outs, method="centers")
@@ -19,10 +19,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from maskattn.recon.correspond import MIN_POINTS, NOISE_FACTOR, index_of
-from maskattn.recon.graph import refine_pose_graph
-from maskattn.recon.sim3 import apply_sim3, apply_to_poses
-from maskattn.recon.stitch import METHODS, StitchResult, stitch_sequential
+from maskattn.recon.stitching.correspond import MIN_POINTS, NOISE_FACTOR, index_of
+from maskattn.recon.stitching.graph import refine_pose_graph
+from maskattn.recon.stitching.sim3 import apply_sim3, apply_to_poses
+from maskattn.recon.stitching.sequential import METHODS, StitchResult, stitch_sequential
 
 __all__ = ["stitch", "METHODS"]
 
@@ -36,7 +36,7 @@ def stitch(outputs, method: str = "centers", *, dynamic=None, robust: str = "hub
     chunk's depth are read). ``dynamic``: optional prior (N, H, W) bool indexed by original frame (or a
     callable frame → mask, or a lazy ``MaskSource``); dense and graph use only pixels it calls static.
     ``loops``: extra constraints for ``graph`` as ``(i, j, (s, R, t))`` = the Sim(3) mapping chunk j's frame
-    into chunk i's. ``noise_factor`` / ``min_points``: the conditioning test (``maskattn.recon.stitch``);
+    into chunk i's. ``noise_factor`` / ``min_points``: the conditioning test (``maskattn.recon.stitching.sequential``);
     ``fallback=False`` keeps the requested evidence even where it is doubtful (still warned and flagged).
     """
     res = stitch_sequential(outputs, method, dynamic=dynamic, robust=robust, iters=iters, delta=delta,

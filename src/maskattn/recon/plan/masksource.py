@@ -108,7 +108,7 @@ class MaskSource:
         """Refuse, before any work, PNGs not all of the first one's size (headers only)."""
         if self.files is None:
             return
-        from maskattn.recon.frames import header_sizes
+        from maskattn.recon.plan.frames import header_sizes
 
         for _, f, size in header_sizes(self.files, "a readable PNG"):
             if size != tuple(self.size):

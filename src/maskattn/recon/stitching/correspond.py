@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from maskattn.errors import MaskAttnError
-from maskattn.recon.sim3 import singular_values
+from maskattn.recon.stitching.sim3 import singular_values
 from maskattn.recon.types import ChunkOutput
 
 __all__ = ["correspondences", "robust_weights", "conditioning", "Conditioning", "index_of", "NOISE_FACTOR",

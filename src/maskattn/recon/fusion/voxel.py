@@ -28,8 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from maskattn.errors import MaskAttnError
-from maskattn.recon.sim3 import apply_sim3
-from maskattn.recon.voxelruns import VoxelRuns
+from maskattn.recon.stitching.sim3 import apply_sim3
+from maskattn.recon.fusion.runs import VoxelRuns
 
 __all__ = ["FusedCloud", "VoxelFusion", "default_voxel", "fuse_chunks"]
 

@@ -70,7 +70,7 @@ def write_rrd(path, run, *, gt=None, masks=None, max_points: int = 500_000, max_
     from maskattn.prior.sheet import MASK_COLOUR
     from maskattn.recon.cameras import run_cameras
     from maskattn.recon.runfiles import read_fused
-    from maskattn.recon.sim3 import align_poses, apply_sim3
+    from maskattn.recon.stitching.sim3 import align_poses, apply_sim3
 
     rr = _rerun()
     run = Path(run)

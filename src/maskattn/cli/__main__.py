@@ -1,0 +1,7 @@
+"""``python -m maskattn.cli``."""
+
+import sys
+
+from maskattn.cli.main import main
+
+sys.exit(main())

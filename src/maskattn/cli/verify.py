@@ -1,0 +1,41 @@
+"""``maskattn verify``: the masking proof (masked vs noise-in-the-masked-pixels runs) on one model."""
+
+from __future__ import annotations
+
+from maskattn.errors import MaskAttnError
+
+
+def cmd_verify(args) -> int:
+    import torch
+
+    from maskattn import verify
+    from maskattn.models.upstream import build
+
+    for flag, value, least in (("--num-frames", args.num_frames, 1), ("--seeds", args.seeds, 1)):
+        if value < least:
+            raise MaskAttnError(f"{flag} >= {least}", got=str(value), fix=f"e.g. {flag} 2")
+    if min(args.size) < 1:
+        raise MaskAttnError("--size H W, both positive", got=" ".join(map(str, args.size)), fix="e.g. --size 56 70")
+    if args.model == "standin":
+        from maskattn.testing import TinyReconstructor
+
+        model, run, P = TinyReconstructor(seed=args.seed), (lambda m, x: m(x)), 14
+    else:
+        fam = build(args.model, seed=args.seed)  # MaskAttnError saying how to make the code importable
+        model, run, P = fam.model, fam.run, fam.patch_size
+    H, W = args.size
+    if H % P or W % P:
+        raise MaskAttnError(f"--size multiples of the patch size {P}", got=f"{H} {W}")
+    g = torch.Generator().manual_seed(args.seed)
+    images = torch.rand(1, args.num_frames, 3, H, W, generator=g)
+    masks = torch.zeros(1, args.num_frames, H, W, dtype=torch.bool)
+    for s in range(0, args.num_frames, 2):  # a dynamic patch block in every other frame; the odd frames stay static
+        y, x = int(torch.randint(0, H // P, (1,), generator=g)), int(torch.randint(0, W // P, (1,), generator=g))
+        masks[0, s, y * P:(y + 1) * P, x * P:min(W, (x + 2) * P)] = True
+    report = verify(model, images, masks, call=run, seeds=args.seeds, heads=args.heads)
+    print(report.summary)
+    print()
+    print(report)
+    if args.heads:  # with the heads kept clean, every output at static pixels must hold too
+        return 0 if report.exact else 1
+    return 0 if report.attention_exact and report.tokens_exact else 1

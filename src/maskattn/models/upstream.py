@@ -1,0 +1,94 @@
+"""Small random-weight builds of the real upstream reconstructors, offline on CPU, for tests and ``verify``.
+
+Each family is the upstream code itself — nothing is copied or re-implemented here — built small
+(few blocks, narrow heads, random weights, no download) so a forward on 2–4 frames of 56×56 takes
+well under a few seconds on a CPU. ``build`` returns the model together with how to feed it:
+``run(model, images)``, the image layout it expects and the names of its outputs.
+
+Example::
+
+    >>> from maskattn.models.upstream import availability, build
+    >>> if availability()["da3"] is None:            # None = importable; else the fix, for a pytest skip
+    ...     fam = build("da3", seed=0)
+    ...     images = fam.example(frames=2, height=56, width=56)
+    ...     out = fam.run(fam.model, images)
+    ...     print(fam.layout, sorted(k for k in fam.outputs if k in out))
+    ... else:
+    ...     print("(B, S, 3, H, W) in [0, 1]", ['depth', 'depth_conf', 'extrinsics', 'intrinsics'])
+    (B, S, 3, H, W) in [0, 1] ['depth', 'depth_conf', 'extrinsics', 'intrinsics']
+
+Where the code comes from (code only on GitHub is found through an environment variable naming a
+checkout, i.e. the folder that holds the package directory):
+
+- ``vggt``: github.com/facebookresearch/vggt, found through ``MASKATTN_VGGT_PATH`` (the folder holding ``vggt/``).
+- ``pi3``: github.com/yyfz/Pi3, through ``MASKATTN_PI3_PATH`` (the folder holding ``pi3/``).
+- ``da3``: PyPI, ``pip install --no-deps depth-anything-3==0.1.1 addict omegaconf``.
+- ``mapanything``: github.com/facebookresearch/map-anything, through ``MASKATTN_MAPANYTHING_PATH`` (the folder
+  holding ``mapanything/`` and ``configs/``) and ``MASKATTN_DINOV2_PATH`` (a github.com/facebookresearch/dinov2
+  checkout, for ``torch.hub``); it also needs ``hydra-core`` and ``uniception``.
+
+When a variable is unset, an already importable package is used. The checkout is put on
+``sys.path`` only while the family is imported and while ``run`` runs (upstream code may import
+lazily), then removed again, so a checkout's other top-level folders (``configs``, ``scripts``)
+never shadow anything afterwards; the imported modules stay in ``sys.modules``.
+
+Shrinking goes through the constructors' own arguments where they exist; where a constructor fixes
+a size (VGGT's heads, π³'s encoder and decoders) the name it looks up in its module is replaced for
+the duration of the build and put back in ``finally``; block lists are cut after construction.
+MapAnything's DINOv2 encoder always calls ``torch.hub.load("facebookresearch/dinov2", ...)``: the
+build points ``torch.hub`` at a private temporary hub folder holding a link to the dinov2 checkout
+(``hub/facebookresearch_dinov2_main``) and restores the previous hub folder afterwards, so nothing
+is downloaded and the user's ``$TORCH_HOME`` is not touched.
+"""
+
+from __future__ import annotations
+
+from maskattn.errors import MaskAttnError
+from maskattn.models.da3 import _build_da3
+from maskattn.models.family import Family, _import
+from maskattn.models.mapanything import _build_mapanything, _dinov2_checkout
+from maskattn.models.pi3 import _build_pi3
+from maskattn.models.vggt import _build_vggt
+
+FAMILIES = ("vggt", "pi3", "da3", "mapanything")
+
+
+_PROBE = {"vggt": ("vggt.models.vggt",), "pi3": ("pi3.models.pi3",),
+          "da3": ("depth_anything_3.cfg", "depth_anything_3.model.da3"),
+          "mapanything": ("mapanything.models", "hydra", "uniception.models.encoders")}
+
+
+def availability() -> dict[str, str | None]:
+    """Per family: None when it can be built here, else the message saying how to make it importable.
+
+    Example::
+
+        >>> sorted(availability())
+        ['da3', 'mapanything', 'pi3', 'vggt']
+    """
+    out: dict[str, str | None] = {}
+    for family in FAMILIES:
+        try:
+            _import(family, *_PROBE[family])
+            if family == "mapanything":
+                _dinov2_checkout()
+            out[family] = None
+        except MaskAttnError as err:
+            out[family] = str(err)
+        except Exception as err:  # upstream code that fails at import time for another reason
+            out[family] = f"{family} failed to import: {type(err).__name__}: {err}"
+    return out
+
+
+_BUILDERS = {"vggt": _build_vggt, "pi3": _build_pi3, "da3": _build_da3, "mapanything": _build_mapanything}
+
+
+def build(family: str, *, seed: int = 0) -> Family:
+    """Build ``family`` ("vggt", "pi3", "da3" or "mapanything") small with random weights from ``seed``.
+
+    Raises ``MaskAttnError`` naming the environment variable or pip command when its code is not
+    importable. The global RNG state is left as it was.
+    """
+    if family not in _BUILDERS:
+        raise MaskAttnError(f"one of {', '.join(FAMILIES)}", got=repr(family))
+    return _BUILDERS[family](seed)
