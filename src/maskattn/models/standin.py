@@ -131,6 +131,10 @@ class TinyReconstructor(nn.Module):
     into static outputs unless ``mask_dynamic(..., heads=True)``.
     """
 
+    # the adapter that reads this model's layout (maskattn.masking.adapters.standin): declared here, so that the
+    # masking core recognises the stand-in without importing it (and with it models/ and recon/)
+    maskattn_adapter = "standin"
+
     def __init__(self, *, patch_size: int = 14, dim: int = 64, depth: int = 2, heads: int = 4,
                  n_special: int = 5, special: str = "prefix", global_tokens: int = 0,
                  cross_attention: bool = True, n_queries: int = 8, attention: str = "sdpa", seed: int = 0,

@@ -1,4 +1,5 @@
-"""Adapter for ``maskattn.testing.TinyReconstructor``: exact roles and layouts from its configuration."""
+"""Adapter for ``maskattn.testing.TinyReconstructor`` (``maskattn.models.standin``): exact roles and layouts from its
+configuration. The model is recognised by the adapter name its class declares, never by importing it."""
 
 from __future__ import annotations
 
@@ -8,9 +9,9 @@ from maskattn.masking.layout import TokenLayout
 
 
 def matches(model) -> bool:
-    from maskattn.models.standin import TinyReconstructor
-
-    return isinstance(model, TinyReconstructor)
+    # the model class declares its adapter (``TinyReconstructor.maskattn_adapter``; subclasses inherit it): the
+    # masking core imports no model module
+    return getattr(type(model), "maskattn_adapter", None) == "standin"
 
 
 def plan(model) -> ModelPlan:
