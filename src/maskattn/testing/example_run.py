@@ -17,7 +17,7 @@ __all__ = ["example_run"]
 def example_run(out_dir, *, frames: int = 12, size=(16, 20), chunk: int = 8, overlap: int = 4, **pipeline_kw):
     """Write ``maskattn reconstruct``'s outputs for a noise-free simulated walk into ``out_dir``; return the sequence."""
     from maskattn.recon.pipeline import run_pipeline
-    from maskattn.testing import SimulatedReconstructor
+    from maskattn.testing.simulate import SimulatedReconstructor
     from maskattn.testing.synthetic import synthetic_sequence
 
     seq = synthetic_sequence(frames, tuple(size), motion="walk")
