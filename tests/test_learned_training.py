@@ -98,3 +98,42 @@ def test_paths_stay_in_free_space_and_have_their_kind(motion):
     scene = random_scene(np.random.default_rng(0))
     lo, hi = scene.boxes[0]
     assert not _free((lo + hi) / 2, scene)  # twin: the free-space check does refuse a point inside furniture
+
+
+def test_held_out_evaluation_is_logged_and_does_not_change_the_weights(tmp_path):
+    kw = dict(steps=2, seed=0, batch_size=1, frames=2, size=(16, 24), pool=0, config=TINY, progress=False)
+    record = train(tmp_path / "e.safetensors", eval_every=1, eval_clips=2, **kw)
+    train(tmp_path / "n.safetensors", **kw)
+    evals = json.loads((tmp_path / "e.loss.json").read_text())["evals"]
+    assert [e["step"] for e in evals] == [1, 2] and record["held_out"] == evals[-1]
+    assert {"abs_rel", "abs_rel_constant", "rot_deg", "rot_deg_identity"} <= set(evals[0])
+    assert evals[0]["ate_pct"] is None  # 2-frame clips have no Sim(3) ATE: None in the file, not NaN
+    a, b = (load_file(str(tmp_path / f"{n}.safetensors")) for n in "en")
+    assert all(torch.equal(a[k], b[k]) for k in a)  # evaluating reads the model, never trains it
+    assert json.loads((tmp_path / "n.loss.json").read_text())["evals"] == []  # twin: no --eval-every, no evaluations
+
+
+def test_training_runs_on_its_thread_count_and_gives_the_callers_back(tmp_path):
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        record = train(tmp_path / "w.safetensors", steps=1, seed=0, batch_size=1, frames=2, size=(16, 24), pool=0,
+                       config=TINY, progress=False, threads=1)
+        assert record["threads"] == 1  # it did switch (the twin of the restore below)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_no_rotation_baseline_is_the_error_of_predicting_the_identity():
+    from maskattn.models.evaluate import clip_scores
+
+    clip = static_clip((HELD_OUT, 3), 3, (16, 24), motion="rotate")
+    depth = torch.from_numpy(np.nan_to_num(clip.depth, nan=1.0))[None]
+    focal = torch.full((1, 3), float(clip.intrinsics[0, 0]))
+    still = {"depth": depth, "cam2world": torch.eye(4, dtype=torch.float64).repeat(1, 3, 1, 1), "focal": focal}
+    s = clip_scores(still, clip)
+    assert s["rot_deg_identity"] > 1 and abs(s["rot_deg"] - s["rot_deg_identity"]) < 1e-9
+    rel = np.linalg.inv(clip.cam2world[0]) @ clip.cam2world
+    true = {"depth": depth, "cam2world": torch.from_numpy(rel)[None], "focal": focal}
+    assert clip_scores(true, clip)["rot_deg"] < 1e-3 < s["rot_deg_identity"]  # twin: the truth's error is ~0

@@ -7,7 +7,9 @@ Clips ``static_clip((HELD_OUT, i))`` for i < ``--clips`` (a seed stream no train
   (per-clip median scaling), then averaged over clips; ``δ<1.25``: the share of pixels within 25 %;
 - ``ATE %``: on walk clips (the only ones with a path), the RMSE of the camera centres after Sim(3)
   alignment (``maskattn.metrics.trajectory.ate``) as a percentage of the true path length;
-- ``rot°``: mean angle of each frame's rotation relative to frame 0 against the truth;
+- ``rot°``: mean angle of each frame's rotation relative to frame 0 against the truth, beside
+  ``rot° no rotation``: the same error of predicting the identity (the true rotation's mean angle),
+  the floor a network has to beat to show it estimates rotation at all;
 - ``focal %``: mean |f̂ − f| / f;
 - and the same AbsRel for a *constant-depth* predictor (every pixel the clip's median), the floor a
   network has to beat to show it learned any geometry.
@@ -17,7 +19,7 @@ Example::
     >>> from maskattn.models import LearnedReconstructor
     >>> rows = evaluate(LearnedReconstructor(), clips=2, frames=3)
     >>> sorted(rows["all"])
-    ['abs_rel', 'abs_rel_constant', 'ate_pct', 'clips', 'delta125', 'focal_pct', 'rot_deg']
+    ['abs_rel', 'abs_rel_constant', 'ate_pct', 'clips', 'delta125', 'focal_pct', 'rot_deg', 'rot_deg_identity']
 """
 
 from __future__ import annotations
@@ -50,12 +52,14 @@ def clip_scores(out: dict, clip) -> dict:
     gt_rel = np.linalg.inv(clip.cam2world[0]) @ clip.cam2world
     cos = (np.einsum("sij,sij->s", cam[:, :3, :3], gt_rel[:, :3, :3]) - 1) / 2
     rot = np.degrees(np.arccos(np.clip(cos, -1, 1)))[1:]
+    still = np.degrees(np.arccos(np.clip((np.trace(gt_rel[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1)))[1:]
     scores = {"abs_rel": float(rel.mean()), "delta125": float((ratio < 1.25).mean()),
               "abs_rel_constant": float(constant.mean()), "rot_deg": float(rot.mean()),
+              "rot_deg_identity": float(still.mean()),
               "focal_pct": float(100 * np.mean(np.abs(out["focal"][0].double().numpy() - clip.intrinsics[0, 0]))
                                  / clip.intrinsics[0, 0])}
     length = float(np.linalg.norm(np.diff(gt_rel[:, :3, 3], axis=0), axis=1).sum())
-    if clip.motion == "walk" and length > 0:
+    if clip.motion == "walk" and length > 0 and len(cam) >= 3:  # a Sim(3) needs 3 centres: 2-frame clips have no ATE
         scores["ate_pct"] = 100 * ate(cam, gt_rel, align="sim3")["rmse"] / length
     return scores
 
@@ -85,6 +89,7 @@ def format_table(rows: dict) -> str:
     """A Markdown table of ``evaluate``'s rows."""
     cols = [("clips", "clips", "{:d}"), ("abs_rel", "AbsRel", "{:.3f}"), ("delta125", "δ<1.25", "{:.3f}"),
             ("ate_pct", "ATE % of path", "{:.2f}"), ("rot_deg", "rot° vs frame 0", "{:.2f}"),
+            ("rot_deg_identity", "rot° no rotation", "{:.2f}"),
             ("focal_pct", "focal err %", "{:.1f}"), ("abs_rel_constant", "AbsRel constant-depth", "{:.3f}")]
     lines = ["| paths | " + " | ".join(c[1] for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for name, row in rows.items():
@@ -97,7 +102,7 @@ def main(argv=None) -> int:
     from maskattn.models.checkpoint import load_learned
 
     p = argparse.ArgumentParser(prog="python -m maskattn.models.evaluate", description=__doc__.split("\n\n")[0])
-    p.add_argument("--weights", default=None, help="weights file (default: the shipped learned-v1)")
+    p.add_argument("--weights", default=None, help="weights file (default: the shipped weights, maskattn.models.checkpoint.SHIPPED)")
     p.add_argument("--clips", type=int, default=48)
     p.add_argument("--first", type=int, default=0, help="first held-out clip index")
     p.add_argument("--json", action="store_true", help="print the rows as JSON instead of a table")

@@ -7,6 +7,16 @@ AdamW, linear warm-up then cosine decay, gradient clipping at 1. Writes the weig
 atomically; the training record — command, seeds, steps, time, final losses — in its metadata), and
 beside them ``<out>.loss.png`` (the loss curves) and ``<out>.loss.json``.
 
+``--eval-every N`` scores the model on held-out clips every N steps (``maskattn.models.evaluate`` on
+``--eval-clips`` clips of the held-out stream; no training data, no effect on the weights: it runs under
+``no_grad`` and draws from no training generator), prints a line per evaluation, stores them in the
+``.loss.json`` and draws them under the losses — AbsRel beside the constant-depth floor, the rotation
+error beside predicting no rotation.
+
+``--threads`` defaults to 1: on a shared 2-core machine two intra-op threads lose to one (a loaded
+core stalls every parallel region at its barrier; measured 2.3 vs 4.0 steps/s beside two busy
+processes, 5.0 vs 5.2 on an idle machine).
+
 ``--pool N`` renders N clips once and samples batches from them (rendering costs about as much as a
 training step on 2 cores); ``--pool 0`` renders a fresh clip for every sample.
 
@@ -52,20 +62,36 @@ def _lr(step: int, steps: int, peak: float, warmup: int) -> float:
     return peak * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * u)))
 
 
-def _plot(path: Path, history: dict) -> None:
+def _plot(path: Path, history: dict, evals: list | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4))
+    if evals:
+        fig, (ax, ax2) = plt.subplots(2, 1, figsize=(7, 7), sharex=True)
+        at = [e["step"] for e in evals]
+        ax2.plot(at, [e["abs_rel"] for e in evals], "o-", label="held-out AbsRel")
+        ax2.plot(at, [e["abs_rel_constant"] for e in evals], "--", label="AbsRel constant depth")
+        ax2.set_ylabel("AbsRel")
+        ax3 = ax2.twinx()
+        ax3.plot(at, [e["rot_deg"] for e in evals], "s-", color="C3", label="rot°")
+        ax3.plot(at, [e["rot_deg_identity"] for e in evals], ":", color="C3", label="rot° no rotation")
+        ax3.set_ylabel("rotation error °")
+        ax2.legend(loc="upper left", fontsize=8)
+        ax3.legend(loc="upper right", fontsize=8)
+        ax2.grid(alpha=0.3)
+        ax2.set_xlabel("step")
+    else:
+        fig, ax = plt.subplots(figsize=(7, 4))
     steps = np.arange(1, len(history["total"]) + 1)
     k = max(1, len(steps) // 100)
     for name, values in history.items():
         v = np.convolve(values, np.ones(k) / k, mode="valid")  # running mean over k steps
         ax.plot(steps[k - 1:], v, label=name, lw=2 if name == "total" else 1)
     ax.set_yscale("symlog", linthresh=1e-2)
-    ax.set_xlabel("step")
+    if not evals:
+        ax.set_xlabel("step")
     ax.set_ylabel(f"loss (running mean of {k})")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
@@ -76,17 +102,30 @@ def _plot(path: Path, history: dict) -> None:
 
 
 def train(out, *, steps: int, seed: int = 0, batch_size: int = 4, frames: int = 4, size=(48, 64), lr: float = 5e-4,
-          pool: int = 0, warmup: int = 100, config: LearnedConfig | None = None, threads: int | None = None,
-          progress: bool = True, command: str | None = None) -> dict:
+          pool: int = 0, warmup: int = 100, config: LearnedConfig | None = None, threads: int | None = 1,
+          eval_every: int = 0, eval_clips: int = 16, progress: bool = True, command: str | None = None) -> dict:
     """Train, write ``out`` (+ ``.loss.png``, ``.loss.json``) and return the training record."""
     from tqdm import tqdm
 
-    if steps < 1 or batch_size < 1 or frames < 2 or pool < 0:
-        raise MaskAttnError("steps ≥ 1, batch ≥ 1, frames ≥ 2, pool ≥ 0",
-                            got=f"steps={steps}, batch={batch_size}, frames={frames}, pool={pool}")
+    from maskattn.models.evaluate import evaluate
+
+    if steps < 1 or batch_size < 1 or frames < 2 or pool < 0 or eval_every < 0 or eval_clips < 1:
+        raise MaskAttnError("steps ≥ 1, batch ≥ 1, frames ≥ 2, pool ≥ 0, eval-every ≥ 0, eval-clips ≥ 1",
+                            got=f"steps={steps}, batch={batch_size}, frames={frames}, pool={pool}, "
+                                f"eval-every={eval_every}, eval-clips={eval_clips}")
     out = Path(out)
+    before = torch.get_num_threads()
     if threads:
         torch.set_num_threads(threads)
+    try:
+        return _train(out, steps, seed, batch_size, frames, size, lr, pool, warmup, config, eval_every, eval_clips,
+                      progress, command, tqdm, evaluate)
+    finally:
+        torch.set_num_threads(before)  # a caller's (a test process's) thread count is left as it was
+
+
+def _train(out, steps, seed, batch_size, frames, size, lr, pool, warmup, config, eval_every, eval_clips, progress,
+           command, tqdm, evaluate) -> dict:
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True)
     rng = np.random.default_rng(np.random.SeedSequence([TRAIN, seed, 2 ** 31]))  # the sampling order of the pool
@@ -98,6 +137,7 @@ def train(out, *, steps: int, seed: int = 0, batch_size: int = 4, frames: int = 
                             lr=lr, betas=(0.9, 0.95))
     cache: dict = {}
     history = {k: [] for k in list(WEIGHTS) + ["total"]}
+    evals: list = []
     start = time.time()
     bar = tqdm(range(steps), disable=not progress, dynamic_ncols=True, mininterval=2.0)
     for step in bar:
@@ -126,6 +166,16 @@ def train(out, *, steps: int, seed: int = 0, batch_size: int = 4, frames: int = 
         if step % 10 == 0:
             bar.set_postfix(loss=f"{np.mean(history['total'][-50:]):.3f}",
                             depth=f"{np.mean(history['depth'][-50:]):.3f}", t=f"{np.mean(history['translation'][-50:]):.3f}")
+        if eval_every and ((step + 1) % eval_every == 0 or step + 1 == steps):
+            row = evaluate(model, clips=eval_clips, frames=frames, size=size)["all"]
+            model.train()
+            # no ATE (2-frame clips, no walk clip among them): None in the file, "–" on screen; never NaN
+            evals.append({"step": step + 1, **{k: (round(v, 5) if math.isfinite(v) else None)
+                                               for k, v in row.items() if k != "clips"}})
+            ate = "–" if not math.isfinite(row["ate_pct"]) else f"{row['ate_pct']:.1f} %"
+            bar.write(f"step {step + 1}: held-out AbsRel {row['abs_rel']:.3f} (constant depth {row['abs_rel_constant']:.3f}), "
+                      f"rot {row['rot_deg']:.2f}° (no rotation {row['rot_deg_identity']:.2f}°), ATE {ate} of path, "
+                      f"loss {np.mean(history['total'][-eval_every:]):.3f}, {time.time() - start:.0f} s")
     seconds = time.time() - start
     tail = max(1, min(100, steps // 10))
     record = {"command": command, "seed": seed, "steps": steps, "batch": batch_size, "frames": frames,
@@ -133,12 +183,13 @@ def train(out, *, steps: int, seed: int = 0, batch_size: int = 4, frames: int = 
               "seconds": round(seconds, 1), "steps_per_second": round(steps / seconds, 3),
               "data": f"static_clip(({TRAIN}, {seed}, k)) for k in " + (f"range({pool})" if pool else f"range({steps * batch_size})"),
               "final_losses": {k: round(float(np.mean(v[-tail:])), 5) for k, v in history.items()},
+              "eval_every": eval_every, "eval_clips": eval_clips, "held_out": evals[-1] if evals else None,
               "torch": torch.__version__}
     model.eval()
     save_learned(model, out, record)
     with atomic_path(out.with_suffix(".loss.json")) as tmp:
-        tmp.write_text(json.dumps({"record": record, "history": history}))
-    _plot(out.with_suffix(".loss.png"), history)
+        tmp.write_text(json.dumps({"record": record, "history": history, "evals": evals}))
+    _plot(out.with_suffix(".loss.png"), history, evals)
     return record
 
 
@@ -152,14 +203,18 @@ def main(argv=None) -> int:
     p.add_argument("--size", type=_size, default=(48, 64), help="HxW (multiples of the patch size 8)")
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--pool", type=int, default=2000, help="render this many clips once and sample from them (0: fresh clips)")
-    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--warmup", type=int, default=100, help="linear warm-up steps (at most a tenth of --steps)")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1: see above)")
+    p.add_argument("--eval-every", type=int, default=0, help="score held-out clips every N steps (0: never)")
+    p.add_argument("--eval-clips", type=int, default=16)
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if not args.out.endswith(".safetensors"):
         p.error(f"--out must end in .safetensors; got {args.out!r}")
     try:
         record = train(args.out, steps=args.steps, seed=args.seed, batch_size=args.batch, frames=args.frames,
-                       size=args.size, lr=args.lr, pool=args.pool, threads=args.threads, progress=not args.no_progress,
+                       size=args.size, lr=args.lr, pool=args.pool, warmup=args.warmup, threads=args.threads,
+                       eval_every=args.eval_every, eval_clips=args.eval_clips, progress=not args.no_progress,
                        command="python -m maskattn.models.train " + " ".join(sys.argv[1:] if argv is None else argv))
     except MaskAttnError as err:
         print(f"error: {err}", file=sys.stderr)
