@@ -94,7 +94,7 @@ def main(argv=None) -> int:
     from maskattn.models.checkpoint import load_learned
 
     p = argparse.ArgumentParser(prog="python -m maskattn.models.masking_effect", description=__doc__.split("\n\n")[0])
-    p.add_argument("--weights", default=None, help="weights file (default: the shipped learned-v1)")
+    p.add_argument("--weights", default=None, help="weights file (default: the shipped weights, maskattn.models.checkpoint.SHIPPED)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--stride", type=int, default=2, help="frames between the chunk's frames")
     args = p.parse_args(argv)
