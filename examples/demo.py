@@ -5,7 +5,10 @@
 3. prove the masking on a real network: maskattn's random-weight stand-in model (examples/quickstart.py);
 4. reconstruct in overlapping chunks with the chunk simulator, for each variant (none, blackout, dynamic,
    cumulative), stitch (dense; with ``--full`` also by centres), fuse a PLY, evaluate (Tables 2 and 3, ATE,
-   the fused map against the true static scene), compare.
+   the fused map against the true static scene), compare;
+5. the same per variant with a network that learned geometry — the shipped learned model
+   (``maskattn.models``, trained on static synthetic rooms only), heads=False and heads=True, on a short
+   kitchen clip at its training size (``maskattn.models.experiment``; the README's table is its full run).
 
     python examples/demo.py [--out runs/demo] [--tiny] [--full]
 """
@@ -57,11 +60,11 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     out = Path(args.out)
     frames, size, chunk, overlap = (36, (48, 64), 12, 6) if args.tiny else (180, (96, 128), 40, 20)
-    print(f"[1/4] synthetic sequence: {frames} frames at {size[0]}×{size[1]}, motion=mixed (walk, pure rotation, standstill)")
+    print(f"[1/5] synthetic sequence: {frames} frames at {size[0]}×{size[1]}, motion=mixed (walk, pure rotation, standstill)")
     seq = synthetic_sequence(frames, size, seed=0, motion="mixed")
     write_synthetic(seq, out / "synthetic", overwrite=True)
 
-    print("[2/4] dynamic prior from the instance tracks, hands always, objects from their onset")
+    print("[2/5] dynamic prior from the instance tracks, hands always, objects from their onset")
     priors = {m: dynamic_prior(seq.instances, seq.hands, seq.windows, mode=m, num_frames=frames)
               for m in ("cumulative", "dynamic")}
     ev = evaluation_masks(seq.instances, seq.hands, seq.windows, num_frames=frames)
@@ -70,10 +73,10 @@ def main(argv=None) -> dict:
         print(f"      {name:13s} {100 * m.mean():5.1f}% of pixels dynamic")
     contact_sheet(out / "prior" / "cumulative_sheet.png", priors["cumulative"], seq.rgb)
 
-    print("[3/4] the masking proof on a real network (the stand-in model, random weights):\n")
+    print("[3/5] the masking proof on a real network (the stand-in model, random weights):\n")
     runpy.run_path(str(Path(__file__).with_name("quickstart.py")), run_name="__main__")
 
-    print(f"\n[4/4] chunked reconstruction (K={chunk}, O={overlap}) with the chunk simulator, per variant")
+    print(f"\n[4/5] chunked reconstruction (K={chunk}, O={overlap}) with the chunk simulator, per variant")
     results = {}
     recon = SimulatedReconstructor(seq, noise=0.5, seed=1)
     methods = ("centers", "dense") if args.full else ("dense",)
@@ -108,6 +111,7 @@ def main(argv=None) -> dict:
     (out / "compare.md").write_text(md + "\n")
     plot_comparison(out / "compare.png", results)
     print(md)
+    learned = _learned_rows(out / "learned", tiny=args.tiny, full=args.full)
     print(f"""
 What ran what:
   * a real network: the stand-in TinyReconstructor (random weights) in step 3 — the masking proof;
@@ -119,19 +123,41 @@ What ran what:
     reprojection.png shows). With --full, centre alignment runs too: it is flagged where it is doubtful (pure rotation, standstill,
     near-collinear overlaps) and falls back to dense points (see 'flagged transitions' and ATE; a transition
     is degenerate only where no sound evidence was left to fall back to).
+  * the learned model (shipped weights, a real network) in step 5: masking changes its raw outputs, so
+    there Table 3's inputs, the static depth and the poses differ by variant (maskattn/models/MODEL.md says
+    what it has learned and what the table shows).
   * To run it on your video: maskattn reconstruct --frames VIDEO --checkpoint DA3_WEIGHTS (default --model da3)
     --masks PRIOR_DIR --variant cumulative --out RUN   (see README).
 
 Files: {out}/synthetic (frames, masks, ground truth) · {out}/prior (D_t PNGs, contact sheet) ·
        {out}/runs/<variant>-<stitch>/ (fused.ply, trajectory.txt, overlaps.png, trajectory.png, metrics.json,
        reprojection.png) ·
-       {out}/compare.md, {out}/compare.png
+       {out}/compare.md, {out}/compare.png · {out}/learned/runs/<run>-seed0/, {out}/learned/table.md
 Look at a run in 3D (README, "Look at a run"):
   maskattn view {out}/runs/cumulative-dense --rrd {out}/cumulative-dense.rrd --masks {out}/prior/cumulative \\
       --gt {out}/synthetic/trajectory_gt.txt        (then: rerun {out}/cumulative-dense.rrd)
   maskattn export {out}/runs/cumulative-dense --glb {out}/cumulative-dense.glb --colmap {out}/cumulative-dense-colmap
 Done in {time.perf_counter() - t0:.0f} s.""")
+    results["learned"] = learned
     return results
+
+
+def _learned_rows(out: Path, *, tiny: bool, full: bool) -> dict:
+    """Step 5: ``maskattn.models.experiment`` on one short kitchen clip; prints and writes its table."""
+    from maskattn.models.experiment import format_table, run_experiment
+
+    frames = 12 if tiny else 24
+    methods = ("dense", "centers") if full else ("dense",)
+    t = time.perf_counter()
+    print(f"\n[5/5] the learned network (shipped weights) per variant and heads: a {frames}-frame kitchen clip at "
+          f"its training size, stitch {' and '.join(methods)}")
+    rows = run_experiment(out, seeds=(0,), num_frames=frames, methods=methods, progress=None)
+    table = format_table(rows)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text(table + "\n")
+    print(table)
+    print(f"      ({time.perf_counter() - t:.0f} s; the README's table: python -m maskattn.models.experiment --out runs/experiment)")
+    return rows
 
 
 if __name__ == "__main__":

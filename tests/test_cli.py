@@ -90,3 +90,7 @@ def test_the_demo_runs_end_to_end(tmp_path, capsys):
     assert (tmp_path / "demo" / "compare.md").exists()
     for variant in ("none", "blackout", "dynamic", "cumulative"):
         assert results[f"{variant}-dense"]["trajectory"]["ate_sim3"]["rmse"] < 0.05
+    # step 5: the learned network's variant table, printed from its runs (the masked rows are its own outputs)
+    assert "[5/5] the learned network" in out and (tmp_path / "demo" / "learned" / "table.md").exists()
+    learned = results["learned"]
+    assert len(learned) == 6 and learned["cumulative+heads-dense"]["abs_rel_static"] != learned["none-dense"]["abs_rel_static"]
