@@ -146,7 +146,7 @@ def _learned_rows(out: Path, *, tiny: bool, full: bool) -> dict:
     """Step 5: ``maskattn.models.experiment`` on one short kitchen clip; prints and writes its table."""
     from maskattn.models.experiment import format_table, run_experiment
 
-    frames = 12 if tiny else 24
+    frames = 12 if tiny else 16
     methods = ("dense", "centers") if full else ("dense",)
     t = time.perf_counter()
     print(f"\n[5/5] the learned network (shipped weights) per variant and heads: a {frames}-frame kitchen clip at "

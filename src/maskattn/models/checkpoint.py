@@ -26,7 +26,7 @@ from maskattn.models.learned import LearnedConfig, LearnedReconstructor
 
 __all__ = ["SHIPPED", "save_learned", "load_learned", "read_record"]
 
-SHIPPED = Path(__file__).parent / "weights" / "learned-v1.safetensors"
+SHIPPED = Path(__file__).parent / "weights" / "learned-v2.safetensors"
 FAMILY = "learned"
 
 

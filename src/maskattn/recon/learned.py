@@ -1,6 +1,6 @@
 """The learned model (``maskattn.models.LearnedReconstructor``) as a chunk reconstructor, with its shipped weights by default.
 
-``learned_reconstructor()`` loads ``maskattn/models/weights/learned-v1.safetensors`` (the model card:
+``learned_reconstructor()`` loads ``maskattn/models/weights/learned-v2.safetensors`` (the model card:
 ``maskattn/models/MODEL.md``); ``checkpoint=FILE`` loads a retrained one and ``random_init=True`` builds
 the shipped architecture with untrained weights (for trials). Every file goes through the checked
 loader (``maskattn.models.checkpoint.load_learned`` → ``maskattn.recon.weights``), which tags the network
@@ -37,7 +37,7 @@ from maskattn.recon.types import ChunkOutput
 
 __all__ = ["SHIPPED_CHECKPOINT", "learned_geometry", "LearnedChunkReconstructor", "learned_reconstructor"]
 
-SHIPPED_CHECKPOINT = "shipped:learned-v1.safetensors"  # what summary.json and chunk provenance call the default weights
+SHIPPED_CHECKPOINT = "shipped:learned-v2.safetensors"  # what summary.json and chunk provenance call the default weights
 _RETRAIN = "retrain with `python -m maskattn.models.train --out FILE` (its record names the training size)"
 
 
