@@ -116,10 +116,10 @@ def _experiment(out, weights, seeds, num_frames, motion, methods, stride, max_po
     from maskattn.metrics.run import evaluate_run
     from maskattn.models.checkpoint import SHIPPED, read_record
     from maskattn.prior import dynamic_prior, evaluation_masks
-    from maskattn.recon.learned import learned_reconstructor
+    from maskattn.models.learned_reconstructor import learned_reconstructor
     from maskattn.recon.pipeline import run_pipeline
-    from maskattn.recon.reconstructors import VARIANTS
-    from maskattn.recon.stitch import StitchWarning
+    from maskattn.models.protocol import VARIANTS
+    from maskattn.recon.stitching.sequential import StitchWarning
     from maskattn.testing import synthetic_sequence
 
     if not seeds or not methods or any(m not in ("dense", "centers") for m in methods) or not runs \
