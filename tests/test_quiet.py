@@ -23,7 +23,8 @@ SRC = str(Path(__file__).parents[1] / "src")
 # record, and one of our own RunWarnings, then prints its own result line
 SCRIPT = r"""
 import logging, sys
-import maskattn.cli as cli
+import importlib
+cli = importlib.import_module('maskattn.cli.main')  # the module whose build_parser binds the commands
 
 def noisy(args):
     from depth_anything_3.utils.logger import logger

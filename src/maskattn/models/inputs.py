@@ -12,6 +12,8 @@ resized to the frames (nearest, sampled at pixel centres) and the intrinsics mov
 
 Example::
 
+    >>> from maskattn.models.vggt import vggt_geometry
+    >>> from maskattn.models.pi3 import pi3_geometry
     >>> g = vggt_geometry((480, 640))              # load_and_preprocess_images(mode="crop")
     >>> g.resized, g.network
     ((392, 518), (392, 518))
@@ -141,6 +143,7 @@ def fit_pinhole(local_points) -> tuple[np.ndarray, np.ndarray]:
     Example::
 
         >>> K = np.array([[50.0, 0, 30], [0, 40, 20], [0, 0, 1]])
+        >>> from maskattn.geometry import backproject
         >>> pts = backproject(np.full((40, 60), 2.0), K)[None]
         >>> Kf, rms = fit_pinhole(pts)
         >>> bool(np.allclose(Kf[0], K) and rms[0] < 1e-9)
