@@ -94,7 +94,8 @@ def correspondences(a: ChunkOutput, b: ChunkOutput, frames, dynamic=None, max_po
     """
     ia, ib = index_of(a, frames), index_of(b, frames)
     keep = a.valid()[ia] & b.valid()[ib]
-    keep &= np.stack([_static_mask(dynamic, f, a.size) for f in frames])
+    if dynamic is not None:  # without a prior every pixel is static
+        keep &= np.stack([_static_mask(dynamic, f, a.size) for f in frames])
     ca, cb = a.conf[ia], b.conf[ib]
     floor = 0.1 * min(np.median(ca[keep]) if keep.any() else 0, np.median(cb[keep]) if keep.any() else 0)
     keep &= (ca > floor) & (cb > floor)

@@ -39,21 +39,61 @@ def umeyama(X, Y, with_scale: bool = True, weights=None):
     w = np.ones(len(X)) if weights is None else np.asarray(weights, float)
     if w.shape != (len(X),) or (w < 0).any() or w.sum() <= 0:
         raise MaskAttnError("non-negative weights, one per correspondence, not all zero", got=f"shape {w.shape}")
+    return _fit(X, Y, w, with_scale)
+
+
+def _fit(X, Y, w, with_scale: bool = True):
+    """``umeyama``'s arithmetic without its checks, for refits of points it has already checked (IRLS).
+
+    ``X``, ``Y``: finite float64 (N, 3), C-contiguous, N ≥ 3; ``w``: finite (N,) ≥ 0 with a positive sum. Bit for
+    bit the same operations as ``umeyama(X, Y, with_scale, w)`` always did, only the broadcasts over the three
+    coordinates and the sums across them run column by column (numpy's loops over a length-3 axis cost ~10× a
+    column's: tests/test_stitch.py proves the equality on this machine's numpy).
+    """
     w = w / w.sum()
     mx, my = w @ X, w @ Y
-    Xc, Yc = X - mx, Y - my
-    cov = (Yc * w[:, None]).T @ Xc
+    Xc, Yc = _columns(np.subtract, X, mx), _columns(np.subtract, Y, my)
+    cov = _columns(np.multiply, Yc, w, out=Yc, per_row=True).T @ Xc  # (Yc * w[:, None]).T @ Xc; Yc is not used again
     U, D, Vt = np.linalg.svd(cov)
     S = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+    if np.prod(np.linalg.det(np.stack([U, Vt]))) < 0:  # U, Vt orthogonal: only the sign matters, one call
         S[2, 2] = -1
     R = U @ S @ Vt
-    var_x = (w * (Xc ** 2).sum(1)).sum()
+    Xc *= Xc
+    var_x = (w * _row_sums(Xc)).sum()
     s = float(np.trace(np.diag(D) @ S) / var_x) if (with_scale and var_x > 0) else 1.0
     if s <= 0:
         s = 1.0
     t = my - s * R @ mx
     return s, R, t
+
+
+def _columns(op, A, v, out=None, per_row: bool = False):
+    """``op(A, v)`` for A (N, 3) and v (3,) (or, ``per_row``, v (N,) as ``v[:, None]``), one column at a time, into a
+    C-contiguous (N, 3) ``out``: the same elementwise operations as numpy's broadcast, at a column's speed."""
+    out = np.empty(A.shape) if out is None else out
+    for j in range(3):
+        op(A[:, j], v if per_row else v[j], out=out[:, j])
+    return out
+
+
+def _row_sums(A):
+    """``A.sum(1)`` for A (N, 3), summed as numpy sums a length-3 row, (a₀ + a₁) + a₂, column by column."""
+    out = np.add(A[:, 0], A[:, 1])
+    out += A[:, 2]
+    return out
+
+
+def _residual_norms(sim, X, Y, buf):
+    """‖Y − sim(X)‖ per point, as ``np.linalg.norm(Y - apply_sim3(sim, X), axis=1)`` computes it, with ``buf``
+    (X's shape, C-contiguous float64) as the one temporary."""
+    s, R, t = sim
+    np.matmul(X, R.T, out=buf)
+    buf *= s
+    _columns(np.add, buf, t, out=buf)
+    np.subtract(Y, buf, out=buf)
+    buf *= buf
+    return np.sqrt(_row_sums(buf))
 
 
 def apply_sim3(sim, pts):

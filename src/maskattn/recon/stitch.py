@@ -45,7 +45,7 @@ import numpy as np
 from maskattn.errors import MaskAttnError
 from maskattn.recon.correspond import (MIN_POINTS, NOISE_FACTOR, conditioning, correspondences, index_of,
                                        robust_weights)
-from maskattn.recon.sim3 import apply_sim3, apply_to_poses, identity, umeyama
+from maskattn.recon.sim3 import _fit, _residual_norms, apply_sim3, apply_to_poses, identity, umeyama
 
 __all__ = ["stitch_sequential", "StitchResult", "Transition", "transitions_line", "METHODS", "robust_weights", "StitchWarning", "correspondences"]
 
@@ -168,27 +168,29 @@ def _rmse(a, b) -> float:
 def _dense_sim3(X, Y, w, centres_Y, frame_of, frames, robust, iters, delta):
     """Weighted Umeyama + robust IRLS; threshold = delta × median viewing distance of Y.
 
-    Returns (sim, median residual, robust RMS residual of the inliers, viewing distance)."""
-    frames = np.asarray(frames)
+    Returns (sim, median residual, viewing distance)."""
+    X, Y = np.ascontiguousarray(X, float), np.ascontiguousarray(Y, float)
+    w, frames = np.asarray(w, float), np.asarray(frames)
     at = np.searchsorted(frames, frame_of)  # frames are sorted (np.intersect1d); each point's frame is among them
     if not (at < len(frames)).all() or not np.array_equal(frames[np.minimum(at, len(frames) - 1)], frame_of):
         raise MaskAttnError("correspondences on the overlap frames", got="a point of another frame")
     view = float(np.median(np.linalg.norm(Y - np.asarray(centres_Y)[at], axis=1)))
     thresh = delta * view
-    sim = umeyama(X, Y, weights=w)
-    inlier = np.ones(len(X), bool)
+    sim = umeyama(X, Y, weights=w)  # checks X, Y and w once; the refits below reuse them (_fit: no checks)
+    buf = np.empty_like(X)
+    r = _residual_norms(sim, X, Y, buf)  # one residual per fit: each refit's weights, then the inlier cut, then the result
+    inlier = None  # every point (w * 1.0 is w, bit for bit)
     for rnd in range(2):
         for _ in range(iters):
-            r = np.linalg.norm(Y - apply_sim3(sim, X), axis=1)
-            sim = umeyama(X, Y, weights=w * inlier * robust_weights(r, thresh, robust))
+            rw = robust_weights(r, thresh, robust)
+            sim = _fit(X, Y, w * rw if inlier is None else w * inlier * rw)
+            r = _residual_norms(sim, X, Y, buf)
         if rnd == 0:
             # wild frames move all their pixels: Huber only down-weights them. Drop what lies beyond 3 x the
             # median residual (4.6 σ for Gaussian 3-D noise, where the median norm is 1.54 σ) and refit.
-            r = np.linalg.norm(Y - apply_sim3(sim, X), axis=1)
             inlier = r <= 3.0 * float(np.median(r)) + 1e-12 * view
             if inlier.sum() < 3 or inlier.all():
                 break
-    r = np.linalg.norm(Y - apply_sim3(sim, X), axis=1)
     return sim, float(np.median(r)), view
 
 
