@@ -126,6 +126,8 @@ class VoxelFusion:
         self._key = np.empty(_SUB, np.int64)
         self._gid = np.empty(_SUB, np.intp)
         self._rg = np.empty(_SUB, np.int64)
+        self._slots = self._slot_of = self._uniq = self._ksums = None  # the compiled kernel's workspace
+        self._runs_seen = True  # the last batch had runs of points in one voxel (then the kernel pays)
         self._colored: bool | None = None
         self._result: FusedCloud | None = None  # the last result(), while no point came since
         self.points_in = 0
@@ -273,8 +275,16 @@ class VoxelFusion:
         hi = np.multiply(pts.max(), self._scale, dtype=np.float64) + _BIAS
         if not (lo >= 0 and hi < _TOP):  # NaN fails both comparisons
             self._refuse(pts)
-        for k in range(0, len(pts), _SUB):
-            self._arena.append(*self._reduce(pts[k:k + _SUB], None if cols is None else cols[k:k + _SUB]))
+        k = 0
+        while k < len(pts):
+            kernel = _compiled_kernel() if self._runs_seen else None
+            if kernel is not None:  # as many points as give at most _SUB voxels (a depth map: ~10 times that)
+                keys, sums, used = self._reduce_compiled(kernel, pts[k:k + _KERNEL_SPAN],
+                                                         None if cols is None else cols[k:k + _KERNEL_SPAN])
+            else:
+                (keys, sums), used = self._reduce(pts[k:k + _SUB], None if cols is None else cols[k:k + _SUB]), _SUB
+            k += used
+            self._arena.append(keys, sums)
             self._blocks.append(self._arena.n)
             # merge once the waiting entries outnumber the merged ones (or the budget): each merge then costs
             # about what its new entries bring, and with a spill folder both stay below memory_voxels
@@ -314,7 +324,8 @@ class VoxelFusion:
         gid = self._gid[:m]
         change = key[1:] != key[:-1]
         heads = np.flatnonzero(np.concatenate(([True], change)))
-        if len(heads) < 0.8 * m:  # runs of points in one voxel (a depth map's neighbouring pixels): sort runs only
+        self._runs_seen = len(heads) < 0.8 * m
+        if self._runs_seen:  # runs of points in one voxel (a depth map's neighbouring pixels): sort runs only
             run_key = key[heads]
             order, starts = _sort_groups(run_key, key_bits)
             u = len(starts)
@@ -345,6 +356,24 @@ class VoxelFusion:
             sums[3:6] = 0
         sums[6] = counts
         return _global_keys(unique, shifts, qlo), sums
+
+    def _reduce_compiled(self, kernel, pts, cols):
+        """``_reduce`` by the numba kernel ``_batch_sums`` (the same quantization, keys and integer sums) on the
+        first points of ``pts`` that fall into at most ``_SUB`` voxels → (keys, sums, how many points it took)."""
+        if self._slots is None:
+            size = 1 << (2 * _SUB - 1).bit_length()  # a power of two ≥ 2 × the voxels a batch may hold
+            self._slots, self._slot_of = np.full(size, -1, np.int64), np.empty(_SUB, np.int64)
+            self._uniq, self._ksums = np.empty(_SUB, np.int64), np.empty((7, _SUB), np.int64)
+        u, used = kernel(pts, self._scale, np.zeros((0, 3), np.uint8) if cols is None else cols, cols is not None,
+                         self._slots, self._slot_of, self._uniq, self._ksums)
+        if u < 0:  # checked in _add already: a safety net
+            self._refuse(pts)
+        # the kernel pays where neighbours share voxels; on points in random order numpy's integer sort and
+        # bincount are quicker: the next batch takes that path (which says when runs come back)
+        self._runs_seen = u < 0.8 * used
+        keys = self._uniq[:u]
+        order, _ = _sort_groups(*_compact(keys))  # each key once: the sorting permutation (an integer sort)
+        return keys[order], np.take(self._ksums[:, :u], order, axis=1), used
 
     def _spill(self) -> None:
         """Write the merged voxels as one sorted run and start afresh in memory."""
@@ -579,6 +608,89 @@ def _sort_groups(key, key_bits):
         sk = key[order]
     starts = np.flatnonzero(np.concatenate(([True], sk[1:] != sk[:-1])))
     return order, starts
+
+
+_KERNEL_SPAN = 1 << 20  # points the compiled kernel may take in one batch (its voxels: at most _SUB)
+_GOLDEN = -7046029254386353131  # 0x9E3779B97F4A7C15 - 2**64, as an int64 (numba would widen the unsigned one to float)
+_KERNEL = {}  # "fn": the compiled per-batch sums, None where numba is missing or MASKATTN_FUSION_KERNEL=numpy
+
+
+def _compiled_kernel():
+    """The numba kernel ``_batch_sums`` (compiled once, cached on disk), or None: then numpy does it.
+
+    Both give the same integers (sums of integers, in any order, are exact), so the choice never changes a bit
+    (tests/test_fusion_kernel.py). ``MASKATTN_FUSION_KERNEL=numpy`` turns the kernel off."""
+    if "fn" not in _KERNEL:
+        import os
+        fn = None
+        if os.environ.get("MASKATTN_FUSION_KERNEL", "") != "numpy":
+            try:
+                import numba
+            except ImportError:
+                numba = None
+            if numba is not None:
+                fn = numba.njit(cache=True, nogil=True)(_batch_sums)
+        _KERNEL["fn"] = fn
+    return _KERNEL["fn"]
+
+
+def _batch_sums(pts, scale, rgb, colored, slots, slot_of, uniq, sums):  # pragma: no cover (runs compiled)
+    """``VoxelFusion._reduce`` in one compiled pass: each point's fixed-point coordinates p·scale + bias (the very
+    float64 operations numpy does), its voxel and fraction, its global key (as ``_global_keys`` makes it), then
+    per-voxel integer sums by an open-addressing hash (consecutive points in one voxel, a depth map's
+    neighbours, skip the look-up), up to the point that would make a voxel more than ``uniq`` holds. Writes the
+    distinct keys to ``uniq[:u]`` (first-seen order) and their sums (fractions x y z, colours r g b, count) to
+    ``sums[:, :u]``; returns (u, points taken), u = -1 where a point lies outside the range. ``slots`` (a power of
+    two ≥ 2 × ``uniq``'s entries, all -1) is left all -1 again."""
+    m = pts.shape[0]
+    mask = slots.shape[0] - 1
+    cap = uniq.shape[0]
+    u = 0
+    g = 0
+    prev = -1
+    for i in range(m):
+        v0 = pts[i, 0] * scale + _BIAS
+        v1 = pts[i, 1] * scale + _BIAS
+        v2 = pts[i, 2] * scale + _BIAS
+        if not (v0 >= 0.0 and v0 < _TOP and v1 >= 0.0 and v1 < _TOP and v2 >= 0.0 and v2 < _TOP):  # NaN fails
+            for j in range(u):
+                slots[slot_of[j]] = -1
+            return -1, i
+        x0, x1, x2 = np.int64(v0), np.int64(v1), np.int64(v2)  # exact: whole numbers below 2**53
+        k = ((x0 >> _FRAC) << (2 * _BITS)) | ((x1 >> _FRAC) << _BITS) | (x2 >> _FRAC)
+        if k != prev:  # keys are ≥ 0
+            h = ((k * _GOLDEN) >> 40) & mask  # a Fibonacci hash (the int64 product wraps around)
+            while True:
+                sl = slots[h]
+                if sl < 0:
+                    if u == cap:  # full: the batch ends before this point
+                        for j in range(u):
+                            slots[slot_of[j]] = -1
+                        return u, i
+                    slots[h] = u
+                    slot_of[u] = h
+                    uniq[u] = k
+                    for j in range(7):
+                        sums[j, u] = 0
+                    g = u
+                    u += 1
+                    break
+                if uniq[sl] == k:
+                    g = sl
+                    break
+                h = (h + 1) & mask
+            prev = k
+        sums[0, g] += x0 & _LOW
+        sums[1, g] += x1 & _LOW
+        sums[2, g] += x2 & _LOW
+        if colored:
+            sums[3, g] += rgb[i, 0]
+            sums[4, g] += rgb[i, 1]
+            sums[5, g] += rgb[i, 2]
+        sums[6, g] += 1
+    for j in range(u):
+        slots[slot_of[j]] = -1
+    return u, m
 
 
 def _as_bool(mask):
