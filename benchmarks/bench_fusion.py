@@ -80,7 +80,7 @@ def bench(n=10_000_000, rounds=3):
     except ImportError as err:  # benchmark-only dependency
         o3d, why = None, f"Open3D not installed ({err.__class__.__name__}: {err}); pip install 'maskattn[bench]'"
     data, cols = inputs(n)
-    out = {"points": n, "rounds": rounds, "machine": machine(), "load_before": os.getloadavg()[0],
+    out = {"points": n, "rounds": rounds, "machine": machine(), "load_before": os.getloadavg()[0], "kernel": _kernel(),
            "open3d": None if o3d is None else o3d.__version__, "inputs": {}}
     if o3d is None:
         out["open3d_note"] = why
@@ -131,11 +131,17 @@ LABELS = {"depth_map": "depth-map points in pixel order, 2 cm", "surface": "surf
           "uniform": "uniform in a 10 m cube, random order, 5 cm (nearly every voxel new)"}
 
 
+def _kernel() -> str:
+    """Which per-batch sums ``VoxelFusion`` runs: the numba kernel (``maskattn[fast]``) or numpy (same bits)."""
+    from maskattn.recon.fusion import _compiled_kernel
+    return f"numba {__import__('numba').__version__} kernel" if _compiled_kernel() is not None else "numpy (no numba)"
+
+
 def table(res) -> str:
     m = res["machine"]
     o3d = f"Open3D {res['open3d']}" if res["open3d"] else "Open3D: not installed"
     lines = [f"Machine: {m['machine']}, {os.cpu_count()} CPU threads (one used: OMP_NUM_THREADS=1), Python {m['python']}, "
-             f"torch {m['torch']}, numpy {m['numpy']}, {o3d}; {res['points'] / 1e6:g} M points per input, "
+             f"torch {m['torch']}, numpy {m['numpy']}, {o3d}; fusion: {res.get('kernel', 'numpy')}; {res['points'] / 1e6:g} M points per input, "
              f"median of {res['rounds']} rounds; run {m['date']}, 1-minute load average "
              f"{res.get('load_before', float('nan')):.1f} before and {res.get('load_after', float('nan')):.1f} after "
              "(a shared machine: absolute numbers move with the load, the ratio to Open3D in the same round much less).", "",
