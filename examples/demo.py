@@ -49,7 +49,7 @@ def main(argv=None) -> dict:
     from maskattn.prior import dynamic_prior, evaluation_masks
     from maskattn.prior.io import write_prior_pngs
     from maskattn.prior.sheet import contact_sheet
-    from maskattn.io.export import write_json
+    from maskattn.io.jsonfile import write_json
     from maskattn.recon.pipeline import run_pipeline
     from maskattn.models.protocol import VARIANTS
     from maskattn.recon.stitching.sequential import StitchWarning

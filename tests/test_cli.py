@@ -11,7 +11,8 @@ import pytest
 
 from maskattn.cli.main import main
 from maskattn.prior.io import read_prior_pngs
-from maskattn.io.export import read_ply, read_tum
+from maskattn.io.ply import read_ply
+from maskattn.io.tum import read_tum
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from maskattn.cli.main import main
-from maskattn.io.export import read_ply
+from maskattn.io.ply import read_ply
 from maskattn.recon.pipeline import load_run
 
 

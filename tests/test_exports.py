@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from maskattn.errors import MaskAttnError
-from maskattn.io.export import read_ply, read_poses
+from maskattn.io.ply import read_ply
+from maskattn.io.posefile import read_poses
 from maskattn.recon.pipeline import load_run, run_pipeline
 from maskattn.testing import SimulatedReconstructor
 from maskattn.testing import synthetic_sequence

@@ -16,7 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from maskattn import MaskAttnError
-from maskattn.io import export
+from maskattn.io import ply
 from maskattn.recon.fusion import voxel as fusion_module
 from maskattn.recon.fusion import runs as voxelruns
 from maskattn.recon.fusion.voxel import VoxelFusion, fuse_chunks
@@ -112,8 +112,8 @@ def test_adding_chunks_with_spills_equals_fuse_chunks(tmp_path):
                                 memory_voxels=8)
         assert fusion.spilled > 1
         ply = tmp_path / "fused.ply"
-        n = export.write_ply_blocks(ply, ((p, c) for p, c, _ in fusion.blocks()))
-    export.write_ply(tmp_path / "ref.ply", ref.points(), ref.colors())
+        n = ply.write_ply_blocks(ply, ((p, c) for p, c, _ in fusion.blocks()))
+    ply.write_ply(tmp_path / "ref.ply", ref.points(), ref.colors())
     assert n == len(ref) and ply.read_bytes() == (tmp_path / "ref.ply").read_bytes()
     assert np.array_equal(fusion.result().counts, ref.counts)
 
@@ -200,7 +200,7 @@ def test_a_block_without_colours_in_a_coloured_ply_is_refused_and_leaves_no_file
     """Twin: the same blocks, all coloured, are written."""
     pts, cols = np.zeros((2, 3)), np.zeros((2, 3), np.uint8)
     with pytest.raises(MaskAttnError, match="colours in every block"):
-        export.write_ply_blocks(tmp_path / "c.ply", [(pts, cols), (pts, None)])
+        ply.write_ply_blocks(tmp_path / "c.ply", [(pts, cols), (pts, None)])
     assert list(tmp_path.iterdir()) == []
-    assert export.write_ply_blocks(tmp_path / "c.ply", [(pts, cols), (pts, cols)]) == 4
+    assert ply.write_ply_blocks(tmp_path / "c.ply", [(pts, cols), (pts, cols)]) == 4
     assert [p.name for p in tmp_path.iterdir()] == ["c.ply"]

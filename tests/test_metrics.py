@@ -233,7 +233,7 @@ def test_max_points_must_be_positive():
 def test_write_json_is_strict_and_says_what_was_not_finite(tmp_path):
     import json
 
-    from maskattn.io.export import write_json
+    from maskattn.io.jsonfile import write_json
 
     write_json(tmp_path / "m.json", {"x": np.float32("nan"), "y": {"z": np.inf}, "ok": np.int64(3),
                                      "undefined": {"w": "given reason"}})
@@ -287,7 +287,7 @@ def test_write_json_output_is_always_strict_and_keeps_every_finite_value(tmp_pat
     import json
     import math
 
-    from maskattn.io.export import write_json
+    from maskattn.io.jsonfile import write_json
 
     path = tmp_path_factory.mktemp("j") / "m.json"
     write_json(path, payload)

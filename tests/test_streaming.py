@@ -221,7 +221,7 @@ def test_eval_reads_one_chunk_at_a_time_and_scores_as_if_all_were_loaded(seq, tm
     kw = dict(instantaneous=masks, footprint=masks, gt=seq.cam2world)
     lazy, sims, _ = load_run(tmp_path / "run", lazy=True)
     assert len(lazy) >= 4
-    from maskattn.io.export import read_poses
+    from maskattn.io.posefile import read_poses
 
     frames, cam = read_poses(tmp_path / "run" / "trajectory.safetensors")
     got = evaluate(lazy, sims, frames=np.asarray(frames), cam2world=np.asarray(cam), **kw)

@@ -9,7 +9,8 @@ pytest.importorskip("rerun", reason="`maskattn view` needs rerun-sdk (the view e
 from rerun.chunk import RrdReader  # noqa: E402
 
 from maskattn.cli.main import main  # noqa: E402
-from maskattn.io.export import read_ply, read_poses  # noqa: E402
+from maskattn.io.ply import read_ply
+from maskattn.io.posefile import read_poses  # noqa: E402
 from maskattn.recon.pipeline import load_run, run_pipeline  # noqa: E402
 from maskattn.testing import SimulatedReconstructor  # noqa: E402
 from maskattn.recon.stitching.sim3 import apply_sim3  # noqa: E402
@@ -84,7 +85,7 @@ def test_recording_holds_clouds_before_and_after_stitching_cameras_images_depth_
 
 
 def test_view_command_writes_the_recording_and_refuses_a_wrong_gt(run, tmp_path, capsys):
-    from maskattn.io.export import write_tum
+    from maskattn.io.tum import write_tum
 
     d, seq, masks = run
     gt = tmp_path / "gt.txt"

@@ -11,7 +11,7 @@ def cmd_compare(args) -> None:
     from maskattn.atomic import atomic_path
     from maskattn.metrics import format_tables
     from maskattn.metrics.run import load_metrics, run_names
-    from maskattn.io.export import write_json
+    from maskattn.io.jsonfile import write_json
 
     out = None
     if args.out and args.out.endswith(".md") and not Path(args.out).is_dir():  # the old form: the markdown's file name

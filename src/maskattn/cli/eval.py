@@ -28,7 +28,7 @@ def cmd_eval(args) -> None:
     foot = _masks_from(args.masks_footprint, n) if args.masks_footprint else None
     gt = None
     if args.gt:
-        from maskattn.io.export import read_tum
+        from maskattn.io.tum import read_tum
 
         gt = read_tum(args.gt)[1]
         if len(gt) < n:

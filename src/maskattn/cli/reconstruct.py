@@ -363,7 +363,7 @@ def _reconstruct_locked(args, executor) -> None:
         recon = MapAnythingReconstructor(model_from_folder(args.checkpoint, "mapanything", _mapanything_class).eval(),
                                          checkpoint=args.checkpoint, heads=args.heads, placement=placement)
     if args.gt:
-        from maskattn.io.export import read_tum
+        from maskattn.io.tum import read_tum
 
         gt = read_tum(args.gt)[1]
         if len(gt) != len(src):
@@ -376,7 +376,7 @@ def _reconstruct_locked(args, executor) -> None:
                        executor=executor)
     if gt is not None:
         from maskattn.metrics import ate
-        from maskattn.io.export import write_json
+        from maskattn.io.jsonfile import write_json
 
         res.summary["ate_sim3"] = ate(res.stitched.cam2world, np.asarray(gt)[res.stitched.frames], "sim3")
         write_json(Path(args.out) / "summary.json", res.summary)

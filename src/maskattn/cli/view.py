@@ -10,7 +10,7 @@ from maskattn.cli.reconstruct import _masks_from
 
 
 def cmd_view(args) -> None:
-    from maskattn.io.export import read_tum
+    from maskattn.io.tum import read_tum
     from maskattn.recon.pipeline import load_run
     from maskattn.io.rerun import spawn_viewer, write_rrd
 

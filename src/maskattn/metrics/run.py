@@ -51,10 +51,10 @@ def provenance(summary: dict, run) -> dict:
 
 def _reconstructor_identity(run: Path):
     """The reconstructor identity (class, checkpoint, parameters) saved with chunk 0, where chunk files carry
-    their provenance (``maskattn.io.export.read_chunk_provenance``); None otherwise."""
-    from maskattn.io import export
+    their provenance (``maskattn.io.chunkstore.read_chunk_provenance``); None otherwise."""
+    from maskattn.io import chunkstore
 
-    reader = getattr(export, "read_chunk_provenance", None)
+    reader = getattr(chunkstore, "read_chunk_provenance", None)
     if reader is None:
         return None
     try:
@@ -153,7 +153,7 @@ def evaluate_run(run, *, instantaneous=None, footprint=None, gt_poses=None, synt
             m["ghosts"] = write_ghosts(run, dist >= tau, tau)
         else:
             (run / "ghosts.npy").unlink(missing_ok=True)  # an earlier eval's flags belong to no metrics now
-        from maskattn.io.export import write_json
+        from maskattn.io.jsonfile import write_json
 
         write_json(run / "metrics.json", m)
     return m

@@ -28,7 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from maskattn.errors import MaskAttnError
-from maskattn.io import export
+from maskattn.io import chunkstore
+from maskattn.io import jsonfile
+from maskattn.io import ply
+from maskattn.io import posefile
+from maskattn.io import tum
 from maskattn.io.chunkfile import CHUNK_FORMAT, ChunkHandle, check_run_chunks
 from maskattn.recon.plan.chunks import check_plan, plan_chunks
 from maskattn.recon.fusion.voxel import VoxelFusion, default_voxel
@@ -199,7 +203,7 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
         if path is not None:
             if files is not None and images is None:
                 images = _frames(source, np.asarray(chunks[c]))
-            export.save_chunk(path, out, wanted, images if files is not None else None)
+            chunkstore.save_chunk(path, out, wanted, images if files is not None else None)
             out = ChunkHandle(path, files)  # every later stage reads what was saved: fresh run = resumed run
         outputs.append(out)
         del images
@@ -316,10 +320,10 @@ def _write_run(reconstructor, source, chunks, *, n, chunk, overlap, stride, vari
     fusion = fuse_streaming(outputs, stitched.sims, voxel=voxel, conf_quantile=conf_quantile, dynamic=prior,
                             progress=_progress(progress, "fusion"), spill_dir=out_dir,
                             memory_voxels=budget, report=fused_report)
-    export.write_ply_blocks(out_dir / "fused.ply", ((p, c) for p, c, _ in fusion.blocks()))
+    ply.write_ply_blocks(out_dir / "fused.ply", ((p, c) for p, c, _ in fusion.blocks()))
     t3 = time.perf_counter()
-    export.write_tum(out_dir / "trajectory.txt", stitched.cam2world, stitched.frames / fps)
-    export.write_poses(out_dir / "trajectory.safetensors", stitched.cam2world, stitched.frames)
+    tum.write_tum(out_dir / "trajectory.txt", stitched.cam2world, stitched.frames / fps)
+    posefile.write_poses(out_dir / "trajectory.safetensors", stitched.cam2world, stitched.frames)
     files = _file_frames(source)
     summary = {"variant": variant, "suppression": suppression, "heads": bool(getattr(reconstructor, "heads", False)),
                "reconstructor": getattr(reconstructor, "name", "custom"),
@@ -347,7 +351,7 @@ def _write_run(reconstructor, source, chunks, *, n, chunk, overlap, stride, vari
             plot_trajectory(out_dir / "trajectory.png", stitched, gt, outputs=outputs)
         except ImportError:  # matplotlib is optional
             pass
-    export.write_json(out_dir / "summary.json", summary)
+    jsonfile.write_json(out_dir / "summary.json", summary)
     return RunResult(outputs, stitched, fusion, out_dir, summary)
 
 

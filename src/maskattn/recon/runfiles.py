@@ -84,7 +84,7 @@ def read_summary(run) -> dict:
 
 def read_trajectory(run):
     """``(frames (N,) int, cam2world (N, 4, 4) float)`` from ``run/trajectory.safetensors``, checked."""
-    from maskattn.io.export import read_poses
+    from maskattn.io.posefile import read_poses
 
     run = _run_folder(run)
     path = run / "trajectory.safetensors"
@@ -105,7 +105,7 @@ def read_trajectory(run):
 
 def read_fused(run):
     """``(points (N, 3) float32, colours (N, 3) uint8 or None)`` from ``run/fused.ply``, checked."""
-    from maskattn.io.export import read_ply
+    from maskattn.io.ply import read_ply
 
     run = _run_folder(run)
     path = run / "fused.ply"

@@ -43,7 +43,7 @@ def write_synthetic(seq, folder, overwrite: bool = False) -> None:
 
     from maskattn.prior.instances import InstanceMasks
     from maskattn.prior.io import write_davis
-    from maskattn.io.export import write_tum
+    from maskattn.io.tum import write_tum
 
     with atomic_dir(folder, overwrite, marker="maskattn synth") as tmp:
         (tmp / "frames").mkdir()
@@ -67,7 +67,7 @@ def read_synthetic(folder):
     from safetensors.numpy import load_file
 
     from maskattn.prior.io import read_davis
-    from maskattn.io.export import read_tum
+    from maskattn.io.tum import read_tum
     from maskattn.recon.plan.frames import FrameSource
     from maskattn.testing.synthetic import SyntheticSequence
 
@@ -120,7 +120,7 @@ class LazySynthetic:
     def __init__(self, folder):
         from safetensors import safe_open
 
-        from maskattn.io.export import read_tum
+        from maskattn.io.tum import read_tum
         from maskattn.recon.plan.frames import FrameSource
 
         folder = Path(folder)
