@@ -111,10 +111,10 @@ def test_adding_chunks_with_spills_equals_fuse_chunks(tmp_path):
         fusion = fuse_streaming(outs, sims, voxel=0.3, conf_quantile=0.1, dynamic=prior, spill_dir=tmp_path,
                                 memory_voxels=8)
         assert fusion.spilled > 1
-        ply = tmp_path / "fused.ply"
-        n = ply.write_ply_blocks(ply, ((p, c) for p, c, _ in fusion.blocks()))
+        fused = tmp_path / "fused.ply"
+        n = ply.write_ply_blocks(fused, ((p, c) for p, c, _ in fusion.blocks()))
     ply.write_ply(tmp_path / "ref.ply", ref.points(), ref.colors())
-    assert n == len(ref) and ply.read_bytes() == (tmp_path / "ref.ply").read_bytes()
+    assert n == len(ref) and fused.read_bytes() == (tmp_path / "ref.ply").read_bytes()
     assert np.array_equal(fusion.result().counts, ref.counts)
 
 

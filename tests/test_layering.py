@@ -207,12 +207,28 @@ def test_stitch_and_graph_do_not_import_each_other():
     assert corr in graph[seq] and corr in graph[pg]  # both take what they share from one place
 
 
+LIMIT = 450  # lines
+
+
+def unexplained_long_file(source: str) -> bool:
+    """True for a module over ``LIMIT`` lines whose docstring gives no reason: a paragraph "Why one file: …"."""
+    if len(source.splitlines()) <= LIMIT:
+        return False
+    doc = ast.get_docstring(ast.parse(source)) or ""
+    return not any(par.lstrip().startswith("Why one file:") for par in doc.split("\n\n"))
+
+
 def test_no_file_over_the_limit_without_a_reason():
-    """No file grows past ~450 lines unnoticed: the three that are longer are named here, left by issue 25 for a split
-    of their own (masking/ is being tuned on another branch; fusion/voxel.py's slab loop is one algorithm)."""
-    known = {"masking/provenance.py", "masking/session.py", "recon/fusion/voxel.py"}
-    long = {p.relative_to(ROOT).as_posix() for p in ROOT.rglob("*.py") if len(p.read_text().splitlines()) > 450}
-    assert long <= known, long - known
+    """No file grows past ~450 lines unnoticed: a longer one says in its docstring why it is one file."""
+    long = [p.relative_to(ROOT).as_posix() for p in sorted(ROOT.rglob("*.py")) if unexplained_long_file(p.read_text())]
+    assert long == [], f"over {LIMIT} lines with no 'Why one file:' paragraph in the docstring: {long}"
+
+
+def test_twin_a_long_file_without_its_reason_is_caught():
+    body = "\n".join(f"x{i} = {i}" for i in range(LIMIT))
+    assert unexplained_long_file(f'"""A module."""\n{body}\n')
+    assert not unexplained_long_file(f'"""A module.\n\nWhy one file: one algorithm."""\n{body}\n')
+    assert not unexplained_long_file('"""A module."""\nx = 1\n')
 
 
 def test_recon_never_imports_testing():

@@ -1,7 +1,9 @@
-"""Writing a run: PLY point cloud, TUM trajectory, safetensors pose stack, per-chunk raw outputs, summary JSON.
+"""TUM trajectories (``timestamp tx ty tz qx qy qz qw`` per line), written atomically, read back checked.
 
-All writers are atomic (temporary name, then rename), so an interrupted run never leaves a half file;
-per-chunk raw outputs let a long run resume where it stopped.
+Each of a run's formats has its own file in ``maskattn.io``: ``ply`` (the fused map), ``tum`` (this),
+``posefile`` (the safetensors pose stack), ``jsonfile`` (summary / metrics JSON without NaN),
+``chunkstore`` + ``chunkfile`` (per-chunk raw outputs, so a long run resumes), ``glb``, ``colmap``, ``rerun``.
+All writers are atomic (temporary name, then rename): an interrupted run never leaves a half file.
 
 Example::
 

@@ -19,6 +19,10 @@ all lost (one followed input is enough to place the output's tokens). A slice th
 tokens only is neither. So a layout read from a span is established on the call in
 front of it, never assumed; where the span is lost, the caller refuses.
 
+Why one file: the rules are one table over one ``Span`` type — each op's rule reads and writes the same
+fields (``dim``, ``start``, ``period``, ``axes``, ``view``, ``row0``), and splitting them by op family would
+split that invariant across files; the dispatch that shows ops to ``follow`` sits beside them.
+
 Example::
 
     >>> import torch

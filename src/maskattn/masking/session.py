@@ -11,6 +11,10 @@ views is checked against the model's inputs, and a layout is taken from the adap
 or established by following the patch tokens (``provenance``) — otherwise the call is refused.
 Leaving the block — normally or by an exception — removes every hook and mode.
 
+Why one file: the block's life — install the hooks, check the inputs, mask each call, remove every hook on
+exit — is one state machine over one ``Session``; its parts with a concept of their own already live
+apart (``images`` for the order check, ``provenance`` for layouts, ``heads`` for the prediction heads).
+
 Example::
 
     >>> import torch

@@ -3,7 +3,7 @@
 Points are accumulated chunk by chunk into a voxel grid (one averaged point and colour per occupied
 voxel), so memory is bounded by the occupied volume, not by the number of frames — the paper's 40
 chunks × 180 frames at 518×392 (1.5 G points) fit easily; with a ``spill_dir`` it is bounded by a fixed
-budget whatever the map's size (the rest waits in sorted runs on disk, ``voxelruns.py``). ``fuse_chunks``
+budget whatever the map's size (the rest waits in sorted runs on disk, ``runs.py``). ``fuse_chunks``
 does it for a list of chunk outputs; a streaming pipeline feeds a ``VoxelFusion`` one chunk at a time and
 reads ``result()`` or, slab by slab, ``blocks()``:
 
@@ -19,6 +19,9 @@ Exact by construction: a point's place inside its voxel is kept as an integer nu
 integer sum, so the result does not depend on how the points are split into ``add`` calls, in what
 order they come, or how they are grouped inside — feeding chunks one at a time gives the very bits that
 ``fuse_chunks`` gives on all of them.
+
+Why one file: the in-memory grid, its spill to sorted runs and the slab-by-slab merge back share one
+integer key and sum layout; the bit-identity of spilled and unspilled fusion rests on them being one code path.
 """
 
 from __future__ import annotations
