@@ -9,7 +9,8 @@ Rows, each A/B interleaved in one process (medians of per-round ratios to the un
 - the block's set-up alone (enter + exit, no forward) and the per-forward view-order check alone, each as a
   share of the unmasked forward;
 - the real families' small builds (``maskattn.models.upstream``) at S = 8 frames of 224×224, f ≈ 0.15: ``auto``, each
-  backend and ``heads=True``, a block per forward; a family whose code is not importable here says so.
+  backend and ``heads=True``, a block per forward; a family whose code is not importable here says so;
+- the learned model (``maskattn.models.learned``, its shipped weights) at S = 8 frames of 96×128, the same calls.
 """
 
 from __future__ import annotations
@@ -152,7 +153,26 @@ def family_rows(repeats: int, frames: int = 8, size: int = 224, f: float = 0.15)
             continue
         rows.append({"family": name, "unmasked_s": res["unmasked"]["median_s"], "masked": float(tok.float().mean()),
                      **{k: res[k]["ratio"] for k in fns if k != "unmasked"}})
+    rows.append(learned_row(repeats, frames, f))
     return rows
+
+
+def learned_row(repeats: int, frames: int = 8, f: float = 0.15, size: tuple = (96, 128)) -> dict:
+    """The learned model (its shipped weights, ``maskattn.models.checkpoint``) at the demo's 96×128, the same calls."""
+    from maskattn.models.checkpoint import load_learned
+
+    model, _ = load_learned()
+    model.eval()
+    P, (H, W) = model.patch_size, size
+    images = torch.rand(1, frames, 3, H, W, generator=torch.Generator().manual_seed(3))
+    tok = torch.rand(1, frames, H // P, W // P, generator=torch.Generator().manual_seed(2)) < f
+    masks = tok.repeat_interleave(P, 2).repeat_interleave(P, 3)
+    plain, per_forward, _ = _calls(model, images, masks)
+    fns = {"unmasked": plain, "auto": per_forward(), "bias": per_forward(backend="bias"),
+           "compact": per_forward(backend="compact"), "heads=True": per_forward(heads=True)}
+    res = interleaved(fns, repeats=repeats, warmup=1)
+    return {"family": f"learned (shipped weights, {H}×{W})", "unmasked_s": res["unmasked"]["median_s"],
+            "masked": float(tok.float().mean()), **{k: res[k]["ratio"] for k in fns if k != "unmasked"}}
 
 
 def table(res: dict) -> str:
@@ -165,7 +185,7 @@ def table(res: dict) -> str:
         lines.append(f"| {label} | {r['unmasked_s']:.3f} | {r['per_forward']:.3f}× | {r['held']:.3f}× | {r['load']:.1f} |")
     lines += ["", "| part of a masked forward (stand-in) | ÷ unmasked forward |", "|---|---|"]
     lines += [f"| {k} | {100 * v:.2f} % |" for k, v in res["standin"]["parts"].items()]
-    lines += ["", f"| family (small build, S = 8, 224², f ≈ 0.15) | unmasked s | auto | bias | compact | heads=True |",
+    lines += ["", f"| family (small build, S = 8, 224², f ≈ 0.15; learned: S = 8 at its size) | unmasked s | auto | bias | compact | heads=True |",
               "|---|---|---|---|---|---|"]
     for r in res["families"]:
         if "skipped" in r:
