@@ -71,6 +71,24 @@ def test_eval_bad_input_exits_2_with_a_message(world, tmp_path, capsys, name, ma
     assert not (run / "metrics.json").exists()  # nothing half-written
 
 
+def test_eval_of_several_runs_checks_them_all_before_scoring_any(world, tmp_path, capsys):
+    """`eval A B`: runs of one video scored in one call (the quick start evaluates its baseline and masked runs so);
+    a fault in the last run named is refused before the first run's metrics.json is written."""
+    a, b = _copy(world, tmp_path, "a/run"), tmp_path / "b"
+    shutil.copytree(world / "b/run", b)
+    (a / "metrics.json").unlink(missing_ok=True)
+    (b / "metrics.json").unlink(missing_ok=True)
+    _truncate(b / "summary.json")
+    assert main(["eval", str(a), str(b), "--max-chunk-points", "2000"]) == 2
+    assert "complete JSON" in capsys.readouterr().err and not (a / "metrics.json").exists()
+    assert main(["eval", str(a), str(a)]) == 2 and "each run once" in capsys.readouterr().err
+    # twin: both runs sound, both scored, each its own metrics.json
+    shutil.copy(world / "b/run" / "summary.json", b / "summary.json")
+    assert main(["eval", str(a), str(b), "--max-chunk-points", "2000"]) == 0
+    got = {r: json.loads((r / "metrics.json").read_text())["provenance"]["variant"] for r in (a, b)}
+    assert got == {a: "none", b: "cumulative"}
+
+
 def test_eval_of_a_missing_folder(tmp_path, capsys):
     assert main(["eval", str(tmp_path / "nope")]) == 2
     assert "not a folder" in capsys.readouterr().err

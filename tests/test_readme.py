@@ -129,7 +129,11 @@ def test_readme_starts_with_the_quick_start():
     cmds = readme_block(QUICK)
     assert len(cmds) <= 10
     steps = [c[1] if c[0] == "maskattn" else c[0] for c in cmds]
-    assert steps == ["source", "mkdir", "ffmpeg", "segment", "prior", "reconstruct", "eval", "view"]
+    assert steps == ["source", "mkdir", "ffmpeg", "segment", "prior", "reconstruct", "reconstruct", "eval", "compare",
+                     "view"]
+    # issue 24's done-when: the side-by-side figure is reached without reading past the quick start
+    assert "--masks" not in cmds[6] and "none" in cmds[6] and cmds[8][-2:] == ["--out", "runs/compare"]
+    assert "runs/compare/compare_renders.png" in text[:text.index("## The story")]
     # issue 24: ffmpeg wrote into a folder nothing had made
     assert cmds[1][:2] == ["mkdir", "-p"] and str(Path(cmds[2][-1]).parent) in cmds[1][2:]
     # what to open afterwards, and the paper by its title
@@ -167,6 +171,8 @@ def test_readme_quick_start_runs_as_written_on_a_video(tmp_path, monkeypatch):
         if args[0] == "view" and importlib.util.find_spec("rerun") is None:
             continue  # the optional extra is missing here; test_viewer skips with the reason
         assert main(args) == 0, f"README command failed: {shlex.join(cmd)}"
+    assert Path("runs/compare/compare_renders.png").is_file() and Path("runs/compare/compare.md").is_file()
+    assert _strict("runs/kitchen-none/metrics.json")["provenance"]["variant"] == "none"
     run = Path("runs/kitchen")
     summary = _strict(run / "summary.json")
     assert summary["reconstructor"] == "da3" and (run / "fused.ply").is_file() and (run / "reprojection.png").is_file()

@@ -1,4 +1,4 @@
-"""``maskattn eval``: a run folder's metrics against the ground truth."""
+"""``maskattn eval``: run folders' metrics against the ground truth (several runs of one video in one call)."""
 
 from __future__ import annotations
 
@@ -20,26 +20,31 @@ def cmd_eval(args) -> None:
                             got=str(args.max_chunk_points), fix="pass a positive number, e.g. --max-chunk-points 100000")
     if not (args.tau > 0 and np.isfinite(args.tau)):
         raise MaskAttnError("--tau > 0 (a distance in ground-truth units)", got=str(args.tau))
-    run = Path(args.run)
-    from maskattn.metrics.run import _summary
+    from maskattn.metrics.run import _summary, run_names
 
-    n = _summary(run)["num_frames"]
-    inst = _masks_from(args.masks_instant, n) if args.masks_instant else None
-    foot = _masks_from(args.masks_footprint, n) if args.masks_footprint else None
+    runs = [Path(r) for r in args.runs]
+    run_names(runs)  # each run once, as compare wants them
+    # Every run readable, and the masks and truth fit each, before any run is scored: a mistake in the last
+    # run named is refused before the first run's metrics.json is rewritten.
+    counts = {run: _summary(run)["num_frames"] for run in runs}
+    inst = {n: _masks_from(args.masks_instant, n) for n in set(counts.values())} if args.masks_instant else {}
+    foot = {n: _masks_from(args.masks_footprint, n) for n in set(counts.values())} if args.masks_footprint else {}
     gt = None
     if args.gt:
         from maskattn.io.tum import read_tum
 
         gt = read_tum(args.gt)[1]
-        if len(gt) < n:
-            raise MaskAttnError(f"a ground-truth pose for each of the run's {n} frames", got=f"{len(gt)} in {args.gt}",
-                                fix="pass the ground-truth trajectory of the whole video")
-    m = evaluate_run(run, instantaneous=inst, footprint=foot, gt_poses=gt, synthetic=args.synthetic, tau=args.tau,
-                     max_points=args.max_chunk_points, units=args.units, rho_eps_mode=args.rho_eps,
-                     static_from=args.static_from, show_frames=args.show, progress=_progress("metrics"),
-                     loops=_progress)  # every long loop with its bar and ETA, the fused map's included
-    print(format_tables({run.name: m}))
-    if m["stitch"]["flagged"]:
-        print(f"flagged transitions: {m['stitch']['flagged']}; degenerate {m['stitch']['degenerate']} "
-              "(see summary.json)")
-    print(f"wrote {run / 'metrics.json'} and {run / 'reprojection.png'}")
+        for run, n in counts.items():
+            if len(gt) < n:
+                raise MaskAttnError(f"a ground-truth pose for each of the run's {n} frames ({run})",
+                                    got=f"{len(gt)} in {args.gt}", fix="pass the ground-truth trajectory of the whole video")
+    for run, n in counts.items():
+        m = evaluate_run(run, instantaneous=inst.get(n), footprint=foot.get(n), gt_poses=gt, synthetic=args.synthetic,
+                         tau=args.tau, max_points=args.max_chunk_points, units=args.units, rho_eps_mode=args.rho_eps,
+                         static_from=args.static_from, show_frames=args.show, progress=_progress("metrics"),
+                         loops=_progress)  # every long loop with its bar and ETA, the fused map's included
+        print(format_tables({run.name: m}))
+        if m["stitch"]["flagged"]:
+            print(f"flagged transitions: {m['stitch']['flagged']}; degenerate {m['stitch']['degenerate']} "
+                  "(see summary.json)")
+        print(f"wrote {run / 'metrics.json'} and {run / 'reprojection.png'}")
