@@ -15,7 +15,6 @@ Rows, each A/B interleaved in one process (medians of per-round ratios to the un
 
 from __future__ import annotations
 
-import json
 import multiprocessing as mp
 import os
 import sys
@@ -25,7 +24,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import interleaved, machine, put_block  # noqa: E402
+from common import interleaved, machine, write_result  # noqa: E402
 
 from maskattn import mask_dynamic  # noqa: E402
 from maskattn.masking import images as order  # noqa: E402
@@ -185,7 +184,7 @@ def table(res: dict) -> str:
         lines.append(f"| {label} | {r['unmasked_s']:.3f} | {r['per_forward']:.3f}× | {r['held']:.3f}× | {r['load']:.1f} |")
     lines += ["", "| part of a masked forward (stand-in) | ÷ unmasked forward |", "|---|---|"]
     lines += [f"| {k} | {100 * v:.2f} % |" for k, v in res["standin"]["parts"].items()]
-    lines += ["", f"| family (small build, S = 8, 224², f ≈ 0.15; learned: S = 8 at its size) | unmasked s | auto | bias | compact | heads=True |",
+    lines += ["", "| family (small build, S = 8, 224², f ≈ 0.15; learned: S = 8 at its size) | unmasked s | auto | bias | compact | heads=True |",
               "|---|---|---|---|---|---|"]
     for r in res["families"]:
         if "skipped" in r:
@@ -206,10 +205,4 @@ if __name__ == "__main__":
     res = main("--quick" in sys.argv)
     print(table(res))
     if "--write" in sys.argv:
-        readme = Path(__file__).with_name("README.md")
-        readme.write_text(put_block(readme.read_text(), START, END, table(res),
-                                    heading="### What a user's masked forward costs (`bench_masking.py`)\n\n"))
-        results = Path(__file__).with_name("results.json")
-        data = json.loads(results.read_text()) if results.exists() else {}
-        data["masking"] = res
-        results.write_text(json.dumps(data, indent=1) + "\n")
+        write_result("masking", res, START, END, table(res), "### What a user's masked forward costs (`bench_masking.py`)\n\n")

@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine, put_block  # noqa: E402
+from common import machine, write_result  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 QUICK = "## Quick start: your video → a static map"
@@ -128,13 +128,7 @@ def main() -> None:
     res = run(a.num_frames, tuple(a.size))
     print(table(res))
     if a.write:
-        readme = Path(__file__).with_name("README.md")
-        readme.write_text(put_block(readme.read_text(), START, END, table(res),
-                                    heading="### The README's quick start, step by step (`bench_quickstart.py`)\n\n"))
-        results = Path(__file__).with_name("results.json")
-        data = json.loads(results.read_text()) if results.exists() else {}
-        data["quickstart"] = res
-        results.write_text(json.dumps(data, indent=1) + "\n")
+        write_result("quickstart", res, START, END, table(res), "### The README's quick start, step by step (`bench_quickstart.py`)\n\n")
 
 
 if __name__ == "__main__":

@@ -59,3 +59,17 @@ def put_block(text: str, start: str, end: str, md: str, heading: str = "") -> st
         head, rest = text.split(start, 1)
         return head + start + "\n" + md + "\n" + end + rest.split(end, 1)[1]
     return text.rstrip("\n") + "\n\n" + heading + f"{start}\n{md}\n{end}\n"
+
+
+def write_result(key: str, res: dict, start: str, end: str, md: str, heading: str) -> None:
+    """``md`` into benchmarks/README.md between its markers and ``res`` into results.json under ``key``."""
+    import json
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent
+    readme = here / "README.md"
+    readme.write_text(put_block(readme.read_text(), start, end, md, heading=heading))
+    results = here / "results.json"
+    data = json.loads(results.read_text()) if results.exists() else {}
+    data[key] = res
+    results.write_text(json.dumps(data, indent=1) + "\n")
