@@ -16,9 +16,11 @@
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import runpy
 import time
 import warnings
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 
@@ -43,17 +45,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--tiny", action="store_true", help="a few seconds' version (used by the tests)")
     ap.add_argument("--full", action="store_true", help="also stitch every variant by camera centres (8 runs, not 4)")
     args = ap.parse_args(argv)
-    from maskattn.metrics import format_tables
-    from maskattn.metrics.run import evaluate_run
-    from maskattn.metrics.plots import plot_comparison
     from maskattn.prior import dynamic_prior, evaluation_masks
     from maskattn.prior.io import write_prior_pngs
     from maskattn.prior.sheet import contact_sheet
-    from maskattn.io.jsonfile import write_json
-    from maskattn.recon.pipeline import run_pipeline
-    from maskattn.models.protocol import VARIANTS
-    from maskattn.recon.stitching.sequential import StitchWarning
-    from maskattn.testing import SimulatedReconstructor
     from maskattn.testing import synthetic_sequence
     from maskattn.testing.synthetic_io import write_synthetic
 
@@ -76,42 +70,12 @@ def main(argv=None) -> dict:
     print("[3/5] the masking proof on a real network (the stand-in model, random weights):\n")
     runpy.run_path(str(Path(__file__).with_name("quickstart.py")), run_name="__main__")
 
-    print(f"\n[4/5] chunked reconstruction (K={chunk}, O={overlap}) with the chunk simulator, per variant")
-    results = {}
-    recon = SimulatedReconstructor(seq, noise=0.5, seed=1)
-    methods = ("centers", "dense") if args.full else ("dense",)
-    runs = [(v, p, m) for v, (_, p) in VARIANTS.items() for m in methods]
-    for k, (variant, prior_mode, method) in enumerate(runs, 1):
-        name = f"{variant}-{method}"
-        masks = None if prior_mode is None else priors[prior_mode]
-        t_run = time.perf_counter()
-        print(f"      [{k}/{len(runs)}] {name}: reconstruct, stitch, fuse …", end="", flush=True)
-        with warnings.catch_warnings(record=True) as doubts:  # each doubtful transition: listed in the table below
-            warnings.simplefilter("always", StitchWarning)
-            run = run_pipeline(recon, seq.rgb, chunk=chunk, overlap=overlap, variant=variant, masks=masks,
-                               stitch_method=method, out_dir=out / "runs" / name, gt=seq.cam2world, fps=seq.fps,
-                               progress=False, resume=False)
-        for w in doubts:
-            if not issubclass(w.category, StitchWarning):
-                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-        print(f" {time.perf_counter() - t_run:.1f} s", flush=True)
-        # metrics.json and reprojection.png in the run folder; the fused map is scored against the static truth
-        m = evaluate_run(out / "runs" / name, instantaneous=ev["instantaneous"], footprint=ev["footprint"],
-                         synthetic=seq, max_points=20000 if args.tiny else 60000, progress=_ticker(name))
-        m["fused_points"] = len(run.fusion)
-        tr = run.stitched.transitions
-        m["flagged_transitions"] = f"{sum(bool(t.flags) for t in tr)} ({sum(t.degenerate for t in tr)})"
-        write_json(out / "runs" / name / "metrics.json", m)
-        results[name] = m
-    md = format_tables(results)
-    rows = ["", "| run | ATE Sim(3) RMSE | fused points | flagged transitions (degenerate) |", "|---|---|---|---|"]
-    rows += [f"| {n} | {m['trajectory']['ate_sim3']['rmse']:.4g} | {m['fused_points']} | {m['flagged_transitions']} |"
-             for n, m in results.items()]
-    md += "\n" + "\n".join(rows)
-    (out / "compare.md").write_text(md + "\n")
-    plot_comparison(out / "compare.png", results)
-    print(md)
-    learned = _learned_rows(out / "learned", tiny=args.tiny, full=args.full)
+    # Step 5 runs in a second process while step 4 runs here: it is torch on one thread, step 4 mostly numpy on
+    # one, so on two cores the demo takes the longer of the two instead of their sum; its table prints in order.
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        learned_job = _start_learned(pool, out / "learned", tiny=args.tiny, full=args.full)
+        results = _simulator_runs(seq, priors, ev, out, chunk=chunk, overlap=overlap, tiny=args.tiny, full=args.full)
+        learned = _learned_rows(*learned_job)
     print(f"""
 What ran what:
   * a real network: the stand-in TinyReconstructor (random weights) in step 3 — the masking proof;
@@ -142,21 +106,78 @@ Done in {time.perf_counter() - t0:.0f} s.""")
     return results
 
 
-def _learned_rows(out: Path, *, tiny: bool, full: bool) -> dict:
-    """Step 5: ``maskattn.models.experiment`` on one short kitchen clip; prints and writes its table."""
-    from maskattn.models.experiment import format_table, run_experiment
+def _simulator_runs(seq, priors, ev, out: Path, *, chunk: int, overlap: int, tiny: bool, full: bool) -> dict:
+    """Step 4: each variant through ``run_pipeline`` with the chunk simulator, evaluated; prints the tables."""
+    from maskattn.metrics import format_tables
+    from maskattn.metrics.plots import plot_comparison
+    from maskattn.metrics.run import evaluate_run
+    from maskattn.io.jsonfile import write_json
+    from maskattn.models.protocol import VARIANTS
+    from maskattn.recon.pipeline import run_pipeline
+    from maskattn.recon.stitching.sequential import StitchWarning
+    from maskattn.testing import SimulatedReconstructor
+
+    print(f"\n[4/5] chunked reconstruction (K={chunk}, O={overlap}) with the chunk simulator, per variant")
+    results = {}
+    recon = SimulatedReconstructor(seq, noise=0.5, seed=1)
+    methods = ("centers", "dense") if full else ("dense",)
+    runs = [(v, p, m) for v, (_, p) in VARIANTS.items() for m in methods]
+    for k, (variant, prior_mode, method) in enumerate(runs, 1):
+        name = f"{variant}-{method}"
+        masks = None if prior_mode is None else priors[prior_mode]
+        t_run = time.perf_counter()
+        print(f"      [{k}/{len(runs)}] {name}: reconstruct, stitch, fuse …", end="", flush=True)
+        with warnings.catch_warnings(record=True) as doubts:  # each doubtful transition: listed in the table below
+            warnings.simplefilter("always", StitchWarning)
+            run = run_pipeline(recon, seq.rgb, chunk=chunk, overlap=overlap, variant=variant, masks=masks,
+                               stitch_method=method, out_dir=out / "runs" / name, gt=seq.cam2world, fps=seq.fps,
+                               progress=False, resume=False)
+        for w in doubts:
+            if not issubclass(w.category, StitchWarning):
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+        print(f" {time.perf_counter() - t_run:.1f} s", flush=True)
+        # metrics.json and reprojection.png in the run folder; the fused map is scored against the static truth
+        m = evaluate_run(out / "runs" / name, instantaneous=ev["instantaneous"], footprint=ev["footprint"],
+                         synthetic=seq, max_points=20000 if tiny else 60000, progress=_ticker(name))
+        m["fused_points"] = len(run.fusion)
+        tr = run.stitched.transitions
+        m["flagged_transitions"] = f"{sum(bool(t.flags) for t in tr)} ({sum(t.degenerate for t in tr)})"
+        write_json(out / "runs" / name / "metrics.json", m)
+        results[name] = m
+    md = format_tables(results)
+    rows = ["", "| run | ATE Sim(3) RMSE | fused points | flagged transitions (degenerate) |", "|---|---|---|---|"]
+    rows += [f"| {n} | {m['trajectory']['ate_sim3']['rmse']:.4g} | {m['fused_points']} | {m['flagged_transitions']} |"
+             for n, m in results.items()]
+    md += "\n" + "\n".join(rows)
+    (out / "compare.md").write_text(md + "\n")
+    plot_comparison(out / "compare.png", results)
+    print(md)
+    return results
+
+
+def _start_learned(pool, out: Path, *, tiny: bool, full: bool):
+    """Step 5 started in ``pool``: ``maskattn.models.experiment`` on one short kitchen clip."""
+    from maskattn.models.experiment import run_experiment
 
     frames = 12 if tiny else 16
     methods = ("dense", "centers") if full else ("dense",)
-    t = time.perf_counter()
+    job = pool.submit(run_experiment, out, seeds=(0,), num_frames=frames, methods=methods, progress=None)
+    return job, out, frames, methods, time.perf_counter()
+
+
+def _learned_rows(job, out: Path, frames: int, methods, started: float) -> dict:
+    """Step 5's table, printed and written to ``out/table.md`` once its process is done."""
+    from maskattn.models.experiment import format_table
+
     print(f"\n[5/5] the learned network (shipped weights) per variant and heads: a {frames}-frame kitchen clip at "
           f"its training size, stitch {' and '.join(methods)}")
-    rows = run_experiment(out, seeds=(0,), num_frames=frames, methods=methods, progress=None)
+    rows = job.result()
     table = format_table(rows)
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(table + "\n")
     print(table)
-    print(f"      ({time.perf_counter() - t:.0f} s; the README's table: python -m maskattn.models.experiment --out runs/experiment)")
+    print(f"      ({time.perf_counter() - started:.0f} s since it started beside step 4, in a second process; the "
+          "README's table: python -m maskattn.models.experiment --out runs/experiment)")
     return rows
 
 

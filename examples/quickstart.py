@@ -44,7 +44,8 @@ def main() -> None:
     images, masks = moving_hand_clip()
     P = model.patch_size
     # The same images with every "hand" pixel replaced by something else entirely.
-    changed = torch.where(masks.unsqueeze(2), torch.rand_like(images) * 4 - 2, images)
+    other = torch.rand(images.shape, generator=torch.Generator().manual_seed(1))  # seeded: the same numbers every run
+    changed = torch.where(masks.unsqueeze(2), other * 4 - 2, images)
     static = ~torch.nn.functional.max_pool2d(masks.float(), P).bool()
 
     with mask_dynamic(model, masks, audit=True) as session:
