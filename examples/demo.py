@@ -16,27 +16,15 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import multiprocessing
+import os
 import runpy
 import time
-import warnings
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-
-def _ticker(label: str):
-    """A progress wrapper for ``evaluate``: prints each metric step as it starts and how long it took."""
-    def wrap(steps):
-        steps = list(steps)
-        print(f"      {label:20s} metrics:", end="", flush=True)
-        t_all = time.perf_counter()
-        for k, step in enumerate(steps, 1):
-            print(f" {step[0]}", end="", flush=True)
-            t = time.perf_counter()
-            yield step
-            print(f" {time.perf_counter() - t:.1f}s" + ("," if k < len(steps) else ""), end="", flush=True)
-        print(f"  ({time.perf_counter() - t_all:.0f} s)", flush=True)
-    return wrap
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def main(argv=None) -> dict:
@@ -70,11 +58,14 @@ def main(argv=None) -> dict:
     print("[3/5] the masking proof on a real network (the stand-in model, random weights):\n")
     runpy.run_path(str(Path(__file__).with_name("quickstart.py")), run_name="__main__")
 
-    # Step 5 runs in a second process while step 4 runs here: it is torch on one thread, step 4 mostly numpy on
-    # one, so on two cores the demo takes the longer of the two instead of their sum; its table prints in order.
-    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+    # Steps 4 and 5 are independent runs, each on one core (numpy; torch on one thread): two worker processes
+    # share them, step 5 first as the longest, and the parent prints their results in order. Each run is a
+    # function of its inputs, so the files are those of running them one after the other.
+    workers = min(2, os.cpu_count() or 1)
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool, _one_thread_each():
         learned_job = _start_learned(pool, out / "learned", tiny=args.tiny, full=args.full)
-        results = _simulator_runs(seq, priors, ev, out, chunk=chunk, overlap=overlap, tiny=args.tiny, full=args.full)
+        results = _simulator_runs(pool, seq, priors, ev, out, chunk=chunk, overlap=overlap, tiny=args.tiny,
+                                  full=args.full)
         learned = _learned_rows(*learned_job)
     print(f"""
 What ran what:
@@ -106,44 +97,43 @@ Done in {time.perf_counter() - t0:.0f} s.""")
     return results
 
 
-def _simulator_runs(seq, priors, ev, out: Path, *, chunk: int, overlap: int, tiny: bool, full: bool) -> dict:
-    """Step 4: each variant through ``run_pipeline`` with the chunk simulator, evaluated; prints the tables."""
+@contextlib.contextmanager
+def _one_thread_each():
+    """The workers started inside run their numpy / torch kernels on one thread each (they inherit the
+    environment as it is when they start): two workers on two cores, not four threads fighting for them."""
+    saved = {k: os.environ.get(k) for k in THREAD_VARS}
+    os.environ.update({k: "1" for k in THREAD_VARS})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _simulator_runs(pool, seq, priors, ev, out: Path, *, chunk: int, overlap: int, tiny: bool, full: bool) -> dict:
+    """Step 4: each variant through ``run_pipeline`` with the chunk simulator, evaluated (``simulated_run``, in
+    ``pool``'s workers, printed in order as they finish); prints the tables."""
     from maskattn.metrics import format_tables
     from maskattn.metrics.plots import plot_comparison
-    from maskattn.metrics.run import evaluate_run
-    from maskattn.io.jsonfile import write_json
     from maskattn.models.protocol import VARIANTS
-    from maskattn.recon.pipeline import run_pipeline
-    from maskattn.recon.stitching.sequential import StitchWarning
-    from maskattn.testing import SimulatedReconstructor
+    from maskattn.testing.simulated_run import simulated_run
 
     print(f"\n[4/5] chunked reconstruction (K={chunk}, O={overlap}) with the chunk simulator, per variant")
-    results = {}
-    recon = SimulatedReconstructor(seq, noise=0.5, seed=1)
     methods = ("centers", "dense") if full else ("dense",)
     runs = [(v, p, m) for v, (_, p) in VARIANTS.items() for m in methods]
-    for k, (variant, prior_mode, method) in enumerate(runs, 1):
-        name = f"{variant}-{method}"
-        masks = None if prior_mode is None else priors[prior_mode]
-        t_run = time.perf_counter()
-        print(f"      [{k}/{len(runs)}] {name}: reconstruct, stitch, fuse …", end="", flush=True)
-        with warnings.catch_warnings(record=True) as doubts:  # each doubtful transition: listed in the table below
-            warnings.simplefilter("always", StitchWarning)
-            run = run_pipeline(recon, seq.rgb, chunk=chunk, overlap=overlap, variant=variant, masks=masks,
-                               stitch_method=method, out_dir=out / "runs" / name, gt=seq.cam2world, fps=seq.fps,
-                               progress=False, resume=False)
-        for w in doubts:
-            if not issubclass(w.category, StitchWarning):
-                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-        print(f" {time.perf_counter() - t_run:.1f} s", flush=True)
-        # metrics.json and reprojection.png in the run folder; the fused map is scored against the static truth
-        m = evaluate_run(out / "runs" / name, instantaneous=ev["instantaneous"], footprint=ev["footprint"],
-                         synthetic=seq, max_points=20000 if tiny else 60000, progress=_ticker(name))
-        m["fused_points"] = len(run.fusion)
-        tr = run.stitched.transitions
-        m["flagged_transitions"] = f"{sum(bool(t.flags) for t in tr)} ({sum(t.degenerate for t in tr)})"
-        write_json(out / "runs" / name / "metrics.json", m)
-        results[name] = m
+    t_all = time.perf_counter()
+    jobs = {f"{variant}-{method}": pool.submit(simulated_run, seq, None if prior_mode is None else priors[prior_mode],
+                                               ev, out / "runs" / f"{variant}-{method}", variant=variant, method=method,
+                                               chunk=chunk, overlap=overlap, max_points=20000 if tiny else 60000)
+            for variant, prior_mode, method in runs}
+    results = {}
+    for k, (name, job) in enumerate(jobs.items(), 1):
+        results[name] = job.result()
+        print(f"      [{k}/{len(jobs)}] {name}: reconstructed, stitched, fused, evaluated "
+              f"({time.perf_counter() - t_all:.0f} s since step 4 started)", flush=True)
     md = format_tables(results)
     rows = ["", "| run | ATE Sim(3) RMSE | fused points | flagged transitions (degenerate) |", "|---|---|---|---|"]
     rows += [f"| {n} | {m['trajectory']['ate_sim3']['rmse']:.4g} | {m['fused_points']} | {m['flagged_transitions']} |"
@@ -161,11 +151,13 @@ def _start_learned(pool, out: Path, *, tiny: bool, full: bool):
 
     frames = 12 if tiny else 16
     methods = ("dense", "centers") if full else ("dense",)
+    started, done = time.perf_counter(), []
     job = pool.submit(run_experiment, out, seeds=(0,), num_frames=frames, methods=methods, progress=None)
-    return job, out, frames, methods, time.perf_counter()
+    job.add_done_callback(lambda _: done.append(time.perf_counter() - started))
+    return job, out, frames, methods, done
 
 
-def _learned_rows(job, out: Path, frames: int, methods, started: float) -> dict:
+def _learned_rows(job, out: Path, frames: int, methods, done: list) -> dict:
     """Step 5's table, printed and written to ``out/table.md`` once its process is done."""
     from maskattn.models.experiment import format_table
 
@@ -176,7 +168,7 @@ def _learned_rows(job, out: Path, frames: int, methods, started: float) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(table + "\n")
     print(table)
-    print(f"      ({time.perf_counter() - started:.0f} s since it started beside step 4, in a second process; the "
+    print(f"      ({done[0]:.0f} s in a worker beside step 4's runs; the "
           "README's table: python -m maskattn.models.experiment --out runs/experiment)")
     return rows
 
