@@ -207,7 +207,7 @@ def test_stitch_and_graph_do_not_import_each_other():
     assert corr in graph[seq] and corr in graph[pg]  # both take what they share from one place
 
 
-LIMIT = 450  # lines
+LIMIT = 400  # lines (the issue's ~400)
 
 
 def unexplained_long_file(source: str) -> bool:
@@ -219,7 +219,7 @@ def unexplained_long_file(source: str) -> bool:
 
 
 def test_no_file_over_the_limit_without_a_reason():
-    """No file grows past ~450 lines unnoticed: a longer one says in its docstring why it is one file."""
+    """No file grows past ~400 lines unnoticed: a longer one says in its docstring why it is one file."""
     long = [p.relative_to(ROOT).as_posix() for p in sorted(ROOT.rglob("*.py")) if unexplained_long_file(p.read_text())]
     assert long == [], f"over {LIMIT} lines with no 'Why one file:' paragraph in the docstring: {long}"
 

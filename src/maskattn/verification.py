@@ -18,6 +18,9 @@ every module covered), every attention module's static-token outputs are identic
 output that should not see dynamic content — whole non-spatial outputs (poses, intrinsics, scale),
 per-pixel outputs at static-token pixels — is bit-identical. ``str(report)`` is the table.
 
+Why one file: every check here compares the same runs (masked, perturbed, unmasked twins) through one walk
+of the outputs, and ``VerifyReport`` is their one verdict; apart, the checks could drift to compare unlike runs.
+
 Example::
 
     >>> import torch
