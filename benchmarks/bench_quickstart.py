@@ -44,34 +44,9 @@ def _maskattn(args, cwd) -> None:
     subprocess.run([sys.executable, "-m", "maskattn.cli", *args], cwd=cwd, check=True, stdout=subprocess.DEVNULL)
 
 
-def _video(frames: Path, path: Path) -> None:
-    import cv2
-
-    files = sorted(frames.iterdir(), key=lambda p: int(re.findall(r"\d+", p.stem)[-1]))
-    first = cv2.imread(str(files[0]))
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30, (first.shape[1], first.shape[0]))
-    for f in files:
-        writer.write(cv2.imread(str(f)))
-    writer.release()
-
-
-def _extract(cmd, cwd: Path) -> None:
-    if shutil.which("ffmpeg"):
-        subprocess.run(cmd, cwd=cwd, check=True, capture_output=True)
-        return
-    import cv2
-
-    video, pattern, i = cv2.VideoCapture(str(cwd / cmd[cmd.index("-i") + 1])), str(cwd / cmd[-1]), 0
-    while True:
-        ok, frame = video.read()
-        if not ok:
-            break
-        cv2.imwrite(pattern % i, frame)
-        i += 1
-
-
 def run(num_frames: int, size: tuple[int, int]) -> dict:
     from maskattn.testing.prompts import prompts_from_truth
+    from maskattn.testing.video import extract_frames, write_mp4
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -79,14 +54,14 @@ def run(num_frames: int, size: tuple[int, int]) -> dict:
         _maskattn(["synth", "--out", "clip", "--num-frames", str(num_frames), "--size", *map(str, size)], cwd)
         cmds = quick_start()
         video = next(c[c.index("-i") + 1] for c in cmds if c[0] == "ffmpeg")
-        _video(cwd / "clip" / "frames", cwd / video)
+        write_mp4(cwd / "clip" / "frames", cwd / video)
         for cmd in cmds[1:]:
             t = time.perf_counter()
             if cmd[0] == "mkdir":
                 for folder in cmd[2:]:
                     (cwd / folder).mkdir(parents=True, exist_ok=True)
             elif cmd[0] == "ffmpeg":
-                _extract(cmd, cwd)
+                extract_frames(cmd, cwd)
             else:
                 args = list(cmd[1:])
                 if "--checkpoint" in args:

@@ -86,40 +86,13 @@ def test_readme_pipeline_block_runs_as_written(tmp_path, monkeypatch):
         assert Path("runs/cum.glb").exists() and Path("runs/cum-colmap/sparse/0/images.txt").exists()
 
 
-def _mp4(frames_dir: Path, path: Path) -> Path:
-    """The synthetic clip's frames as an MP4, as a user's camera would give it."""
-    import cv2
-
-    files = sorted(frames_dir.iterdir(), key=lambda p: int(re.findall(r"\d+", p.stem)[-1]))
-    first = cv2.imread(str(files[0]))
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30, (first.shape[1], first.shape[0]))
-    assert writer.isOpened(), "OpenCV cannot write MP4 here"
-    for f in files:
-        writer.write(cv2.imread(str(f)))
-    writer.release()
-    return path
-
-
 def _extract(cmd: list[str]) -> None:
     """The README's ffmpeg step: with ffmpeg where there is one, else the same frames decoded by OpenCV."""
-    import shutil
-    import subprocess
-
-    import cv2
+    from maskattn.testing.video import extract_frames
 
     assert "-start_number" in cmd and cmd[cmd.index("-start_number") + 1] == "0", "frames must be numbered from 0"
-    if shutil.which("ffmpeg"):
-        subprocess.run(cmd, check=True, capture_output=True)
-        return
-    pattern, video = cmd[-1], cv2.VideoCapture(cmd[cmd.index("-i") + 1])
-    i = 0
-    while True:
-        ok, frame = video.read()
-        if not ok:
-            break
-        assert cv2.imwrite(pattern % i, frame), f"cannot write {pattern % i}: its folder must exist"
-        i += 1
-    assert i > 0
+    n = extract_frames(cmd)
+    assert n is None or n > 0
 
 
 def test_readme_starts_with_the_quick_start():
@@ -147,6 +120,7 @@ def test_readme_starts_with_the_quick_start():
 def test_readme_quick_start_runs_as_written_on_a_video(tmp_path, monkeypatch):
     """Every command of the quick start, in order, from the repository root of a fresh clone, on an MP4."""
     from maskattn.testing.prompts import prompts_from_truth
+    from maskattn.testing.video import write_mp4
 
     cmds = readme_block(QUICK)
     monkeypatch.chdir(tmp_path)
@@ -158,7 +132,7 @@ def test_readme_quick_start_runs_as_written_on_a_video(tmp_path, monkeypatch):
                 Path(folder).mkdir(parents=True, exist_ok=True)
             continue
         if cmd[0] == "ffmpeg":
-            _mp4(Path("clip/frames"), Path(cmd[cmd.index("-i") + 1]))
+            write_mp4(Path("clip/frames"), Path(cmd[cmd.index("-i") + 1]))
             _extract(cmd)
             continue
         args = list(cmd[1:])
