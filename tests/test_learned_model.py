@@ -16,6 +16,7 @@ import torch
 from maskattn import mask_dynamic, verify
 from maskattn.errors import MaskAttnError
 from maskattn.masking.adapters import generic, learned, plan_for
+from maskattn.masking.layout import TokenLayout
 from maskattn.models import LearnedConfig, LearnedReconstructor
 
 pytestmark = pytest.mark.exactness  # rerun by `make test` on one thread with channels-last inputs
@@ -58,15 +59,56 @@ def test_twin_unmasked_moves_static_depth():
     assert not torch.equal(a["cam2world"][:, 1:], b["cam2world"][:, 1:])
 
 
-def test_found_by_the_generic_path_with_named_heads():
+def test_adapter_declares_roles_and_layouts_and_follows_no_op():
     model = LearnedReconstructor()
     plan = plan_for(model)
     assert plan.adapter == "learned" and set(plan.heads) == {"camera_head", "depth_head"}
     assert [s.name for s in plan.sites] == [s.name for s in generic.sites_of(model)]
-    assert len(plan.sites) == 2 * model.config.depth and all(s.role == "auto" for s in plan.sites)
-    # The plain generic adapter with the heads as patterns is exact too: nothing model-specific is needed.
+    assert [s.role for s in plan.sites] == ["frame"] * model.config.depth + ["global"] * model.config.depth
+    assert all(s.layout is not None for s in plan.sites)
     images, masks = _inputs(S=3)
-    assert verify(model, images, masks, heads=["camera_head", "depth_head"], seeds=1).exact
+    with torch.no_grad(), mask_dynamic(model, masks) as session:
+        model(images)
+    assert not session._tracks  # nothing to establish on the call: no op of the forward is followed
+
+
+class _Unannounced(LearnedReconstructor):
+    """The same network without its adapter declaration: masked through the generic path (layouts followed)."""
+
+    maskattn_adapter = None
+
+
+def _masked(model, images, masks, **kw):
+    with torch.no_grad(), mask_dynamic(model, masks, **kw) as session:
+        out = model(images)
+    return out, {name: s.masked for name, s in session.stats.items()}  # outputs, keys masked per site
+
+
+@pytest.mark.parametrize("config", [LearnedConfig(), LearnedConfig(n_register=2, depth=2, head_layers=(1,))])
+def test_declared_layouts_are_those_the_generic_path_establishes(config):
+    # The adapter's claim checked against the model's own ops: the generic path follows the patch tokens from
+    # the patch embedding to every attention call; the same keys masked give bit-identical outputs.
+    declared, followed = LearnedReconstructor(config), _Unannounced(config)
+    assert plan_for(followed).adapter == "generic"
+    images, masks = _inputs(S=3)
+    a, keys_a = _masked(declared, images, masks)
+    b, keys_b = _masked(followed, images, masks)
+    assert keys_a == keys_b and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_twin_a_wrong_layout_masks_other_keys():
+    model = _Unannounced()
+    images, masks = _inputs(S=3)
+    a, keys_a = _masked(model, images, masks, layout=TokenLayout(suffix=5))  # its 5 special tokens after the patches, not before
+    b, keys_b = _masked(model, images, masks)
+    assert keys_a == keys_b  # as many keys masked, at other positions: only the outputs tell
+    assert not torch.equal(a["depth"], b["depth"]) and not torch.equal(a["cam2world"], b["cam2world"])
+
+
+def test_the_generic_path_with_named_heads_is_exact_too():
+    # Nothing model-specific is needed for exactness: the generic path establishes every layout on the call.
+    images, masks = _inputs(S=3)
+    assert verify(_Unannounced(), images, masks, heads=["camera_head", "depth_head"], seeds=1).exact
 
 
 def test_adapter_does_not_import_the_model():

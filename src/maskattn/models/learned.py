@@ -155,6 +155,8 @@ class LearnedReconstructor(nn.Module):
     H and W must be multiples of ``patch_size``.
     """
 
+    maskattn_adapter = "learned"  # the layouts mask_dynamic reads from this model's configuration (masking/adapters/learned.py)
+
     def __init__(self, config: LearnedConfig | None = None, seed: int = 0):
         super().__init__()
         cfg = self.config = config or LearnedConfig()

@@ -15,6 +15,7 @@ from typing import Callable
 
 from torch import nn
 
+from maskattn.errors import MaskAttnError
 from maskattn.masking.layout import TokenLayout
 
 ROLES = ("frame", "global", "cross", "encoder", "auto", "pass")
@@ -77,3 +78,17 @@ def accepts_keyword(module: nn.Module, name: str) -> bool:
 def heads_named(model: nn.Module, names) -> dict:
     """{name: module} of the family's prediction heads among ``names`` that this model has."""
     return {n: getattr(model, n) for n in names if isinstance(getattr(model, n, None), nn.Module)}
+
+
+def check_images_match_masks(args, kwargs, session) -> None:
+    """An input hook for a model called as ``model(images)`` with images (B, S, 3, H, W): they must match the masks."""
+    images = args[0] if args else kwargs.get("images")
+    B, S, H, W = session.pixel_shape
+    if images is None or images.ndim != 5:
+        return  # the model's own check reports it
+    if tuple(images.shape[:2]) != (B, S) or tuple(images.shape[-2:]) != (H, W):
+        raise MaskAttnError(
+            f"images of {S} frames at {H}×{W}, shape ({B}, {S}, 3, {H}, {W}), to match the masks",
+            got=f"images of shape {tuple(images.shape)}",
+            fix="pass one mask per frame, at the images' resolution",
+        )

@@ -1,22 +1,30 @@
-"""Adapter for ``maskattn.models.LearnedReconstructor``: the generic path, plus the names of its prediction heads.
+"""Adapter for ``maskattn.models.LearnedReconstructor``: roles and layouts read from the model's own configuration.
 
-Its attention (SDPA in ``Attention.forward``) is found and its layout — ``[camera, reg×4, patches]`` per
-frame — is established on the call, as for VGGT; the adapter recognises the model by its module and
-class name, never by importing it. ``heads=True`` neutralises the dynamic patch tokens before
-``camera_head`` (which pools them) and ``depth_head`` (whose convolutions mix neighbouring tokens).
+The model is maskattn's own, so nothing about it needs to be found on the call: its frame blocks attend
+over ``[camera, reg×n, patches]`` of one frame (B·S rows), its global blocks over the S frames of each
+batch element laid end to end (B rows), ``patch_start = 1 + n_register`` tokens before the patches of
+every frame. Declaring that here means no op of the forward is followed (``maskattn.masking.provenance``)
+unless ``heads=True`` needs the spans of the heads' inputs; the test suite checks the declared layouts
+against those established by following on the generic path (``tests/test_learned_model.py``).
+``heads=True`` neutralises the dynamic patch tokens before ``camera_head`` (which pools them) and
+``depth_head`` (whose convolutions mix neighbouring tokens). The model is recognised by the adapter name
+its class declares (``LearnedReconstructor.maskattn_adapter``), never by importing it.
 """
 
 from __future__ import annotations
 
-from maskattn.masking.adapters import generic
-from maskattn.masking.adapters.base import ModelPlan, heads_named
+from maskattn.masking.adapters.base import ModelPlan, Site, check_images_match_masks, heads_named
+from maskattn.masking.layout import TokenLayout
 
 HEADS = ("camera_head", "depth_head")
 
 
 def matches(model) -> bool:
-    return type(model).__module__ == "maskattn.models.learned" and type(model).__name__ == "LearnedReconstructor"
+    return getattr(type(model), "maskattn_adapter", None) == "learned"
 
 
 def plan(model) -> ModelPlan:
-    return ModelPlan("learned", generic.sites_of(model), None, heads=heads_named(model, HEADS))
+    layout = TokenLayout(prefix=model.patch_start)
+    sites = [Site(f"frame_blocks.{i}.attn", b.attn, "frame", layout=layout) for i, b in enumerate(model.frame_blocks)]
+    sites += [Site(f"global_blocks.{i}.attn", b.attn, "global", layout=layout) for i, b in enumerate(model.global_blocks)]
+    return ModelPlan("learned", sites, model.patch_size, [(model, check_images_match_masks)], heads=heads_named(model, HEADS))

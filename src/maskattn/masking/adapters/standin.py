@@ -3,8 +3,7 @@ configuration. The model is recognised by the adapter name its class declares, n
 
 from __future__ import annotations
 
-from maskattn.errors import MaskAttnError
-from maskattn.masking.adapters.base import ModelPlan, Site
+from maskattn.masking.adapters.base import ModelPlan, Site, check_images_match_masks
 from maskattn.masking.layout import TokenLayout
 
 
@@ -23,19 +22,7 @@ def plan(model) -> ModelPlan:
     if model.cross is not None:
         sites.append(Site("cross.attn", model.cross.attn, "cross", layout=per_frame))
 
-    def check_inputs(args, kwargs, session):
-        images = args[0] if args else kwargs.get("images")
-        B, S, H, W = session.pixel_shape
-        if images is None or images.ndim != 5:
-            return  # the model's own check reports it
-        if tuple(images.shape[:2]) != (B, S) or tuple(images.shape[-2:]) != (H, W):
-            raise MaskAttnError(
-                f"images of {S} frames at {H}×{W}, shape ({B}, {S}, 3, {H}, {W}), to match the masks",
-                got=f"images of shape {tuple(images.shape)}",
-                fix="pass one mask per frame, at the images' resolution",
-            )
-
     heads = {"depth_head": model.depth_head}  # the per-patch heads take the patch tokens
     if model.pooled_pose:
         heads["pose_head"] = model.pose_head
-    return ModelPlan("standin", sites, model.patch_size, [(model, check_inputs)], heads=heads)
+    return ModelPlan("standin", sites, model.patch_size, [(model, check_images_match_masks)], heads=heads)
