@@ -19,6 +19,27 @@ def test_first_per_voxel_is_uniques_first_index(cells):
     assert np.array_equal(np.sort(fused_map._first_per_voxel(cells)), np.sort(want))
 
 
+def _thinned(cells):
+    return np.sort(fused_map._first_per_voxel(cells))
+
+
+@given(hnp.arrays(np.int64, st.tuples(st.integers(1, 300), st.just(3)), elements=st.integers(-6, 6)),
+       st.lists(st.integers(0, 300), max_size=6))
+def test_thinning_each_frame_first_keeps_the_same_points(cells, cuts):
+    """``static_surface`` thins each frame's points, then all of them: the same points, in the same order, as
+    thinning all at once (the first point of a voxel overall is the first one in the first frame that has it)."""
+    bounds = [0, *sorted(min(c, len(cells)) for c in cuts), len(cells)]
+    kept = [a + _thinned(cells[a:b]) for a, b in zip(bounds, bounds[1:]) if b > a]
+    index = np.concatenate(kept)
+    assert np.array_equal(index[_thinned(cells[index])], _thinned(cells))
+
+
+def test_twin_keeping_the_last_point_per_frame_keeps_other_points():
+    cells = np.array([[0, 0, 0], [0, 0, 0], [1, 0, 0]])
+    last = np.array([1, 2])  # the last point of each voxel in the one frame, not the first
+    assert not np.array_equal(last[_thinned(cells[last])], _thinned(cells))
+
+
 def test_twin_a_packing_with_the_wrong_extents_would_merge_voxels():
     """The property above can fail: radices from the maxima alone (not max − min + 1) fold two voxels into one."""
     cells = np.array([[0, 0, 0], [0, 1, -1]])
@@ -32,11 +53,12 @@ def test_the_surface_is_built_once_per_content_and_rebuilt_when_the_truth_change
     original = fused_map.static_surface
     monkeypatch.setattr(fused_map, "static_surface", lambda *a, **k: calls.append(1) or original(*a, **k))
     fused_map._SURFACES.clear()
-    first = fused_map._surface_of(seq, 0.0125, None)
-    again = fused_map._surface_of(seq, 0.0125, None)
-    assert again is first and len(calls) == 1 and not first.flags.writeable
+    first, tree = fused_map._surface_of(seq, 0.0125, None)
+    again, same_tree = fused_map._surface_of(seq, 0.0125, None)
+    assert again is first and same_tree is tree and len(calls) == 1 and not first.flags.writeable
+    assert np.array_equal(tree.data, first)  # the cached tree is the surface's own
     seq.depth[2] *= 1.5  # the same object, other content: never the old surface
-    changed = fused_map._surface_of(seq, 0.0125, None)
+    changed, _ = fused_map._surface_of(seq, 0.0125, None)
     assert len(calls) == 2 and not np.array_equal(changed, first)
 
 

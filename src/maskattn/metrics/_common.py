@@ -29,10 +29,31 @@ def check_masks(masks, outputs, name: str):
 
 def global_points(out, k: int, sim, pixel_mask: np.ndarray | None = None) -> np.ndarray:
     """Back-projected valid depth of chunk frame ``k`` (chunk pose and intrinsics), mapped by ``sim``."""
-    valid = out.valid()[k] if pixel_mask is None else out.valid()[k] & pixel_mask
-    depth = np.where(out.valid()[k], out.depth[k], 0.0).astype(float)
+    d = out.depth[k]
+    ok = np.isfinite(d) & (d > 0)  # ``out.valid()[k]``, for this frame only
+    valid = ok if pixel_mask is None else ok & pixel_mask
+    depth = np.where(ok, d, 0.0).astype(float)
     pts = backproject(depth, out.intrinsics[k], out.cam2world[k])[valid]
     return apply_sim3(sim, pts)
+
+
+def nearest_tree(points):
+    """A KD-tree over ``points`` (N, 3) for exact nearest-neighbour distances, built without balancing.
+
+    ``scipy``'s default tree balances every split at the median and shrinks its nodes to their points' box,
+    which builds it about twice as slowly; neither changes what a query returns — the distance to the
+    nearest point, computed from the same two points — so the distances are bit-identical to the default
+    tree's (``tests/test_metrics_kdtree.py``, with its twin).
+
+        >>> import numpy as np
+        >>> from scipy.spatial import cKDTree
+        >>> P = np.random.default_rng(0).normal(size=(500, 3)); Q = P[:50] + 0.01
+        >>> bool((nearest_tree(P).query(Q)[0] == cKDTree(P).query(Q)[0]).all())
+        True
+    """
+    from scipy.spatial import cKDTree
+
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
 
 
 def subsample(pts: np.ndarray, n: int, seed: int) -> np.ndarray:

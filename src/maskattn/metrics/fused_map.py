@@ -35,6 +35,7 @@ import numpy as np
 
 from maskattn.errors import MaskAttnError
 from maskattn.geometry import backproject
+from maskattn.metrics._common import nearest_tree
 from maskattn.recon.stitching.sim3 import apply_sim3, umeyama
 
 __all__ = ["fused_map_scores", "static_surface", "align_to_gt", "evaluate_fused_map", "ghost_distances"]
@@ -62,7 +63,7 @@ def static_surface(depth, intrinsics, cam2world, static, *, spacing: float | Non
             continue
         Kt = (K if K.ndim == 2 else K[t]).copy()
         d = np.where(ok, depth[t], 0.0)
-        pts.append(backproject(d, Kt, cam2world[t])[ok])  # the samples themselves, always
+        frame = [backproject(d, Kt, cam2world[t])[ok]]  # the samples themselves, always
         up = 1
         if spacing:
             up = int(np.clip(np.ceil(float(np.median(d[ok])) / Kt[0, 0] / spacing), 1, max_upsample))
@@ -74,7 +75,11 @@ def static_surface(depth, intrinsics, cam2world, static, *, spacing: float | Non
             full = cv2.resize(ok.astype(np.float64), size, interpolation=cv2.INTER_LINEAR) > 1 - 1e-9
             good = full & (np.abs(lin - near) <= 0.01 * np.maximum(near, 1e-12))
             Kt[:2] *= up
-            pts.append(backproject(np.where(good, lin, 0.0), Kt, cam2world[t])[good])
+            frame.append(backproject(np.where(good, lin, 0.0), Kt, cam2world[t])[good])
+        F = np.concatenate(frame)
+        if spacing:  # thinned per frame first: the first point of a voxel overall is the first in its first frame
+            F = F[np.sort(_first_per_voxel(np.floor(F / spacing).astype(np.int64)))]
+        pts.append(F)
     if not pts:
         raise MaskAttnError("ground truth with at least one valid static pixel", got="none")
     P = np.concatenate(pts)
@@ -105,9 +110,7 @@ def align_to_gt(est_cam2world, gt_cam2world):
 
 def ghost_distances(points, gt_points) -> np.ndarray:
     """d(f, G) for every fused point f (KD-tree)."""
-    from scipy.spatial import cKDTree
-
-    return cKDTree(gt_points).query(np.asarray(points, float), workers=-1)[0]
+    return nearest_tree(gt_points).query(np.asarray(points, float), workers=-1)[0]
 
 
 def fused_map_scores(points, gt_points, *, tau: float) -> dict:
@@ -126,11 +129,10 @@ def _nearest(tree, points, progress=None, blocks: int = 40) -> np.ndarray:
     return np.concatenate(parts) if parts else np.zeros(0)
 
 
-def _scores_and_distances(points, gt_points, tau: float, progress=None):
+def _scores_and_distances(points, gt_points, tau: float, progress=None, gt_tree=None):
     """``fused_map_scores`` and d(f, G) for every fused point f (the ghost distances), from one query each way;
-    ``progress``: an optional factory ``description → wrapper`` (e.g. tqdm's) for the two queries."""
-    from scipy.spatial import cKDTree
-
+    ``progress``: an optional factory ``description → wrapper`` (e.g. tqdm's) for the two queries; ``gt_tree``:
+    ``nearest_tree(gt_points)`` where it is built already."""
     if not (isinstance(tau, (int, float)) and np.isfinite(tau) and tau > 0):
         raise MaskAttnError("tau > 0 (a distance in ground-truth units)", got=repr(tau))
     F, G = np.asarray(points, float).reshape(-1, 3), np.asarray(gt_points, float).reshape(-1, 3)
@@ -141,8 +143,8 @@ def _scores_and_distances(points, gt_points, tau: float, progress=None):
                 "f_score": None, "ghost_rate": None, "fused_points": 0, "gt_points": len(G),
                 "undefined": {k: "the fused map is empty" for k in ("accuracy", "completeness", "precision",
                                                                    "f_score", "ghost_rate")}}, np.zeros(0)
-    d_f = _nearest(cKDTree(G), F, progress and progress("fused points → truth"))
-    d_g = _nearest(cKDTree(F), G, progress and progress("truth → fused points"))
+    d_f = _nearest(nearest_tree(G) if gt_tree is None else gt_tree, F, progress and progress("fused points → truth"))
+    d_g = _nearest(nearest_tree(F), G, progress and progress("truth → fused points"))
     P, R = float((d_f < tau).mean()), float((d_g < tau).mean())
     out = {"tau": float(tau), "accuracy": float(d_f.mean()), "completeness": float(d_g.mean()), "precision": P,
            "recall": R, "f_score": (2 * P * R / (P + R)) if P + R > 0 else 0.0, "ghost_rate": 1.0 - P,
@@ -161,9 +163,9 @@ def evaluate_fused_map(points, est_frames, est_cam2world, gt, *, tau: float = 0.
         raise MaskAttnError(f"ground truth for every stitched frame (up to {frames.max()})",
                             got=f"{len(gt.depth)} frames", fix="pass the synthetic folder the run was made from")
     sim = align_to_gt(est_cam2world, gt.cam2world[frames])
-    G = _surface_of(gt, tau / 4, max_gt_points, progress and progress("truth surface"))
+    G, tree = _surface_of(gt, tau / 4, max_gt_points, progress and progress("truth surface"))
     aligned = apply_sim3(sim, np.asarray(points, float)).reshape(-1, 3)
-    scores, d_f = _scores_and_distances(aligned, G, tau, progress)
+    scores, d_f = _scores_and_distances(aligned, G, tau, progress, gt_tree=tree)
     spread = np.linalg.svd(gt.cam2world[frames][:, :3, 3] - gt.cam2world[frames][:, :3, 3].mean(0), compute_uv=False)
     if spread[1] < 1e-3 * max(spread[0], 1e-12) or spread[0] < 1e-9:
         scores["alignment_warning"] = ("the true camera centres are (near-)collinear or coincident: the Sim(3) to "
@@ -177,10 +179,10 @@ def evaluate_fused_map(points, est_frames, est_cam2world, gt, *, tau: float = 0.
 _SURFACES: dict = {}
 
 
-def _surface_of(gt, spacing: float, max_points: int | None, progress=None) -> np.ndarray:
-    """``static_surface`` of a ground truth, built once per content and setting: evaluating several runs of one
-    synthetic video (the demo's eight) builds it once. The key is a digest of the ground truth's arrays, so a
-    changed ground truth is never served an old surface; the result is read-only."""
+def _surface_of(gt, spacing: float, max_points: int | None, progress=None):
+    """(``static_surface`` of a ground truth, its ``nearest_tree``), built once per content and setting: evaluating
+    several runs of one synthetic video (the demo's) builds them once. The key is a digest of the ground truth's
+    arrays, so a changed ground truth is never served an old surface; the surface is read-only."""
     import hashlib
 
     h = hashlib.blake2b(digest_size=16)
@@ -195,5 +197,5 @@ def _surface_of(gt, spacing: float, max_points: int | None, progress=None) -> np
         G.setflags(write=False)
         while len(_SURFACES) >= 2:  # one video's at a time, or two: bounded memory
             _SURFACES.pop(next(iter(_SURFACES)))
-        _SURFACES[key] = G
+        _SURFACES[key] = G, nearest_tree(G)
     return _SURFACES[key]

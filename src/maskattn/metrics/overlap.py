@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from maskattn.metrics._common import check_masks, frame_mask, global_points
+from maskattn.metrics._common import check_masks, frame_mask, global_points, nearest_tree
 from maskattn.recon.stitching.sim3 import apply_sim3
 
 __all__ = ["centre_residuals", "scale_stability", "geometry_consistency", "symmetric_nn_distance"]
@@ -77,23 +77,27 @@ def symmetric_nn_distance(P: np.ndarray, Q: np.ndarray, P_query=None, Q_query=No
 
     ``P_query`` / ``Q_query``: optional subsets of P / Q over which the outer means are taken (the nearest
     neighbour is still searched in the whole other set)."""
-    from scipy.spatial import cKDTree
-
     if len(P) == 0 or len(Q) == 0:
         return float("nan")
     Pq = P if P_query is None else P_query
     Qq = Q if Q_query is None else Q_query
     if len(Pq) == 0 or len(Qq) == 0:
         return float("nan")
-    return 0.5 * (float(cKDTree(Q).query(Pq)[0].mean()) + float(cKDTree(P).query(Qq)[0].mean()))
+    return 0.5 * (float(nearest_tree(Q).query(Pq)[0].mean()) + float(nearest_tree(P).query(Qq)[0].mean()))
 
 
-def _frame_sets(out, k, sim, pixel_mask, pick):
-    pts_mask = out.valid()[k] if pixel_mask is None else out.valid()[k] & pixel_mask
-    full = global_points(out, k, sim, pixel_mask)
-    if pick is None:
-        return full, None
-    return full, full[pick[pts_mask.reshape(-1)]]
+def _frame_sets(out, k, sim, regions, pick):
+    """[(points, their query subset or None)] of chunk frame ``k`` for each pixel region (None = every pixel):
+    the frame is back-projected once and each region's points are the rows its pixels select (in pixel order,
+    as ``global_points(out, k, sim, region)`` gives them)."""
+    valid = np.isfinite(out.depth[k]) & (out.depth[k] > 0)
+    every = global_points(out, k, sim)  # the valid pixels, in pixel order
+    sets = []
+    for region in regions:
+        keep = valid if region is None else valid & region
+        pts = every if region is None else every[keep[valid]]
+        sets.append((pts, None if pick is None else pts[pick[keep.reshape(-1)]]))
+    return sets
 
 
 def geometry_consistency(outputs, sims, static_masks=None, *, max_points: int | None = 2000,
@@ -122,12 +126,13 @@ def geometry_consistency(outputs, sims, static_masks=None, *, max_points: int | 
             if max_points is not None and max_points < H * W:
                 pick = np.zeros(H * W, bool)
                 pick[np.random.default_rng(1000 * c + k).choice(H * W, max_points, replace=False)] = True
-            regions = [(None, d_all)]
+            regions, accs = [None], [d_all]
             if static_masks is not None:
-                regions.append((~frame_mask(static_masks, int(f), a.size, "evaluation masks"), d_static))
-            for region, acc in regions:
-                P, Pq = _frame_sets(a, ka, sims[c], region, pick)
-                Q, Qq = _frame_sets(b, kb, sims[c + 1], region, pick)
+                regions.append(~frame_mask(static_masks, int(f), a.size, "evaluation masks"))
+                accs.append(d_static)
+            sets_a = _frame_sets(a, ka, sims[c], regions, pick)
+            sets_b = _frame_sets(b, kb, sims[c + 1], regions, pick)
+            for acc, (P, Pq), (Q, Qq) in zip(accs, sets_a, sets_b):
                 acc.append(symmetric_nn_distance(P, Q, Pq, Qq) / unit)
     out = {"frames": len(d_all), "units": units}
     for name, vals in (("B_all", d_all), ("B_static", d_static)):
