@@ -151,3 +151,66 @@ def test_cli_verify_heads_fails_when_an_output_moved(monkeypatch, capsys):
     assert main(["verify", "--model", "standin"]) == 0
     Report.exact = True
     assert main(["verify", "--model", "standin", "--heads"]) == 0
+
+
+class _Scaling(torch.nn.Module):
+    """A head that doubles its input in place before reading it (``edits``), or only reads it."""
+
+    def __init__(self, edits):
+        super().__init__()
+        self.edits, self.linear = edits, torch.nn.Linear(32, 2)
+
+    def forward(self, tokens):
+        return self.linear(tokens.mul_(2) if self.edits else tokens).mean(dim=(2, 3))  # pooled over each frame
+
+
+class _TwoHeadsOneInput(torch.nn.Module):
+    """Two heads reading the same patch tokens (as VGGT's depth and point heads read the same block outputs)."""
+
+    def __init__(self, edits=False):
+        super().__init__()
+        self.inner = _model()
+        self.first, self.second = _Scaling(edits), _Scaling(False)
+
+    def forward(self, images):
+        tokens = self.inner(images)["patch_tokens"]
+        return {"a": self.first(tokens), "b": self.second(tokens)}
+
+
+def _outputs(model, images, masks):
+    with torch.no_grad(), mask_dynamic(model, masks, heads=["first", "second"]) as session:
+        return model(images), session
+
+
+@pytest.mark.parametrize("edits", [False, True])
+def test_heads_reading_one_tensor_share_its_replacement_with_the_same_outputs(monkeypatch, edits):
+    from maskattn.masking import heads as heads_door
+
+    model = _TwoHeadsOneInput(edits)
+    images, masks = _case(3)
+    assert verify(model, images, masks, heads=["first", "second"], seeds=1).exact
+    made, remember = [], heads_door._remember  # called once per replacement made
+    monkeypatch.setattr(heads_door, "_remember", lambda *a: made.append(1) or remember(*a))
+    shared, session = _outputs(model, images, masks)
+    # one replacement for both heads; a head that wrote into it leaves the next one a fresh replacement
+    assert len(made) == (2 if edits else 1) and session.stats_heads == {"first": 1, "second": 1}
+    monkeypatch.setattr(heads_door, "_reused", lambda *a: None)  # every head its own replacement
+    alone, _ = _outputs(model, images, masks)
+    assert all(torch.equal(shared[k], alone[k]) for k in alone)
+
+
+def test_twin_a_replacement_reused_after_a_head_wrote_into_it_changes_the_next_heads_output(monkeypatch):
+    from maskattn.masking import heads as heads_door
+
+    model = _TwoHeadsOneInput(edits=True)
+    images, masks = _case(3)
+    monkeypatch.setattr(heads_door, "_reused", lambda *a: None)
+    alone, _ = _outputs(model, images, masks)
+
+    def stale(session, t, span):  # whatever was made for this tensor, even after a head wrote into it
+        hit = session._tls.replaced.get(id(t))
+        return None if hit is None else hit[3]
+
+    monkeypatch.setattr(heads_door, "_reused", stale)
+    stale, _ = _outputs(model, images, masks)  # the second head reads the first head's doubled tokens
+    assert torch.equal(stale["a"], alone["a"]) and not torch.equal(stale["b"], alone["b"])

@@ -22,6 +22,7 @@ the head and the input), never left as it was. ``heads=False`` (the default) is 
 from __future__ import annotations
 
 import dataclasses
+import weakref
 
 import torch
 
@@ -53,9 +54,12 @@ def neutralise(session, name: str, args, kwargs):
                 if provenance.lost(x):
                     lost.append(path)
                 return x
-            out = _replace(session, name, path, x, span)
+            out = _reused(session, x, span)
+            if out is None:
+                out = _replace(session, name, path, x, span)
+                provenance.carry(out, span)
+                _remember(session, x, span, out)
             count[0] += 1
-            provenance.carry(out, span)
             return out
         if depth > 8 and (isinstance(x, (list, tuple, dict)) or dataclasses.is_dataclass(x)):
             raise MaskAttnError(f"heads=True: the inputs of head {name} nested at most 8 containers deep",
@@ -109,6 +113,25 @@ def neutralise(session, name: str, args, kwargs):
             fix="leave heads=False for this model, or pass heads=[...] naming the modules that take the patch tokens")
     session.stats_heads[name] = session.stats_heads.get(name, 0) + count[0]
     return new_args, new_kwargs
+
+
+def _reused(session, t: torch.Tensor, span):
+    """The replacement already made of ``t`` in this forward (several heads read the same block outputs, as VGGT's
+    depth, point and camera heads do), or None. Reused only while neither ``t`` nor the replacement has been
+    written to since (same object, same version counter), so a head that edits its input in place gets a fresh one."""
+    hit = getattr(session._tls, "replaced", {}).get(id(t))
+    if hit is None:
+        return None
+    ref, version, same_span, out, out_version = hit
+    if ref() is t and t._version == version and same_span == span and out._version == out_version:
+        return out
+    return None
+
+
+def _remember(session, t: torch.Tensor, span, out: torch.Tensor) -> None:
+    replaced = getattr(session._tls, "replaced", None)
+    if replaced is not None:
+        replaced[id(t)] = (weakref.ref(t), t._version, span, out, out._version)
 
 
 def _replace(session, name, path, t: torch.Tensor, span) -> torch.Tensor:

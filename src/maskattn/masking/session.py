@@ -244,6 +244,7 @@ class MaskSession:
             hooks.detach(module)
         self._attached.clear()
         self._cache.clear()
+        self._tls.replaced = {}
 
     # ---- called by the hooks ------------------------------------------------------------------
     def before(self, module, args, kwargs):
@@ -253,6 +254,7 @@ class MaskSession:
                 provenance.start(self.batch, self.frames)  # this block's B and S (a nested block may have set others)
             H, W = self.pixel_hw
             self._tls.frames = images.frames_of(images.find_images((args, kwargs), H, W), self.batch, self.frames)
+            self._tls.replaced = {}  # heads=True: this forward's rewritten head inputs, shared by the heads reading them
         for m, fn in self.plan.input_hooks:
             if m is module:
                 fn(args, kwargs, self)
@@ -270,6 +272,8 @@ class MaskSession:
         return None
 
     def after(self, module, args, kwargs, output) -> None:
+        if module is self.model:
+            self._tls.replaced = {}  # the forward is over: its head inputs are not held past it
         conv = self._convs.get(id(module))
         if conv is not None and output is not None and args:
             self._observe_conv(conv[0], module, args[0], output)
