@@ -45,6 +45,10 @@ def sites_of(model, prefix: str = "") -> list[Site]:
             for n, m in attention_modules(model)]
 
 
+def fast_path_layers(model) -> list:
+    """PyTorch's transformer layers in ``model``, whose fused fast path skips SDPA: hooked so the block can open them."""
+    return [m for m in model.modules() if isinstance(m, _FAST_PATH_LAYERS)]
+
+
 def plan(model) -> ModelPlan:
-    return ModelPlan("generic", sites_of(model), None,
-                     entries=[m for m in model.modules() if isinstance(m, _FAST_PATH_LAYERS)])
+    return ModelPlan("generic", sites_of(model), None, entries=fast_path_layers(model))

@@ -20,5 +20,5 @@ def matches(model) -> bool:
 
 
 def plan(model) -> ModelPlan:
-    return ModelPlan("vggt", generic.sites_of(model), None, entries=generic.plan(model).entries,
+    return ModelPlan("vggt", generic.sites_of(model), None, entries=generic.fast_path_layers(model),
                      heads=heads_named(model, HEADS))
