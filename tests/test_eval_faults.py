@@ -27,6 +27,9 @@ def world(tmp_path_factory):
         for name, variant, masks in (("a/run", "none", None), ("b/run", "cumulative", seq.dynamic())):
             run_pipeline(SimulatedReconstructor(seq, noise=0.5, seed=1), seq.rgb, chunk=12, overlap=6, variant=variant,
                          masks=masks, stitch_method="dense", out_dir=d / name, progress=False, plots=False)
+        other = synthetic_sequence(24, (24, 32), seed=5, motion="walk")  # another video, as many frames
+        run_pipeline(SimulatedReconstructor(other, noise=0.5, seed=1), other.rgb, chunk=12, overlap=6, variant="none",
+                     stitch_method="dense", out_dir=d / "c/run", progress=False, plots=False)
     lines = (d / "s" / "trajectory_gt.txt").read_text().splitlines()
     (d / "short_gt.txt").write_text("\n".join(lines[:10]) + "\n")
     return d
@@ -87,6 +90,29 @@ def test_eval_of_several_runs_checks_them_all_before_scoring_any(world, tmp_path
     assert main(["eval", str(a), str(b), "--max-chunk-points", "2000"]) == 0
     got = {r: json.loads((r / "metrics.json").read_text())["provenance"]["variant"] for r in (a, b)}
     assert got == {a: "none", b: "cumulative"}
+
+
+def test_eval_refuses_runs_of_two_videos_scored_against_one_set_of_masks(world, tmp_path, capsys):
+    """Same frame count, other frames: `summary.json`'s frames digests differ, so `eval A C` refuses before scoring
+    (the twin above: two runs of one video are scored)."""
+    a, c = _copy(world, tmp_path, "a/run"), tmp_path / "c"
+    shutil.copytree(world / "c/run", c)
+    (a / "metrics.json").unlink(missing_ok=True)
+    assert main(["eval", str(a), str(c), "--max-chunk-points", "2000"]) == 2
+    err = capsys.readouterr().err
+    assert "runs of one video" in err and "read other frames" in err and "Traceback" not in err
+    assert not (a / "metrics.json").exists()
+
+
+def test_eval_says_when_a_run_cannot_be_proven_to_be_of_the_same_video(world, tmp_path, capsys):
+    a, b = _copy(world, tmp_path, "a/run"), tmp_path / "b"
+    shutil.copytree(world / "b/run", b)
+    summary = json.loads((b / "summary.json").read_text())
+    assert summary["frames_sha256"] == json.loads((a / "summary.json").read_text())["frames_sha256"]
+    del summary["frames_sha256"]  # as an older maskattn wrote it
+    (b / "summary.json").write_text(json.dumps(summary))
+    with pytest.warns(UserWarning, match="not proven to come from the same video"):
+        assert main(["eval", str(a), str(b), "--max-chunk-points", "2000"]) == 0
 
 
 def test_eval_of_a_missing_folder(tmp_path, capsys):

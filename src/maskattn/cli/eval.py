@@ -26,7 +26,9 @@ def cmd_eval(args) -> None:
     run_names(runs)  # each run once, as compare wants them
     # Every run readable, and the masks and truth fit each, before any run is scored: a mistake in the last
     # run named is refused before the first run's metrics.json is rewritten.
-    counts = {run: _summary(run)["num_frames"] for run in runs}
+    summaries = {run: _summary(run) for run in runs}
+    counts = {run: s["num_frames"] for run, s in summaries.items()}
+    _one_video(summaries)
     inst = {n: _masks_from(args.masks_instant, n) for n in set(counts.values())} if args.masks_instant else {}
     foot = {n: _masks_from(args.masks_footprint, n) for n in set(counts.values())} if args.masks_footprint else {}
     gt = None
@@ -48,3 +50,26 @@ def cmd_eval(args) -> None:
             print(f"flagged transitions: {m['stitch']['flagged']}; degenerate {m['stitch']['degenerate']} "
                   "(see summary.json)")
         print(f"wrote {run / 'metrics.json'} and {run / 'reprojection.png'}")
+
+
+def _one_video(summaries: dict) -> None:
+    """Runs scored against one set of masks and truth must have read the same frames: their ``frames_sha256``
+    (``summary.json``) agree. A run written before maskattn recorded it cannot be checked, and says so."""
+    if len(summaries) < 2:
+        return
+    known = {run: s["frames_sha256"] for run, s in summaries.items() if s.get("frames_sha256")}
+    first = next(iter(known.items()), None)
+    for run, digest in known.items():
+        if digest != first[1]:
+            raise MaskAttnError(
+                "runs of one video (the same frames, at the same stride and size), to score them against the same masks and truth",
+                got=f"{run} read other frames than {first[0]} (frames_sha256 {digest[:12]}… vs {first[1][:12]}…)",
+                fix="evaluate each video's runs in a call of their own, with that video's masks and truth")
+    unknown = [str(run) for run in summaries if run not in known]
+    if unknown:
+        from maskattn.signals import emit
+
+        emit([{"check": "runs_not_proven_one_video",
+               "message": f"{', '.join(unknown)} recorded no frames digest (written by an older maskattn), so it is "
+                          "not proven to come from the same video as the other runs; rerun `maskattn reconstruct` "
+                          "into it to record one"}])

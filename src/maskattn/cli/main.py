@@ -164,7 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = cmd("eval", "the paper's metrics for runs of one video (Tables 2 and 3), ATE / RPE, fused map vs truth")
     s.add_argument("runs", nargs="+", metavar="run", help="run folders written by `maskattn reconstruct` (several: runs "
-                   "of one video, e.g. a baseline and a masked run, each scored against the same masks and truth)")
+                   "of one video, e.g. a baseline and a masked run, each scored against the same masks and truth; "
+                   "refused where their summary.json frames digests differ)")
     s.add_argument("--masks-instant", help="instantaneous evaluation masks (folder of PNGs or .safetensors)")
     s.add_argument("--masks-footprint", help="footprint evaluation masks")
     s.add_argument("--gt", help="ground-truth TUM trajectory of the whole video (ATE / RPE)")

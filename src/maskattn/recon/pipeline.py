@@ -131,7 +131,7 @@ def _infer(shared, job):
 
 def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", masks=None, out_dir=None,
                        resume: bool = True, progress: bool = True, variant: str | None = None, report=None,
-                       executor=None) -> list:
+                       executor=None, frame_digests: dict | None = None) -> list:
     """Run ``reconstructor`` on each chunk; with ``out_dir``, save each chunk's raw outputs with their provenance.
 
     Without ``out_dir`` the outputs are returned in memory. With it, each chunk is saved and released at once
@@ -142,10 +142,11 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
     dict that receives ``{"reused": n, "recomputed": [{"chunk": c, "reason": …}]}``. ``executor``: where the
     chunks that must be computed run (``maskattn.recon.executors``; default here, one after the other);
     this process reads every chunk's frames and masks, decides reuse and writes every file, so the run
-    folder is the same whichever executor computed it.
+    folder is the same whichever executor computed it. ``frame_digests``: an optional dict that receives
+    ``{frame index: SHA-256 of the frame as read}`` for every frame a chunk reads (``frames_digest``).
     """
     from maskattn.recon.executors import SequentialExecutor
-    from maskattn.recon.provenance import chunk_provenance, compare, reconstructor_identity
+    from maskattn.recon.provenance import array_digest, chunk_provenance, compare, reconstructor_identity
 
     executor = SequentialExecutor() if executor is None else executor
     reused, recomputed, decided = 0, [], {}
@@ -162,6 +163,10 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
             idx = np.asarray(idx)
             path = path_of(c)
             images = _frames(source, idx)
+            if frame_digests is not None:
+                for k, frame in zip(idx.tolist(), images):
+                    if k not in frame_digests:  # a frame two chunks share is read the same way twice
+                        frame_digests[k] = array_digest(frame)
             m = None if masks is None else np.asarray(masks[idx], bool)
             wanted = None if path is None else chunk_provenance(reconstructor, idx, images, m, suppression, variant, identity)
             if path is not None and resume and path.exists():
@@ -302,13 +307,14 @@ def _write_run(reconstructor, source, chunks, *, n, chunk, overlap, stride, vari
                executor) -> RunResult:
     """``run_pipeline`` after its checks, under the folder's writer lock."""
     from maskattn.metrics.inputs import retire_metrics
+    from maskattn.recon.provenance import frames_digest
 
     retired = retire_metrics(out_dir)  # the metrics of the run this one replaces must not read as its own
     t0 = time.perf_counter()
-    resumed: dict = {}
+    resumed, read = {}, {}
     outputs = reconstruct_chunks(reconstructor, source, chunks, suppression=suppression, masks=prior,
                                  out_dir=out_dir, resume=resume, progress=progress, variant=variant, report=resumed,
-                                 executor=executor)
+                                 executor=executor, frame_digests=read)
     t1 = time.perf_counter()
     stitched = stitch(outputs, method=stitch_method, dynamic=prior)
     t2 = time.perf_counter()
@@ -338,6 +344,7 @@ def _write_run(reconstructor, source, chunks, *, n, chunk, overlap, stride, vari
                "stitch": stitched.summary(), "resume": resumed, "retired_metrics": retired,
                "executor": (executor.describe() if executor is not None else {"executor": "sequential"}),
                "frames": None if files is None else str(files.path.resolve()),
+               "frames_sha256": frames_digest(read),  # which frames were read: runs of one video share it
                "chunk_bytes": int(sum((out_dir / "chunks" / f"chunk_{c:03d}.safetensors").stat().st_size
                                       for c in range(len(chunks))))}
     summary["warnings"] = run_checks(dynamic_fraction=fused_report.get("dynamic_fraction"), fused_points=len(fusion),

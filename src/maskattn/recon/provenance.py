@@ -131,6 +131,15 @@ def chunk_provenance(reconstructor, frames, images, masks, suppression: str, var
             "masks_sha256": array_digest(None if masks is None else np.asarray(masks, bool))}
 
 
+def frames_digest(per_frame: dict) -> str:
+    """One SHA-256 over ``{frame index: that frame's digest}`` in frame order: the frames a run read, as
+    ``summary.json``'s ``frames_sha256`` records them (two runs of one video at one stride have the same)."""
+    h = hashlib.sha256()
+    for k in sorted(per_frame):
+        h.update(f"{k}:{per_frame[k]};".encode())
+    return h.hexdigest()
+
+
 def _flat(d, prefix=""):
     out = {}
     for k, v in d.items():
