@@ -10,7 +10,10 @@
    (``maskattn.models``, trained on static synthetic rooms only), heads=False and heads=True, on a short
    kitchen clip at its training size (``maskattn.models.experiment``; the README's table is its full run).
 
-    python examples/demo.py [--out runs/demo] [--tiny] [--full]
+    python examples/demo.py [--out runs/demo] [--tiny] [--full] [--workers N]
+
+Steps 4 and 5 run in ``--workers`` processes (default: 2, one per core here); ``--workers 0`` runs them one
+after the other in this process, with the same files (``tests/test_cli.py`` compares the two).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import multiprocessing
 import os
 import runpy
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -32,6 +35,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", default="runs/demo")
     ap.add_argument("--tiny", action="store_true", help="a few seconds' version (used by the tests)")
     ap.add_argument("--full", action="store_true", help="also stitch every variant by camera centres (8 runs, not 4)")
+    ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                    help="processes for steps 4 and 5 (default: 2 or the number of cores); 0 = in this process, in turn")
     args = ap.parse_args(argv)
     from maskattn.prior import dynamic_prior, evaluation_masks
     from maskattn.prior.io import write_prior_pngs
@@ -61,8 +66,9 @@ def main(argv=None) -> dict:
     # Steps 4 and 5 are independent runs, each on one core (numpy; torch on one thread): two worker processes
     # share them, step 5 first as the longest, and the parent prints their results in order. Each run is a
     # function of its inputs, so the files are those of running them one after the other.
-    workers = min(2, os.cpu_count() or 1)
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool, _one_thread_each():
+    pool = (_InThisProcess() if args.workers <= 0 else
+            ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")))
+    with pool, _one_thread_each():
         learned_job = _start_learned(pool, out / "learned", tiny=args.tiny, full=args.full)
         results = _simulator_runs(pool, seq, priors, ev, out, chunk=chunk, overlap=overlap, tiny=args.tiny,
                                   full=args.full)
@@ -95,6 +101,31 @@ Look at a run in 3D (README, "Look at a run"):
 Done in {time.perf_counter() - t0:.0f} s.""")
     results["learned"] = learned
     return results
+
+
+class _InThisProcess:
+    """``--workers 0``: each job runs when it is submitted, here, on one torch thread as a worker runs it (the same
+    kernels, so the same files); its future is already done."""
+
+    def __enter__(self):
+        import torch
+
+        self.threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        return self
+
+    def __exit__(self, *exc):
+        import torch
+
+        torch.set_num_threads(self.threads)
+
+    def submit(self, fn, *args, **kwargs) -> Future:
+        done = Future()
+        try:
+            done.set_result(fn(*args, **kwargs))
+        except BaseException as err:  # noqa: BLE001 — handed to whoever reads the result, as a pool would
+            done.set_exception(err)
+        return done
 
 
 @contextlib.contextmanager

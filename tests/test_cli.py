@@ -81,11 +81,15 @@ def test_bad_input_gives_a_clear_error_and_exit_code(synth, tmp_path, capsys):
                  str(d / "s" / "onsets.json"), "--out", str(tmp_path / "p")]) == 2
 
 
-def test_the_demo_runs_end_to_end(tmp_path, capsys):
+def _demo():
     spec = importlib.util.spec_from_file_location("demo", Path(__file__).parents[1] / "examples" / "demo.py")
     demo = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(demo)
-    results = demo.main(["--tiny", "--out", str(tmp_path / "demo")])
+    return demo
+
+
+def test_the_demo_runs_end_to_end(tmp_path, capsys):
+    results = _demo().main(["--tiny", "--out", str(tmp_path / "demo")])
     out = capsys.readouterr().out
     assert "largest attention weight on a masked key:        0.0" in out
     assert (tmp_path / "demo" / "compare.md").exists()
@@ -95,3 +99,38 @@ def test_the_demo_runs_end_to_end(tmp_path, capsys):
     assert "[5/5] the learned network" in out and (tmp_path / "demo" / "learned" / "table.md").exists()
     learned = results["learned"]
     assert len(learned) == 6 and learned["cumulative+heads-dense"]["abs_rel_static"] != learned["none-dense"]["abs_rel_static"]
+
+
+_TIMINGS = ("seconds", "path")  # what two runs of the same job may write differently: wall-clock times, their folder
+
+
+def _files(root: Path) -> dict:
+    """{relative path: content} with the timings and folders taken out of every JSON file (and the digests of
+    ``summary.json`` that follow from them)."""
+    import json
+
+    def strip(x):
+        if isinstance(x, dict):
+            return {k: strip(v) for k, v in x.items() if k not in _TIMINGS and k != "summary.json"}
+        return [strip(v) for v in x] if isinstance(x, list) else x
+
+    out = {}
+    for f in sorted(root.rglob("*")):
+        if f.is_file():
+            out[str(f.relative_to(root))] = strip(json.loads(f.read_text())) if f.suffix == ".json" else f.read_bytes()
+    return out
+
+
+def test_the_demo_in_worker_processes_writes_the_files_of_a_serial_run(tmp_path, capsys):
+    """Steps 4 and 5 run in two worker processes: every file they write is the one running them in turn, in this
+    process, writes (each run is a function of its inputs). The twin: a run with other settings differs."""
+    demo = _demo()
+    demo.main(["--tiny", "--out", str(tmp_path / "parallel"), "--workers", "2"])
+    demo.main(["--tiny", "--out", str(tmp_path / "serial"), "--workers", "0"])
+    parallel, serial = _files(tmp_path / "parallel"), _files(tmp_path / "serial")
+    assert parallel.keys() == serial.keys() and len(parallel) > 100
+    assert [k for k in parallel if parallel[k] != serial[k]] == []
+    # the twin: the comparison sees a change in one run's files
+    other = tmp_path / "parallel" / "runs" / "none-dense" / "metrics.json"
+    other.write_text(other.read_text().replace('"rmse": 0', '"rmse": 1', 1))
+    assert _files(tmp_path / "parallel") != serial
