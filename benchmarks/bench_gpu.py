@@ -90,7 +90,7 @@ def measure(sizes, fractions, repeats) -> list[dict]:
                                      "peak_gb": base_mem / 1e9,
                                      "extra_mem": _peak(lambda b=b: forward(b)) / base_mem - 1})
                     print(rows[-1], flush=True)
-        del model
+        model = None  # freed before the next model is built (a del would leave the closures above a name to miss)
         torch.cuda.empty_cache()
     return rows
 

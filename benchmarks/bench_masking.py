@@ -9,7 +9,8 @@ Rows, each A/B interleaved in one process (medians of per-round ratios to the un
 - the block's set-up alone (enter + exit, no forward) and the per-forward view-order check alone, each as a
   share of the unmasked forward;
 - the real families' small builds (``maskattn.models.upstream``) at S = 8 frames of 224×224, f ≈ 0.15: ``auto``, each
-  backend and ``heads=True``, a block per forward; a family whose code is not importable here says so;
+  backend and ``heads=True``, a block per forward, beside the floor: the unmasked forward under a no-op
+  ``TorchFunctionMode`` (what seeing every op costs in Python); a family whose code is not importable here says so;
 - the learned model (``maskattn.models.learned``, its shipped weights) at S = 8 frames of 96×128, the same calls.
 """
 
@@ -66,6 +67,14 @@ def _standin():
     return model, images, tok.repeat_interleave(14, 2).repeat_interleave(14, 3)
 
 
+class _NoOpMode(torch.overrides.TorchFunctionMode):
+    """Every op through a Python ``TorchFunctionMode`` that does nothing else: the floor of what a block costs (its
+    watcher is such a mode, seeing every op so that no attention call escapes it)."""
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        return func(*args, **(kwargs or {}))
+
+
 def _calls(model, images, masks, run=lambda m, x: m(x)):
     def plain():
         with torch.no_grad():
@@ -82,6 +91,18 @@ def _calls(model, images, masks, run=lambda m, x: m(x)):
             for _ in range(HELD):
                 run(model, images)
     return plain, per_forward, held
+
+
+def _variants(model, images, masks, run=lambda m, x: m(x)) -> dict:
+    """The calls a family row times: unmasked, a no-op mode (the floor), ``auto``, each backend, ``heads=True``."""
+    plain, per_forward, _ = _calls(model, images, masks, run)
+
+    def mode_only():
+        with torch.no_grad(), _NoOpMode():
+            run(model, images)
+
+    return {"unmasked": plain, "no-op mode": mode_only, "auto": per_forward(), "bias": per_forward(backend="bias"),
+            "compact": per_forward(backend="compact"), "heads=True": per_forward(heads=True)}
 
 
 def standin_rows(repeats: int) -> dict:
@@ -142,9 +163,7 @@ def family_rows(repeats: int, frames: int = 8, size: int = 224, f: float = 0.15)
         g = torch.Generator().manual_seed(2)
         tok = torch.rand(1, frames, size // P, size // P, generator=g) < f
         masks = tok.repeat_interleave(P, 2).repeat_interleave(P, 3)
-        plain, per_forward, _ = _calls(fam.model, images, masks, fam.run)
-        fns = {"unmasked": plain, "auto": per_forward(), "bias": per_forward(backend="bias"),
-               "compact": per_forward(backend="compact"), "heads=True": per_forward(heads=True)}
+        fns = _variants(fam.model, images, masks, fam.run)
         try:
             res = interleaved(fns, repeats=repeats, warmup=1)
         except Exception as err:  # a family the benchmark cannot run is a row saying why, not a crash
@@ -166,9 +185,7 @@ def learned_row(repeats: int, frames: int = 8, f: float = 0.15, size: tuple = (9
     images = torch.rand(1, frames, 3, H, W, generator=torch.Generator().manual_seed(3))
     tok = torch.rand(1, frames, H // P, W // P, generator=torch.Generator().manual_seed(2)) < f
     masks = tok.repeat_interleave(P, 2).repeat_interleave(P, 3)
-    plain, per_forward, _ = _calls(model, images, masks)
-    fns = {"unmasked": plain, "auto": per_forward(), "bias": per_forward(backend="bias"),
-           "compact": per_forward(backend="compact"), "heads=True": per_forward(heads=True)}
+    fns = _variants(model, images, masks)
     res = interleaved(fns, repeats=repeats, warmup=1)
     return {"family": f"learned (shipped weights, {H}×{W})", "unmasked_s": res["unmasked"]["median_s"],
             "masked": float(tok.float().mean()), **{k: res[k]["ratio"] for k in fns if k != "unmasked"}}
@@ -184,13 +201,14 @@ def table(res: dict) -> str:
         lines.append(f"| {label} | {r['unmasked_s']:.3f} | {r['per_forward']:.3f}× | {r['held']:.3f}× | {r['load']:.1f} |")
     lines += ["", "| part of a masked forward (stand-in) | ÷ unmasked forward |", "|---|---|"]
     lines += [f"| {k} | {100 * v:.2f} % |" for k, v in res["standin"]["parts"].items()]
-    lines += ["", "| family (small build, S = 8, 224², f ≈ 0.15; learned: S = 8 at its size) | unmasked s | auto | bias | compact | heads=True |",
-              "|---|---|---|---|---|---|"]
+    lines += ["", "| family (small build, S = 8, 224², f ≈ 0.15; learned: S = 8 at its size) | unmasked s | "
+              "no-op mode (the floor) | auto | bias | compact | heads=True |", "|---|---|---|---|---|---|---|"]
     for r in res["families"]:
         if "skipped" in r:
-            lines.append(f"| {r['family']} | not measured: {r['skipped']} | | | | |")
+            lines.append(f"| {r['family']} | not measured: {r['skipped']} | | | | | |")
         else:
-            lines.append(f"| {r['family']} | {r['unmasked_s']:.3f} | {r['auto']:.3f}× | {r['bias']:.3f}× | "
+            floor = f"{r['no-op mode']:.3f}×" if "no-op mode" in r else "—"
+            lines.append(f"| {r['family']} | {r['unmasked_s']:.3f} | {floor} | {r['auto']:.3f}× | {r['bias']:.3f}× | "
                          f"{r['compact']:.3f}× | {r['heads=True']:.3f}× |")
     return "\n".join(lines)
 
@@ -198,7 +216,7 @@ def table(res: dict) -> str:
 def main(quick: bool = False) -> dict:
     repeats = 3 if quick else 9
     return {"machine": machine(), "repeats": repeats, "standin": standin_rows(repeats),
-            "families": family_rows(max(3, repeats - 4))}
+            "families": family_rows(repeats)}
 
 
 if __name__ == "__main__":

@@ -8,7 +8,6 @@ the stand-in small; the compiled CUDA path is checked by the GPU test at the end
 from __future__ import annotations
 
 import math
-import warnings
 
 import numpy as np
 import pytest

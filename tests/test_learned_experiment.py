@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from maskattn.errors import MaskAttnError
 from maskattn.models.checkpoint import save_learned

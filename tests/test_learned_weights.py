@@ -8,7 +8,6 @@ architecture untrained does not reproduce them. On a kitchen clip with real hand
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import numpy as np

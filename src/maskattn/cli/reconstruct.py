@@ -307,7 +307,7 @@ def _recon_apart(runs) -> None:
         local = r.checkpoint if r.checkpoint != _MAPANYTHING_HUB and Path(r.checkpoint).exists() else None
         inputs += [("--frames", r.frames), ("--masks", r.masks), ("--gt", r.gt), ("--checkpoint", local)]
     for r in runs:
-        check_apart([("--out", r.out)], inputs + [(f"the --out of another run", o.out) for o in runs if o is not r])
+        check_apart([("--out", r.out)], inputs + [("the --out of another run", o.out) for o in runs if o is not r])
         check_not_inside_a_run(r.out)
 
 

@@ -24,7 +24,6 @@ Example::
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 
