@@ -126,7 +126,17 @@ COMPARE_FAULTS = [
      "complete JSON"),
     ("a run never evaluated", lambda w, t: [str(_unevaluated(w, t)), "--out", str(t / "c")], "maskattn eval"),
     ("the same run twice", lambda w, t: [str(w / "a/run"), str(w / "a/run")], "each run once"),
+    ("--out renders of two videos", lambda w, t: [str(w / "a/run"), str(_other_video(w)), "--out", str(t / "c")],
+     "runs of one video"),
 ]
+
+
+def _other_video(world):
+    """c/run (another video of as many frames), evaluated on its own, as it may be."""
+    run = world / "c/run"
+    if not (run / "metrics.json").exists():
+        assert main(["eval", str(run), "--max-chunk-points", "2000"]) == 0
+    return run
 
 
 def _a_file(tmp_path):
@@ -157,6 +167,14 @@ def test_compare_bad_input_exits_2_with_a_message(world, tmp_path, capsys, name,
     assert main(["compare", *make(world, tmp_path)]) == 2
     err = capsys.readouterr().err
     assert fragment in err and "Traceback" not in err
+
+
+def test_twin_compare_renders_runs_of_one_video(world, tmp_path, capsys):
+    for run in ("a/run", "b/run"):
+        if not (world / run / "metrics.json").exists():
+            assert main(["eval", str(world / run), "--synthetic", str(world / "s"), "--max-chunk-points", "2000"]) == 0
+    assert main(["compare", str(world / "a/run"), str(world / "b/run"), "--out", str(tmp_path / "c")]) == 0
+    assert (tmp_path / "c" / "compare_renders.png").exists()
 
 
 def test_eval_writes_strict_json_with_provenance_flags_and_a_picture(world, capsys):

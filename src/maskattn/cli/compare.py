@@ -32,8 +32,10 @@ def cmd_compare(args) -> None:
     md = format_tables(runs) + "\n\n" + _provenance_table(runs)
     views = None
     if out is not None:  # the renders, checked (ghost flags, shared frames) before anything is written
+        from maskattn.metrics.run import _summary, check_one_video
         from maskattn.metrics.side_by_side import side_by_side_views
 
+        check_one_video({Path(r): _summary(Path(r)) for r in args.runs})  # the renders show them from the same frames
         views = side_by_side_views(dict(zip(names, args.runs)), runs)
     print(md)
     if out is not None:

@@ -20,7 +20,7 @@ def cmd_eval(args) -> None:
                             got=str(args.max_chunk_points), fix="pass a positive number, e.g. --max-chunk-points 100000")
     if not (args.tau > 0 and np.isfinite(args.tau)):
         raise MaskAttnError("--tau > 0 (a distance in ground-truth units)", got=str(args.tau))
-    from maskattn.metrics.run import _summary, run_names
+    from maskattn.metrics.run import _summary, check_one_video, run_names
 
     runs = [Path(r) for r in args.runs]
     run_names(runs)  # each run once, as compare wants them
@@ -28,7 +28,7 @@ def cmd_eval(args) -> None:
     # run named is refused before the first run's metrics.json is rewritten.
     summaries = {run: _summary(run) for run in runs}
     counts = {run: s["num_frames"] for run, s in summaries.items()}
-    _one_video(summaries)
+    check_one_video(summaries)
     inst = {n: _masks_from(args.masks_instant, n) for n in set(counts.values())} if args.masks_instant else {}
     foot = {n: _masks_from(args.masks_footprint, n) for n in set(counts.values())} if args.masks_footprint else {}
     gt = None
@@ -51,25 +51,3 @@ def cmd_eval(args) -> None:
                   "(see summary.json)")
         print(f"wrote {run / 'metrics.json'} and {run / 'reprojection.png'}")
 
-
-def _one_video(summaries: dict) -> None:
-    """Runs scored against one set of masks and truth must have read the same frames: their ``frames_sha256``
-    (``summary.json``) agree. A run written before maskattn recorded it cannot be checked, and says so."""
-    if len(summaries) < 2:
-        return
-    known = {run: s["frames_sha256"] for run, s in summaries.items() if s.get("frames_sha256")}
-    first = next(iter(known.items()), None)
-    for run, digest in known.items():
-        if digest != first[1]:
-            raise MaskAttnError(
-                "runs of one video (the same frames, at the same stride and size), to score them against the same masks and truth",
-                got=f"{run} read other frames than {first[0]} (frames_sha256 {digest[:12]}… vs {first[1][:12]}…)",
-                fix="evaluate each video's runs in a call of their own, with that video's masks and truth")
-    unknown = [str(run) for run in summaries if run not in known]
-    if unknown:
-        from maskattn.signals import emit
-
-        emit([{"check": "runs_not_proven_one_video",
-               "message": f"{', '.join(unknown)} recorded no frames digest (written by an older maskattn), so it is "
-                          "not proven to come from the same video as the other runs; rerun `maskattn reconstruct` "
-                          "into it to record one"}])

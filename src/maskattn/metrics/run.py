@@ -38,6 +38,31 @@ def _summary(run: Path) -> dict:
     return read_summary(run)
 
 
+def check_one_video(summaries: dict) -> None:
+    """``{run: its summary.json}`` of runs read as one video's (``eval`` scores them against one set of masks and
+    truth, ``compare --out`` renders them from the same frames): refused unless their ``frames_sha256`` agree.
+    A run written before maskattn recorded it cannot be checked, and says so in a warning."""
+    if len(summaries) < 2:
+        return
+    known = {run: s["frames_sha256"] for run, s in summaries.items() if s.get("frames_sha256")}
+    first = next(iter(known.items()), None)
+    for run, digest in known.items():
+        if digest != first[1]:
+            raise MaskAttnError(
+                "runs of one video (the same frames, at the same stride and size): they are read against one set of "
+                "masks, truth and frames",
+                got=f"{run} read other frames than {first[0]} (frames_sha256 {digest[:12]}… vs {first[1][:12]}…)",
+                fix="give each video's runs a call of their own (with that video's masks and truth for eval)")
+    unknown = [str(run) for run in summaries if run not in known]
+    if unknown:
+        from maskattn.signals import emit
+
+        emit([{"check": "runs_not_proven_one_video",
+               "message": f"{', '.join(unknown)} recorded no frames digest (written by an older maskattn), so it is "
+                          "not proven to come from the same video as the other runs; rerun `maskattn reconstruct` "
+                          "into it to record one"}])
+
+
 def provenance(summary: dict, run) -> dict:
     """What produced a run, as its summary.json records it (missing fields are None)."""
     p = {k: summary.get(k) for k in PROVENANCE if k != "stitcher"}
