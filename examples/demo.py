@@ -104,8 +104,9 @@ Done in {time.perf_counter() - t0:.0f} s.""")
 
 
 class _InThisProcess:
-    """``--workers 0``: each job runs when it is submitted, here, on one torch thread as a worker runs it (the same
-    kernels, so the same files); its future is already done."""
+    """``--workers 0``: each job runs when it is submitted, here, on one torch thread as a worker runs it; its future
+    is already done. numpy's kernel libraries keep the threads they started with: for a worker's exact kernels, start
+    the process with OMP_NUM_THREADS=1 (as ``tests/test_cli.py`` does)."""
 
     def __enter__(self):
         import torch

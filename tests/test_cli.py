@@ -124,9 +124,17 @@ def _files(root: Path) -> dict:
 def test_the_demo_in_worker_processes_writes_the_files_of_a_serial_run(tmp_path, capsys):
     """Steps 4 and 5 run in two worker processes: every file they write is the one running them in turn, in this
     process, writes (each run is a function of its inputs). The twin: a run with other settings differs."""
+    import os
+    import subprocess
+    import sys
+
     demo = _demo()
     demo.main(["--tiny", "--out", str(tmp_path / "parallel"), "--workers", "2"])
-    demo.main(["--tiny", "--out", str(tmp_path / "serial"), "--workers", "0"])
+    # the serial run in a process of its own with every kernel library on one thread, as each worker is: like with
+    # like (numpy's BLAS in this test process may run more threads, whose sums need not match on every CPU)
+    env = {**os.environ, **{k: "1" for k in demo.THREAD_VARS}}
+    subprocess.run([sys.executable, demo.__file__, "--tiny", "--out", str(tmp_path / "serial"), "--workers", "0"],
+                   env=env, check=True, capture_output=True)
     parallel, serial = _files(tmp_path / "parallel"), _files(tmp_path / "serial")
     assert parallel.keys() == serial.keys() and len(parallel) > 100
     assert [k for k in parallel if parallel[k] != serial[k]] == []
