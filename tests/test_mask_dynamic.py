@@ -293,8 +293,8 @@ class FrameAttention(torch.nn.Module):
     def forward(self, x):
         q, k, v = self.qkv(x).unsqueeze(1).chunk(3, dim=-1)
         if self.manual:
-            return ((q @ k.transpose(-2, -1)) / math.sqrt(8)).softmax(-1) @ v
-        return F.scaled_dot_product_attention(q, k, v)
+            return (((q @ k.transpose(-2, -1)) / math.sqrt(8)).softmax(-1) @ v).squeeze(1)
+        return F.scaled_dot_product_attention(q, k, v).squeeze(1)
 
 
 @pytest.mark.parametrize("manual", [True, False])

@@ -178,7 +178,7 @@ def test_cls_after_the_patches_is_established_not_assumed(manual):
             model(images)
     assert max(right.max_on_dynamic) == 0.0 and session.max_masked_weight() == 0.0
     assert max(wrong.max_on_dynamic) > 0.0  # twin: the old prefix assumption's keys do get weight
-    assert any("suffix=2" in lay for r in session.report() for lay in r["layouts"])
+    assert any("followed" in lay for r in session.report() for lay in r["layouts"])
     assert _static_equal(model, images, masks)
 
 
@@ -207,27 +207,60 @@ def test_special_tokens_that_cannot_be_followed_are_refused_with_the_fix():
         def forward(self, images):
             B, S = images.shape[:2]
             t = self.embed(images.flatten(0, 1)).flatten(2).transpose(1, 2)
-            t = torch.cat([self.special.expand(B * S, -1, -1), t], dim=1).roll(0, dims=1)  # roll: positions unknown
+            t = torch.cat([self.special.expand(B * S, -1, -1), t], dim=1)
+            t = torch.fft.fft(t, dim=-1).real  # an op maskattn does not follow: the tokens' places are unknown
             return self.frame(t)
 
     images, masks = _case()
-    with pytest.raises(LayoutError, match="layout=TokenLayout"):
+    with pytest.raises(LayoutError, match="layout=") as caught:
         with torch.no_grad(), mask_dynamic(model := Opaque(), masks):
             model(images)
+    assert "fft" in str(caught.value)  # the refusal names the op it could not follow
     with torch.no_grad(), mask_dynamic(model := Opaque(), masks, layout=TokenLayout(prefix=2)) as session:
         model(images)
     assert session.report()[0]["calls"] == 1
 
 
-# ---------------------------------------------------------------- 4: views reordered inside the forward
-def test_a_model_that_reorders_its_views_is_refused():
+def test_tokens_moved_by_any_op_are_followed_not_refused():
+    """roll, flip and gather move tokens: the same op moves their origins, so the masks follow them exactly."""
+    class Moved(ViT):
+        def forward(self, images):
+            B, S = images.shape[:2]
+            t = self.embed(images.flatten(0, 1)).flatten(2).transpose(1, 2)
+            t = torch.cat([self.special.expand(B * S, -1, -1), t], dim=1).roll(3, dims=1).flip(1)
+            return self.frame(t).flip(1).roll(-3, dims=1)[:, 2:]  # back in place: (B·S, h·w, C)
+
     images, masks = _case()
-    with pytest.raises(LayoutError, match="reorders"):
-        with torch.no_grad(), mask_dynamic(model := ViT(reverse_views=True), masks):
-            model(images)
-    with torch.no_grad(), mask_dynamic(model := ViT(), masks) as session:
-        model(images)  # twin: the same model without the permutation runs, order checked
-    assert session.view_order.startswith("checked")
+    model, other = Moved(), perturb(images, masks, 7)
+    static = ~token_grid(masks, P).reshape(-1, token_grid(masks, P)[0, 0].numel())
+    with torch.no_grad():
+        with mask_dynamic(model, masks, audit=True) as session:
+            a, b = model(images), model(other)
+        c = model(other)
+    assert session.max_masked_weight() == 0.0
+    assert torch.equal(a[static], b[static])
+    assert not torch.equal(a[static], c[static])  # twin: without the block the static tokens move
+
+
+# ---------------------------------------------------------------- 4: views reordered inside the forward
+def test_a_model_that_reorders_its_views_is_followed(monkeypatch):
+    """Each row the patch embedding receives is matched to its input frame on the pixels, so a model that
+    reorders its views before tokenizing them is masked in its own order."""
+    images, masks = _case()
+    model, other = ViT(reverse_views=True), perturb(images, masks, 7)
+    static = ~token_grid(masks, P).flip(1)  # the model's outputs are in its own (reversed) order
+
+    def static_equal():
+        with torch.no_grad(), mask_dynamic(model, masks) as session:
+            a, b = model(images), model(other)
+        return session, torch.equal(a["patch_tokens"][static], b["patch_tokens"][static])
+
+    session, equal = static_equal()
+    assert session.view_order.startswith("checked") and equal
+    from maskattn.masking import images as image_rows
+    monkeypatch.setattr(image_rows, "match_rows", lambda x, frames, order, where, tokens: image_rows._rows(
+        frames.B, frames.S, order))  # twin: rows taken in the plan's order, as if the reordering were not seen
+    assert not static_equal()[1]
 
 
 # ---------------------------------------------------------------- 5: nn.MultiheadAttention and the encoder layer's fast path

@@ -32,7 +32,7 @@ def open_door(session, site, args, kwargs, record):
     if x is None or x.ndim != 3:
         raise LayoutError(f"{site.name}: hidden states (rows, tokens, channels) as its first input",
                           got="no such tensor" if x is None else f"shape {tuple(x.shape)}")
-    entry = session.entry(site, x.shape[0], x.shape[1], x.device, record)
+    entry = session.entry(site, x.shape[0], x.shape[1], x.device, record, keys=(x, 1, 0, (2,)))
     record.entry = entry
     if entry is None or entry.keymask is None:
         return None
@@ -54,12 +54,12 @@ def _key_padding(session, site, args, kwargs, record):
     if not isinstance(key, torch.Tensor):
         return None
     if key.ndim == 2:
-        rows, n = 1, key.shape[0]
+        rows, n, keys = 1, key.shape[0], (key.unsqueeze(1), 0, 1, (2,))
     elif getattr(module, "batch_first", False):
-        rows, n = key.shape[0], key.shape[1]
+        rows, n, keys = key.shape[0], key.shape[1], (key, 1, 0, (2,))
     else:
-        n, rows = key.shape[0], key.shape[1]
-    entry = session.entry(site, rows, n, key.device, record)
+        n, rows, keys = key.shape[0], key.shape[1], (key, 0, 1, (2,))
+    entry = session.entry(site, rows, n, key.device, record, keys=keys)
     record.entry = entry
     if entry is None or entry.keymask is None:
         return None

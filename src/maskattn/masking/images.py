@@ -183,3 +183,43 @@ def check_order(consumed: torch.Tensor, frames: InputFrames, order: str, where: 
         got=f"{described}: the model reorders, subsamples or alters its views before tokenizing",
         fix="use this family's adapter (it follows the model's view order), or give masks in the order the model "
             "tokenizes its views")
+
+
+def match_rows(consumed: torch.Tensor, frames: InputFrames, order: str, where: str, tokens: torch.Tensor) -> list:
+    """(b, s) of the input frame each row of ``consumed`` (rows, 3, H, W) holds, proven on the pixels.
+
+    The plan's batch ``order`` first, then the other one (views concatenated view-major, as DUSt3R and Fast3R do
+    for B ≥ 2), then row by row (a patch embedding run on some views only, in any order). A row that matches
+    several input frames is accepted only where their masks (``tokens``, (B, S, h·w)) agree, so the choice
+    cannot change the mask; a row that matches none is refused."""
+    B, S = frames.B, frames.S
+    if consumed.shape[0] == B * S:
+        for o in (order, "sb" if order == "bs" else "bs"):
+            try:
+                check_order(consumed, frames, o, where)
+                return _rows(B, S, o)
+            except LayoutError:
+                continue
+    everyone = [(b, s) for b in range(B) for s in range(S)]
+    expected = [frames.view(b, s) for b, s in everyone]
+    with torch.no_grad():
+        ys, xs = _grid(*consumed.shape[-2:])
+        yc = _fingerprints(expected, ys, xs)
+        pairs = []
+        for r in range(consumed.shape[0]):
+            xc = _fingerprints(consumed[r:r + 1], ys, xs)
+            close = _affine_match(np.broadcast_to(xc, yc.shape), yc, TOL)
+            hits = [j for j in np.flatnonzero(close) if same_frame(consumed[r], expected[j])]
+            if not hits:
+                raise LayoutError(
+                    f"{where}: every row the patch embedding receives to be one of the model's input frames",
+                    got=f"row {r} of {consumed.shape[0]} holds no input frame (the model alters its views before "
+                        "tokenizing them)", fix="give masks in the order the model tokenizes its views, with "
+                                               "layout= for a model that changes its images")
+            if len(hits) > 1 and any(not torch.equal(tokens[everyone[j]], tokens[everyone[hits[0]]]) for j in hits):
+                raise LayoutError(
+                    f"{where}: each row the patch embedding receives to be told apart from the other input frames",
+                    got=f"row {r} holds a frame identical to input frames {[everyone[j] for j in hits]}, whose masks differ",
+                    fix="make the frames differ, or give identical frames the same mask")
+            pairs.append(everyone[hits[0]])
+    return pairs

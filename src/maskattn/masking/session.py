@@ -39,10 +39,10 @@ from typing import Iterable, Mapping
 import torch
 
 from maskattn.errors import LayoutError, MaskAttnError, UnmaskableAttentionError
-from maskattn.masking import backends, doors, hooks, images, provenance, report, state, watch
+from maskattn.masking import backends, doors, hooks, images, origins, provenance, report, state, watch
 from maskattn.masking import heads as heads_door
 from maskattn.masking.adapters import Site, plan_for
-from maskattn.masking.establish import PASS, establish
+from maskattn.masking.establish import PASS
 from maskattn.masking.keymask import FULL_FRAME_POLICIES, KeyMask, build
 from maskattn.masking.layout import TokenLayout
 from maskattn.tokens import as_bool_masks, pixel_to_token
@@ -141,7 +141,9 @@ class MaskSession:
         self._entered = False
         self.heads = self._resolve_heads(heads)
         self.stats_heads: dict = {}
-        self._tracks = bool(self.heads) or any(s.layout is None for s in self.sites)
+        self._tracks = bool(self.heads)  # heads=True places the patch tokens of the heads' inputs (``provenance``)
+        # Every call of a site without a declared layout is decided from its keys' own origins (``origins``).
+        self._origins = any(s.layout is None for s in self.sites)
         self.view_order = "not checked"
 
     # ---- set-up -------------------------------------------------------------------------------
@@ -224,6 +226,8 @@ class MaskSession:
             raise
         if self._tracks:
             provenance.start(self.batch, self.frames)
+        if self._origins:
+            origins.start()
         return self
 
     def __exit__(self, *exc) -> None:
@@ -252,8 +256,14 @@ class MaskSession:
             self._restore_view_order()
             if self._tracks:
                 provenance.start(self.batch, self.frames)  # this block's B and S (a nested block may have set others)
+            if self._origins:
+                origins.start()
             H, W = self.pixel_hw
-            self._tls.frames = images.frames_of(images.find_images((args, kwargs), H, W), self.batch, self.frames)
+            found = images.find_images((args, kwargs), H, W)
+            self._tls.frames = images.frames_of(found, self.batch, self.frames)
+            if self._origins:  # pixels reach the keys only through the patch embedding, which re-seeds its output
+                for t in found:
+                    origins.put(t, origins.lost("the input images, read by an op other than the patch embedding"))
             self._tls.replaced = {}  # heads=True: this forward's rewritten head inputs, shared by the heads reading them
         for m, fn in self.plan.input_hooks:
             if m is module:
@@ -265,7 +275,7 @@ class MaskSession:
         site = self._by_module.get(id(module))
         if site is None:
             return None
-        record = _Call(site, _tensor_inputs(list(args) + list(kwargs.values())) if site.layout is None else [])
+        record = _Call(site, [])
         state.running().append((self, site, record))
         if site.door in doors.KWARG_DOORS:
             return doors.open_door(self, site, args, kwargs, record)
@@ -296,28 +306,37 @@ class MaskSession:
         if id(module) in self._skipped_ids:
             return None
         site = self._by_module.get(id(module))
-        inputs = _tensor_inputs(list(frame.f_locals.values()))
         if softmax is not None and not self._looks_like_attention(softmax):
             return None
         if site is None:
             name = self._names.get(id(module), type(module).__name__) or "<model>"
+            if not self._origins:
+                raise UnmaskableAttentionError(
+                    f"{name} ({type(module).__name__}): attention where the {self.plan.adapter} adapter names none",
+                    got="a softmax or scaled_dot_product_attention call in a module no site covers, in a block that does "
+                        "not follow the tokens' origins (every site of this adapter declares its layout)",
+                    fix=f"pass layout={{'{name}': TokenLayout(...)}} is not enough here: add the module to the adapter, "
+                        f"or pass skip=['{name}'] if it is not attention over image tokens")
             site = Site(name, module, "auto", "intercept", None)
             self.sites.append(site)
             self._by_module[id(module)] = site
             self.stats[name] = _SiteStats("auto", "intercept", found="behaviour")
-            self._tracks = True
-            provenance.start(self.batch, self.frames)
             hooks.attach(module)
             self._attached.append(module)
-        return self, site, _Call(site, inputs)
+        return self, site, _Call(site, [])
 
     def _looks_like_attention(self, softmax) -> bool:
         args, kwargs = softmax
         x = args[0] if args else kwargs.get("input")
         dim = args[1] if len(args) > 1 else kwargs.get("dim")
-        if not isinstance(x, torch.Tensor) or x.ndim < 3 or dim is None or dim % x.ndim != x.ndim - 1 or self.tokens is None:
+        if not isinstance(x, torch.Tensor) or dim is None or not x.ndim:
             return False
-        hw = self.tokens.shape[-1]
+        if self._origins:
+            ids, origin = origins.key_ids(x, dim)
+            return ids is not None or origin is not None  # a softmax over patch-token keys (or keys it cannot place)
+        if x.ndim < 3 or dim % x.ndim != x.ndim - 1 or self.tokens is None:
+            return False
+        hw = self.tokens.shape[-1]  # no origins followed in this block: a softmax shaped like attention is refused
         return (x.shape[0] == self.batch * self.frames and x.shape[-1] >= hw) or (
             x.shape[0] == self.batch and x.shape[-1] >= self.frames * hw)
 
@@ -345,6 +364,11 @@ class MaskSession:
                               fix=f"pass patch_size={ph} or leave it out")
         B, S = self.batch, self.frames
         rows, h, w = out.shape[0], out.shape[2], out.shape[3]
+        frames = getattr(self._tls, "frames", None)
+        if self._origins and (h, w) == self.grid and (rows != B * S or frames is not None):
+            self._seed_origins(name, x, out, frames)
+            self._tls.consumer = id(conv)
+            return
         if (h, w) != self.grid or rows != B * S:
             raise LayoutError(
                 f"{name}: the patch embedding to produce {B * S} frames (B={B} × S={S}) of {self.grid[0]}×{self.grid[1]} "
@@ -355,11 +379,36 @@ class MaskSession:
         self._tls.consumer = id(conv)
         if self._tracks:
             provenance.seed(out, h, w, self.plan.image_order)
-        frames = getattr(self._tls, "frames", None)
+        if self._origins:  # the rows' frames could not be checked against the model's inputs: the plan's order
+            order = images._rows(B, S, self.plan.image_order)
+            origins.seed(out, self._ids_of_rows(order))
+            self._tls.seeded = True
         if frames is not None:
             self._tls.frames = None  # checked once per forward
             images.check_order(x, frames, self.plan.image_order, name)
             self.view_order = "checked against the model's inputs"
+
+    def _ids_of_rows(self, pairs) -> torch.Tensor:
+        """(rows, 1, h, w) token ids of patch embedding rows holding input frames ``pairs`` [(b, s), …]."""
+        h, w = self.grid
+        base = torch.tensor([(b * self.frames + s) * h * w for b, s in pairs], dtype=torch.int32)
+        return (base.view(-1, 1, 1, 1) + torch.arange(h * w, dtype=torch.int32).view(1, 1, h, w))
+
+    def _seed_origins(self, name, x, out, frames) -> None:
+        """Seed the origins of a patch embedding's output: each row's frame proven against the model's inputs
+        (in the plan's order, the other batch order, or — rows of some views only, any order — by content)."""
+        B, S = self.batch, self.frames
+        rows = out.shape[0]
+        if frames is None:
+            raise LayoutError(
+                f"{name}: the patch embedding's {rows} rows to be matched to the masks' frames",
+                got=f"{rows} rows where the masks have B·S = {B * S} frames, and the model's inputs hold no images "
+                    f"of {self.pixel_hw[0]}×{self.pixel_hw[1]} to match them against",
+                fix="pass the images to the model as tensors (B, S, 3, H, W), (S, 3, H, W) or a list of per-view tensors")
+        pairs = images.match_rows(x, frames, self.plan.image_order, name, self.tokens_in_input_order())
+        origins.seed(out, self._ids_of_rows(pairs))
+        self._tls.seeded = True
+        self.view_order = "checked against the model's inputs"
 
     def follow_view_order(self, order: torch.Tensor, where: str) -> None:
         """The model now runs its views in ``order`` ((B, S): the input view at each position): mask in that order."""
@@ -406,11 +455,16 @@ class MaskSession:
                     "maskattn.tokens.replay and the family's *_masks helper), one per input frame, as (S, H, W) — "
                     "check H and W are not swapped")
 
-    def entry(self, site: Site, rows: int, n_keys: int, device, record: _Call | None) -> KeyMask | None:
-        """The key mask of one call (None: the call has no patch keys and passes through unchanged)."""
-        self._check_tokenized(site)
+    def entry(self, site: Site, rows: int, n_keys: int, device, record: _Call | None, keys=None) -> KeyMask | None:
+        """The key mask of one call (None: the call has no patch keys and passes through unchanged).
+
+        ``keys``: (tensor, key axis, row axis, feature axes) of the call's keys, for a site without a declared
+        layout: the mask is read from the keys' origins (``origins``), never from the call's shape."""
         stats = self.stats[site.name]
-        layout = site.layout if site.layout is not None else establish(self, site, rows, n_keys, record)
+        if site.layout is None and site.role != PASS:
+            return self._entry_from_origins(site, rows, n_keys, device, keys)
+        self._check_tokenized(site)
+        layout = site.layout
         if layout == PASS or site.role == PASS:
             self.last_entry[site.name] = None
             stats.calls += 1
@@ -432,12 +486,77 @@ class MaskSession:
         stats.layouts.add(entry.label)
         return entry
 
+    def _entry_from_origins(self, site: Site, rows: int, n_keys: int, device, keys) -> KeyMask | None:
+        stats = self.stats[site.name]
+        if keys is None or not self._origins:
+            raise LayoutError(f"{site.name}: the keys of this attention call, to read their origins",
+                              got="a call whose keys maskattn cannot see", fix="pass layout=TokenLayout(...) for it")
+        self._check_tokenized(site)
+        if not getattr(self._tls, "seeded", False):
+            H, W = self.pixel_hw
+            raise LayoutError(
+                f"{site.name}: the images' patch tokens to be followed from the patch embedding to this call",
+                got=f"no Conv2d patch embedding (kernel == stride) consumed images of {H}×{W} in this block before it",
+                fix="give masks at the resolution the model tokenizes, or pass layout=TokenLayout(...) (and "
+                    "patch_size=) for a model whose patch embedding is not a Conv2d")
+        km = self._origin_keymask(site, rows, n_keys, keys)
+        if km is None:
+            self.last_entry[site.name] = None
+            stats.calls += 1
+            stats.passed += 1
+            stats.layouts.add(f"passed through: {rows} rows × {n_keys} keys, no patch keys (proven: none derives from an image patch)")
+            return None
+        key = ("origins", rows, n_keys, km.numpy().tobytes(), str(device))
+        entry = self._cache.get(key)
+        if entry is None:
+            label = f"followed: the keys' own origins, {int(km.sum())} of {rows * n_keys} row keys dynamic"
+            entry = build(label, km, device, where=site.name, policy=self.full_frame, seen_warnings=self.warnings)
+            self._cache[key] = entry
+        self.last_entry[site.name] = entry
+        stats.calls += 1
+        stats.keys += rows * n_keys
+        stats.masked += entry.n_masked
+        stats.unmasked_full_rows += entry.full_rows
+        stats.layouts.add("followed: every key's own origin")
+        return entry
+
+    def _origin_keymask(self, site: Site, rows: int, n_keys: int, keys) -> torch.Tensor | None:
+        """(rows, n_keys) bool, True = a dynamic patch key, read from the keys' origins; None: no key is a patch token."""
+        t, key_dim, row_dim, feature_dims = keys
+        ids, origin = origins.key_ids(t, key_dim, feature_dims)
+        if ids is None and origin is None:
+            return None
+        if ids is None:
+            raise LayoutError(
+                f"{site.name}: keys whose image-patch tokens can be placed (followed from the patch embedding)",
+                got=f"{rows} rows × {n_keys} keys computed by {origin.why or 'an op maskattn does not follow'}"
+                    + (" — their tokens' places are unknown" if origin.lost else
+                       ", which mixes several patch tokens into one key, so no key mask can keep the dynamic ones out"),
+                fix=f"pass layout={{'{site.name}': TokenLayout(...)}} if you know where its patch keys sit, "
+                    f"skip=['{site.name}'] to leave it unmasked on purpose, or report the model")
+        ids = ids.movedim((row_dim % t.ndim, key_dim % t.ndim), (0, -1))
+        rest = tuple(range(1, ids.ndim - 1))
+        if any(ids.shape[d] > 1 for d in rest):
+            if not all(bool((ids == ids.narrow(d, 0, 1)).all()) for d in rest):
+                raise LayoutError(f"{site.name}: one key mask per row of this call", got="keys whose tokens differ "
+                                  "across heads or queries of one row", fix="report the model")
+        ids = ids[(slice(None),) + (0,) * len(rest) + (slice(None),)]  # (rows or 1, N)
+        ids = ids.expand(rows, n_keys) if ids.shape != (rows, n_keys) else ids
+        dyn = self.tokens_in_input_order().reshape(-1)
+        if int(ids.max()) >= dyn.numel():
+            raise LayoutError(f"{site.name}: keys from the block's {dyn.numel()} patch tokens",
+                              got=f"a token id {int(ids.max())}", fix="one block per forward of the masks' frames")
+        km = torch.zeros(rows, n_keys, dtype=torch.bool)
+        valid = ids >= 0
+        km[valid] = dyn[ids[valid].long()]
+        return km
+
     # ---- the masked calls ---------------------------------------------------------------------
     def sdpa(self, site: Site, func, call: dict, record: _Call):
         q, k, v = call.pop("query"), call.pop("key"), call.pop("value")
         if site.door in doors.KWARG_DOORS:  # the mask came in by keyword already
             return self._sdpa_behind_door(site, func, q, k, v, call, record)
-        entry = self.entry(site, k.shape[0], k.shape[-2], k.device, record)
+        entry = self.entry(site, k.shape[0], k.shape[-2], k.device, record, keys=(k, -2, 0, (-1,)))
         if entry is None or entry.keymask is None:
             return func(q, k, v, **call)
         keymask = entry.keymask
@@ -470,6 +589,8 @@ class MaskSession:
         SDPA as it was handed (or a view of it), is swapped for its boolean twin (``backends.bool_twin``),
         or — with ``backend="flex"`` — replaced by flex attention over the key mask."""
         entry, mask = record.entry, call.get("attn_mask")
+        if self._origins and site.layout is None:
+            self._prove_door(site, entry, self._origin_keymask(site, k.shape[0], k.shape[-2], (k, -2, 0, (-1,))))
         if entry is None or entry.keymask is None:
             return func(q, k, v, **call)
         twin = backends.bool_twin(record.sent[0], record.sent[1], mask) if record.sent and mask is not None else None
@@ -512,13 +633,15 @@ class MaskSession:
                 fix=f"pass skip=['{site.name}'] if this module is not attention, or report the model")
         if site.door in doors.KWARG_DOORS:
             entry = record.entry
+            if self._origins and site.layout is None and site.door == "attn_mask":
+                self._prove_door(site, entry, self._origin_keymask(site, x.shape[0], x.shape[-1], (x, -1, 0, ())))
             if entry is not None and entry.keymask is not None and self.backend == "flex":
                 raise self._flex_refused(site, "attention written as a softmax over q·kᵀ (no SDPA call to run as flex)")
             weights = func(*args, **kwargs)
             if entry is not None and entry.keymask is not None:
                 self._audit_weights(site, weights, entry.keymask)
             return weights
-        entry = self.entry(site, x.shape[0], x.shape[-1], x.device, record)
+        entry = self.entry(site, x.shape[0], x.shape[-1], x.device, record, keys=(x, -1, 0, ()))
         if entry is None or entry.keymask is None:
             return func(*args, **kwargs)
         if self.backend == "flex":
@@ -529,6 +652,26 @@ class MaskSession:
         weights = func(x.masked_fill(view, float("-inf")), *rest, **kwargs)
         self._audit_weights(site, weights, entry.keymask)
         return weights
+
+    def _prove_door(self, site: Site, entry, km) -> None:
+        """The mask a keyword door handed the module (read from its hidden states) must be the one its keys' own
+        origins give: a module whose keys are not its hidden states (cross-attention) is refused, not mis-masked."""
+        if km is not None:
+            km = km.clone()
+            km[km.all(dim=1)] = False  # the full-row policy, as ``keymask.build`` applies it
+        sent = entry.keymask.cpu() if entry is not None and entry.keymask is not None else None
+        if (km is None or not bool(km.any())) and sent is None:
+            return
+        if km is None or sent is None or sent.shape != km.shape or not torch.equal(sent, km):
+            raise LayoutError(
+                f"{site.name}: the keys of its attention call to be the hidden states its mask keyword "
+                f"({site.mask_arg}) was computed from", got="keys from other tokens (cross-attention or a memory)",
+                fix=f"pass skip=['{site.name}'] to leave it unmasked on purpose, or report the model so that its "
+                    "adapter masks it by interception")
+
+    def last_masked(self, site: Site) -> bool:
+        """Whether the latest call of ``site`` was masked or proven to hold no patch key (its weights are clean)."""
+        return site.name in self.last_entry
 
     def _audit_sdpa(self, site, q, k, mask, keymask, call):
         if call.get("enable_gqa") and q.shape[-3] != k.shape[-3]:

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch.overrides import TorchFunctionMode
 
-from maskattn.masking import provenance, state
+from maskattn.masking import origins, provenance, state
 
 SDPA_FUNCS = {F.scaled_dot_product_attention, torch._C._nn.scaled_dot_product_attention}
 SOFTMAX_FUNCS = {torch.softmax, torch.Tensor.softmax, F.softmax, torch.special.softmax}
@@ -38,22 +38,42 @@ class Watcher(TorchFunctionMode):
         if func in SDPA_FUNCS:
             call = dict(zip(SDPA_ARGS, args))
             call.update(kwargs)
+            query = call.get("query")
             where = _locate()
             if where is None:
-                return func(**call)
-            session, site, record = where
-            record.seen += 1
-            return session.sdpa(site, func, call, record)
+                out = func(**call)
+            else:
+                session, site, record = where
+                record.seen += 1
+                out = session.sdpa(site, func, call, record)
+            if origins.active():
+                origins.mark_output(out, query)  # each query keeps its identity through attention
+            return out
         if func in SOFTMAX_FUNCS:
             where = _locate(softmax=(args, kwargs))
             if where is None:
-                return func(*args, **kwargs)
+                out = func(*args, **kwargs)
+                if origins.active():
+                    origins.follow(func, args, kwargs, out)  # a softmax over no patch key (or mixing: marked so)
+                return out
             session, site, record = where
             record.seen += 1
-            return session.softmax(site, func, args, kwargs, record)
+            out = session.softmax(site, func, args, kwargs, record)
+            if origins.active():
+                x = args[0] if args else kwargs.get("input")
+                if session.last_masked(site):
+                    origins.mark_weights(out, x)
+                else:
+                    origins.follow(func, args, kwargs, out)
+            return out
         out = func(*args, **kwargs)
         if provenance.active():
             provenance.follow(func, args, kwargs, out)
+        if origins.active():
+            if func is F.multi_head_attention_forward and isinstance(out, tuple):
+                origins.mark_output(out[0], args[0] if args else kwargs.get("query"))
+            else:
+                origins.follow(func, args, kwargs, out)
         return out
 
 
@@ -77,6 +97,7 @@ def enter() -> None:
     depth = getattr(_TLS, "depth", 0)
     if depth == 0:
         provenance.reset()
+        origins.reset()
         _TLS.mode = Watcher()
         _TLS.mode.__enter__()
     _TLS.depth = depth + 1
@@ -90,6 +111,7 @@ def exit() -> None:
     if depth == 1:
         mode, _TLS.mode = _TLS.mode, None
         provenance.reset()
+        origins.reset()
         if mode is not None:
             mode.__exit__(None, None, None)
 
