@@ -60,7 +60,10 @@ def test_plain_block_refuses_masks_at_another_resolution(family):
             family.run(family.model, images)
 
 
-def test_da3_without_following_its_reordering_is_refused_not_mis_masked():
+def test_da3_reordering_is_followed_by_the_origins_even_without_its_adapters_wrapper():
+    """DA3 moves a reference view to the front inside its forward. The keys' origins move with the tokens, so the
+    masks follow the reordering with or without the adapter's wrapper (which now only reports it): the same
+    outputs, exact in attention and tokens."""
     if AVAILABLE["da3"] is not None:
         pytest.skip(AVAILABLE["da3"])
     from maskattn.masking.adapters import da3
@@ -76,14 +79,16 @@ def test_da3_without_following_its_reordering_is_refused_not_mis_masked():
 
     da3.plan = without_scope
     try:
-        with pytest.raises(LayoutError, match="could not be followed"):
-            with torch.no_grad(), mask_dynamic(fam.model, _masks(3)):
-                fam.run(fam.model, images)
+        report = verify(fam.model, images, _masks(3), call=fam.run, seeds=1)
+        with torch.no_grad(), mask_dynamic(fam.model, _masks(3)):
+            bare = fam.run(fam.model, images)
     finally:
         da3.plan = original
-    with torch.no_grad(), mask_dynamic(fam.model, _masks(3)) as session:  # twin: with the adapter it follows
-        fam.run(fam.model, images)
+    assert report.attention_exact and report.tokens_exact, str(report)
+    with torch.no_grad(), mask_dynamic(fam.model, _masks(3)) as session:
+        wrapped = fam.run(fam.model, images)
     assert session.view_order.startswith("followed")
+    assert all(torch.equal(bare[k], wrapped[k]) for k in wrapped if isinstance(wrapped[k], torch.Tensor))
 
 
 def test_cli_verify_certifies_the_stand_in_and_a_pypi_family(capsys):

@@ -102,7 +102,7 @@ class MaskSession:
         self.model, self.backend, self.full_frame, self.audit = model, backend, full_frame, audit
         self.plan = plan_for(model)
         self.skip = tuple(skip)
-        if not self.plan.sites:
+        if not self.plan.sites and self.plan.adapter != "generic":
             raise MaskAttnError(
                 "a model with attention modules", got=f"none found in {type(model).__name__} by the {self.plan.adapter} adapter",
                 fix="describe the model with an adapter, or check that this is a transformer")
@@ -143,7 +143,7 @@ class MaskSession:
         self.stats_heads: dict = {}
         self._tracks = bool(self.heads)  # heads=True places the patch tokens of the heads' inputs (``provenance``)
         # Every call of a site without a declared layout is decided from its keys' own origins (``origins``).
-        self._origins = any(s.layout is None for s in self.sites)
+        self._origins = self.plan.adapter == "generic" or any(s.layout is None for s in self.sites)
         self.view_order = "not checked"
 
     # ---- set-up -------------------------------------------------------------------------------
@@ -284,6 +284,12 @@ class MaskSession:
     def after(self, module, args, kwargs, output) -> None:
         if module is self.model:
             self._tls.replaced = {}  # the forward is over: its head inputs are not held past it
+            if output is not None and not self.plan.sites and not any(st.calls for st in self.stats.values()):
+                raise MaskAttnError(
+                    "a model with attention modules", got=f"none found in {type(self.model).__name__}: no module is "
+                    "nn.MultiheadAttention, calls scaled_dot_product_attention or is named attention, and its forward "
+                    "ran no softmax over patch-token keys", fix="describe the model with an adapter, or check that "
+                    "this is a transformer")
         conv = self._convs.get(id(module))
         if conv is not None and output is not None and args:
             self._observe_conv(conv[0], module, args[0], output)
@@ -315,8 +321,8 @@ class MaskSession:
                     f"{name} ({type(module).__name__}): attention where the {self.plan.adapter} adapter names none",
                     got="a softmax or scaled_dot_product_attention call in a module no site covers, in a block that does "
                         "not follow the tokens' origins (every site of this adapter declares its layout)",
-                    fix=f"pass layout={{'{name}': TokenLayout(...)}} is not enough here: add the module to the adapter, "
-                        f"or pass skip=['{name}'] if it is not attention over image tokens")
+                    fix=f"add the module to the {self.plan.adapter} adapter (maskattn.masking.adapters), or pass "
+                        f"skip=['{name}'] if it is not attention over image tokens")
             site = Site(name, module, "auto", "intercept", None)
             self.sites.append(site)
             self._by_module[id(module)] = site

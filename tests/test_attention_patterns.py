@@ -1,0 +1,282 @@
+"""Exact or refused on the attention patterns research code is written in — no call passes on a guess.
+
+Each pattern is a small model written the way such code is written (nobody here wrote it for maskattn):
+heads folded into the batch, queries and keys from different tensors (views in separate tensors, every
+frame to a reference frame), frames attended in chunks, tokens moved before attention, hand-written
+softmax attention in a class of any name. Each is exact under ``mask_dynamic`` — the static tokens'
+outputs are bit-identical when only dynamic pixels change — with its twin (the same run without the
+block moves them). Keys that mix patch tokens outside attention, or come from an op maskattn does not
+follow, are refused. A property test draws random compositions of these ops: "exact or refused", never
+"ran and moved".
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from torch import nn
+
+from maskattn import mask_dynamic
+from maskattn.errors import LayoutError, UnmaskableAttentionError
+from tests.conftest import as_test_layout, perturb, random_masks, token_grid
+
+pytestmark = pytest.mark.exactness
+
+P, C, HEADS = 4, 16, 2
+
+
+def _case(B=1, S=3, h=3, w=3, seed=0):
+    rng = np.random.default_rng(seed)
+    images = as_test_layout(torch.from_numpy(rng.random((B, S, 3, h * P, w * P), dtype=np.float32)))
+    masks = random_masks(rng, B, S, h * P, w * P, 0.35)
+    masks[:, :, :P, :P] = True  # every frame: one dynamic patch …
+    masks[:, :, -P:, -P:] = False  # … and one static one
+    return images, masks
+
+
+class Attention(nn.Module):
+    """q from ``x``, k and v from ``ctx`` (self-attention when ``ctx`` is None); ``style`` picks how it is written."""
+
+    def __init__(self, style="sdpa"):
+        super().__init__()
+        self.q, self.kv, self.proj, self.style = nn.Linear(C, C), nn.Linear(C, 2 * C), nn.Linear(C, C), style
+
+    def forward(self, x, ctx=None):
+        ctx = x if ctx is None else ctx
+        R, N, _ = x.shape
+        M = ctx.shape[1]
+        q = self.q(x).reshape(R, N, HEADS, C // HEADS).permute(0, 2, 1, 3)
+        k, v = self.kv(ctx).reshape(R, M, 2, HEADS, C // HEADS).permute(2, 0, 3, 1, 4)
+        if self.style == "folded":  # the LDM / xformers style: heads folded into the batch, bmm + softmax
+            q, k, v = (t.reshape(R * HEADS, -1, C // HEADS) for t in (q, k, v))
+            w = torch.bmm(q, k.transpose(1, 2)) * (C // HEADS) ** -0.5
+            o = torch.bmm(w.softmax(dim=-1), v).reshape(R, HEADS, N, C // HEADS)
+        elif self.style == "folded_sdpa":
+            q, k, v = (t.reshape(R * HEADS, -1, C // HEADS) for t in (q, k, v))
+            o = F.scaled_dot_product_attention(q, k, v).reshape(R, HEADS, N, C // HEADS)
+        elif self.style == "manual":
+            o = torch.softmax(q @ k.transpose(-2, -1) / math.sqrt(C // HEADS), -1) @ v
+        else:
+            o = F.scaled_dot_product_attention(q, k, v)
+        return self.proj(o.transpose(1, 2).reshape(R, N, C))
+
+
+class Attn(nn.Module):
+    """Hand-written attention in a class whose name says nothing: found by what it computes."""
+
+    def __init__(self):
+        super().__init__()
+        self.qkv = nn.Linear(C, 3 * C)
+
+    def forward(self, x):
+        q, k, v = self.qkv(x).chunk(3, dim=-1)
+        return torch.einsum("rnm,rmc->rnc", torch.einsum("rnc,rmc->rnm", q, k).mul(C ** -0.5).softmax(-1), v)
+
+
+class Frames(nn.Module):
+    """Patch embedding, then per-frame tokens (B·S, N, C) through ``body``; returns (B, S, N, C)."""
+
+    def __init__(self, body):
+        super().__init__()
+        torch.manual_seed(0)
+        self.embed, self.body = nn.Conv2d(3, C, P, P), body
+
+    def forward(self, images):
+        B, S = images.shape[:2]
+        t = self.embed(images.flatten(0, 1)).flatten(2).transpose(1, 2)
+        t = self.body(t, B, S)
+        return t.reshape(B, S, -1, C)
+
+
+class Body(nn.Module):
+    def __init__(self, fn, *mods):
+        super().__init__()
+        self.fn, self.mods = fn, nn.ModuleList(mods)
+
+    def forward(self, t, B, S):
+        return self.fn(self.mods, t, B, S)
+
+
+def _folded(mods, t, B, S):
+    t = t + mods[0](t)
+    g = t.reshape(B, -1, C)
+    return (g + mods[1](g)).reshape(B * S, -1, C)
+
+
+def _reference(mods, t, B, S):
+    """Every frame cross-attends to frame 0 of its batch element (queries and keys from different tensors)."""
+    x = t.reshape(B, S, -1, C)
+    ref = x[:, 0]
+    outs = [x[:, s] + mods[0](x[:, s], ref) for s in range(S)]
+    return torch.stack(outs, 1).reshape(B * S, -1, C)
+
+
+def _chunks(mods, t, B, S):
+    """Frames attended two at a time (x.split(2)), no global attention."""
+    pieces = []
+    for piece in t.split(2):
+        joint = piece.reshape(1, -1, C)
+        pieces.append((joint + mods[0](joint)).reshape(piece.shape))
+    return torch.cat(pieces)
+
+
+def _hand_written(mods, t, B, S):
+    return t + mods[0](t)
+
+
+def _pooled(mods, t, B, S):
+    """A mean over the patch tokens added to every token before attention (CUT3R's image-level feature)."""
+    t = t + t.mean(1, keepdim=True)
+    return t + mods[0](t)
+
+
+PATTERNS = {
+    "heads folded, bmm + softmax": lambda: Body(_folded, Attention("folded"), Attention("folded")),
+    "heads folded, SDPA": lambda: Body(_folded, Attention("folded_sdpa"), Attention("folded_sdpa")),
+    "cross-attention to frame 0": lambda: Body(_reference, Attention("sdpa")),
+    "cross-attention to frame 0, manual": lambda: Body(_reference, Attention("manual")),
+    "frames in chunks": lambda: Body(_chunks, Attention("sdpa")),
+    "hand-written softmax in class Attn": lambda: Body(_hand_written, Attn()),
+}
+
+
+def _static(masks):
+    return ~token_grid(masks, P).flatten(2)  # (B, S, N)
+
+
+def _run(model, images, masks, block=True):
+    other = perturb(images, masks, 7)
+    with torch.no_grad():
+        if block:
+            with mask_dynamic(model, masks, audit=True) as session:
+                a, b = model(images), model(other)
+        else:
+            session, a, b = None, model(images), model(other)
+    static = _static(masks)
+    return session, torch.equal(a[static], b[static])
+
+
+@pytest.mark.parametrize("name", list(PATTERNS))
+@pytest.mark.parametrize("B", [1, 2])
+def test_each_pattern_is_exact(name, B):
+    images, masks = _case(B=B, S=4 if "chunks" in name else 3)
+    model = Frames(PATTERNS[name]())
+    session, equal = _run(model, images, masks)
+    assert equal, session.summary()
+    assert session.max_masked_weight() == 0.0
+    assert all(r["calls"] > 0 and r["passed"] < r["calls"] for r in session.report())
+    assert not _run(model, images, masks, block=False)[1]  # twin: without the block the static tokens move
+
+
+def test_keys_that_mix_patch_tokens_are_refused_naming_the_op():
+    images, masks = _case()
+    model = Frames(Body(_pooled, Attention("sdpa")))
+    with pytest.raises(LayoutError, match="mean") as caught:
+        _run(model, images, masks)
+    assert "mixes several patch tokens" in str(caught.value)
+    assert not _run(model, images, masks, block=False)[1]  # twin: unmasked, the pooled keys carry the dynamic pixels
+
+
+# ---------------------------------------------------------------- views in separate tensors (CroCo / DUSt3R)
+class PairDecoder(nn.Module):
+    """Two views encoded as one view-major batch (``torch.cat((img1, img2))``, as DUSt3R does), cut apart, then
+    decoded apart: self-attention within a view, cross-attention to the other view."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(0)
+        self.embed = nn.Conv2d(3, C, P, P)
+        self.self1, self.cross1, self.self2, self.cross2 = (Attention("sdpa") for _ in range(4))
+
+    def forward(self, img1, img2):
+        f1, f2 = self.embed(torch.cat((img1, img2))).flatten(2).transpose(1, 2).chunk(2)
+        f1, f2 = f1 + self.self1(f1), f2 + self.self2(f2)
+        f1, f2 = f1 + self.cross1(f1, f2), f2 + self.cross2(f2, f1)
+        return torch.stack((f1, f2), 1)  # (B, 2, N, C)
+
+
+@pytest.mark.parametrize("B", [1, 2])
+def test_pair_decoder_masks_each_cross_attention_with_the_other_views_keys(B):
+    images, masks = _case(B=B, S=2)
+    other = perturb(images, masks, 7)
+    model = PairDecoder()
+    static = _static(masks)
+    with torch.no_grad():
+        with mask_dynamic(model, masks, audit=True) as session:
+            a = model(images[:, 0], images[:, 1])
+            b = model(other[:, 0], other[:, 1])
+        c = model(other[:, 0], other[:, 1])
+    assert torch.equal(a[static], b[static]) and session.max_masked_weight() == 0.0
+    assert not torch.equal(a[static], c[static])  # twin
+
+
+def test_pair_decoder_with_one_views_mask_on_the_other_moves():
+    """Twin of the rule: masking a cross-attention call with the query's view (the old guess) lets the other
+    view's dynamic keys in — shown by swapping the two views' masks between the images and the block."""
+    images, masks = _case(B=1, S=2)
+    other = perturb(images, masks, 7)
+    model = PairDecoder()
+    static = _static(masks)
+    with torch.no_grad(), mask_dynamic(model, masks.flip(1)):
+        a = model(images[:, 0], images[:, 1])
+        b = model(other[:, 0], other[:, 1])
+    assert not torch.equal(a[static], b[static])
+
+
+# ---------------------------------------------------------------- random compositions: exact or refused
+OPS = ("frame", "folded", "global", "chunks", "reference", "perm", "mix", "fft", "channels_first")
+
+
+class Composed(nn.Module):
+    def __init__(self, ops, N):
+        super().__init__()
+        torch.manual_seed(1)
+        self.embed, self.ops = nn.Conv2d(3, C, P, P), list(ops) + ["frame"]  # always ends on attention
+        styles = {"folded": "folded"}
+        self.attn = nn.ModuleList(Attention(styles.get(o, "manual" if i % 2 else "sdpa")) for i, o in enumerate(self.ops))
+        self.perm = torch.randperm(N)
+
+    def forward(self, images):
+        B, S = images.shape[:2]
+        t = self.embed(images.flatten(0, 1)).flatten(2).transpose(1, 2)
+        for op, attn in zip(self.ops, self.attn):
+            if op in ("frame", "folded"):
+                t = t + attn(t)
+            elif op == "global":
+                g = t.reshape(B, -1, C)
+                t = (g + attn(g)).reshape(t.shape)
+            elif op == "chunks":
+                t = _chunks([attn], t, B, S)
+            elif op == "reference":
+                t = _reference([attn], t, B, S)
+            elif op == "perm":
+                inv = torch.argsort(self.perm)
+                t = t[:, self.perm]
+                t = (t + attn(t))[:, inv]
+            elif op == "mix":
+                t = t + t.mean(1, keepdim=True)
+            elif op == "fft":
+                t = torch.fft.fft(t, dim=-1).real
+            elif op == "channels_first":
+                t = (t.transpose(1, 2) * 1.5).transpose(1, 2).contiguous()
+        return t.reshape(B, S, -1, C)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(ops=st.lists(st.sampled_from(OPS), min_size=1, max_size=4), B=st.integers(1, 2), seed=st.integers(0, 2 ** 16))
+def test_random_compositions_are_exact_or_refused(ops, B, seed):
+    images, masks = _case(B=B, S=4, seed=seed)
+    model = Composed(ops, N=9)
+    try:
+        session, equal = _run(model, images, masks)
+    except (LayoutError, UnmaskableAttentionError) as refusal:
+        assert "mix" in ops or "fft" in ops, (ops, refusal)
+        return
+    assert equal, (ops, session.summary())
+    assert "mix" not in ops and "fft" not in ops  # these must never run: their keys carry dynamic pixels
