@@ -173,9 +173,12 @@ def verify(model: torch.nn.Module, inputs, masks, *, call=None, seeds: int = 2, 
     notes = [f"view order {session.view_order}; patch size {session.patch_size} ({session.patch_source})"]
     if idle:
         notes.append(f"never ran on these inputs (nothing to mask): {', '.join(idle)}")
-    # Every attention module that ran was masked or passed through with no patch keys (else the block raised).
-    return VerifyReport(checks, session.max_masked_weight(), True, [], mismatches, session.summary(), notes,
-                        deterministic, parted_at)
+    # Covered: every call of every module was masked, proven to hold no patch key (its keys' origins), or declared
+    # so by the family's adapter; a module that passed calls on any other ground is named.
+    uncovered = [r["name"] for r in session.report() if r["passed"] and r.get("role") != "pass"
+                 and not all("proven" in lay or "masked" in lay or "followed" in lay for lay in r["layouts"])]
+    return VerifyReport(checks, session.max_masked_weight(), not uncovered, uncovered, mismatches, session.summary(),
+                        notes, deterministic, parted_at)
 
 
 def _perturb(inputs, found, pix4, seed, noise):
@@ -239,8 +242,22 @@ def _same_outputs(a, b) -> bool:
     fa, fb = _flatten(a), _flatten(b)
     return fa.keys() == fb.keys() and all(
         not isinstance(t, torch.Tensor) or (isinstance(fb[k], torch.Tensor) and t.shape == fb[k].shape
-                                            and torch.equal(t, fb[k]))
+                                            and bit_equal(t, fb[k]))
         for k, t in fa.items())
+
+
+def bit_equal(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """``torch.equal`` where a NaN equals a NaN in the same place (a NaN output is the model's, not nondeterminism).
+
+        >>> bit_equal(torch.tensor([1.0, float("nan")]), torch.tensor([1.0, float("nan")]))
+        True
+    """
+    if a.shape != b.shape or a.dtype != b.dtype:
+        return False
+    if not a.is_floating_point():
+        return torch.equal(a, b)
+    nan = torch.isnan(a)
+    return torch.equal(nan, torch.isnan(b)) and torch.equal(a.masked_fill(nan, 0), b.masked_fill(nan, 0))
 
 
 def _first_parting(model: torch.nn.Module, forward) -> str | None:
