@@ -280,3 +280,100 @@ def test_random_compositions_are_exact_or_refused(ops, B, seed):
         return
     assert equal, (ops, session.summary())
     assert "mix" not in ops and "fft" not in ops  # these must never run: their keys carry dynamic pixels
+
+
+# ---------------------------------------------------------------- replay: established once per input geometry
+def test_a_later_forward_replays_the_established_key_ids_exactly():
+    images, masks = _case(B=2)
+    model = Frames(PATTERNS["heads folded, bmm + softmax"]())
+    other = perturb(images, masks, 7)
+    static = _static(masks)
+    with torch.no_grad():
+        with mask_dynamic(model, masks, replay=False) as followed:
+            a = model(images)
+        with mask_dynamic(model, masks) as first:
+            model(images)  # establishes (or replays a recording an earlier test of this model left)
+        with mask_dynamic(model, masks) as session:
+            b, c = model(images), model(other)
+    assert followed.replayed == 0 and session.replayed == 2
+    assert torch.equal(a, b) and torch.equal(b[static], c[static])
+    masks2 = masks.clone()
+    masks2[:, :, -P:, :P] = True  # the same geometry, other masks: the recorded ids read the new masks
+    with torch.no_grad(), mask_dynamic(model, masks2) as again:
+        d, e = model(images), model(perturb(images, masks2, 8))
+    assert again.replayed == 2 and torch.equal(d[_static(masks2)], e[_static(masks2)])
+
+
+def test_replay_that_reads_a_wrong_recording_would_move_the_static_tokens():
+    """Twin: the recorded ids are what decides a replayed call — shifted by one token, the static tokens move."""
+    from maskattn.masking import session as sessions
+    images, masks = _case(B=1)
+    model = Frames(PATTERNS["frames in chunks"]())
+    with torch.no_grad(), mask_dynamic(model, masks):
+        model(images)
+    for recording in sessions._RECORDINGS[model].values():
+        recording.calls[:] = [(n, r, k, None if ids is None else torch.where(ids >= 0, (ids + 1) % ids.max().clamp_min(1), ids))
+                              for n, r, k, ids in recording.calls]
+    assert not _run(model, images, masks)[1]
+
+
+class SortedTokens(nn.Module):
+    """Tokens reordered by their own norm before attention (token merging, top-k selection): data-dependent."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(0)
+        self.embed, self.attn = nn.Conv2d(3, C, P, P), Attention("sdpa")
+
+    def forward(self, images):
+        B, S = images.shape[:2]
+        t = self.embed(images.flatten(0, 1)).flatten(2).transpose(1, 2)
+        order = t.norm(dim=-1).argsort(dim=1)
+        moved = torch.gather(t, 1, order[..., None].expand_as(t))
+        inv = order.argsort(dim=1)
+        back = torch.gather(moved + self.attn(moved), 1, inv[..., None].expand_as(t))
+        return back.reshape(B, S, -1, C)
+
+
+def test_a_data_dependent_arrangement_is_followed_every_forward_never_replayed():
+    """The keys' order depends on their values, so sums run in another order when dynamic pixels change: the
+    static outputs agree to rounding (not to the bit), and no masked key gets weight in any forward."""
+    images, masks = _case(B=1)
+    model, other, static = SortedTokens(), perturb(images, masks, 7), _static(masks)
+    with torch.no_grad():
+        with mask_dynamic(model, masks, audit=True) as session:
+            a, b = model(images), model(other)
+        c = model(other)
+    assert session.replayed == 0 and session.max_masked_weight() == 0.0
+    assert torch.allclose(a[static], b[static], atol=1e-5)
+    assert not torch.allclose(a[static], c[static], atol=1e-5)  # twin: without the block they move
+
+
+class Switch(nn.Module):
+    """A Python flag changes which tokens attend: the same input geometry, another path."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(0)
+        self.embed, self.attn, self.glob = nn.Conv2d(3, C, P, P), Attention("sdpa"), False
+
+    def forward(self, images):
+        B, S = images.shape[:2]
+        t = self.embed(images.flatten(0, 1)).flatten(2).transpose(1, 2)
+        if self.glob:
+            t = t.reshape(B, -1, C)
+        return (t + self.attn(t)).reshape(B, S, -1, C)
+
+
+def test_a_forward_that_leaves_the_recorded_path_is_refused_with_the_fix():
+    images, masks = _case(B=1)
+    model = Switch()
+    with torch.no_grad(), mask_dynamic(model, masks):
+        model(images)
+    model.glob = True
+    with pytest.raises(LayoutError, match="replay=False"):
+        with torch.no_grad(), mask_dynamic(model, masks):
+            model(images)
+    with torch.no_grad(), mask_dynamic(model, masks, replay=False) as session:
+        a, b = model(images), model(perturb(images, masks, 7))
+    assert session.replayed == 0 and torch.equal(a[_static(masks)], b[_static(masks)])

@@ -70,6 +70,29 @@ def reset() -> None:
     _TLS.table = {}
     _TLS.on = False
     _TLS.limit = 4096
+    _TLS.data_dependent = None
+
+
+def data_dependent() -> str | None:
+    """Why the tokens' arrangement in this forward may depend on their values (an index or a branch computed from
+    patch tokens), or None: then the same input geometry always gives the same origins (``replay``)."""
+    return getattr(_TLS, "data_dependent", None)
+
+
+def new_forward() -> None:
+    """A forward begins: tensors that already carry origins are state from earlier forwards (a cache, a memory);
+    reading one makes this forward's arrangement depend on what came before (``data_dependent``)."""
+    _TLS.data_dependent = None
+    _TLS.carried = {k for k, (ref, _) in _table().items() if ref() is not None}
+
+
+def stop() -> None:
+    _TLS.on = False
+
+
+def _depends(why: str) -> None:
+    if getattr(_TLS, "data_dependent", None) is None:
+        _TLS.data_dependent = why
 
 
 def active() -> bool:
@@ -194,6 +217,9 @@ _ALIASES = {"__add__": "add", "__radd__": "add", "__iadd__": "add_", "__sub__": 
             "__eq__": "eq", "__ne__": "ne", "__lt__": "lt", "__le__": "le", "__gt__": "gt", "__ge__": "ge",
             "__mod__": "remainder", "__rmod__": "remainder", "__matmul__": "matmul", "__rmatmul__": "rmatmul",
             "__getitem__": "getitem", "__setitem__": "setitem", "__pos__": "positive"}
+# Ops that hand a token's value to Python (a branch or an index may follow): the forward may depend on the data.
+_TO_PYTHON = {"item", "tolist", "numpy", "__bool__", "__int__", "__float__", "__index__", "nonzero", "argwhere",
+              "is_nonzero", "equal", "allclose", "unique", "unique_consecutive", "bincount", "masked_select"}
 # Ops whose output holds no value of their inputs (or no tensor at all): nothing to follow.
 _FRESH = {"zeros_like", "ones_like", "empty_like", "full_like", "rand_like", "randn_like", "randint_like",
           "new_zeros", "new_ones", "new_empty", "new_full", "new_tensor", "size", "dim", "numel", "get_device",
@@ -257,7 +283,14 @@ def follow(func, args, kwargs, out) -> None:
     hits = [a for a in _tensors(args, kwargs) if of(a) is not None]
     name = _name(func)
     name = _ALIASES.get(name, name)
-    if not hits or name in _FRESH:
+    if not hits:
+        return
+    carried = getattr(_TLS, "carried", None)
+    if carried and any(id(a) in carried for a in hits):
+        _depends("tokens carried from an earlier forward (a cache or a memory)")
+    if name in _TO_PYTHON:
+        _depends(f"{name} of a tensor computed from patch tokens")
+    if name in _FRESH:
         return
     try:
         _follow(func, name, args, kwargs, out, hits)
@@ -292,7 +325,9 @@ def _follow(func, name, args, kwargs, out, hits) -> None:
     target = args[0] if inplace and args and isinstance(args[0], torch.Tensor) else None
     if name in _SAME or (name == "get:data"):
         src = of(args[0]) if args and isinstance(args[0], torch.Tensor) else None
-        if isinstance(out, torch.Tensor) and src is not None and tuple(out.shape) == tuple(args[0].shape):
+        if src is None:
+            return  # x.to(other), x.type_as(other): the values are x's, which holds no patch token
+        if isinstance(out, torch.Tensor) and tuple(out.shape) == tuple(args[0].shape):
             put(out, src)
         else:
             _mark(out, lost(name))
@@ -394,6 +429,8 @@ def _setitem(args) -> None:
 
 def _cpu_index(idx):
     if isinstance(idx, torch.Tensor):
+        if of(idx) is not None:
+            _depends("tokens indexed by values computed from patch tokens")
         return idx.detach().cpu()
     if isinstance(idx, tuple):
         return tuple(_cpu_index(i) for i in idx)
@@ -407,6 +444,8 @@ def _data_arg(a, role_data: bool):
     if isinstance(a, torch.Tensor):
         o = of(a)
         if o is not None:
+            if not role_data:
+                _depends("tokens moved by indices computed from patch tokens")
             return expanded(flat(o, "a move").parts[0], a.shape) if role_data else a.detach().cpu()
         return none_like(a) if role_data else a.detach().cpu()
     return a

@@ -33,6 +33,7 @@ from __future__ import annotations
 import fnmatch
 import math
 import threading
+import weakref
 from dataclasses import dataclass, field
 from typing import Iterable, Mapping
 
@@ -77,6 +78,76 @@ class _Call:
     sent: tuple | None = None  # (mask, its boolean twin or None, model mask given) that a keyword door handed the module
 
 
+@dataclass
+class _Recording:
+    """What an established forward saw, in order: every attention call's key ids ((rows, N) int32, or None: no
+    patch key) and every patch embedding call's rows ((b, s) each). Masks are not in it: a later block with the
+    same model and input geometry reads its own masks at the recorded ids (``replay``)."""
+
+    calls: list = field(default_factory=list)  # [(site name, rows, n_keys, ids or None)]
+    seeds: list = field(default_factory=list)  # [[(b, s), ...] per patch embedding call]
+
+
+class _Replay:
+    def __init__(self, recording: _Recording):
+        self.recording, self.call, self.seed = recording, 0, 0
+
+    def next_call(self, site: Site, rows: int, n_keys: int):
+        calls = self.recording.calls
+        if self.call >= len(calls) or calls[self.call][:3] != (site.name, rows, n_keys):
+            expected = calls[self.call][:3] if self.call < len(calls) else "no further attention call"
+            raise _diverged(f"attention call {self.call + 1}: {expected}", f"{site.name}, {rows} rows × {n_keys} keys")
+        self.call += 1
+        return calls[self.call - 1][3]
+
+    def next_seed(self, pairs) -> None:
+        seeds = self.recording.seeds
+        if self.seed >= len(seeds) or seeds[self.seed] != pairs:
+            raise _diverged(f"patch embedding call {self.seed + 1} on the frames it read then",
+                            "other frames, or in another order")
+        self.seed += 1
+
+    def finish(self) -> None:
+        if self.call != len(self.recording.calls) or self.seed != len(self.recording.seeds):
+            raise _diverged(f"{len(self.recording.calls)} attention calls", f"{self.call}")
+
+
+def _diverged(expected, got) -> LayoutError:
+    return LayoutError(f"a forward that repeats the established one for this input geometry ({expected})",
+                       got=got + ": the model took another path on inputs of the same shapes",
+                       fix="pass replay=False to follow every forward's tokens")
+
+
+# model -> {input geometry: _Recording}: established once per geometry, replayed by every later block
+_RECORDINGS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_RECORDINGS_PER_MODEL = 16
+_RECORDINGS_LOCK = threading.Lock()
+
+
+def _geometry(args, kwargs) -> tuple:
+    """The structure of a forward's inputs: every tensor's shape, dtype, device and strides, and the plain values."""
+    parts: list = []
+
+    def walk(x, depth):
+        if isinstance(x, torch.Tensor):
+            parts.append(("T", tuple(x.shape), x.dtype, x.device, x.stride()))
+        elif isinstance(x, (list, tuple)) and depth < 6:
+            parts.append((type(x).__name__, len(x)))
+            for y in x:
+                walk(y, depth + 1)
+        elif isinstance(x, dict) and depth < 6:
+            parts.append(("dict", tuple(map(str, x))))
+            for y in x.values():
+                walk(y, depth + 1)
+        elif x is None or isinstance(x, (bool, int, float, str)):
+            parts.append(("V", x))
+        else:
+            parts.append(("O", type(x).__qualname__))
+
+    walk((args, kwargs), 0)
+    return tuple(parts)
+
+
 class MaskSession:
     """The state of one ``mask_dynamic`` block: token masks, hooks, per-module statistics.
 
@@ -89,7 +160,7 @@ class MaskSession:
     def __init__(self, model: torch.nn.Module, masks, *, patch_size: int | None = None,
                  layout: TokenLayout | Mapping[str, TokenLayout] | None = None, backend: str = "auto",
                  skip: Iterable[str] = (), full_frame: str = "unmask", audit: bool = False,
-                 heads: bool | Iterable[str] = False):
+                 heads: bool | Iterable[str] = False, replay: bool = True):
         if not isinstance(model, torch.nn.Module):
             raise MaskAttnError("a torch.nn.Module", got=type(model).__name__)
         _refuse_compiled(model)
@@ -100,6 +171,9 @@ class MaskSession:
         if patch_size is not None and (isinstance(patch_size, bool) or not isinstance(patch_size, int) or patch_size < 1):
             raise MaskAttnError("patch_size as a positive int", got=repr(patch_size))
         self.model, self.backend, self.full_frame, self.audit = model, backend, full_frame, audit
+        if not isinstance(replay, bool):
+            raise MaskAttnError("replay= True or False", got=repr(replay))
+        self.replay = replay
         self.plan = plan_for(model)
         self.skip = tuple(skip)
         if not self.plan.sites and self.plan.adapter != "generic":
@@ -145,6 +219,8 @@ class MaskSession:
         # Every call of a site without a declared layout is decided from its keys' own origins (``origins``).
         self._origins = self.plan.adapter == "generic" or any(s.layout is None for s in self.sites)
         self.view_order = "not checked"
+        self.replayed = 0  # forwards whose key ids came from an established forward of the same geometry
+        self._config = (tuple(skip), repr(layout), patch_size, self.pixel_shape)
 
     # ---- set-up -------------------------------------------------------------------------------
     def _skipped(self, name: str) -> bool:
@@ -256,14 +332,11 @@ class MaskSession:
             self._restore_view_order()
             if self._tracks:
                 provenance.start(self.batch, self.frames)  # this block's B and S (a nested block may have set others)
-            if self._origins:
-                origins.start()
             H, W = self.pixel_hw
             found = images.find_images((args, kwargs), H, W)
             self._tls.frames = images.frames_of(found, self.batch, self.frames)
-            if self._origins:  # pixels reach the keys only through the patch embedding, which re-seeds its output
-                for t in found:
-                    origins.put(t, origins.lost("the input images, read by an op other than the patch embedding"))
+            if self._origins:
+                self._begin_forward(args, kwargs, found)
             self._tls.replaced = {}  # heads=True: this forward's rewritten head inputs, shared by the heads reading them
         for m, fn in self.plan.input_hooks:
             if m is module:
@@ -281,9 +354,43 @@ class MaskSession:
             return doors.open_door(self, site, args, kwargs, record)
         return None
 
+    def _begin_forward(self, args, kwargs, found) -> None:
+        """Replay the recording of this input geometry, or follow the tokens' origins and record them."""
+        self._tls.replay = self._tls.recording = None
+        key = (_geometry(args, kwargs), self._config, self.model.training)
+        self._tls.geometry = key
+        with _RECORDINGS_LOCK:
+            recording = _RECORDINGS.get(self.model, {}).get(key) if self.replay and not self.heads else None
+        if recording is not None:
+            origins.stop()  # nothing to follow: the ids come from the recording
+            self._tls.replay = _Replay(recording)
+            return
+        origins.start()
+        origins.new_forward()
+        self._tls.recording = _Recording()
+        for t in found:  # pixels reach the keys only through the patch embedding, which re-seeds its output
+            origins.put(t, origins.lost("the input images, read by an op other than the patch embedding"))
+
+    def _end_forward(self, output) -> None:
+        replay, recording = getattr(self._tls, "replay", None), getattr(self._tls, "recording", None)
+        self._tls.replay = self._tls.recording = None
+        if replay is not None:
+            origins.start()
+            replay.finish()
+            self.replayed += 1
+        elif recording is not None and output is not None and self.replay and not self.heads \
+                and origins.data_dependent() is None and recording.calls:
+            with _RECORDINGS_LOCK:
+                saved = _RECORDINGS.setdefault(self.model, {})
+                if len(saved) >= _RECORDINGS_PER_MODEL:
+                    saved.pop(next(iter(saved)))
+                saved[self._tls.geometry] = recording
+
     def after(self, module, args, kwargs, output) -> None:
         if module is self.model:
             self._tls.replaced = {}  # the forward is over: its head inputs are not held past it
+            if self._origins:
+                self._end_forward(output)
             if output is not None and not self.plan.sites and not any(st.calls for st in self.stats.values()):
                 raise MaskAttnError(
                     "a model with attention modules", got=f"none found in {type(self.model).__name__}: no module is "
@@ -389,6 +496,10 @@ class MaskSession:
             order = images._rows(B, S, self.plan.image_order)
             origins.seed(out, self._ids_of_rows(order))
             self._tls.seeded = True
+            if getattr(self._tls, "replay", None) is not None:
+                self._tls.replay.next_seed(order)
+            elif getattr(self._tls, "recording", None) is not None:
+                self._tls.recording.seeds.append(order)
         if frames is not None:
             self._tls.frames = None  # checked once per forward
             images.check_order(x, frames, self.plan.image_order, name)
@@ -412,8 +523,17 @@ class MaskSession:
                     f"of {self.pixel_hw[0]}×{self.pixel_hw[1]} to match them against",
                 fix="pass the images to the model as tensors (B, S, 3, H, W), (S, 3, H, W) or a list of per-view tensors")
         pairs = images.match_rows(x, frames, self.plan.image_order, name, self.tokens_in_input_order())
+        replay, recording = getattr(self._tls, "replay", None), getattr(self._tls, "recording", None)
+        if replay is not None:
+            replay.next_seed(pairs)
+        elif recording is not None:
+            recording.seeds.append(pairs)
         origins.seed(out, self._ids_of_rows(pairs))
         self._tls.seeded = True
+        if self._tracks:  # heads=True places its inputs' patch tokens by spans, which know the two batch orders only
+            order = next((o for o in ("bs", "sb") if pairs == images._rows(B, S, o)), None)
+            if order is not None:
+                provenance.seed(out, *out.shape[2:], order)
         self.view_order = "checked against the model's inputs"
 
     def follow_view_order(self, order: torch.Tensor, where: str) -> None:
@@ -497,24 +617,24 @@ class MaskSession:
         if keys is None or not self._origins:
             raise LayoutError(f"{site.name}: the keys of this attention call, to read their origins",
                               got="a call whose keys maskattn cannot see", fix="pass layout=TokenLayout(...) for it")
-        self._check_tokenized(site)
-        if not getattr(self._tls, "seeded", False):
-            H, W = self.pixel_hw
-            raise LayoutError(
-                f"{site.name}: the images' patch tokens to be followed from the patch embedding to this call",
-                got=f"no Conv2d patch embedding (kernel == stride) consumed images of {H}×{W} in this block before it",
-                fix="give masks at the resolution the model tokenizes, or pass layout=TokenLayout(...) (and "
-                    "patch_size=) for a model whose patch embedding is not a Conv2d")
-        km = self._origin_keymask(site, rows, n_keys, keys)
-        if km is None:
+        replay = getattr(self._tls, "replay", None)
+        if replay is not None:
+            ids = replay.next_call(site, rows, n_keys)
+        else:
+            ids = self._established_ids(site, rows, n_keys, keys)
+        if ids is None:
             self.last_entry[site.name] = None
             stats.calls += 1
             stats.passed += 1
             stats.layouts.add(f"passed through: {rows} rows × {n_keys} keys, no patch keys (proven: none derives from an image patch)")
             return None
-        key = ("origins", rows, n_keys, km.numpy().tobytes(), str(device))
+        dyn = self.tokens_in_input_order().reshape(-1)
+        key = ("origins", rows, n_keys, ids.numpy().tobytes(), str(device))
         entry = self._cache.get(key)
         if entry is None:
+            km = torch.zeros(rows, n_keys, dtype=torch.bool)
+            valid = ids >= 0
+            km[valid] = dyn[ids[valid].long()]
             label = f"followed: the keys' own origins, {int(km.sum())} of {rows * n_keys} row keys dynamic"
             entry = build(label, km, device, where=site.name, policy=self.full_frame, seen_warnings=self.warnings)
             self._cache[key] = entry
@@ -526,8 +646,34 @@ class MaskSession:
         stats.layouts.add("followed: every key's own origin")
         return entry
 
+    def _established_ids(self, site: Site, rows: int, n_keys: int, keys) -> torch.Tensor | None:
+        self._check_tokenized(site)
+        if not getattr(self._tls, "seeded", False):
+            H, W = self.pixel_hw
+            raise LayoutError(
+                f"{site.name}: the images' patch tokens to be followed from the patch embedding to this call",
+                got=f"no Conv2d patch embedding (kernel == stride) consumed images of {H}×{W} in this block before it",
+                fix="give masks at the resolution the model tokenizes, or pass layout=TokenLayout(...) (and "
+                    "patch_size=) for a model whose patch embedding is not a Conv2d")
+        ids = self._origin_ids(site, rows, n_keys, keys)
+        recording = getattr(self._tls, "recording", None)
+        if recording is not None:
+            recording.calls.append((site.name, rows, n_keys, ids))
+        return ids
+
     def _origin_keymask(self, site: Site, rows: int, n_keys: int, keys) -> torch.Tensor | None:
         """(rows, n_keys) bool, True = a dynamic patch key, read from the keys' origins; None: no key is a patch token."""
+        ids = self._origin_ids(site, rows, n_keys, keys)
+        if ids is None:
+            return None
+        dyn = self.tokens_in_input_order().reshape(-1)
+        km = torch.zeros(rows, n_keys, dtype=torch.bool)
+        valid = ids >= 0
+        km[valid] = dyn[ids[valid].long()]
+        return km
+
+    def _origin_ids(self, site: Site, rows: int, n_keys: int, keys) -> torch.Tensor | None:
+        """(rows, n_keys) int32 token ids of a call's keys (NONE: no patch token), or None: no key is a patch token."""
         t, key_dim, row_dim, feature_dims = keys
         ids, origin = origins.key_ids(t, key_dim, feature_dims)
         if ids is None and origin is None:
@@ -552,10 +698,7 @@ class MaskSession:
         if int(ids.max()) >= dyn.numel():
             raise LayoutError(f"{site.name}: keys from the block's {dyn.numel()} patch tokens",
                               got=f"a token id {int(ids.max())}", fix="one block per forward of the masks' frames")
-        km = torch.zeros(rows, n_keys, dtype=torch.bool)
-        valid = ids >= 0
-        km[valid] = dyn[ids[valid].long()]
-        return km
+        return ids.contiguous()
 
     # ---- the masked calls ---------------------------------------------------------------------
     def sdpa(self, site: Site, func, call: dict, record: _Call):
@@ -595,7 +738,7 @@ class MaskSession:
         SDPA as it was handed (or a view of it), is swapped for its boolean twin (``backends.bool_twin``),
         or — with ``backend="flex"`` — replaced by flex attention over the key mask."""
         entry, mask = record.entry, call.get("attn_mask")
-        if self._origins and site.layout is None:
+        if self._origins and site.layout is None and origins.active():
             self._prove_door(site, entry, self._origin_keymask(site, k.shape[0], k.shape[-2], (k, -2, 0, (-1,))))
         if entry is None or entry.keymask is None:
             return func(q, k, v, **call)
@@ -639,7 +782,7 @@ class MaskSession:
                 fix=f"pass skip=['{site.name}'] if this module is not attention, or report the model")
         if site.door in doors.KWARG_DOORS:
             entry = record.entry
-            if self._origins and site.layout is None and site.door == "attn_mask":
+            if self._origins and site.layout is None and site.door == "attn_mask" and origins.active():
                 self._prove_door(site, entry, self._origin_keymask(site, x.shape[0], x.shape[-1], (x, -1, 0, ())))
             if entry is not None and entry.keymask is not None and self.backend == "flex":
                 raise self._flex_refused(site, "attention written as a softmax over q·kᵀ (no SDPA call to run as flex)")
@@ -737,7 +880,7 @@ def _refuse_compiled(model) -> None:
 def mask_dynamic(model: torch.nn.Module, masks, *, patch_size: int | None = None,
                  layout: TokenLayout | Mapping[str, TokenLayout] | None = None, backend: str = "auto",
                  skip: Iterable[str] = (), full_frame: str = "unmask", audit: bool = False,
-                 heads: bool | Iterable[str] = False) -> MaskSession:
+                 heads: bool | Iterable[str] = False, replay: bool = True) -> MaskSession:
     """Mask dynamic image tokens out of every attention call of ``model`` inside a ``with`` block.
 
     ``masks`` — bool (or 0/1, 0/255) tensor/array (S, H, W) or (B, S, H, W), True = dynamic, at the
@@ -752,7 +895,12 @@ def mask_dynamic(model: torch.nn.Module, masks, *, patch_size: int | None = None
     a masked key (slow; for proofs; see also ``maskattn.verify``). ``heads`` — ``True`` (the heads the
     adapter names) or module-name patterns: before those modules run, dynamic patch tokens in their inputs
     are replaced by their frame's static mean, so pooled and convolutional outputs at static pixels see
-    static content only (``maskattn.masking.heads``); ``False`` is the paper's method.
+    static content only (``maskattn.masking.heads``); ``False`` is the paper's method. ``replay`` — the first
+    forward of a model on inputs of one geometry (shapes, dtypes, strides) follows its tokens op by op and records
+    every attention call's key ids; later forwards and blocks on that geometry read the ids back instead of
+    following (each call's rows and keys checked against the record, refused if they differ). A forward whose
+    arrangement depends on its values (indices or branches computed from patch tokens, state from an earlier
+    forward) is never recorded; ``replay=False`` follows every forward.
 
     Example::
 
@@ -766,4 +914,4 @@ def mask_dynamic(model: torch.nn.Module, masks, *, patch_size: int | None = None
         0.0
     """
     return MaskSession(model, masks, patch_size=patch_size, layout=layout, backend=backend, skip=skip,
-                       full_frame=full_frame, audit=audit, heads=heads)
+                       full_frame=full_frame, audit=audit, heads=heads, replay=replay)
