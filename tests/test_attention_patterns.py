@@ -377,3 +377,56 @@ def test_a_forward_that_leaves_the_recorded_path_is_refused_with_the_fix():
     with torch.no_grad(), mask_dynamic(model, masks, replay=False) as session:
         a, b = model(images), model(perturb(images, masks, 7))
     assert session.replayed == 0 and torch.equal(a[_static(masks)], b[_static(masks)])
+
+
+# ---------------------------------------------------------------- across forwards: a KV cache
+class Streaming(nn.Module):
+    """One frame per step; each step's queries attend to every earlier frame's keys, kept in a cache."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(0)
+        self.embed, self.attn, self.cache = nn.Conv2d(3, C, P, P), Attention("sdpa"), None
+
+    def step(self, img):
+        t = self.embed(img).flatten(2).transpose(1, 2)
+        ctx = t if self.cache is None else torch.cat([self.cache, t], 1)
+        self.cache = ctx
+        return t + self.attn(t, ctx)
+
+    def inference(self, frames):
+        self.cache = None
+        return torch.stack([self.step(frames[:, s]) for s in range(frames.shape[1])], 1)
+
+
+def test_one_block_over_a_stream_masks_the_cached_keys_with_their_own_frames():
+    images, masks = _case(B=1, S=4)
+    model, other, static = Streaming(), perturb(images, masks, 7), _static(masks)
+    with torch.no_grad():
+        with mask_dynamic(model, masks, images=images, audit=True) as session:
+            a = model.inference(images)
+        with mask_dynamic(model, masks, images=other):
+            b = model.inference(other)
+        c = model.inference(other)
+    assert torch.equal(a[static], b[static]) and session.max_masked_weight() == 0.0
+    assert not torch.equal(a[static], c[static])  # twin: unmasked, the cached dynamic keys reach later frames
+
+
+def test_a_cache_carried_from_an_earlier_block_is_refused(monkeypatch):
+    images, masks = _case(B=1, S=3)
+    model = Streaming()
+
+    def per_step_blocks(imgs):
+        model.cache, outs = None, []
+        for s in range(imgs.shape[1]):
+            with torch.no_grad(), mask_dynamic(model, masks[:, s:s + 1], images=imgs[:, s:s + 1]):
+                outs.append(model.step(imgs[:, s]))
+        return torch.stack(outs, 1)
+
+    with pytest.raises(LayoutError, match="earlier block"):
+        per_step_blocks(images)
+    from maskattn.masking import origins
+    monkeypatch.setattr(origins, "retire", lambda: None)  # twin: forget what earlier blocks held: the cache passes as "none"
+    static = _static(masks)
+    a, b = per_step_blocks(images), per_step_blocks(perturb(images, masks, 7))
+    assert not torch.equal(a[static], b[static])  # … silently wrong: the rule is what stops it

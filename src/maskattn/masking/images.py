@@ -45,6 +45,21 @@ def find_images(inputs, H: int, W: int, limit: int = 4) -> list[torch.Tensor]:
     return found
 
 
+def tensors_in(x, limit: int = 6):
+    """Every tensor in ``x`` (tensors, lists, tuples, dicts, dataclass-like objects' __dict__), nested."""
+    if isinstance(x, torch.Tensor):
+        yield x
+    elif limit and isinstance(x, (list, tuple)):
+        for y in x:
+            yield from tensors_in(y, limit - 1)
+    elif limit and isinstance(x, dict):
+        for y in x.values():
+            yield from tensors_in(y, limit - 1)
+    elif limit and hasattr(x, "__dict__") and not isinstance(x, type):
+        for y in vars(x).values():
+            yield from tensors_in(y, limit - 1)
+
+
 class InputFrames:
     """The frames a forward was given, as (B, S) views into the caller's tensors — nothing is copied or stacked.
 

@@ -66,6 +66,44 @@ def start() -> None:
         _TLS.table = {}
 
 
+# Tensors that carried patch-token origins when their block closed (a cache, a memory, a recurrent state): read in a
+# later block, where their origins are gone, they are not "born elsewhere" but computed from tokens no one follows.
+_PAST: "weakref.WeakValueDictionary" = weakref.WeakValueDictionary()  # id -> tensor (a WeakSet would call
+# Tensor.__eq__ on a hash collision)
+_PAST_LOCK = threading.Lock()
+
+
+def retire() -> None:
+    """The block closes: remember which live tensors held patch tokens (``_PAST``), then forget their origins."""
+    table = getattr(_TLS, "table", {})
+    with _PAST_LOCK:
+        for ref, o in list(table.values()):
+            t = ref()
+            if t is not None and (o.lost or any(bool((p >= 0).any()) or bool((p == MIXED).any()) for p in o.parts)):
+                _PAST[id(t)] = t
+
+
+def kept_after_forward(outputs) -> bool:
+    """Whether a tensor holding patch tokens outlives the forward outside its outputs (a cache, a memory, a feature
+    some hook kept): a later forward may read it, so this forward's record would not describe the next one."""
+    out_ids = set()
+    for t in outputs:
+        while isinstance(t, torch.Tensor):
+            out_ids.add(id(t))
+            t = t._base  # a view keeps its base alive: that is the output too
+    for key, (ref, o) in list(_table().items()):
+        t = ref()
+        if t is None or key in out_ids or o.lost:
+            continue
+        if any(bool((p >= 0).any()) for p in o.parts):
+            return True
+    return False
+
+
+def from_earlier_block(t) -> bool:
+    return isinstance(t, torch.Tensor) and _PAST.get(id(t)) is t
+
+
 def reset() -> None:
     _TLS.table = {}
     _TLS.on = False
@@ -275,11 +313,18 @@ def _pointwise(name: str) -> bool:
     return hit
 
 
+EARLIER = "a tensor computed from patch tokens in an earlier block (a cache or a memory kept across blocks)"
+
+
 def follow(func, args, kwargs, out) -> None:
     """Give ``out`` the origin ``func(*args, **kwargs)`` gave its elements (see the module's rules)."""
     table = _table()
     if not table:
         return
+    if _PAST:
+        for a in _tensors(args, kwargs):
+            if of(a) is None and _PAST.get(id(a)) is a:
+                put(a, lost(EARLIER))
     hits = [a for a in _tensors(args, kwargs) if of(a) is not None]
     name = _name(func)
     name = _ALIASES.get(name, name)

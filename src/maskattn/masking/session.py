@@ -41,6 +41,7 @@ import torch
 
 from maskattn.errors import LayoutError, MaskAttnError, UnmaskableAttentionError
 from maskattn.masking import backends, doors, hooks, images, origins, provenance, report, state, watch
+from maskattn.masking import images as images_mod
 from maskattn.masking import heads as heads_door
 from maskattn.masking.adapters import Site, plan_for
 from maskattn.masking.establish import PASS
@@ -160,7 +161,7 @@ class MaskSession:
     def __init__(self, model: torch.nn.Module, masks, *, patch_size: int | None = None,
                  layout: TokenLayout | Mapping[str, TokenLayout] | None = None, backend: str = "auto",
                  skip: Iterable[str] = (), full_frame: str = "unmask", audit: bool = False,
-                 heads: bool | Iterable[str] = False, replay: bool = True):
+                 heads: bool | Iterable[str] = False, replay: bool = True, images=None):
         if not isinstance(model, torch.nn.Module):
             raise MaskAttnError("a torch.nn.Module", got=type(model).__name__)
         _refuse_compiled(model)
@@ -191,7 +192,15 @@ class MaskSession:
         self.pixels = pixels
         self.batch, self.frames = pixels.shape[:2]
         self.pixel_hw = tuple(pixels.shape[2:])
-        self._convs = {id(m): (n, m) for n, m in images.image_convs(model)}
+        self._given_frames = None
+        if images is not None:
+            found = images_mod.find_images(images, *self.pixel_hw)
+            self._given_frames = images_mod.frames_of(found, self.batch, self.frames)
+            if self._given_frames is None:
+                raise MaskAttnError(f"images= the {self.batch * self.frames} frames the masks describe, at "
+                                    f"{self.pixel_hw[0]}×{self.pixel_hw[1]}: (B, S, 3, H, W), (S, 3, H, W) or S tensors "
+                                    "(B, 3, H, W)", got=", ".join(str(tuple(t.shape)) for t in found) or "no such tensor")
+        self._convs = {id(m): (n, m) for n, m in images_mod.image_convs(model)}
         self._require_consumer = any(m.in_channels == 3 for _, m in self._convs.values())
         self.patch_size = patch_size if patch_size is not None else self.plan.patch_size
         self.patch_source = "patch_size=" if patch_size is not None else (f"{self.plan.adapter} adapter" if self.plan.patch_size else None)
@@ -317,6 +326,9 @@ class MaskSession:
         if self in sessions:
             sessions.remove(self)
         state.running()[:] = [r for r in state.running() if r[0] is not self]
+        if getattr(self._tls, "suspended", False):  # a replayed forward cut short: the mode back on its stack first
+            self._tls.suspended = False
+            watch.resume()
         if getattr(self, "_watching", False):
             self._watching = False
             watch.exit()
@@ -333,10 +345,11 @@ class MaskSession:
             if self._tracks:
                 provenance.start(self.batch, self.frames)  # this block's B and S (a nested block may have set others)
             H, W = self.pixel_hw
+            following = self._begin_forward(args, kwargs) if self._origins else False
             found = images.find_images((args, kwargs), H, W)
             self._tls.frames = images.frames_of(found, self.batch, self.frames)
-            if self._origins:
-                self._begin_forward(args, kwargs, found)
+            for t in found if following else ():  # pixels reach the keys only through the patch embedding
+                origins.put(t, origins.lost("the input images, read by an op other than the patch embedding"))
             self._tls.replaced = {}  # heads=True: this forward's rewritten head inputs, shared by the heads reading them
         for m, fn in self.plan.input_hooks:
             if m is module:
@@ -348,14 +361,18 @@ class MaskSession:
         site = self._by_module.get(id(module))
         if site is None:
             return None
+        if getattr(self._tls, "suspended", False):  # a replayed forward enters an attention module: watch inside it
+            self._tls.inside = getattr(self._tls, "inside", 0) + 1
+            if self._tls.inside == 1:
+                watch.resume()
         record = _Call(site, [])
         state.running().append((self, site, record))
         if site.door in doors.KWARG_DOORS:
             return doors.open_door(self, site, args, kwargs, record)
         return None
 
-    def _begin_forward(self, args, kwargs, found) -> None:
-        """Replay the recording of this input geometry, or follow the tokens' origins and record them."""
+    def _begin_forward(self, args, kwargs) -> bool:
+        """Replay the recording of this input geometry, or follow the tokens' origins and record them (True)."""
         self._tls.replay = self._tls.recording = None
         key = (_geometry(args, kwargs), self._config, self.model.training)
         self._tls.geometry = key
@@ -364,22 +381,27 @@ class MaskSession:
         if recording is not None:
             origins.stop()  # nothing to follow: the ids come from the recording
             self._tls.replay = _Replay(recording)
-            return
+            self._tls.suspended = watch.suspend()  # and no op outside an attention module is seen
+            self._tls.inside = 0
+            return False
         origins.start()
         origins.new_forward()
         self._tls.recording = _Recording()
-        for t in found:  # pixels reach the keys only through the patch embedding, which re-seeds its output
-            origins.put(t, origins.lost("the input images, read by an op other than the patch embedding"))
+        return True
 
     def _end_forward(self, output) -> None:
         replay, recording = getattr(self._tls, "replay", None), getattr(self._tls, "recording", None)
         self._tls.replay = self._tls.recording = None
         if replay is not None:
+            if getattr(self._tls, "suspended", False):
+                self._tls.suspended = False
+                watch.resume()
             origins.start()
             replay.finish()
             self.replayed += 1
         elif recording is not None and output is not None and self.replay and not self.heads \
-                and origins.data_dependent() is None and recording.calls:
+                and origins.data_dependent() is None and recording.calls \
+                and not origins.kept_after_forward(list(images.tensors_in(output))):
             with _RECORDINGS_LOCK:
                 saved = _RECORDINGS.setdefault(self.model, {})
                 if len(saved) >= _RECORDINGS_PER_MODEL:
@@ -403,6 +425,10 @@ class MaskSession:
         site = self._by_module.get(id(module))
         if site is None:
             return
+        if getattr(self._tls, "suspended", False):
+            self._tls.inside = getattr(self._tls, "inside", 1) - 1
+            if self._tls.inside == 0:
+                watch.suspend()
         running = state.running()
         if not running or running[-1][1] is not site:
             return
@@ -477,7 +503,7 @@ class MaskSession:
                               fix=f"pass patch_size={ph} or leave it out")
         B, S = self.batch, self.frames
         rows, h, w = out.shape[0], out.shape[2], out.shape[3]
-        frames = getattr(self._tls, "frames", None)
+        frames = getattr(self._tls, "frames", None) or self._given_frames
         if self._origins and (h, w) == self.grid and (rows != B * S or frames is not None):
             self._seed_origins(name, x, out, frames)
             self._tls.consumer = id(conv)
@@ -521,7 +547,8 @@ class MaskSession:
                 f"{name}: the patch embedding's {rows} rows to be matched to the masks' frames",
                 got=f"{rows} rows where the masks have B·S = {B * S} frames, and the model's inputs hold no images "
                     f"of {self.pixel_hw[0]}×{self.pixel_hw[1]} to match them against",
-                fix="pass the images to the model as tensors (B, S, 3, H, W), (S, 3, H, W) or a list of per-view tensors")
+                fix="pass images= (the frames the masks describe) to mask_dynamic, for a model fed one frame per "
+                    "call or entered through another method than forward")
         pairs = images.match_rows(x, frames, self.plan.image_order, name, self.tokens_in_input_order())
         replay, recording = getattr(self._tls, "replay", None), getattr(self._tls, "recording", None)
         if replay is not None:
@@ -684,8 +711,10 @@ class MaskSession:
                 got=f"{rows} rows × {n_keys} keys computed by {origin.why or 'an op maskattn does not follow'}"
                     + (" — their tokens' places are unknown" if origin.lost else
                        ", which mixes several patch tokens into one key, so no key mask can keep the dynamic ones out"),
-                fix=f"pass layout={{'{site.name}': TokenLayout(...)}} if you know where its patch keys sit, "
-                    f"skip=['{site.name}'] to leave it unmasked on purpose, or report the model")
+                fix=("open one block over the whole stream — with mask_dynamic(model, masks, images=frames): … — so "
+                     "the cache keeps the origins of the frames it came from" if origin.why == origins.EARLIER else
+                     f"pass layout={{'{site.name}': TokenLayout(...)}} if you know where its patch keys sit, "
+                     f"skip=['{site.name}'] to leave it unmasked on purpose, or report the model"))
         ids = ids.movedim((row_dim % t.ndim, key_dim % t.ndim), (0, -1))
         rest = tuple(range(1, ids.ndim - 1))
         if any(ids.shape[d] > 1 for d in rest):
@@ -880,7 +909,7 @@ def _refuse_compiled(model) -> None:
 def mask_dynamic(model: torch.nn.Module, masks, *, patch_size: int | None = None,
                  layout: TokenLayout | Mapping[str, TokenLayout] | None = None, backend: str = "auto",
                  skip: Iterable[str] = (), full_frame: str = "unmask", audit: bool = False,
-                 heads: bool | Iterable[str] = False, replay: bool = True) -> MaskSession:
+                 heads: bool | Iterable[str] = False, replay: bool = True, images=None) -> MaskSession:
     """Mask dynamic image tokens out of every attention call of ``model`` inside a ``with`` block.
 
     ``masks`` — bool (or 0/1, 0/255) tensor/array (S, H, W) or (B, S, H, W), True = dynamic, at the
@@ -900,7 +929,11 @@ def mask_dynamic(model: torch.nn.Module, masks, *, patch_size: int | None = None
     every attention call's key ids; later forwards and blocks on that geometry read the ids back instead of
     following (each call's rows and keys checked against the record, refused if they differ). A forward whose
     arrangement depends on its values (indices or branches computed from patch tokens, state from an earlier
-    forward) is never recorded; ``replay=False`` follows every forward.
+    forward) is never recorded; ``replay=False`` follows every forward. ``images`` — the frames the masks describe,
+    for a model fed one frame per call or entered through another method than ``forward`` (``model.inference``, a
+    streaming loop): each patch embedding call's rows are matched against them on the pixels. One block may span a
+    whole stream: keys read back from a KV cache or a memory keep the masks of the frames they came from; a cache
+    carried from an earlier block is refused (its origins are gone).
 
     Example::
 
@@ -914,4 +947,4 @@ def mask_dynamic(model: torch.nn.Module, masks, *, patch_size: int | None = None
         0.0
     """
     return MaskSession(model, masks, patch_size=patch_size, layout=layout, backend=backend, skip=skip,
-                       full_frame=full_frame, audit=audit, heads=heads, replay=replay)
+                       full_frame=full_frame, audit=audit, heads=heads, replay=replay, images=images)

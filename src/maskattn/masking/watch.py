@@ -21,7 +21,7 @@ import threading
 
 import torch
 import torch.nn.functional as F
-from torch.overrides import TorchFunctionMode
+from torch.overrides import TorchFunctionMode, _get_current_function_mode
 
 from maskattn.masking import origins, provenance, state
 
@@ -111,8 +111,29 @@ def exit() -> None:
     if depth == 1:
         mode, _TLS.mode = _TLS.mode, None
         provenance.reset()
+        origins.retire()
         origins.reset()
         if mode is not None:
             mode.__exit__(None, None, None)
 
 
+
+
+def suspend() -> bool:
+    """Leave the mode for a stretch of a forward that holds no attention call (a replayed forward outside its
+    attention modules): ops there pay nothing. Only when the mode is the innermost one; returns whether it left."""
+    mode = getattr(_TLS, "mode", None)
+    if mode is None or getattr(_TLS, "suspended", False):
+        return False
+    if _get_current_function_mode() is not mode:
+        return False  # another mode was entered inside ours: leave both as they are
+    mode.__exit__(None, None, None)
+    _TLS.suspended = True
+    return True
+
+
+def resume() -> None:
+    """Enter the mode again after ``suspend``."""
+    if getattr(_TLS, "suspended", False):
+        _TLS.suspended = False
+        _TLS.mode.__enter__()
