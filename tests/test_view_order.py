@@ -2,8 +2,9 @@
 model's images in the masks' order stays, but costs an identity test or a strided fingerprint per frame; every
 pixel is compared only where the fingerprints cannot decide (duplicate or blank frames) or to confirm a refusal.
 
-Each path has its twin: a swap the fingerprints see is refused; a swap of two frames that differ only off the
-fingerprint grid is refused too, because such frames make the fingerprints ambiguous and the full check runs.
+Each path has its twin: a swap the fingerprints see is followed (each row masked with its own frame's mask); a
+swap of two frames that differ only off the fingerprint grid is seen too, because such frames make the
+fingerprints ambiguous and the full check runs; a frame the model altered is refused.
 """
 
 from __future__ import annotations
@@ -83,11 +84,49 @@ def test_the_input_tensor_itself_needs_no_pixel_comparison(full_checks):
     assert session.view_order.startswith("checked") and full_checks == []
 
 
-def test_a_swap_the_fingerprints_see_is_refused():
+def _rows_seen(model, images, masks):
+    """The (b, s) of each row the patch embedding received, as the block matched them on the pixels."""
+    seen = []
+    original = order.match_rows
+
+    def spy(*args):
+        seen.append(original(*args))
+        return seen[-1]
+
+    order.match_rows = spy
+    try:
+        _run(model, images, masks)
+    finally:
+        order.match_rows = original
+    return [s for _, s in seen[0]]
+
+
+def _distinct_masks(S, H=8 * P, W=8 * P):
+    m = torch.zeros(1, S, H, W, dtype=torch.bool)
+    for s in range(S):
+        m[:, s, P * s:P * (s + 1), :P] = True  # a different dynamic patch in each frame
+    return m
+
+
+def test_a_swap_the_fingerprints_see_is_followed():
     images = _frames()
-    with pytest.raises(LayoutError, match="row 1 holds input frame 2, row 2 holds input frame 1"):
-        _run(Permuting(perm=[0, 2, 1, 3]), images, _masks(4))
-    _run(Permuting(perm=[0, 1, 2, 3]), images, _masks(4))  # twin: the identity permutation passes
+    assert _rows_seen(Permuting(perm=[0, 2, 1, 3]), images, _distinct_masks(4)) == [0, 2, 1, 3]
+    assert _rows_seen(Permuting(perm=[0, 1, 2, 3]), images, _distinct_masks(4)) == [0, 1, 2, 3]  # twin: identity
+
+
+def test_a_swapped_model_is_exact_and_the_plan_order_would_not_be(monkeypatch):
+    images, masks = _frames(), _distinct_masks(4)
+    other = torch.where(masks[:, :, None], torch.rand(images.shape, generator=torch.Generator().manual_seed(3)), images)
+    model = Permuting(perm=[0, 2, 1, 3])
+    static = ~masks[0, [0, 2, 1, 3], ::P, ::P].reshape(-1)  # the model's token order: its permuted frames
+
+    def static_equal():
+        with torch.no_grad(), mask_dynamic(model, masks, replay=False):
+            return torch.equal(model(images)[0][static], model(other)[0][static])
+
+    assert static_equal()
+    monkeypatch.setattr(order, "match_rows", lambda x, frames, o, where, tokens: order._rows(frames.B, frames.S, o))
+    assert not static_equal()  # twin: rows read in the plan's order mask the wrong frames
 
 
 def test_duplicate_frames_take_the_exact_path(full_checks):
@@ -95,8 +134,8 @@ def test_duplicate_frames_take_the_exact_path(full_checks):
     images[:, 1] = images[:, 0]
     _run(Permuting(), images, _masks(4))
     assert len(full_checks) == 4  # every row compared in full: the fingerprints cannot tell frames 0 and 1 apart
-    with pytest.raises(LayoutError, match="reorders"):  # and a swap of two distinct frames is still refused
-        _run(Permuting(perm=[0, 1, 3, 2]), images, _masks(4))
+    # and a swap of two distinct frames is still seen (the duplicates have the same masks: either is right)
+    assert _rows_seen(Permuting(perm=[0, 1, 3, 2]), images, _masks(4))[2:] == [3, 2]
 
 
 def test_frames_differing_off_the_fingerprint_grid_are_told_apart_in_full():
@@ -108,9 +147,8 @@ def test_frames_differing_off_the_fingerprint_grid_are_told_apart_in_full():
     images[:, 2] = images[:, 1]
     images[:, 2, :, 0, 0] += 0.5
     assert order._ambiguous(order._fingerprints(list(images[0]), ys, xs), order.TOL)
-    with pytest.raises(LayoutError, match="row 1 holds input frame 2"):
-        _run(Permuting(perm=[0, 2, 1]), images, _masks(3, 32 * P, 32 * P))
-    _run(Permuting(), images, _masks(3, 32 * P, 32 * P))
+    assert _rows_seen(Permuting(perm=[0, 2, 1]), images, _masks(3, 32 * P, 32 * P)) == [0, 2, 1]
+    assert _rows_seen(Permuting(), images, _masks(3, 32 * P, 32 * P)) == [0, 1, 2]
 
 
 def test_an_altered_frame_is_refused():
@@ -127,8 +165,7 @@ def test_a_channels_last_input_gets_the_same_verdicts():
     cl = images.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
     assert not cl.is_contiguous()
     _run(Permuting(copy=False), cl, _masks(4))
-    with pytest.raises(LayoutError, match="reorders"):
-        _run(Permuting(perm=[1, 0, 2, 3], copy=False), cl, _masks(4))
+    assert _rows_seen(Permuting(perm=[1, 0, 2, 3], copy=False), cl, _masks(4)) == [1, 0, 2, 3]
 
 
 def test_per_view_inputs_are_not_stacked(full_checks):
