@@ -52,9 +52,9 @@ EVAL_FAULTS = [
     ("summary.json without its fields", lambda w, r: (r / "summary.json").write_text("{}") and [], "num_frames"),
     ("summary.json not an object", lambda w, r: (r / "summary.json").write_text("[1]") and [], "JSON object"),
     ("truncated trajectory.safetensors", lambda w, r: _truncate(r / "trajectory.safetensors") or [],
-     "readable trajectory.safetensors"),
+     "trajectory.safetensors of the run its summary.json describes"),
     ("truncated chunk", lambda w, r: _truncate(r / "chunks" / "chunk_001.safetensors") or [], "readable chunk file"),
-    ("truncated fused.ply", lambda w, r: _truncate(r / "fused.ply") or [], "readable fused.ply"),
+    ("truncated fused.ply", lambda w, r: _truncate(r / "fused.ply") or [], "fused.ply of the run its summary.json describes"),
     ("--max-chunk-points 0", lambda w, r: ["--max-chunk-points", "0"], "--max-chunk-points >= 1"),
     ("--max-chunk-points negative", lambda w, r: ["--max-chunk-points", "-5"], "--max-chunk-points >= 1"),
     ("deprecated --max-points 0", lambda w, r: ["--max-points", "0"], "--max-chunk-points >= 1"),
@@ -109,10 +109,14 @@ def test_eval_says_when_a_run_cannot_be_proven_to_be_of_the_same_video(world, tm
     shutil.copytree(world / "b/run", b)
     summary = json.loads((b / "summary.json").read_text())
     assert summary["frames_sha256"] == json.loads((a / "summary.json").read_text())["frames_sha256"]
+    assert main(["eval", str(a), str(b), "--max-chunk-points", "2000"]) == 0  # twin: both sealed, one video
     del summary["frames_sha256"]  # as an older maskattn wrote it
     (b / "summary.json").write_text(json.dumps(summary))
-    with pytest.warns(UserWarning, match="not proven to come from the same video"):
-        assert main(["eval", str(a), str(b), "--max-chunk-points", "2000"]) == 0
+    capsys.readouterr()
+    # since issue 39 a summary is sealed (run_sha256): one without its digests is refused, not read with a warning
+    assert main(["eval", str(a), str(b), "--max-chunk-points", "2000"]) == 2
+    err = capsys.readouterr().err
+    assert "summary.json" in err and "edited after it was written" in err, err
 
 
 def test_eval_of_a_missing_folder(tmp_path, capsys):

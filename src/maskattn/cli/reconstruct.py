@@ -376,10 +376,10 @@ def _reconstruct_locked(args, executor) -> None:
                        executor=executor)
     if gt is not None:
         from maskattn.metrics import ate
-        from maskattn.io.jsonfile import write_json
+        from maskattn.recon.runfiles import write_summary
 
         res.summary["ate_sim3"] = ate(res.stitched.cam2world, np.asarray(gt)[res.stitched.frames], "sim3")
-        write_json(Path(args.out) / "summary.json", res.summary)
+        write_summary(Path(args.out), res.summary)
     tr = res.stitched.transitions
     _report_resume(res.summary, not args.no_resume)
     if res.summary.get("retired_metrics"):

@@ -168,6 +168,7 @@ class ChunkHandle:
         from safetensors import safe_open
 
         self.path, self.frames_source = Path(path), frames_source
+        self._stat = _identity(self.path)
         try:
             with safe_open(str(self.path), framework="numpy") as f:
                 self.meta = dict(f.metadata() or {})
@@ -179,6 +180,7 @@ class ChunkHandle:
                     self.digest_ok = content_digest(f.get_tensor, self._keys, self.meta) == self.meta[DIGEST_KEY]
         except Exception as err:
             raise _unreadable(self.path, err) from err
+        self._check_same_file()
         if self.digest_ok is False:
             raise MaskAttnError(f"chunk {self.path.name} whose contents match the digest it was written with",
                                 got=f"contents in {self.path} that fail its digest (changed or damaged after it was written)",
@@ -212,11 +214,20 @@ class ChunkHandle:
         try:
             with safe_open(str(self.path), framework="numpy") as f:
                 if rows is None:
-                    return f.get_tensor(key)
-                lo, hi = int(rows.min()), int(rows.max()) + 1  # overlaps are contiguous: one range, then pick
-                return f.get_slice(key)[lo:hi][rows - lo]
+                    out = f.get_tensor(key)
+                else:
+                    lo, hi = int(rows.min()), int(rows.max()) + 1  # overlaps are contiguous: one range, then pick
+                    out = f.get_slice(key)[lo:hi][rows - lo]
         except Exception as err:
             raise _unreadable(self.path, err) from err
+        self._check_same_file()  # a lazy read comes from the very file whose digest was checked when it opened
+        return out
+
+    def _check_same_file(self) -> None:
+        if _identity(self.path) != self._stat:
+            raise MaskAttnError(f"chunk {self.path.name} unchanged while it is read",
+                                got=f"{self.path} replaced since it was opened (a `maskattn reconstruct` wrote it "
+                                    "meanwhile)", fix="retry once that run has finished")
 
     def _rows(self, frames):
         frames = np.asarray(frames, np.int64)
@@ -279,6 +290,15 @@ class ChunkHandle:
     def valid(self) -> np.ndarray:
         depth = self.depth
         return np.isfinite(depth) & (depth > 0)
+
+
+def _identity(path: Path):
+    """What tells one file from its replacement at the same path (an atomic rewrite gives a new inode)."""
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
 
 
 def _stack(source, idx) -> np.ndarray:

@@ -51,7 +51,7 @@ def write_colmap(out, run, *, max_points: int = 1_000_000, images: bool = True, 
     if not max_points >= 1:
         raise MaskAttnError("max_points ≥ 1", got=repr(max_points))
     cams = run_cameras(run)
-    pts, cols = read_fused(run)
+    pts, cols = read_fused(run, cams.summary)
     if len(pts) > max_points:
         keep = np.linspace(0, len(pts) - 1, max_points).round().astype(int)
         pts, cols = pts[keep], None if cols is None else cols[keep]

@@ -57,7 +57,7 @@ def write_glb(path, run, *, max_cameras: int = 300, frustum: float = 0.15, openc
     if not max_cameras >= 1:
         raise MaskAttnError("max_cameras ≥ 1", got=repr(max_cameras))
     cams = run_cameras(run)
-    pts, cols = read_fused(run)
+    pts, cols = read_fused(run, cams.summary)
     M = np.eye(4)
     if not opencv:
         M[:3, :3] = OPENCV_TO_GLTF

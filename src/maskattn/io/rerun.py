@@ -88,7 +88,7 @@ def write_rrd(path, run, *, gt=None, masks=None, max_points: int = 500_000, max_
         if masks.ndim != 3 or len(masks) != n_video:
             raise MaskAttnError(f"{n_video} masks (N, H, W), one per video frame", got=f"shape {masks.shape}")
         mask_mode = "overlay" if masks.shape[1:] == tuple(cams.size) else "separate"
-    pts, cols = read_fused(run)
+    pts, cols = read_fused(run, cams.summary)
     keep = _subsample(len(pts), max_points)
     with atomic_path(path) as tmp:
         rec = rr.RecordingStream("maskattn", recording_id=f"maskattn-{run.resolve().name}")

@@ -127,7 +127,7 @@ def evaluate_run(run, *, instantaneous=None, footprint=None, gt_poses=None, synt
     inputs = run_inputs(run, instantaneous=instantaneous, footprint=footprint)  # before reading: what it is read from
     outputs, sims, _ = load_run(run, lazy=True)  # every metric reads one chunk (or two overlaps) at a time
     n = int(summary["num_frames"])
-    frames, cam = read_trajectory(run)
+    frames, cam = read_trajectory(run, summary)
     seq = None
     if synthetic is not None:
         if isinstance(synthetic, (str, Path)):
@@ -146,7 +146,7 @@ def evaluate_run(run, *, instantaneous=None, footprint=None, gt_poses=None, synt
                             fix="pass the ground-truth trajectory of the whole video (--gt)")
     fused = None
     if seq is not None or write:
-        fused = read_fused(run)
+        fused = read_fused(run, summary)
     m = evaluate(outputs, sims, instantaneous=instantaneous, footprint=footprint, static_from=static_from,
                  gt=gt_poses, frames=frames, cam2world=cam, max_points=max_points, progress=progress, units=units,
                  rho_eps_mode=rho_eps_mode, loops=loops)
@@ -179,7 +179,9 @@ def evaluate_run(run, *, instantaneous=None, footprint=None, gt_poses=None, synt
         else:
             (run / "ghosts.npy").unlink(missing_ok=True)  # an earlier eval's flags belong to no metrics now
         from maskattn.io.jsonfile import write_json
+        from maskattn.recon.runfiles import check_unchanged
 
+        check_unchanged(run, summary)  # every file read was of the run this summary seals: no writer finished meanwhile
         write_json(run / "metrics.json", m)
     return m
 

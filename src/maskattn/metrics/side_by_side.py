@@ -58,13 +58,14 @@ def side_by_side_views(runs: dict, metrics: dict, n_frames: int = 3):
     names = list(runs)
     views = {}
     for name in names:
-        frames, cam = read_trajectory(runs[name])
-        pts, cols = read_fused(runs[name])
+        handles, _, summary = load_run(runs[name], lazy=True)  # one sealed summary for all the run's files read
+        frames, cam = read_trajectory(runs[name], summary)
+        pts, cols = read_fused(runs[name], summary)
         ghost = read_ghosts(runs[name], metrics[name], len(pts))
         colors = np.full((len(pts), 3), 180, np.uint8) if cols is None else np.array(cols, np.uint8)
         if ghost is not None:
             colors[ghost] = GHOST_RED
-        views[name] = (frames, cam, pts, colors, load_run(runs[name], lazy=True)[0], ghost)
+        views[name] = (frames, cam, pts, colors, handles, ghost)
     chosen = common_frames([v[0] for v in views.values()], n_frames)
     inputs, renders = [], {n: [] for n in names}
     for f in chosen:

@@ -80,7 +80,7 @@ def run_cameras(run) -> RunCameras:
 
     run = Path(run)
     outputs, sims, summary = load_run(run, lazy=True)
-    frames, cam2world = read_trajectory(run)
+    frames, cam2world = read_trajectory(run, summary)  # the same run as the chunks: one summary for both
     sizes = {tuple(o.size) for o in outputs}
     if len(sizes) != 1:
         raise MaskAttnError("every chunk at one image size", got=str(sorted(sizes)),

@@ -33,7 +33,7 @@ from maskattn.io import jsonfile
 from maskattn.io import ply
 from maskattn.io import posefile
 from maskattn.io import tum
-from maskattn.io.chunkfile import CHUNK_FORMAT, ChunkHandle, check_run_chunks
+from maskattn.io.chunkfile import CHUNK_FORMAT, DIGEST_KEY, ChunkHandle, check_run_chunks
 from maskattn.recon.plan.chunks import check_plan, plan_chunks
 from maskattn.recon.fusion.voxel import VoxelFusion, default_voxel
 from maskattn.recon.fusion.runs import VoxelRuns
@@ -150,6 +150,7 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
 
     executor = SequentialExecutor() if executor is None else executor
     reused, recomputed, decided = 0, [], {}
+    record = {} if out_dir is None else read_chunk_record(out_dir)
     identity = reconstructor_identity(reconstructor) if out_dir is not None else None
     files = _file_frames(source)
     echo = files is not None and isinstance(executor, SequentialExecutor)  # the frames are at hand: no re-read
@@ -173,6 +174,9 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
                 try:
                     saved = ChunkHandle(path, files)
                     diffs = compare(saved.provenance, wanted)
+                    if record.get(path.name) != saved.meta.get(DIGEST_KEY):  # bound to this run, not just to itself
+                        diffs.append(f"its digest is not the one this run recorded for it in {CHUNK_RECORD} (a chunk "
+                                     "of another run, or edited after it was written)")
                     if saved.format != CHUNK_FORMAT:
                         diffs.append(f"chunk file format {saved.format} (points stored) → {CHUNK_FORMAT} (compact)")
                     elif saved.digest_ok is None:
@@ -210,11 +214,32 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
                 images = _frames(source, np.asarray(chunks[c]))
             chunkstore.save_chunk(path, out, wanted, images if files is not None else None)
             out = ChunkHandle(path, files)  # every later stage reads what was saved: fresh run = resumed run
+            record[path.name] = out.meta[DIGEST_KEY]
+            write_chunk_record(out_dir, record)
         outputs.append(out)
         del images
     if report is not None:
         report.update({"reused": reused, "recomputed": recomputed})
     return outputs
+
+
+CHUNK_RECORD = "chunks/digests.json"  # {chunk file name: the content digest this run wrote it with}
+
+
+def read_chunk_record(out_dir) -> dict:
+    """The digests of the chunks this run folder's writer saved (``CHUNK_RECORD``); {} when none is readable: then
+    no saved chunk is reused (a chunk file alone, however self-consistent, is not proof it belongs to this run)."""
+    import json
+
+    try:
+        data = json.loads((Path(out_dir) / CHUNK_RECORD).read_text())
+    except (OSError, ValueError):
+        return {}
+    return {k: v for k, v in data.items() if isinstance(k, str) and isinstance(v, str)} if isinstance(data, dict) else {}
+
+
+def write_chunk_record(out_dir, record: dict) -> None:
+    jsonfile.write_json(Path(out_dir) / CHUNK_RECORD, dict(sorted(record.items())))
 
 
 def fuse_streaming(outputs, sims, *, voxel: float | None = None, conf_quantile: float = 0.1, dynamic=None,
@@ -358,7 +383,14 @@ def _write_run(reconstructor, source, chunks, *, n, chunk, overlap, stride, vari
             plot_trajectory(out_dir / "trajectory.png", stitched, gt, outputs=outputs)
         except ImportError:  # matplotlib is optional
             pass
-    jsonfile.write_json(out_dir / "summary.json", summary)
+    from maskattn.recon.runfiles import file_sha256, write_summary
+
+    # the run as one signed whole: every file a reader reads, by digest and in order, sealed with run_sha256
+    summary["files"] = {"chunks": [h.meta[DIGEST_KEY] for h in outputs],
+                        **{name: file_sha256(out_dir / name) for name in ("trajectory.safetensors", "trajectory.txt",
+                                                                          "fused.ply")}}
+    summary["masks_sha256"] = frames_digest({c: (h.provenance or {}).get("masks_sha256") for c, h in enumerate(outputs)})
+    write_summary(out_dir, summary)
     return RunResult(outputs, stitched, fusion, out_dir, summary)
 
 
@@ -382,10 +414,15 @@ def load_run(run_dir, lazy: bool = False):
             frames = FrameSource(summary["frames"])
         except MaskAttnError:
             frames = None
+    from maskattn.recon.runfiles import check_chunk, check_unchanged
+
     handles = [ChunkHandle(run_dir / "chunks" / f"chunk_{c:03d}.safetensors", frames) for c in range(summary["num_chunks"])]
     check_run_chunks(handles)  # each checked against its digest as it opened; together, one run's settings
+    for c, h in enumerate(handles):
+        check_chunk(h, c, summary)  # the very chunk the summary records, in its place (not a swapped or foreign one)
     if frames is None and any(h.stored["rgb"] == "frames" for h in handles):
         warnings.warn(f"the chunk colours of {run_dir} are read from its frames at {summary.get('frames')}, which "
                       "cannot be opened: the chunks load without colours", UserWarning, stacklevel=2)
     sims = [(s["s"], np.asarray(s["R"]), np.asarray(s["t"])) for s in summary["stitch"]["sims"]]
+    check_unchanged(run_dir, summary)  # the chunks opened are those of the summary read: no writer finished between
     return (handles if lazy else [h.load() for h in handles]), sims, summary
