@@ -114,15 +114,20 @@ def test_cli_rerun_with_another_variant_recomputes_and_says_why(tmp_path, capsys
     run = ["reconstruct", "--model", "simulated", "--frames", str(s / "frames"), "--chunk", "8", "--overlap", "4", "--out", str(tmp_path / "r")]
     assert main(run + ["--variant", "none"]) == 0
     capsys.readouterr()
-    assert main(run + ["--variant", "cumulative", "--masks", str(tmp_path / "p" / "cumulative")]) == 0
+    other = run + ["--variant", "cumulative", "--masks", str(tmp_path / "p" / "cumulative")]
+    assert main(other) == 2  # issue 38 point 5: other options are refused, naming them, unless --overwrite
+    err = capsys.readouterr().err
+    assert "--variant 'none' → 'cumulative'" in err and "--overwrite" in err, err
+    assert main(other + ["--overwrite"]) == 0  # built beside the old run, then swapped in
     out = capsys.readouterr().out
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert summary["variant"] == "cumulative" and summary["resume"]["reused"] == 0
-    assert "reused 0 of" in out and "variant: none → cumulative" in out
+    assert "replaced the run" in out
     for c in range(summary["num_chunks"]):
         assert read_chunk_provenance(tmp_path / "r" / "chunks" / f"chunk_{c:03d}.safetensors")["variant"] == "cumulative"
-    assert main(run + ["--variant", "cumulative", "--masks", str(tmp_path / "p" / "cumulative")]) == 0
-    assert f"reused {summary['num_chunks']} of {summary['num_chunks']}" in capsys.readouterr().out
+    assert main(other) == 0
+    out = capsys.readouterr().out
+    assert f"reused {summary['num_chunks']} of {summary['num_chunks']}" in out and "unchanged: kept" in out
 
 
 def test_changed_weights_of_a_small_network_recompute(tmp_path):

@@ -84,6 +84,7 @@ def test_twin_without_the_lock_the_second_writer_proceeds(made, tmp_path, monkey
     d, argv = made
     out = tmp_path / "new"
     monkeypatch.setattr(runlock, "run_lock", lambda folder: contextlib.nullcontext())
+    monkeypatch.setattr(runlock, "check_no_live_writer", lambda folder: None)  # the early check of the rerun rule
     with held_elsewhere(out):
         assert main(argv + ["--out", str(out)]) == 0
         assert (out / "summary.json").exists()  # written beside the other writer: what the lock prevents

@@ -51,8 +51,13 @@ def test_metrics_record_the_digests_of_what_they_were_computed_from(evaluated, t
 def test_rerunning_reconstruct_into_an_evaluated_folder_removes_its_old_metrics(synth, evaluated, tmp_path, capsys):
     # issue 24: rerunning reconstruct kept the old metrics.json, and compare reported it (and the old stitcher)
     old = (evaluated / "metrics.json").read_text()
-    assert _reconstruct(synth, evaluated, "--stitch", "centers") == 0
-    assert "removed metrics.json and reprojection.png" in capsys.readouterr().out
+    # issue 38 point 5: other options are refused naming the option; with --overwrite the new run replaces the old
+    # one (built beside it), and the old run's metrics go with it
+    assert _reconstruct(synth, evaluated, "--stitch", "centers") == 2
+    assert "--stitch 'dense' → 'centers'" in capsys.readouterr().err
+    assert (evaluated / "metrics.json").read_text() == old  # refused: nothing touched
+    assert _reconstruct(synth, evaluated, "--stitch", "centers", "--overwrite") == 0
+    assert "replaced the run" in capsys.readouterr().out
     assert not (evaluated / "metrics.json").exists() and not (evaluated / "reprojection.png").exists()
     assert _compare(evaluated, tmp_path) == 2
     assert "maskattn eval" in capsys.readouterr().err

@@ -135,6 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--outliers", type=float, default=0.0, help="simulator outlier-frame fraction (model=simulated)")
     s.add_argument("--seed", type=int, default=0, help="seed of the simulator's noise (model=simulated) and of the "
                    "random weights (--random-init)")
+    s.add_argument("--overwrite", action="store_true", help="rerun into an --out that holds a run of other options "
+                   "(or of an earlier maskattn): the new run is built beside it and replaces it only once complete")
     s.add_argument("--no-resume", action="store_true", help="recompute every chunk; by default a chunk saved in --out is "
                    "reused only if it was made with the same model, settings, frames and masks")
     s.add_argument("--conf-quantile", type=float, default=0.1,

@@ -81,9 +81,11 @@ def _report_resume(summary, resumed_flag: bool) -> None:
         return
     redo = [x for x in r.get("recomputed", []) if x["reason"] != "not saved yet"]
     fresh = len(r.get("recomputed", [])) - len(redo)
-    if r.get("reused") or redo:
-        print(f"resume: reused {r.get('reused', 0)} of {summary['num_chunks']} saved chunks, "
-              f"recomputed {len(redo)} that differ" + (f", computed {fresh} new" if fresh else ""))
+    if r.get("reused") or redo:  # of the chunks found saved: those reused, those recomputed; the rest were new
+        saved = r.get("reused", 0) + len(redo)
+        print(f"resume: reused {r.get('reused', 0)} of {saved} saved chunks, "
+              f"recomputed {len(redo)} that differ" + (f", computed {fresh} new" if fresh else "")
+              + f" ({summary['num_chunks']} chunks in all)")
         for x in redo[:10]:
             print(f"  chunk {x['chunk']}: {x['reason']}")
 
@@ -312,16 +314,46 @@ def _recon_apart(runs) -> None:
 
 
 def _reconstruct_one(args, executor) -> None:
+    """One run, by the rerun rule (``maskattn.recon.rerun``): into a new or empty folder, or one this command wrote
+    with the same options (it resumes; a complete run that comes out the same is kept as it is); other options are
+    refused unless ``--overwrite``, and then, as for any folder holding a complete run, the new run is built beside
+    it and swapped in only once complete."""
+    from maskattn.recon import rerun
     from maskattn.recon.runlock import run_lock
 
     _check_fps(args.fps)
     _check_out(args.out)
     _recon_apart([args])
-    with run_lock(args.out):  # one writer per run folder, from before the model loads until summary.json is final
-        _reconstruct_locked(args, executor)
+    out = Path(args.out)
+    options = run_options(args)
+    plan = rerun.decide(out, options, overwrite=getattr(args, "overwrite", False), resume=not args.no_resume)
+    with run_lock(plan.target):  # one writer per folder, from before the model loads until summary.json is final
+        rerun.start(plan, options)
+        summary = _reconstruct_locked(args, executor, plan.target, options)
+    rerun.finish(plan, summary)
 
 
-def _reconstruct_locked(args, executor) -> None:
+_NOT_OPTIONS = frozenset({"func", "parser", "manifest", "executor", "address", "cpus_per_task", "gpus_per_task",
+                          "no_resume", "overwrite", "verbose", "out", "command", "cmd"})
+_PATHS = ("frames", "masks", "gt", "synthetic")
+
+
+def run_options(args) -> dict:
+    """The options that shape a run, as recorded in its folder (paths resolved): a rerun with other ones is refused
+    unless ``--overwrite``. Where it runs (executor, address, resources) and ``--no-resume`` are not among them."""
+    out = {}
+    for key, value in sorted(vars(args).items()):
+        if key in _NOT_OPTIONS or key.startswith("_") or not isinstance(value, (bool, int, float, str, type(None))):
+            continue
+        if key in _PATHS and value is not None:
+            value = str(Path(value).resolve())
+        if key == "checkpoint" and value is not None and Path(value).exists():
+            value = str(Path(value).resolve())
+        out[key] = value
+    return out
+
+
+def _reconstruct_locked(args, executor, out: Path | None = None, options: dict | None = None) -> dict:
     from maskattn.recon.plan.frames import FrameSource
     from maskattn.recon.pipeline import run_pipeline
     from maskattn.recon.stitching.sequential import transitions_line
@@ -370,24 +402,31 @@ def _reconstruct_locked(args, executor) -> None:
             raise MaskAttnError(f"--gt with one pose per frame ({len(src)})", got=f"{len(gt)} poses in {args.gt}",
                                 fix="give the ground-truth trajectory of this very video")
     masks = _paired_masks(args, src) if args.masks else None
+    out = Path(args.out) if out is None else Path(out)
     res = run_pipeline(recon, src, chunk=args.chunk, overlap=args.overlap, stride=args.stride, variant=args.variant,
-                       masks=masks, stitch_method=args.stitch, out_dir=args.out, gt=gt, fps=args.fps,
+                       masks=masks, stitch_method=args.stitch, out_dir=out, gt=gt, fps=args.fps,
                        resume=not args.no_resume, voxel=args.voxel, conf_quantile=args.conf_quantile,
                        executor=executor)
     if gt is not None:
         from maskattn.metrics import ate
-        from maskattn.recon.runfiles import write_summary
 
         res.summary["ate_sim3"] = ate(res.stitched.cam2world, np.asarray(gt)[res.stitched.frames], "sim3")
-        write_summary(Path(args.out), res.summary)
+    if options is not None:
+        res.summary["options"] = options
+    if gt is not None or options is not None:
+        from maskattn.recon.runfiles import write_summary
+
+        write_summary(out, res.summary)
     tr = res.stitched.transitions
     _report_resume(res.summary, not args.no_resume)
     if res.summary.get("retired_metrics"):
         print(f"removed {' and '.join(res.summary['retired_metrics'])} of the run this one replaced: "
               f"evaluate it again with `maskattn eval {args.out}`")
-    print(f"{res.summary['num_chunks']} chunks, {len(res.stitched.frames)} frames, {len(res.fusion)} fused points → {args.out}")
+    print(f"{res.summary['num_chunks']} chunk{'s' if res.summary['num_chunks'] != 1 else ''}, {len(res.stitched.frames)} "
+          f"frames, {len(res.fusion)} fused points → {args.out}")
     if tr:
         print(f"overlap centre RMSE before → after: {np.mean([t.rmse_before for t in tr]):.4g} → "
               f"{np.mean([t.rmse_after for t in tr]):.4g}; {transitions_line(tr)}")
     if "ate_sim3" in res.summary:
         print(f"ATE (Sim(3)-aligned) RMSE: {res.summary['ate_sim3']['rmse']:.4g}")
+    return res.summary

@@ -32,7 +32,7 @@ from pathlib import Path
 from maskattn.errors import MaskAttnError
 from maskattn.owner import owner_gone, owner_line, read_owner
 
-__all__ = ["LOCK_NAME", "run_lock", "check_not_written"]
+__all__ = ["LOCK_NAME", "run_lock", "check_not_written", "check_no_live_writer"]
 
 LOCK_NAME = ".maskattn-writing"
 
@@ -45,8 +45,16 @@ def _create(lock: Path) -> bool:
         fd = os.open(lock, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
     except FileExistsError:
         return False
-    with os.fdopen(fd, "w") as f:
-        f.write(owner_line())
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(owner_line())
+    except BaseException as err:  # a lock that cannot be written (a full disk) is not left behind, empty
+        lock.unlink(missing_ok=True)
+        if isinstance(err, OSError):
+            from maskattn.atomic import write_failed
+
+            raise write_failed(lock, err) from err
+        raise
     return True
 
 
@@ -56,11 +64,7 @@ def _acquire(folder: Path) -> Path:
         if _create(lock):
             return lock
         owner = read_owner(lock)
-        if not _gone(owner, lock):
-            raise MaskAttnError(f"a run folder no other `maskattn reconstruct` is writing ({folder})",
-                                got=f"{lock} held by {owner}",
-                                fix="wait for that run to finish, or choose another --out; if that process is "
-                                    f"really gone (another machine's cannot be checked from here), delete {lock}")
+        _refuse_live(folder, lock, owner)
         # known gone: take the lock over, moving it aside first so that of two takers only one wins
         aside = lock.with_name(f"{LOCK_NAME}.{os.getpid()}.stale")
         try:
@@ -82,6 +86,22 @@ def _acquire(folder: Path) -> Path:
             return lock
     raise MaskAttnError(f"a run folder no other `maskattn reconstruct` is writing ({folder})",
                         got=f"{lock} taken by another writer while this one started", fix="choose another --out")
+
+
+def _refuse_live(folder: Path, lock: Path, owner) -> None:
+    if not _gone(owner, lock):
+        raise MaskAttnError(f"a run folder no other `maskattn reconstruct` is writing ({folder})",
+                            got=f"{lock} held by {owner}",
+                            fix="wait for that run to finish, or choose another --out; if that process is "
+                                f"really gone (another machine's cannot be checked from here), delete {lock}")
+
+
+def check_no_live_writer(folder) -> None:
+    """Refuse at once when a live writer holds ``folder``'s lock (what ``run_lock`` would refuse), before any decision
+    about the folder's contents is made from files that writer may be writing."""
+    lock = Path(folder) / LOCK_NAME
+    if lock.exists() and lock.resolve() not in _held:
+        _refuse_live(Path(folder), lock, read_owner(lock))
 
 
 def _gone(owner, lock: Path) -> bool:
