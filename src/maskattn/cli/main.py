@@ -266,6 +266,10 @@ def main(argv=None) -> int:
     except MaskAttnError as err:
         print(f"maskattn {args.command}: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: every file is written atomically, a rerun of `reconstruct` builds beside the run
+        print(f"maskattn {args.command}: interrupted; nothing half-written is left, and the same command continues "
+              "where it stopped", file=sys.stderr)
+        return 130
     except OSError as err:  # a path the checks could not foresee (permissions, a full disk, a vanished file)
         from maskattn.atomic import WRITE_ERRNOS, write_failed
 

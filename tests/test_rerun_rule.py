@@ -1,0 +1,170 @@
+"""`maskattn reconstruct`'s rerun rule (issue 38 point 5, issue 39 points 3, 8, 9): nothing of the user's is replaced
+or lost. An identical rerun keeps what it wrote (metrics.json and reprojection.png included); other options are
+refused naming the option unless --overwrite; a folder it did not write is never written; a rerun under
+--overwrite is built beside the old run and swapped in only once complete, so a Ctrl-C or a full disk leaves the old
+run whole and readable; a lock that cannot be written leaves nothing behind. Each with its twin.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from maskattn.cli.main import main
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rerun")
+    assert main(["synth", "--out", str(d / "s"), "--num-frames", "16", "--size", "16", "24", "--motion", "walk"]) == 0
+    argv = ["reconstruct", "--model", "simulated", "--frames", str(d / "s" / "frames"), "--variant", "none",
+            "--chunk", "8", "--overlap", "4", "--stitch", "centers"]
+    assert main(argv + ["--out", str(d / "run")]) == 0
+    assert main(["eval", str(d / "run")]) == 0
+    return d, argv
+
+
+def _copy(made, tmp_path) -> Path:
+    return Path(shutil.copytree(made[0] / "run", tmp_path / "run"))
+
+
+def _state(run: Path) -> dict:
+    """Every file of the folder with its bytes (what must survive untouched)."""
+    return {str(p.relative_to(run)): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
+
+
+def test_an_identical_rerun_keeps_the_run_and_its_metrics(made, tmp_path, capsys):
+    d, argv = made
+    run = _copy(made, tmp_path)
+    before = _state(run)
+    assert "metrics.json" in before and "reprojection.png" in before
+    capsys.readouterr()
+    assert main(argv + ["--out", str(run)]) == 0
+    out = capsys.readouterr().out
+    assert "reused 3 of 3 saved chunks" in out and "unchanged: kept" in out, out
+    assert _state(run) == before  # byte for byte, metrics.json and reprojection.png included
+    assert main(["compare", str(run)]) == 0  # and the metrics are still the run's own
+    assert not list(tmp_path.glob(".run.maskattn-*"))  # no staging folder left beside it
+
+
+def test_other_options_are_refused_naming_them_and_nothing_is_touched(made, tmp_path, capsys):
+    d, argv = made
+    run = _copy(made, tmp_path)
+    before = _state(run)
+    capsys.readouterr()
+    assert main(argv + ["--chunk", "10", "--overlap", "5", "--out", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "--chunk 8 → 10" in err and "--overlap 4 → 5" in err and "--overwrite" in err, err
+    assert _state(run) == before
+    # twin: with --overwrite the new run replaces the old one, whole
+    assert main(argv + ["--chunk", "10", "--overlap", "5", "--out", str(run), "--overwrite"]) == 0
+    s = json.loads((run / "summary.json").read_text())
+    assert s["chunk"] == 10 and not (run / "metrics.json").exists()
+    assert main(["eval", str(run)]) == 0
+
+
+@pytest.mark.parametrize("overwrite", [[], ["--overwrite"]])
+def test_a_folder_it_did_not_write_is_never_written(made, tmp_path, capsys, overwrite):
+    d, argv = made
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    for name in ("fused.ply", "metrics.json", "summary.json"):
+        (mine / name).write_text(f"the user's own {name}")
+    before = _state(mine)
+    capsys.readouterr()
+    assert main(argv + ["--out", str(mine), *overwrite]) == 2
+    err = capsys.readouterr().err
+    assert "did not write" in err and "fused.ply" in err, err
+    assert _state(mine) == before and sorted(p.name for p in tmp_path.iterdir()) == ["mine"]
+
+
+def test_twin_an_empty_folder_is_written(made, tmp_path):
+    d, argv = made
+    (tmp_path / "empty").mkdir()
+    assert main(argv + ["--out", str(tmp_path / "empty")]) == 0
+    assert (tmp_path / "empty" / "summary.json").exists()
+
+
+def _interrupt_after_the_chunks(monkeypatch):
+    from maskattn.recon import pipeline
+
+    def stop(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "stitch", stop)
+
+
+def _disk_full_at_the_map(monkeypatch):
+    from maskattn.io import ply
+
+    def full(path, *a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(ply, "write_ply_blocks", full)
+
+
+@pytest.mark.parametrize("fault, rc", [(_interrupt_after_the_chunks, 130), (_disk_full_at_the_map, 2)])
+def test_a_failed_rerun_under_overwrite_leaves_the_old_run_whole(made, tmp_path, monkeypatch, capsys, fault, rc):
+    d, argv = made
+    run = _copy(made, tmp_path)
+    before = _state(run)
+    other = argv + ["--noise", "0.3", "--out", str(run), "--overwrite"]
+    with monkeypatch.context() as m:
+        fault(m)
+        assert main(other) == rc
+    assert _state(run) == before  # the old run, byte for byte
+    assert main(["eval", str(run)]) == 0 and main(["compare", str(run)]) == 0  # and readable
+    capsys.readouterr()
+    # the same command continues the new run from what it saved beside, then swaps it in
+    assert main(other) == 0
+    out = capsys.readouterr().out
+    assert "reused 3 of 3 saved chunks" in out and "replaced the run" in out, out
+    assert json.loads((run / "summary.json").read_text())["options"]["noise"] == 0.3
+
+
+def test_a_lock_that_cannot_be_written_leaves_nothing(made, tmp_path, monkeypatch, capsys):
+    from maskattn.recon import runlock
+
+    d, argv = made
+
+    def full():
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(runlock, "owner_line", full)
+    assert main(argv + ["--out", str(tmp_path / "new")]) == 2
+    assert "No space left" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []  # no folder, no empty lock
+    run = _copy(made, tmp_path)
+    before = _state(run)
+    assert main(argv + ["--noise", "0.3", "--out", str(run), "--overwrite"]) == 2
+    assert _state(run) == before and sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+    monkeypatch.undo()
+    assert main(["eval", str(run)]) == 0  # twin: the intact run reads (no empty lock calls it cut short)
+
+
+def test_the_resume_line_counts_the_chunks_found_saved(made, tmp_path, capsys):
+    d, argv = made
+    run = _copy(made, tmp_path)
+    (run / "summary.json").unlink()  # a run cut short after two chunks
+    (run / "chunks" / "chunk_002.safetensors").unlink()
+    capsys.readouterr()
+    assert main(argv + ["--out", str(run)]) == 0
+    out = capsys.readouterr().out
+    assert "reused 2 of 2 saved chunks, recomputed 0 that differ, computed 1 new (3 chunks in all)" in out, out
+
+
+def test_a_chunks_symlink_does_not_let_a_rerun_write_another_run(made, tmp_path, capsys):
+    d, argv = made
+    run, victim = _copy(made, tmp_path), Path(shutil.copytree(made[0] / "run", tmp_path / "victim"))
+    before = _state(victim)
+    (run / "summary.json").unlink()  # cut short: it would be continued in place
+    shutil.rmtree(run / "chunks")
+    (run / "chunks").symlink_to(victim / "chunks")
+    capsys.readouterr()
+    assert main(argv + ["--noise", "0.3", "--out", str(run), "--overwrite"]) == 2
+    assert "symbolic link" in capsys.readouterr().err
+    assert _state(victim) == before
