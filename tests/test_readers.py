@@ -8,7 +8,9 @@ Twin of every row: the untouched run is read by the same command.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import time
 import shutil
 from pathlib import Path
 
@@ -154,8 +156,72 @@ def test_a_ray_address_that_does_not_answer_is_refused_naming_it(monkeypatch):
         port = s.getsockname()[1]  # closed once the block ends
     with pytest.raises(MaskAttnError, match=f"127.0.0.1:{port}"):
         executors._check_answers(f"ray://127.0.0.1:{port}", timeout=5)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        s.listen()
-        executors._check_answers(f"127.0.0.1:{s.getsockname()[1]}", timeout=5)
+    with _listener(b"\x00\x00\x00\x04\x00\x00\x00\x00\x00") as port:  # an HTTP/2 server's first frame: SETTINGS
+        executors._check_answers(f"127.0.0.1:{port}", timeout=5)
     executors._check_answers("auto")  # not HOST:PORT: left to Ray
+
+
+@contextlib.contextmanager
+def _listener(answer: bytes | None):
+    """A server on 127.0.0.1 that accepts and then answers ``answer`` (None: says nothing) until the block ends."""
+    import socket
+    import threading
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen()
+    srv.settimeout(0.2)
+    stop, held = threading.Event(), []
+
+    def serve():
+        while not stop.is_set():
+            try:
+                conn, _ = srv.accept()
+            except OSError:
+                continue
+            held.append(conn)
+            if answer is not None:
+                conn.sendall(answer)
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    try:
+        yield srv.getsockname()[1]
+    finally:
+        stop.set()
+        t.join(5)
+        for c in held:
+            c.close()
+        srv.close()
+
+
+@pytest.mark.parametrize("answer", [None, b"HTTP/1.1 200 OK\r\n\r\n", b"\xff" * 64])
+def test_a_loopback_listener_that_is_silent_or_answers_junk_is_refused(answer):
+    from maskattn.recon import executors
+
+    with _listener(answer) as port:
+        t0 = time.monotonic()
+        with pytest.raises(MaskAttnError, match=f"127.0.0.1:{port}"):
+            executors._check_answers(f"127.0.0.1:{port}", timeout=2)
+        assert time.monotonic() - t0 < 4
+
+
+@pytest.mark.parametrize("address", ["127.0.0.1:99999", "ray://127.0.0.1:0", "127.0.0.1:http", "ftp://127.0.0.1:1"])
+def test_a_ray_address_that_cannot_be_one_is_refused_at_once(address, capsys, tmp_path):
+    pytest.importorskip("ray")
+    t0 = time.monotonic()
+    assert main(["reconstruct", "--model", "simulated", "--frames", str(tmp_path), "--out", str(tmp_path / "o"),
+                 "--executor", "ray", "--address", address]) == 2
+    assert time.monotonic() - t0 < 10
+    err = capsys.readouterr().err
+    assert "--address" in err and "Traceback" not in err, err
+
+
+def test_the_cli_refuses_a_silent_listener_within_10_s(capsys, tmp_path):
+    pytest.importorskip("ray")
+    with _listener(None) as port:
+        t0 = time.monotonic()
+        assert main(["reconstruct", "--model", "simulated", "--frames", str(tmp_path), "--out", str(tmp_path / "o"),
+                     "--executor", "ray", "--address", f"127.0.0.1:{port}"]) == 2
+        assert time.monotonic() - t0 < 12  # ANSWER_TIMEOUT is 10 s
+    assert f"127.0.0.1:{port}" in capsys.readouterr().err

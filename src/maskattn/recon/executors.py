@@ -201,24 +201,52 @@ def executor_from(name: str, **options):
 ANSWER_TIMEOUT = 10.0  # seconds a cluster address gets to accept a connection before it is refused
 
 
+_H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"  # + empty SETTINGS
+_ADDRESS_FIX = ("start the cluster (ray start --head), check HOST:PORT (ray://HOST:10001), or leave --address out "
+                "for a local instance")
+
+
 def _check_answers(address: str, timeout: float = ANSWER_TIMEOUT) -> None:
-    """Refuse a ``HOST:PORT`` (or ``ray://HOST:PORT``) Ray address that accepts no connection within ``timeout``
-    seconds: ``ray.init`` would otherwise retry it for minutes. ``auto`` and other forms are left to Ray."""
+    """Refuse a Ray address that is not ``auto`` / ``local`` and not ``[ray://]HOST:PORT`` with a port in 1..65535,
+    or whose ``HOST:PORT`` does not answer as a Ray endpoint within ``timeout`` seconds in all: ``ray.init`` would
+    otherwise retry it for minutes, or hang on a listener that never answers.
+
+    Both Ray's client port (``ray://``) and its GCS port speak gRPC, that is HTTP/2: a server's first frame after
+    the client's connection preface is a SETTINGS frame (RFC 9113, 3.4). A listener that says nothing within the
+    time left, closes, or answers anything else (an HTTP/1 server, junk) is refused."""
     import socket
+    import time
     from urllib.parse import urlsplit
 
+    if address in ("auto", "local"):
+        return
     parsed = urlsplit(address if "://" in address else f"ray://{address}")
     try:
         host, port = parsed.hostname, parsed.port
-    except ValueError:  # a port that is not a number
+    except ValueError:  # a port that is not a number, or out of range
         host, port = None, None
-    if not host or port is None:
-        return
+    if parsed.scheme not in ("ray", "") or not host or port is None or not 1 <= port <= 65535:
+        raise MaskAttnError("--address as auto, or [ray://]HOST:PORT with a port in 1..65535", got=repr(address),
+                            fix="e.g. ray://head:10001 (Ray client) or head:6379 (on a cluster node), or leave "
+                                "--address out for a local instance")
+    deadline = time.monotonic() + timeout
     try:
-        socket.create_connection((host, port), timeout=timeout).close()
+        with socket.create_connection((host, port), timeout=timeout) as conn:
+            conn.sendall(_H2_PREFACE)
+            head = b""
+            while len(head) < 9:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise socket.timeout("timed out")
+                conn.settimeout(left)
+                part = conn.recv(9 - len(head))
+                if not part:
+                    break
+                head += part
     except OSError as err:
         raise MaskAttnError("a Ray cluster that answers at --address", got=f"{address}: {err or 'no answer'} "
-                            f"(tried for up to {timeout:g} s)",
-                            fix="start the cluster (ray start --head), check HOST:PORT (ray://HOST:10001), or leave "
-                                "--address out for a local instance") from err
-
+                            f"(tried for up to {timeout:g} s)", fix=_ADDRESS_FIX) from err
+    if len(head) < 9 or head[3] != 0x4 or int.from_bytes(head[5:9], "big") & 0x7FFFFFFF != 0:
+        got = "closed the connection without a word" if not head else f"answered {head[:9]!r}, not gRPC (HTTP/2)"
+        raise MaskAttnError("a Ray cluster that answers at --address (gRPC over HTTP/2)", got=f"{address}: {got}",
+                            fix=_ADDRESS_FIX)
