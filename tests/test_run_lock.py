@@ -170,3 +170,44 @@ def test_owner_rule_is_the_one_the_fusion_runs_use(tmp_path):
                        (f"{socket.gethostname()} 99999999999999999999", True)]:
         p.write_text(text)
         assert owner_gone(read_owner(p)) is gone, text
+
+
+def test_a_lock_of_another_pid_namespace_is_never_taken_over(made, tmp_path, capsys):
+    """Two containers sharing a volume and a hostname: the other's pid means nothing here, so its lock is not
+    taken for stale (issue 39 point 3), whether or not that pid runs here."""
+    from maskattn.owner import _boot
+
+    d, argv = made
+    out = tmp_path / "new"
+    out.mkdir()
+    (out / LOCK_NAME).write_text(f"{socket.gethostname()} {dead_pid()} 2026-01-01T00:00:00+00:00 pid:[1] {_boot()}\n")
+    assert main(argv + ["--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "held by pid" in err and "another container's" in err, err
+    assert not (out / "summary.json").exists()
+
+
+def test_twin_a_lock_of_this_pid_namespace_whose_pid_is_gone_is_taken_over(made, tmp_path):
+    from maskattn.owner import _boot, _pidns
+
+    d, argv = made
+    out = tmp_path / "new"
+    out.mkdir()
+    (out / LOCK_NAME).write_text(f"{socket.gethostname()} {dead_pid()} 2026-01-01T00:00:00+00:00 {_pidns()} {_boot()}\n")
+    with pytest.warns(UserWarning, match="took over the lock"):
+        assert main(argv + ["--out", str(out)]) == 0
+
+
+def test_a_lock_of_an_earlier_boot_is_taken_over(made, tmp_path):
+    """Every process of an earlier boot is gone, whatever its pid names now (here: this very live process)."""
+    from maskattn.owner import _boot, _pidns
+
+    if _boot() == "-":
+        pytest.skip("no boot id on this system")
+    d, argv = made
+    out = tmp_path / "new"
+    out.mkdir()
+    (out / LOCK_NAME).write_text(f"{socket.gethostname()} {os.getppid()} 2026-01-01T00:00:00+00:00 {_pidns()} "
+                                 "00000000-0000-0000-0000-000000000000\n")
+    with pytest.warns(UserWarning, match="took over the lock"):
+        assert main(argv + ["--out", str(out)]) == 0

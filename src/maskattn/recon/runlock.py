@@ -93,7 +93,8 @@ def _refuse_live(folder: Path, lock: Path, owner) -> None:
         raise MaskAttnError(f"a run folder no other `maskattn reconstruct` is writing ({folder})",
                             got=f"{lock} held by {owner}",
                             fix="wait for that run to finish, or choose another --out; if that process is "
-                                f"really gone (another machine's cannot be checked from here), delete {lock}")
+                                "really gone (another machine's, another container's or an older maskattn's cannot "
+                                f"be checked from here), delete {lock}")
 
 
 def check_no_live_writer(folder) -> None:
