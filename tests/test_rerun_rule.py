@@ -168,3 +168,42 @@ def test_a_chunks_symlink_does_not_let_a_rerun_write_another_run(made, tmp_path,
     assert main(argv + ["--noise", "0.3", "--out", str(run), "--overwrite"]) == 2
     assert "symbolic link" in capsys.readouterr().err
     assert _state(victim) == before
+
+
+def test_a_fifo_among_the_frames_is_refused_not_waited_on(made, tmp_path, capsys):
+    import os
+    import signal
+
+    d, argv = made
+    frames = Path(shutil.copytree(d / "s" / "frames", tmp_path / "frames"))
+    assert main([*argv[:4], str(frames), *argv[5:], "--synthetic", str(d / "s"), "--out", str(tmp_path / "twin")]) == 0  # twin: the regular frames
+    last = sorted(frames.iterdir())[-1]
+    last.unlink()
+    os.mkfifo(last)
+    old = signal.signal(signal.SIGALRM, lambda *a: (_ for _ in ()).throw(TimeoutError("reconstruct hung on the FIFO")))
+    signal.alarm(20)
+    try:
+        assert main([*argv[:4], str(frames), *argv[5:], "--synthetic", str(d / "s"), "--out", str(tmp_path / "run")]) == 2
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+    err = capsys.readouterr().err
+    assert last.name in err and "FIFO" in err, err
+    assert not (tmp_path / "run").exists()
+
+
+def test_export_colmap_overwrite_keeps_files_the_user_added(made, tmp_path, capsys):
+    d, argv = made
+    run = _copy(made, tmp_path)
+    col = tmp_path / "colmap"
+    assert main(["export", str(run), "--colmap", str(col)]) == 0
+    assert main(["export", str(run), "--colmap", str(col), "--overwrite"]) == 0  # twin: its own export is replaced
+    (col / "my_notes.txt").write_text("mine")
+    capsys.readouterr()
+    assert main(["export", str(run), "--colmap", str(col), "--overwrite"]) == 2
+    assert "my_notes.txt" in capsys.readouterr().err
+    assert (col / "my_notes.txt").read_text() == "mine"
+    (col / "my_notes.txt").unlink()
+    (col / "sparse" / "0" / "points3D.txt").write_text("edited by hand")
+    assert main(["export", str(run), "--colmap", str(col), "--overwrite"]) == 2
+    assert (col / "sparse" / "0" / "points3D.txt").read_text() == "edited by hand"

@@ -40,13 +40,33 @@ def frame_number(path) -> int:
 
 
 def numbered(paths) -> list[tuple[Path, int]]:
-    """``[(path, number)]`` sorted by number; duplicates (``7.png`` and ``007.png``) are refused."""
+    """``[(path, number)]`` sorted by number; duplicates (``7.png`` and ``007.png``) are refused, and so is an entry
+    that is not a regular file (a FIFO, a socket, a device, a folder named like a frame: reading it would block or
+    fail halfway through a run)."""
+    paths = [Path(p) for p in paths]
+    odd = [p for p in paths if not p.is_file()]
+    if odd:
+        raise MaskAttnError("per-frame files that are regular files",
+                            got=f"{odd[0]} is {_kind(odd[0])}" + (f" (and {len(odd) - 1} more)" if len(odd) > 1 else ""),
+                            fix="remove it from the folder, or replace it by the image file itself")
     pairs = sorted(((Path(p), frame_number(p)) for p in paths), key=lambda pn: (pn[1], pn[0].name))
     for (a, na), (b, nb) in zip(pairs, pairs[1:]):
         if na == nb:
             raise MaskAttnError("one file per frame number", got=f"{a.name} and {b.name} both name frame {na}",
                                 fix="remove or rename one of them")
     return pairs
+
+
+def _kind(p: Path) -> str:
+    import stat
+
+    try:
+        mode = p.stat().st_mode
+    except OSError:
+        return "a broken link" if p.is_symlink() else "unreadable"
+    return ("a FIFO (named pipe)" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else
+            "a folder" if stat.S_ISDIR(mode) else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else
+            "not a regular file")
 
 
 def contiguous(pairs, what: str, start: int | None = None) -> list[tuple[Path, int]]:

@@ -33,6 +33,9 @@ def cmd_export(args) -> None:
         from maskattn.io.colmap import COLMAP_MARKER
 
         check_replaceable(args.colmap, COLMAP_MARKER)  # only an earlier export's COLMAP folder, never anything else
+        from maskattn.io.colmap import check_only_ours
+
+        check_only_ours(args.colmap)  # and only what that export wrote there: files the user added are kept
     lines = []
     with ExitStack() as stack:
         if args.glb:

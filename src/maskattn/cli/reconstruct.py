@@ -329,7 +329,11 @@ def _reconstruct_one(args, executor) -> None:
     plan = rerun.decide(out, options, overwrite=getattr(args, "overwrite", False), resume=not args.no_resume)
     with run_lock(plan.target):  # one writer per folder, from before the model loads until summary.json is final
         rerun.start(plan, options)
-        summary = _reconstruct_locked(args, executor, plan.target, options)
+        try:
+            summary = _reconstruct_locked(args, executor, plan.target, options)
+        except BaseException:
+            rerun.clean_up(plan)  # a run refused before it saved anything leaves no trace
+            raise
     rerun.finish(plan, summary)
 
 

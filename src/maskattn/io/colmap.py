@@ -21,6 +21,7 @@ Example::
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -96,4 +97,42 @@ def write_colmap(out, run, *, max_points: int = 1_000_000, images: bool = True, 
             (tmp / "images").mkdir()
             for i, name in enumerate(names):  # cameras in trajectory order: each chunk is read once
                 Image.fromarray(np.asarray(cams.rgb(i), np.uint8)).save(tmp / "images" / name)
+        _write_manifest(tmp)
     return {"images": len(names), "cameras": len(cam_lines), "points": len(pt_lines), "image_files": write_images}
+
+
+FILES = ".maskattn-files.json"  # {relative path: SHA-256} of every file an export wrote into its folder
+
+
+def _files(folder: Path) -> dict:
+    from maskattn.recon.runfiles import file_sha256
+
+    return {str(p.relative_to(folder)): file_sha256(p) for p in sorted(folder.rglob("*"))
+            if (p.is_file() or p.is_symlink()) and p.name not in (FILES, ".maskattn-output")}
+
+
+def _write_manifest(folder: Path) -> None:
+    (folder / FILES).write_text(json.dumps(_files(folder), indent=1, sort_keys=True))
+
+
+def check_only_ours(folder) -> None:
+    """Refuse to replace a COLMAP folder an earlier export wrote when it holds anything that export did not write
+    (files the user added or edited there): ``--overwrite`` replaces an export, never the user's files."""
+    folder = Path(folder)
+    if not folder.is_dir() or not any(folder.iterdir()):
+        return
+    try:
+        wrote = json.loads((folder / FILES).read_text())
+    except (OSError, ValueError):
+        wrote = None
+    if not isinstance(wrote, dict):
+        raise MaskAttnError(f"a --colmap folder whose files an earlier export recorded ({FILES}), to replace it",
+                            got=f"{folder} without that record (written by an older maskattn): files of yours in it "
+                                "cannot be told from the export's", fix="move it aside or delete it yourself, or choose "
+                                                                         "another --colmap")
+    now = _files(folder)
+    theirs = sorted(k for k, v in now.items() if wrote.get(k) != v)
+    if theirs:
+        raise MaskAttnError("a --colmap folder holding only what the earlier export wrote, to replace it",
+                            got=f"{folder}: {', '.join(theirs[:5])}{', …' if len(theirs) > 5 else ''} added or changed "
+                                "since (files of yours)", fix="move them out of the folder, or choose another --colmap")

@@ -36,7 +36,7 @@ from pathlib import Path
 from maskattn.atomic import MARKER, atomic_path
 from maskattn.errors import MaskAttnError
 
-__all__ = ["KIND", "OPTIONS_FILE", "Plan", "decide", "start", "finish", "staging_of", "exchange"]
+__all__ = ["KIND", "OPTIONS_FILE", "Plan", "decide", "start", "finish", "clean_up", "staging_of", "exchange"]
 
 KIND = "maskattn reconstruct"
 OPTIONS_FILE = ".maskattn-options.json"
@@ -168,6 +168,22 @@ def start(plan: Plan, options: dict) -> None:
         tmp.write_text(json.dumps(options, indent=1, sort_keys=True))
     if plan.staged and plan.seed:
         _seed(plan.out, target)
+
+
+def clean_up(plan: Plan) -> None:
+    """After a failed run: remove the marker and options ``start`` wrote when nothing else came of the run (the
+    folder then holds only its lock, and ``run_lock`` removes the folders it made)."""
+    from maskattn.recon.runlock import LOCK_NAME
+
+    target = plan.target
+    try:
+        rest = [p.name for p in target.iterdir() if p.name not in (MARKER, OPTIONS_FILE, LOCK_NAME)]
+    except OSError:
+        return
+    if rest:
+        return
+    for name in (MARKER, OPTIONS_FILE):
+        (target / name).unlink(missing_ok=True)
 
 
 def _seed(old: Path, new: Path) -> None:

@@ -114,6 +114,11 @@ class FrameSource:
             self._video = None
             first = self[0]
         else:
+            if not self.path.is_file():  # a FIFO or a device would block OpenCV's open
+                from maskattn.frameindex import _kind
+
+                raise MaskAttnError("a frames folder or a video file", got=f"{self.path} is {_kind(self.path)}",
+                                    fix="give the video file itself, or a folder of its frames")
             self.files = []
             self._video = cv2.VideoCapture(str(self.path))
             if not self._video.isOpened():
