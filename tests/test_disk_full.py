@@ -104,7 +104,7 @@ def _setup(made, tmp_path, what):
     """A copy of the made outputs and the argv that rewrites them (with other settings where that matters)."""
     if what == "recon":
         run = _copy(made / "run", tmp_path / "run")
-        return run, _recon(made, run, "cumulative")  # other settings: every chunk and file is written anew
+        return run, _recon(made, run, "cumulative") + ["--overwrite"]  # other settings: every chunk and file anew
     if what == "prior":
         _copy(made / "p", tmp_path / "p")
         return tmp_path, ["prior", "--instances", str(made / "s/instances"), "--hands", "hand", "--onsets",

@@ -127,6 +127,9 @@ def test_twin_without_the_check_view_replaces_the_trajectory(made, tmp_path, mon
 def test_twin_without_the_check_reconstruct_writes_among_the_frames(made, tmp_path, monkeypatch):
     t = _scratch(made, tmp_path)
     monkeypatch.setattr(guards, "check_apart", lambda *a, **k: None)
+    from maskattn.recon import rerun  # the rerun rule refuses a folder reconstruct did not write, too: off as well
+
+    monkeypatch.setattr(rerun, "decide", lambda out, *a, **k: rerun.Plan(Path(out), Path(out)))
     assert main(_recon(t, t / "s" / "frames")) == 0
     assert (t / "s" / "frames" / "summary.json").exists()
 
@@ -161,5 +164,10 @@ def test_overwrite_replaces_only_a_folder_the_command_wrote(made, tmp_path, caps
     # twin: the folder the same command wrote is replaced
     ours = t / "ours"
     assert main([a for a in argv(ours) if a != "--overwrite"]) == 0
+    if argv(ours)[0] == "export":  # issue 39 point 11: an export folder is replaced only when it holds nothing else
+        before = {p: q.stat().st_ino for p, q in ((q.relative_to(ours), q) for q in ours.rglob("*")) if q.is_file()}
+        assert main(argv(ours)) == 0
+        assert all((ours / p).stat().st_ino != ino for p, ino in before.items())  # written anew
+        return
     (ours / "notes.txt").write_text("stale")
     assert main(argv(ours)) == 0 and not (ours / "notes.txt").exists()

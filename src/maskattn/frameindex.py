@@ -44,7 +44,7 @@ def numbered(paths) -> list[tuple[Path, int]]:
     that is not a regular file (a FIFO, a socket, a device, a folder named like a frame: reading it would block or
     fail halfway through a run)."""
     paths = [Path(p) for p in paths]
-    odd = [p for p in paths if not p.is_file()]
+    odd = [p for p in paths if (p.exists() or p.is_symlink()) and not p.is_file()]  # names alone are not read here
     if odd:
         raise MaskAttnError("per-frame files that are regular files",
                             got=f"{odd[0]} is {_kind(odd[0])}" + (f" (and {len(odd) - 1} more)" if len(odd) > 1 else ""),
