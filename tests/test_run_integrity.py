@@ -205,3 +205,24 @@ def test_a_lazy_chunk_read_refuses_a_chunk_replaced_after_it_opened(made, tmp_pa
     _chunk(run, 1).with_suffix(".new").replace(_chunk(run, 1))
     with pytest.raises(MaskAttnError, match="replaced since it was opened"):
         h.depth
+
+
+@pytest.mark.parametrize("fault", ["edited, digest recomputed", "swapped", "foreign"])
+def test_resume_reuses_only_the_chunks_this_run_recorded(made, tmp_path, capsys, fault):
+    """A chunk that is intact by its own digest but not the one this run wrote is recomputed, saying why; the
+    rerun then gives back the run's own chunks (twin: the intact run's rerun reuses all)."""
+    run = Path(shutil.copytree(made / "a", tmp_path / "run"))
+    own = {c: _chunk(run, c).read_bytes() for c in range(3)}
+    FAULTS[fault][0](run, made)
+    argv = ["reconstruct", "--model", "simulated", "--chunk", "8", "--overlap", "4", "--stitch", "centers",
+            "--frames", str(made / "s" / "frames"), "--variant", "none", "--out", str(run)]
+    capsys.readouterr()
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    why = "images_sha256" if fault == "foreign" else "not the one this run recorded"  # a foreign one differs anyway
+    assert why in out and "recomputed 0" not in out and "replaced the run" in out, out
+    assert {c: _chunk(run, c).read_bytes() for c in range(3)} == own
+    assert main(["eval", str(run)]) == 0
+    capsys.readouterr()
+    assert main(argv) == 0  # twin: now every chunk is the run's own, reused, and the run kept as it is
+    assert "reused 3 of 3 saved chunks, recomputed 0" in capsys.readouterr().out
