@@ -101,7 +101,9 @@ def test_the_demo_runs_end_to_end(tmp_path, capsys):
     assert len(learned) == 6 and learned["cumulative+heads-dense"]["abs_rel_static"] != learned["none-dense"]["abs_rel_static"]
 
 
-_TIMINGS = ("seconds", "path")  # what two runs of the same job may write differently: wall-clock times, their folder
+# what two runs of the same job may write differently: wall-clock times, their folder, the options naming their
+# folders' paths, and summary.json's seal (run_sha256), which covers both
+_TIMINGS = ("seconds", "path", "options", "run_sha256")
 
 
 def _files(root: Path) -> dict:

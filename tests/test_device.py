@@ -139,6 +139,10 @@ def test_resume_never_mixes_precisions(frames, tmp_path, capsys):
     assert main(_recon(frames, run, "--device", "cpu", "--precision", "fp32")) == 0
     fp32 = _chunks(run)
     capsys.readouterr()
+    assert main(_recon(frames, run, "--device", "cpu", "--precision", "bf16")) == 2  # other options: refused by name
+    assert "--precision 'fp32' → 'bf16'" in capsys.readouterr().err and _chunks(run) == fp32
+    # with --overwrite, seeded with the old chunks as an in-place rerun would be, none of them is reused
+    (run / ".maskattn-options.json").write_text((run / ".maskattn-options.json").read_text().replace('"fp32"', '"bf16"'))
     assert main(_recon(frames, run, "--device", "cpu", "--precision", "bf16")) == 0
     said = capsys.readouterr().out
     n = len(fp32)
