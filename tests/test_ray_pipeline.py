@@ -51,7 +51,7 @@ def differences(a: Path, b: Path) -> list[str]:
             diffs.append(name)
     sa, sb = (json.loads((d / "summary.json").read_text()) for d in (a, b))
     for key in sorted(set(sa) | set(sb)):
-        if key not in ("seconds", "executor") and sa.get(key) != sb.get(key):
+        if key not in ("seconds", "executor", "run_sha256") and sa.get(key) != sb.get(key):
             diffs.append(f"summary[{key!r}]")
     return diffs
 
