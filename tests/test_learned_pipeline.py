@@ -89,19 +89,22 @@ def test_reconstruct_gating_with_heads(clip, capsys):
     assert not np.array_equal(a["depth"], b["depth"])
 
 
-def test_resume_reuses_chunks_and_a_changed_checkpoint_recomputes_them(baseline, clip, tmp_path):
-    assert _reconstruct(clip, baseline) == 0
-    assert _summary(baseline)["resume"]["reused"] == 5
+def test_resume_reuses_chunks_and_a_changed_checkpoint_recomputes_them(baseline, clip, tmp_path, capsys):
+    capsys.readouterr()
+    assert _reconstruct(clip, baseline) == 0  # identical: every chunk reused, the run kept as it was
+    assert "reused 5 of 5 saved chunks" in capsys.readouterr().out
     before = load_numpy(str(baseline / "chunks" / "chunk_000.safetensors"))["depth"]
     changed = _with_one_tensor_changed(tmp_path / "retrained.safetensors")
-    assert _reconstruct(clip, baseline, "--checkpoint", str(changed)) == 0
+    assert _reconstruct(clip, baseline, "--checkpoint", str(changed)) == 2  # another option: refused by name
+    assert "--checkpoint" in capsys.readouterr().err
+    assert _reconstruct(clip, baseline, "--checkpoint", str(changed), "--overwrite") == 0
     s = _summary(baseline)
     assert s["checkpoint"] == str(changed) and s["resume"]["reused"] == 0
-    assert all("checkpoint" in r["reason"] for r in s["resume"]["recomputed"]), s["resume"]
     assert not np.array_equal(before, load_numpy(str(baseline / "chunks" / "chunk_000.safetensors"))["depth"])
     # twin: the same file again reuses every chunk
+    capsys.readouterr()
     assert _reconstruct(clip, baseline, "--checkpoint", str(changed)) == 0
-    assert _summary(baseline)["resume"]["reused"] == 5
+    assert "reused 5 of 5 saved chunks" in capsys.readouterr().out
     # the same path rewritten in place with other contents: its digest differs, every chunk is recomputed
     _with_one_tensor_changed(changed, name="camera_head.mlp.4.bias", by=0.01)
     assert _reconstruct(clip, baseline, "--checkpoint", str(changed)) == 0
