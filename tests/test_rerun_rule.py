@@ -207,3 +207,29 @@ def test_export_colmap_overwrite_keeps_files_the_user_added(made, tmp_path, caps
     (col / "sparse" / "0" / "points3D.txt").write_text("edited by hand")
     assert main(["export", str(run), "--colmap", str(col), "--overwrite"]) == 2
     assert (col / "sparse" / "0" / "points3D.txt").read_text() == "edited by hand"
+
+
+@pytest.mark.parametrize("kernel", ["renameat2", "two renames"])
+def test_exchange_swaps_two_folders(tmp_path, monkeypatch, kernel):
+    from maskattn.recon import rerun
+
+    if kernel == "two renames":
+        monkeypatch.setattr(rerun.ctypes, "CDLL", lambda *a, **k: (_ for _ in ()).throw(OSError("no libc")))
+    a, b = tmp_path / "run", tmp_path / ".run.maskattn-new"
+    a.mkdir(), b.mkdir()
+    (a / "x").write_text("old"), (b / "x").write_text("new")
+    rerun.exchange(a, b)
+    assert (a / "x").read_text() == "new" and (b / "x").read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".run.maskattn-new", "run"]
+
+
+def test_a_swap_cut_between_its_two_renames_puts_the_old_run_back(tmp_path):
+    """Where the kernel cannot exchange: a kill after the old run went aside and before the new one came in."""
+    from maskattn.recon import rerun
+
+    out = tmp_path / "run"
+    aside = tmp_path / ".run.maskattn-old"
+    aside.mkdir()
+    (aside / "summary.json").write_text("{}")
+    rerun._recover(out)
+    assert (out / "summary.json").exists() and not aside.exists()
