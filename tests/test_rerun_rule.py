@@ -233,3 +233,22 @@ def test_a_swap_cut_between_its_two_renames_puts_the_old_run_back(tmp_path):
     (aside / "summary.json").write_text("{}")
     rerun._recover(out)
     assert (out / "summary.json").exists() and not aside.exists()
+
+
+def test_a_run_of_the_previous_version_is_rebuilt_only_with_overwrite(made, tmp_path, capsys):
+    """No marker, no options, no digests: refused by the readers (tests/test_run_integrity.py) and by a rerun
+    without --overwrite, which names the fix; with it, rebuilt beside and swapped in, then read."""
+    d, argv = made
+    run = _copy(made, tmp_path)
+    for name in (".maskattn-output", ".maskattn-options.json", "chunks/digests.json"):
+        (run / name).unlink()
+    s = json.loads((run / "summary.json").read_text())
+    for key in ("files", "run_sha256", "options", "masks_sha256"):
+        s.pop(key, None)
+    (run / "summary.json").write_text(json.dumps(s))
+    before = _state(run)
+    capsys.readouterr()
+    assert main(argv + ["--out", str(run)]) == 2
+    assert "earlier maskattn" in capsys.readouterr().err and _state(run) == before
+    assert main(argv + ["--out", str(run), "--overwrite"]) == 0
+    assert main(["eval", str(run)]) == 0
