@@ -204,9 +204,9 @@ def test_export_colmap_overwrite_keeps_files_the_user_added(made, tmp_path, caps
     assert "my_notes.txt" in capsys.readouterr().err
     assert (col / "my_notes.txt").read_text() == "mine"
     (col / "my_notes.txt").unlink()
-    (col / "sparse" / "0" / "points3D.txt").write_text("edited by hand")
-    assert main(["export", str(run), "--colmap", str(col), "--overwrite"]) == 2
-    assert (col / "sparse" / "0" / "points3D.txt").read_text() == "edited by hand"
+    (col / "sparse" / "0" / "points3D.txt").write_text("edited by hand")  # the export's own file: --overwrite's to replace
+    assert main(["export", str(run), "--colmap", str(col), "--overwrite"]) == 0
+    assert (col / "sparse" / "0" / "points3D.txt").read_text() != "edited by hand"
 
 
 @pytest.mark.parametrize("kernel", ["renameat2", "two renames"])

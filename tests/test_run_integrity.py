@@ -89,6 +89,11 @@ def _sim_times_three(run, d):
     _edit_summary(run, lambda s: s["stitch"]["sims"][1].__setitem__("s", 3 * s["stitch"]["sims"][1]["s"]), reseal=False)
 
 
+def _sim_times_three_resealed(run, d):
+    """The same edit with the seal recomputed: the trajectory, made with the true Sim(3)s, refuses it."""
+    _edit_summary(run, lambda s: s["stitch"]["sims"][1].__setitem__("s", 3 * s["stitch"]["sims"][1]["s"]))
+
+
 def _no_rotation(run, d):
     _edit_summary(run, lambda s: s["stitch"]["sims"][1].__setitem__("R", (2 * np.eye(3)).tolist()))
 
@@ -115,6 +120,7 @@ FAULTS = {  # fault → (what it does to a copy of run a, what the message must 
     "NaN summary Sim(3)": (_nan_sim, "summary.json"),
     "Sim(3) x3": (_sim_times_three, "summary.json"),
     "Sim(3) R no rotation": (_no_rotation, "summary.json"),
+    "Sim(3) x3, seal recomputed": (_sim_times_three_resealed, "summary.json"),
     "foreign trajectory": (_foreign_trajectory, "trajectory.safetensors"),
     "foreign fused map": (_foreign_fused, "fused.ply"),
     "previous version (no digests)": (_legacy, "summary.json"),

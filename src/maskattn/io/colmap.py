@@ -116,8 +116,8 @@ def _write_manifest(folder: Path) -> None:
 
 
 def check_only_ours(folder) -> None:
-    """Refuse to replace a COLMAP folder an earlier export wrote when it holds anything that export did not write
-    (files the user added or edited there): ``--overwrite`` replaces an export, never the user's files."""
+    """Refuse to replace a COLMAP folder an earlier export wrote when it holds a file that export did not write
+    (one the user added there): ``--overwrite`` replaces the export's own files, never the user's."""
     folder = Path(folder)
     if not folder.is_dir() or not any(folder.iterdir()):
         return
@@ -130,9 +130,8 @@ def check_only_ours(folder) -> None:
                             got=f"{folder} without that record (written by an older maskattn): files of yours in it "
                                 "cannot be told from the export's", fix="move it aside or delete it yourself, or choose "
                                                                          "another --colmap")
-    now = _files(folder)
-    theirs = sorted(k for k, v in now.items() if wrote.get(k) != v)
+    theirs = sorted(k for k in _files(folder) if k not in wrote)  # the export's own files, edited or not, are its
     if theirs:
         raise MaskAttnError("a --colmap folder holding only what the earlier export wrote, to replace it",
-                            got=f"{folder}: {', '.join(theirs[:5])}{', …' if len(theirs) > 5 else ''} added or changed "
-                                "since (files of yours)", fix="move them out of the folder, or choose another --colmap")
+                            got=f"{folder}: {', '.join(theirs[:5])}{', …' if len(theirs) > 5 else ''} added since "
+                                "(files of yours)", fix="move them out of the folder, or choose another --colmap")

@@ -128,6 +128,9 @@ def evaluate_run(run, *, instantaneous=None, footprint=None, gt_poses=None, synt
     outputs, sims, _ = load_run(run, lazy=True)  # every metric reads one chunk (or two overlaps) at a time
     n = int(summary["num_frames"])
     frames, cam = read_trajectory(run, summary)
+    from maskattn.recon.runfiles import check_trajectory
+
+    check_trajectory(run, outputs, sims, frames, cam)  # the Sim(3)s the metrics use are the trajectory's
     seq = None
     if synthetic is not None:
         if isinstance(synthetic, (str, Path)):

@@ -60,6 +60,9 @@ def side_by_side_views(runs: dict, metrics: dict, n_frames: int = 3):
     for name in names:
         handles, _, summary = load_run(runs[name], lazy=True)  # one sealed summary for all the run's files read
         frames, cam = read_trajectory(runs[name], summary)
+        from maskattn.recon.runfiles import check_trajectory
+
+        check_trajectory(runs[name], handles, [(x['s'], np.asarray(x['R']), np.asarray(x['t'])) for x in summary['stitch']['sims']], frames, cam)
         pts, cols = read_fused(runs[name], summary)
         ghost = read_ghosts(runs[name], metrics[name], len(pts))
         colors = np.full((len(pts), 3), 180, np.uint8) if cols is None else np.array(cols, np.uint8)

@@ -81,6 +81,9 @@ def run_cameras(run) -> RunCameras:
     run = Path(run)
     outputs, sims, summary = load_run(run, lazy=True)
     frames, cam2world = read_trajectory(run, summary)  # the same run as the chunks: one summary for both
+    from maskattn.recon.runfiles import check_trajectory
+
+    check_trajectory(run, outputs, sims, frames, cam2world)  # the Sim(3)s are the trajectory's
     sizes = {tuple(o.size) for o in outputs}
     if len(sizes) != 1:
         raise MaskAttnError("every chunk at one image size", got=str(sorted(sizes)),

@@ -267,3 +267,31 @@ def check_unchanged(run, summary: dict) -> None:
         raise MaskAttnError(f"the run {run} unchanged while it was read",
                             got=f"{path} replaced during the read (another `maskattn reconstruct` finished into it)",
                             fix="retry: the folder now holds the new run")
+
+
+def check_trajectory(run, handles, sims, frames, cam2world) -> None:
+    """Refuse stitch Sim(3)s that are not the ones the trajectory was made with: each frame's pose in
+    ``trajectory.safetensors`` is its first chunk's pose through that chunk's Sim(3) (as stitching writes it), so a
+    Sim(3) edited in summary.json (even with its seal recomputed) or a trajectory of other Sim(3)s is refused."""
+    from maskattn.recon.stitching.sim3 import apply_to_poses
+
+    want: dict[int, np.ndarray] = {}
+    for h, sim in zip(handles, sims):
+        for f, p in zip(h.frames.tolist(), apply_to_poses(sim, np.asarray(h.cam2world, float))):
+            want.setdefault(int(f), p)
+    frames = [int(f) for f in frames]
+    path = Path(run) / "summary.json"
+    if sorted(want) != frames:
+        raise MaskAttnError("a trajectory of the frames the run's chunks hold",
+                            got=f"{len(frames)} frames in {Path(run) / 'trajectory.safetensors'} for {len(want)} in "
+                                "its chunks", fix=RERUN)
+    expected = np.stack([want[f] for f in frames])
+    scale = max(1.0, float(np.abs(expected[:, :3, 3]).max()))
+    bad = np.flatnonzero(~np.all(np.isclose(expected, cam2world, rtol=1e-6, atol=1e-6 * scale), axis=(1, 2)))
+    if len(bad):
+        f = frames[int(bad[0])]
+        c = next(c for c, h in enumerate(handles) if f in set(h.frames.tolist()))
+        raise MaskAttnError("stitch Sim(3)s in summary.json that give the run's trajectory",
+                            got=f"frame {f}'s pose through chunk {c}'s Sim(3) in {path} differs from "
+                                f"trajectory.safetensors ({len(bad)} frames differ): a Sim(3) edited, or a trajectory "
+                                "of other Sim(3)s", fix=RERUN)
