@@ -135,6 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--outliers", type=float, default=0.0, help="simulator outlier-frame fraction (model=simulated)")
     s.add_argument("--seed", type=int, default=0, help="seed of the simulator's noise (model=simulated) and of the "
                    "random weights (--random-init)")
+    s.add_argument("--overwrite", action="store_true", help="rerun into an --out that holds a run of other options "
+                   "(or of an earlier maskattn): the new run is built beside it and replaces it only once complete")
     s.add_argument("--no-resume", action="store_true", help="recompute every chunk; by default a chunk saved in --out is "
                    "reused only if it was made with the same model, settings, frames and masks")
     s.add_argument("--conf-quantile", type=float, default=0.1,
@@ -264,6 +266,10 @@ def main(argv=None) -> int:
     except MaskAttnError as err:
         print(f"maskattn {args.command}: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: every file is written atomically, a rerun of `reconstruct` builds beside the run
+        print(f"maskattn {args.command}: interrupted; nothing half-written is left, and the same command continues "
+              "where it stopped", file=sys.stderr)
+        return 130
     except OSError as err:  # a path the checks could not foresee (permissions, a full disk, a vanished file)
         from maskattn.atomic import WRITE_ERRNOS, write_failed
 
