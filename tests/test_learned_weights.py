@@ -76,3 +76,41 @@ def test_masking_is_exact_on_the_shipped_weights_with_heads(shipped):
     assert masks.any() and not masks.all()
     assert verify(model, images, masks, heads=True, seeds=1).exact
     assert "depth" in verify(model, images, masks, heads=False, seeds=1).not_exact()  # twin
+
+
+@pytest.mark.parametrize("crafted, fragment", [
+    ({"num_heads": 0}, "num_heads = 0"), ({"dim": "96"}, "dim = '96'"), ({"dim": 96.0}, "dim = 96.0"),
+    ({"depth": True}, "depth = True"), ({"dim": 60000, "depth": 40}, "dim = 60000"),
+    ({"dim": 4096, "depth": 64}, "at most 50,000,000 parameters"), ({"head_layers": [0, 7]}, "not within depth"),
+    ({"patch_size": 12}, "a power of two"), ({"dim": 90, "num_heads": 4}, "not divisible"),
+])
+def test_crafted_configs_are_refused_before_anything_is_built(tmp_path, monkeypatch, crafted, fragment):
+    """Issue 39, point 5: a crafted metadata config is a MaskAttnError from its numbers alone — the network's
+    constructor is never reached (it would allocate terabytes for dim 60000 × depth 40)."""
+    import json
+
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    from maskattn.errors import MaskAttnError
+    from maskattn.models import learned
+
+    with safe_open(str(SHIPPED), framework="pt") as f:
+        meta = dict(f.metadata())
+    meta["config"] = json.dumps({**json.loads(meta["config"]), **crafted})
+    p = tmp_path / "crafted.safetensors"
+    save_file(load_file(str(SHIPPED)), str(p), metadata=meta)
+    built = []
+    monkeypatch.setattr(learned.LearnedReconstructor, "__init__", lambda self, *a, **k: built.append(a))
+    with pytest.raises(MaskAttnError, match=fragment.replace("(", r"\(")) as err:
+        load_learned(p)
+    assert built == [] and "crafted.safetensors" in err.value.got
+
+
+def test_the_parameter_count_from_the_config_is_the_networks():
+    """Twin of the size refusal: the count it compares is the built network's, for the shipped config and others."""
+    from maskattn.models.learned import LearnedConfig
+
+    for cfg in (LearnedConfig(), LearnedConfig(dim=32, depth=2, head_layers=(1,)),
+                LearnedConfig(dim=64, num_heads=8, patch_size=16, head_dim=32, n_register=0, head_layers=(0, 1, 2))):
+        assert cfg.parameters_count() == sum(p.numel() for p in LearnedReconstructor(cfg).parameters())

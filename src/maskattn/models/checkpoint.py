@@ -54,6 +54,8 @@ def read_record(path) -> tuple[LearnedConfig, dict]:
             meta = f.metadata() or {}
         config = LearnedConfig.from_dict(json.loads(meta["config"]))
         record = json.loads(meta.get("record", "{}"))
+    except MaskAttnError as err:  # a config that is not this network's: refused as it is, naming the file
+        raise MaskAttnError(err.expected, got=f"{path.name}: {err.got}", fix=err.fix) from err
     except (KeyError, ValueError, TypeError, OSError, Exception) as err:  # safetensors raises its own errors
         raise MaskAttnError("a weights file written by `python -m maskattn.models.train` (config in its metadata)",
                             got=f"{path.name}: {type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}",

@@ -59,8 +59,77 @@ class LearnedConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "LearnedConfig":
+        """The config of a weights file's metadata, checked before anything is built (``check``): a crafted
+        one (``num_heads`` 0, ``dim`` "96", a network of terabytes) is a ``MaskAttnError``, never an allocation."""
+        if not isinstance(d, dict):
+            raise MaskAttnError("a LearnedReconstructor config: a JSON object of its fields", got=type(d).__name__,
+                                fix="retrain with `python -m maskattn.models.train --out FILE`")
         known = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in cls.__dataclass_fields__}
-        return cls(**known)
+        merged = {**asdict(cls()), **known}
+        _check_fields(merged)
+        config = cls(**merged)
+        config.check()
+        return config
+
+    def parameters_count(self) -> int:
+        """The network's parameter count, computed from the config alone (the formula of its modules; equal to
+        ``sum(p.numel() for p in LearnedReconstructor(config).parameters())``)."""
+        D, P, C, L, k = self.dim, self.patch_size, self.head_dim, len(self.head_layers), 1 + self.n_register
+        block = 2 * 2 * D + (3 * D * D + 3 * D) + 2 * 2 * (D // self.num_heads) + (D * D + D) \
+            + (4 * D * D + 4 * D) + (4 * D * D + D)
+        camera = 2 * D + (2 * D * D + D) + (D * D + D) + (D * 10 + 10)
+        depth_head = L * 2 * D + L * (D * C + C) + (C * C * 9 + C)
+        c = C
+        for _ in range(int(math.log2(P))):
+            depth_head += c * (c // 2) * 9 + c // 2
+            c //= 2
+        depth_head += c * 2 * 9 + 2
+        return (3 * D * P * P + D) + 2 * self.max_grid * D + 2 * k * D + 2 * self.depth * block + camera + depth_head
+
+    def check(self) -> None:
+        """Refuse (``MaskAttnError``) a config outside the ranges this network is built for, or larger than
+        ``MAX_PARAMETERS`` — checked from the numbers alone, before anything is allocated."""
+        _check_fields(asdict(self))
+        P = self.patch_size
+        bad = []
+        if P & (P - 1):
+            bad.append(f"patch_size {P} (a power of two)")
+        if self.dim % self.num_heads:
+            bad.append(f"dim {self.dim} not divisible by num_heads {self.num_heads}")
+        if any(not 0 <= i < self.depth for i in self.head_layers):
+            bad.append(f"head_layers {self.head_layers} not within depth {self.depth}")
+        if self.head_dim < P:
+            bad.append(f"head_dim {self.head_dim} below patch_size {P} (the depth head halves it per stage)")
+        if bad:
+            raise MaskAttnError("a LearnedReconstructor config it can be built from", got="; ".join(bad),
+                                fix="retrain with `python -m maskattn.models.train --out FILE`")
+        n = self.parameters_count()
+        if n > MAX_PARAMETERS:
+            raise MaskAttnError(f"a LearnedReconstructor config of at most {MAX_PARAMETERS:,} parameters",
+                                got=f"{n:,} parameters (dim {self.dim}, depth {self.depth})",
+                                fix="retrain with `python -m maskattn.models.train --out FILE`")
+
+
+MAX_PARAMETERS = 50_000_000  # the shipped network has 770 490; a config beyond this is not one this project trains
+# field: (smallest, largest) for the ints; head_layers a list of ints
+_RANGES = {"dim": (1, 4096), "depth": (1, 64), "num_heads": (1, 256), "patch_size": (2, 64), "n_register": (0, 64),
+           "head_dim": (1, 4096), "max_grid": (1, 1024)}
+
+
+def _check_fields(d: dict) -> None:
+    bad = []
+    for k, (lo, hi) in _RANGES.items():
+        v = d.get(k)
+        if type(v) is not int:  # not bool, not "96", not 96.0
+            bad.append(f"{k} = {v!r} (an integer)")
+        elif not lo <= v <= hi:
+            bad.append(f"{k} = {v} (from {lo} to {hi})")
+    hl = d.get("head_layers")
+    if not isinstance(hl, (tuple, list)) or not 1 <= len(hl) <= 64 or any(type(i) is not int for i in hl):
+        bad.append(f"head_layers = {hl!r} (1 to 64 integers)")
+    if bad:
+        raise MaskAttnError("a LearnedReconstructor config of integers in range", got="; ".join(bad),
+                            fix="retrain with `python -m maskattn.models.train --out FILE`")
 
 
 class Attention(nn.Module):
@@ -160,11 +229,8 @@ class LearnedReconstructor(nn.Module):
     def __init__(self, config: LearnedConfig | None = None, seed: int = 0):
         super().__init__()
         cfg = self.config = config or LearnedConfig()
+        cfg.check()  # types, ranges and the parameter count, before anything is allocated
         P = cfg.patch_size
-        if P < 2 or P & (P - 1):
-            raise MaskAttnError("patch_size a power of two ≥ 2", got=repr(P))
-        if cfg.dim % cfg.num_heads or any(not 0 <= i < cfg.depth for i in cfg.head_layers):
-            raise MaskAttnError("dim divisible by num_heads and head_layers within depth", got=repr(cfg))
         self.patch_size, self.patch_start = P, 1 + cfg.n_register
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
