@@ -128,3 +128,20 @@ def test_the_ci_layout_reaches_the_models_and_survives_perturbation():
     assert images.is_contiguous() == (LAYOUT == "contiguous") and other.stride() == images.stride()
     assert not torch.equal(other, images) and torch.equal(other[~masks.unsqueeze(2).expand_as(other)],
                                                           images[~masks.unsqueeze(2).expand_as(images)])
+
+
+def test_a_function_instead_of_a_module_is_a_maskattn_error():
+    """Issue 39, point 5: ``verify`` given a function (not a module) says so, never an AttributeError; the twin
+    is every test above, which pass the module and run it through ``call=``."""
+    import torch
+
+    from maskattn import verify
+    from maskattn.errors import MaskAttnError
+    from maskattn.testing import TinyReconstructor
+
+    model = TinyReconstructor(seed=0)
+    images = torch.rand(1, 2, 3, 28, 28)
+    masks = torch.zeros(1, 2, 28, 28, dtype=torch.bool)
+    with pytest.raises(MaskAttnError, match="torch.nn.Module.*function") as err:
+        verify(lambda x: model(x), images, masks)
+    assert "call=" in err.value.fix

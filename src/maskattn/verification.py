@@ -123,6 +123,10 @@ def verify(model: torch.nn.Module, inputs, masks, *, call=None, seeds: int = 2, 
     the image tensors in it are found by their trailing (3, H, W) matching the masks. ``call(model, inputs)``
     runs the model (default ``model(inputs)``). Other keywords go to ``mask_dynamic``.
     """
+    if not isinstance(model, torch.nn.Module):
+        raise MaskAttnError("model as a torch.nn.Module (its attention is what gets masked and checked)",
+                            got=f"a {type(model).__name__}" + (f" ({getattr(model, '__name__', '')})" if callable(model) else ""),
+                            fix="pass the module as model, and a function that runs it as call=lambda m, x: ...")
     if not isinstance(seeds, int) or seeds < 1:
         raise MaskAttnError("seeds as a positive int", got=repr(seeds))
     meta = [n for n, t in [*model.named_parameters(), *model.named_buffers()] if t.is_meta]
