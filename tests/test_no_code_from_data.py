@@ -174,8 +174,9 @@ def test_reconstruct_mapanything_folder_payload_is_refused(tmp_path, frames, cap
 
 
 def test_a_local_path_is_never_sent_to_a_hub(tmp_path, monkeypatch, frames, capsys):
-    """A local file, a missing ./ path or a weights-named path are refused locally; only owner/name reaches the hub
-    (the twin: the download function is called then)."""
+    """A local file, a missing ./ path, a missing relative path of the hub-id shape (``runs/ckpt``) or a weights-named
+    path are refused locally; only hf:owner/name (or the known release id) reaches the hub (the twin: the download
+    function is called then)."""
     import huggingface_hub
 
     calls = []
@@ -187,13 +188,13 @@ def test_a_local_path_is_never_sent_to_a_hub(tmp_path, monkeypatch, frames, caps
     monkeypatch.setattr(huggingface_hub, "snapshot_download", fake)
     f = tmp_path / "model.safetensors"
     f.write_bytes(b"")
-    for local in (str(f), "./no/such", str(tmp_path / "missing"), "a/b.safetensors"):
+    for local in (str(f), "./no/such", str(tmp_path / "missing"), "a/b.safetensors", "runs/ckpt", "owner/name"):
         code, err = _cli(["reconstruct", "--frames", str(frames), "--model", "mapanything", "--checkpoint", local,
                           "--variant", "none", "--out", str(tmp_path / "run")], capsys)
         assert code == 2 and "Traceback" not in err and "a local folder" in err, (local, err)
     assert calls == []
     with pytest.raises(MaskAttnError, match="downloadable"):
-        weights.model_from_folder("owner/name", "mapanything", lambda: _Toy)
+        weights.model_from_folder("hf:owner/name", "mapanything", lambda: _Toy)
     assert calls == ["owner/name"]
 
 

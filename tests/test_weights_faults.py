@@ -251,3 +251,43 @@ def test_resume_recomputes_chunks_of_da3_weights_replaced_in_place(tmp_path, fra
     assert main(argv) in (None, 0)
     out = capsys.readouterr().out
     assert f"reused 0 of {same[2]} saved chunks, recomputed {same[2]} that differ" in out, out
+
+
+# ------------------------------------------------------------------ tied tensors, as save_pretrained stores them
+class _Tied(torch.nn.Module):
+    """One convolution reachable under two names (as MapAnything's dense_head.0 is its dpt_feature_head)."""
+
+    def __init__(self):
+        super().__init__()
+        self.head = torch.nn.Linear(3, 3)
+        self.alias = torch.nn.ModuleList([self.head])
+
+
+def test_tied_tensors_stored_once_load(tmp_path):
+    from safetensors.torch import load_file, save_model
+
+    src = _Tied()
+    p = tmp_path / "tied.safetensors"
+    save_model(src, str(p))  # what the hub mixin's save_pretrained calls: one name per tied tensor
+    stored = load_file(str(p))
+    assert len(stored) == 2 and len(src.state_dict()) == 4  # the twin: two names are not in the file
+    model = weights.load_weights(_Tied(), weights.read_weights(p, "toy"), family="toy", path=p)
+    assert torch.equal(model.head.weight, src.head.weight) and model.alias[0] is model.head
+    assert weights.tied_names(model) == [["alias.0.bias", "head.bias"], ["alias.0.weight", "head.weight"]]
+
+
+def test_tied_tensors_stored_twice_with_different_values_are_refused():
+    state = {k: v.clone() for k, v in _Tied().state_dict().items()}
+    weights.load_weights(_Tied(), state, family="toy")  # twin: equal copies load
+    state["alias.0.weight"] += 1
+    with pytest.raises(MaskAttnError, match="head.weight are one tensor of the model but differ|alias.0.weight and "
+                                            "head.weight"):
+        weights.load_weights(_Tied(), state, family="toy")
+
+
+def test_bf16_weights_are_widened_exactly_into_the_float32_model():
+    """What the README says: bf16 / fp16 weights load into the float32 model exactly (then run in any precision)."""
+    state = {k: (v.to(torch.bfloat16) if v.is_floating_point() else v) for k, v in _good().items()}
+    model = weights.load_weights(Net(), state, family="toy")
+    assert model.a.weight.dtype == torch.float32 and torch.equal(model.a.weight.to(torch.bfloat16), state["a.weight"])
+    assert torch.equal(model.a.weight, state["a.weight"].float())

@@ -99,7 +99,10 @@ def _da3(args):
                             "weights, for trials)", got="neither",
                             fix="pass --checkpoint a .safetensors / .pt state dict of DA3's da3-small network, or "
                                 "--random-init; for a `maskattn synth` folder pass --model simulated")
-    model = build("da3", seed=args.seed).model
+    from maskattn.recon.offline import offline
+
+    with offline("da3 (da3-small)"):  # its code fetches nothing; the network stays closed all the same
+        model = build("da3", seed=args.seed).model
     if ckpt:
         from maskattn.recon.weights import load_weights, read_weights
 
@@ -118,17 +121,6 @@ def _learned(args):
     ckpt = None if args.checkpoint == _MAPANYTHING_HUB else args.checkpoint
     return learned_reconstructor(ckpt, random_init=args.random_init, seed=args.seed, heads=args.heads,
                                  placement=placement)
-
-
-def _mapanything_class():
-    try:
-        from mapanything.models import MapAnything
-    except ImportError as err:
-        raise MaskAttnError("the mapanything package for --model mapanything", got="not importable",
-                            fix="install MapAnything from its repository and its weights (see README), or "
-                                "--random-init with MASKATTN_MAPANYTHING_PATH / MASKATTN_DINOV2_PATH naming "
-                                "checkouts, for a trial") from err
-    return MapAnything
 
 
 def _network(args, src):
@@ -355,12 +347,12 @@ def _reconstruct_locked(args, executor) -> None:
         recon = MapAnythingReconstructor(build("mapanything", seed=args.seed).model.eval(), checkpoint="random-init",
                                          heads=args.heads, intrinsics="nominal", placement=_placement(args))
     else:
-        from maskattn.models.mapanything import MapAnythingReconstructor
-        from maskattn.recon.weights import model_from_folder
+        from maskattn.models.mapanything import MapAnythingReconstructor, mapanything_from_folder
 
         placement = _placement(args)  # before reading the weights
-        # never from_pretrained: its config may name a pickle that MapAnything's constructor would unpickle
-        recon = MapAnythingReconstructor(model_from_folder(args.checkpoint, "mapanything", _mapanything_class).eval(),
+        # never from_pretrained: its config may name a pickle that MapAnything's constructor would unpickle, or
+        # fetch code and weights; mapanything_from_folder checks the config and builds with the network closed
+        recon = MapAnythingReconstructor(mapanything_from_folder(args.checkpoint),
                                          checkpoint=args.checkpoint, heads=args.heads, placement=placement)
     if args.gt:
         from maskattn.io.tum import read_tum

@@ -68,8 +68,11 @@ def load_learned(path=None) -> tuple[LearnedReconstructor, dict]:
     from maskattn.recon.weights import load_weights, read_weights
 
     path = SHIPPED if path is None else Path(path)
-    config, record = read_record(path)
-    model = LearnedReconstructor(config)
+    from maskattn.recon.offline import offline
+
+    config, record = read_record(path)  # the config checked (types, ranges, size) before anything is built
+    with offline("the learned network"):
+        model = LearnedReconstructor(config)
     load_weights(model, read_weights(path, FAMILY), family=FAMILY, path=path,
                  fix="pass weights written by `python -m maskattn.models.train` for this version")
     return model.eval(), record

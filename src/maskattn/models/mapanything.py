@@ -17,9 +17,9 @@ from maskattn.errors import MaskAttnError
 from maskattn.recon.resample import at_frame_pixels
 from maskattn.recon.types import ChunkOutput
 from maskattn.models.protocol import check_inputs, suppress
-from maskattn.models.family import Family, _ENV, _GITHUB, _IMAGENET_MEAN, _IMAGENET_STD, _import, _on_path
+from maskattn.models.family import Family, _ENV, _GITHUB, _IMAGENET_MEAN, _IMAGENET_STD, _checkout, _import, _on_path
 
-__all__ = ["MapAnythingReconstructor"]
+__all__ = ["MapAnythingReconstructor", "mapanything_from_folder", "check_offline_config", "OFFLINE_ENCODERS"]
 
 
 class MapAnythingReconstructor:
@@ -148,17 +148,9 @@ _HUB_DIRS: list[str] = []
 
 
 @contextlib.contextmanager
-def _private_hub(dinov2: str):
-    """torch.hub pointed at a temporary folder whose facebookresearch_dinov2_main links to ``dinov2``."""
-    hub = tempfile.mkdtemp(prefix="maskattn-hub-")
-    if not _HUB_DIRS:
-        atexit.register(lambda: [shutil.rmtree(d, ignore_errors=True) for d in _HUB_DIRS])
-    _HUB_DIRS.append(hub)
-    os.symlink(os.path.abspath(dinov2), os.path.join(hub, "facebookresearch_dinov2_main"))
-    saved = torch.hub._hub_dir  # None unless someone called set_dir; get_dir() then reads $TORCH_HOME
-    torch.hub.set_dir(hub)
-    # A `dinov2` imported from elsewhere (the PyPI package has no `dinov2.hub`) would shadow the checkout's
-    # while hubconf imports it: set such modules aside for the build and put them back afterwards.
+def _modules_of(dinov2: str):
+    """A ``dinov2`` imported from elsewhere (the PyPI package has no ``dinov2.hub``) would shadow the checkout's
+    while hubconf imports it: such modules are set aside for the block and put back afterwards."""
     root = os.path.realpath(dinov2)
     foreign = {name: mod for name, mod in sys.modules.items()
                if (name == "dinov2" or name.startswith("dinov2."))
@@ -168,12 +160,107 @@ def _private_hub(dinov2: str):
     try:
         yield
     finally:
-        torch.hub._hub_dir = saved
         for name in [n for n in sys.modules if n == "dinov2" or n.startswith("dinov2.")]:
             if name in foreign or not foreign:
                 continue
             del sys.modules[name]  # the checkout's copies go; the model keeps its own references
         sys.modules.update(foreign)
+
+
+@contextlib.contextmanager
+def _private_hub(dinov2: str):
+    """torch.hub pointed at a temporary folder whose facebookresearch_dinov2_main links to ``dinov2`` (kept for
+    callers outside the builds, which load DINOv2 through ``maskattn.recon.offline.offline`` instead)."""
+    hub = tempfile.mkdtemp(prefix="maskattn-hub-")
+    if not _HUB_DIRS:
+        atexit.register(lambda: [shutil.rmtree(d, ignore_errors=True) for d in _HUB_DIRS])
+    _HUB_DIRS.append(hub)
+    os.symlink(os.path.abspath(dinov2), os.path.join(hub, "facebookresearch_dinov2_main"))
+    saved = torch.hub._hub_dir  # None unless someone called set_dir; get_dir() then reads $TORCH_HOME
+    torch.hub.set_dir(hub)
+    try:
+        with _modules_of(dinov2):
+            yield
+    finally:
+        torch.hub._hub_dir = saved
+
+
+@contextlib.contextmanager
+def _offline_build():
+    """Around a MapAnything build: its checkout on ``sys.path`` and the dinov2 checkout's modules first (the
+    network itself is closed by ``maskattn.recon.offline.offline``)."""
+    with _on_path(_checkout("mapanything")), _modules_of(_dinov2_checkout()):
+        yield
+
+
+# UniCeption encoders a MapAnything folder may name: built from installed code alone. Every other one fetches
+# code or weights when built (radio, dinov3, dune: torch.hub repositories on GitHub; pixio: the Hugging Face hub;
+# cosmos, croco: a checkpoint file they load themselves), so a config naming one is refused before building.
+OFFLINE_ENCODERS = {
+    "dinov2": "DINOv2's hub code from the local checkout (MASKATTN_DINOV2_PATH), pretrained=False: its weights "
+              "come from the folder",
+    "dense_rep_encoder": "UniCeption's own code", "global_rep_encoder": "UniCeption's own code",
+}
+MAX_PARAMETERS = 3_000_000_000  # the released MapAnything (ViT-g encoder) has about 1.2 billion
+
+
+def _encoders(config, where=""):
+    if isinstance(config, dict):
+        if "encoder_str" in config:
+            yield where or "(top)", config["encoder_str"]
+        for k, v in config.items():
+            yield from _encoders(v, f"{where}.{k}" if where else str(k))
+    elif isinstance(config, list):
+        for i, v in enumerate(config):
+            yield from _encoders(v, f"{where}[{i}]")
+
+
+def check_offline_config(config: dict) -> None:
+    """Refuse (``MaskAttnError``) a MapAnything ``config.json`` that would fetch code or weights when built.
+
+    Every ``encoder_str`` must be one of ``OFFLINE_ENCODERS`` (the image encoder ``dinov2``). The torch-hub
+    switches (``uses_torch_hub``, ``torch_hub_force_reload``, ``torch_hub_pretrained``) are not refused: the
+    build loads DINOv2's hub code from the local checkout only and never its released weights (the folder's
+    tensors replace them all, each checked), so they fetch nothing here. A file to load is refused earlier
+    (``read_hub_folder``).
+    """
+    enc = config.get("encoder_config")
+    if not isinstance(enc, dict) or enc.get("encoder_str") != "dinov2":
+        raise MaskAttnError("a MapAnything config.json whose encoder_config is the DINOv2 image encoder "
+                            "(encoder_str \"dinov2\", the released models' and built from local code alone)",
+                            got=f"encoder_config.encoder_str = {enc.get('encoder_str') if isinstance(enc, dict) else enc!r}",
+                            fix="use a released MapAnything folder; other encoders fetch their code or weights "
+                                "when built, which a local folder may not do")
+    for where, name in _encoders(config):
+        if name not in OFFLINE_ENCODERS:
+            raise MaskAttnError(f"a MapAnything config.json whose encoders build offline ({', '.join(OFFLINE_ENCODERS)})",
+                                got=f"{where}.encoder_str = {name!r}, whose code or weights come from the network",
+                                fix="use a released MapAnything folder (its encoders are all built from local code)")
+
+
+def _dinov2_hub() -> dict:
+    return {"facebookresearch/dinov2": os.path.abspath(_dinov2_checkout())}
+
+
+def _mapanything_class():
+    try:
+        _, (mm,) = _import("mapanything", "mapanything.models")
+        return mm.MapAnything
+    except MaskAttnError as err:
+        raise MaskAttnError("the mapanything package for --model mapanything --checkpoint", got=err.got,
+                            fix=err.fix) from err
+
+
+def mapanything_from_folder(checkpoint) -> torch.nn.Module:
+    """MapAnything from a folder ``save_pretrained`` wrote (``config.json`` + ``model.safetensors``, tied tensors
+    once), or a hub repo (``maskattn.recon.weights.hub_id``): the config checked (``check_offline_config``,
+    the size on the meta device), built with the network closed and DINOv2's hub code from the local checkout,
+    every tensor loaded from the folder and checked. Eval mode."""
+    from maskattn.recon.weights import model_from_folder
+
+    model = model_from_folder(checkpoint, "mapanything", _mapanything_class, check=check_offline_config,
+                              hub=_dinov2_hub, around=_offline_build, max_parameters=MAX_PARAMETERS)
+    return model.eval()
 
 
 _MAPANYTHING_OVERRIDES = (
@@ -190,8 +277,11 @@ def _build_mapanything(seed: int) -> Family:
     if path is None or not os.path.isfile(os.path.join(path, "configs", "train.yaml")):
         raise MaskAttnError(f"{_ENV['mapanything']} naming a map-anything checkout with configs/train.yaml",
                             got=repr(path), fix=f"point {_ENV['mapanything']} at a clone of {_GITHUB['mapanything']}")
+    from maskattn.recon.offline import offline
+
     dinov2 = _dinov2_checkout()
-    with _on_path(path), _private_hub(dinov2), torch.random.fork_rng(), \
+    with _on_path(path), _modules_of(dinov2), offline("MapAnything (small, random weights)", _dinov2_hub()), \
+            torch.random.fork_rng(), \
             contextlib.redirect_stdout(open(os.devnull, "w")):  # noqa: SIM115 (init_model prints its whole config)
         try:
             cfg = mm._init_hydra_config("configs/train.yaml", list(_MAPANYTHING_OVERRIDES))

@@ -36,7 +36,9 @@ def network_reconstructor(family: str, *, checkpoint: str | None = None, seed: i
 
         state = read_weights(checkpoint, family)  # checked, before the full-size build, which takes a while
         _, (mod,) = _import(family, "vggt.models.vggt" if family == "vggt" else "pi3.models.pi3")
-        with torch.random.fork_rng():
+        from maskattn.recon.offline import offline
+
+        with torch.random.fork_rng(), offline(f"{family} (full-size)"):  # pretrained=False: nothing to fetch
             torch.manual_seed(seed)
             model = mod.VGGT() if family == "vggt" else mod.Pi3()
         load_weights(model, state, family=family, configuration="full-size", path=checkpoint)

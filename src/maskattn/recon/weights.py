@@ -46,7 +46,7 @@ import torch
 from maskattn.errors import MaskAttnError
 
 __all__ = ["read_weights", "read_hub_folder", "load_weights", "model_from_folder", "hub_snapshot", "checkpoint_digest",
-           "is_local_path", "TORCH_SUFFIXES", "CONVERT_FIX"]
+           "is_local_path", "hub_id", "tied_names", "TORCH_SUFFIXES", "CONVERT_FIX", "KNOWN_HUB_IDS"]
 
 TORCH_SUFFIXES = (".pt", ".pth", ".bin", ".ckpt")
 CONVERT_FIX = ("convert it to safetensors where it was made (safetensors.torch.save_file(model.state_dict(), "
@@ -67,17 +67,38 @@ def _bad(family: str, what: str, path, got: str, fix: str = CONVERT_FIX) -> Mask
                          fix=fix)
 
 
-def is_local_path(text) -> bool:
-    """Whether ``text`` names something on this machine (or must: absolute, ``./``, ``~``, a weights suffix, or
-    not the ``owner/name`` shape of a hub id); such a name is never sent to a hub.
+KNOWN_HUB_IDS = ("facebook/map-anything",)  # the release a bare owner/name may name; any other is written hf:owner/name
 
-    >>> is_local_path("facebook/map-anything"), is_local_path("./facebook/map-anything"), is_local_path("w.pt")
-    (False, True, True)
+
+def hub_id(text) -> str | None:
+    """The hub repo ``text`` names, or None when it names a local path.
+
+    A hub repo is ``hf:owner/name``, or one of ``KNOWN_HUB_IDS`` written bare when no such local path exists.
+    Anything else — ``runs/ckpt`` included, which has the shape of a hub id — is a local path, so a mistyped
+    or missing local folder is refused as missing, never sent to a hub.
+
+    >>> hub_id("facebook/map-anything"), hub_id("hf:owner/name"), hub_id("owner/name"), hub_id("./facebook/map-anything")
+    ('facebook/map-anything', 'owner/name', None, None)
     """
     text = str(text)
-    if Path(text).expanduser().exists() or not _HUB_ID.match(text):
-        return True
-    return text.endswith((".safetensors", ".json") + TORCH_SUFFIXES)
+    if text.startswith("hf:"):
+        repo = text[3:]
+        if not _HUB_ID.match(repo) or repo.endswith((".safetensors", ".json") + TORCH_SUFFIXES):
+            raise MaskAttnError("a hub repo written hf:owner/name", got=repr(text), fix="e.g. hf:facebook/map-anything")
+        return repo
+    if text in KNOWN_HUB_IDS and not Path(text).exists():
+        return text
+    return None
+
+
+def is_local_path(text) -> bool:
+    """Whether ``text`` names something on this machine (everything but what ``hub_id`` reads as a hub repo);
+    such a name is never sent to a hub.
+
+    >>> is_local_path("facebook/map-anything"), is_local_path("runs/ckpt"), is_local_path("w.pt")
+    (False, True, True)
+    """
+    return hub_id(text) is None
 
 
 def read_weights(path, family: str, configuration: str | None = None) -> dict:
@@ -233,6 +254,37 @@ def _listed(names) -> str:
     return ", ".join(names[:_FIRST]) + (", …" if len(names) > _FIRST else "")
 
 
+def tied_names(model: torch.nn.Module) -> list[list[str]]:
+    """Groups of state-dict names of ``model`` that are one tensor (same storage, offset, shape and strides),
+    as a hub mixin's ``save_pretrained`` (``safetensors.torch.save_model``) stores once, under one of the names."""
+    groups: dict[tuple, list[str]] = {}
+    for name, t in model.state_dict(keep_vars=True).items():
+        if t.device.type == "meta" or t.numel() == 0:
+            continue
+        key = (t.untyped_storage().data_ptr(), t.storage_offset(), tuple(t.shape), tuple(t.stride()), t.dtype)
+        groups.setdefault(key, []).append(name)
+    return [sorted(g) for g in groups.values() if len(g) > 1]
+
+
+def _fill_tied(model, state: dict, where: str, path) -> dict:
+    """``state`` with each tied group completed from the name the file holds (the file may hold any of them);
+    a group stored under two names with different values is refused (which would the model be?)."""
+    out = dict(state)
+    for group in tied_names(model):
+        held = [n for n in group if n in state]
+        if not held:
+            continue
+        first = state[held[0]]
+        for other in held[1:]:
+            if state[other].shape != first.shape or not torch.equal(state[other], first):
+                raise _bad(where, "tied tensors stored with one value", path,
+                           f"{held[0]} and {other} are one tensor of the model but differ in the file",
+                           fix="save the weights with the model's own save_pretrained or state_dict()")
+        for n in group:
+            out.setdefault(n, first)
+    return out
+
+
 def load_weights(model: torch.nn.Module, state: dict, *, family: str, configuration: str | None = None,
                  path=None, fix: str | None = None) -> torch.nn.Module:
     """Check ``state`` against ``model`` in full, then ``model.load_state_dict(state, strict=True)``; ``model`` back,
@@ -240,10 +292,15 @@ def load_weights(model: torch.nn.Module, state: dict, *, family: str, configurat
 
     Refused before anything is copied: keys missing from or unexpected in ``state``, a shape that differs, a
     float tensor of the model from non-float weights (int32 …), a non-float buffer from weights of another dtype.
+    Tensors the model ties (one tensor under several names, ``tied_names``) may be stored under any one of
+    their names, as ``save_pretrained`` stores them; stored under several, the values must be equal.
+    Float weights of another float dtype are cast by ``load_state_dict``: bfloat16 / float16 into a float32
+    model exactly (every such value is a float32 value).
     ``fix``: what the refusal tells the user to do (default: give the weights of that configuration).
     """
     want = model.state_dict()
     where = family + (f" {configuration}" if configuration else "")
+    state = _fill_tied(model, state, where, path)
     missing = sorted(set(want) - set(state))
     unexpected = sorted(set(state) - set(want))
     shapes = [f"{k} {_shape(state[k])} in the file, {_shape(want[k])} in the model"
@@ -314,36 +371,76 @@ def checkpoint_digest(path) -> str:
 
 
 def hub_snapshot(repo_id: str, family: str) -> Path:
-    """The local folder of hub repo ``repo_id`` holding only its ``config.json`` and safetensors files (downloaded
-    when not cached). A name that is or looks like a local path is refused here, never sent to the hub."""
-    if is_local_path(repo_id):
-        raise MaskAttnError(f"a hub id owner/name for {family}, or a local folder that exists", got=repr(repo_id),
-                            fix="give the folder holding config.json and *.safetensors")
+    """The local folder of hub repo ``repo_id`` (``hf:owner/name``, or a ``KNOWN_HUB_IDS`` entry) holding only its
+    ``config.json`` and safetensors files (downloaded when not cached). A name ``hub_id`` reads as a local path
+    is refused here, never sent to the hub."""
+    repo = hub_id(repo_id)
+    if repo is None:
+        raise MaskAttnError(f"a hub repo hf:owner/name for {family}, or a local folder that exists", got=repr(repo_id),
+                            fix="give the folder holding config.json and *.safetensors (it does not exist here)")
     try:
         from huggingface_hub import snapshot_download
 
-        return Path(snapshot_download(repo_id, allow_patterns=["config.json", "*.safetensors",
-                                                               "model.safetensors.index.json"]))
+        return Path(snapshot_download(repo, allow_patterns=["config.json", "*.safetensors",
+                                                            "model.safetensors.index.json"]))
     except Exception as err:  # offline, unknown repo, …
-        raise MaskAttnError(f"the {family} hub repo {repo_id} downloadable", got=_first_line(err),
+        raise MaskAttnError(f"the {family} hub repo {repo} downloadable", got=_first_line(err),
                             fix="download it where the network is (huggingface-cli download "
-                                f"{repo_id} --include 'config.json' '*.safetensors' --local-dir DIR) and pass DIR") from err
+                                f"{repo} --include 'config.json' '*.safetensors' --local-dir DIR) and pass DIR") from err
 
 
-def model_from_folder(checkpoint, family: str, load_class) -> torch.nn.Module:
+_BUILD_ERRORS = (TypeError, KeyError, ValueError, AttributeError, IndexError, AssertionError, ZeroDivisionError,
+                 RuntimeError)
+
+
+def model_from_folder(checkpoint, family: str, load_class, *, check=None, hub=None, around=None,
+                      max_parameters: int | None = None) -> torch.nn.Module:
     """``cls(**config)`` with the folder's safetensors weights, checked by ``load_weights`` — what a hub mixin's
-    ``from_pretrained`` does, without its pickle fallback and with the config checked to name no file.
+    ``from_pretrained`` does, without its pickle fallback, with the config checked and the network closed.
 
-    ``checkpoint``: a local folder, or a hub id (then only its config and safetensors are downloaded).
-    ``load_class()`` gives the model class; it is called once the folder has been read and checked, so a bad
-    folder is refused even where the model's code is not installed.
+    ``checkpoint``: a local folder, or a hub repo (``hub_id``; then only its config and safetensors are
+    downloaded — the one network use, and only for a name that says hub). ``load_class()`` gives the model
+    class; it is called once the folder has been read and checked, so a bad folder is refused even where the
+    model's code is not installed. ``check(config)``: the family's refusals of configs that would fetch code or
+    weights, or that are not its architecture, run before anything is built. The build runs in
+    ``maskattn.recon.offline.offline`` (no network; hub code only from the checkouts ``hub()`` names), first on
+    the meta device when ``max_parameters`` is given, so a config of a model larger than that is refused
+    before any memory is allocated; ``around()``: a context entered around the builds (the family's code on
+    ``sys.path``). Tied tensors stored once (as ``save_pretrained`` writes them) load.
     """
+    import contextlib
+
+    from maskattn.recon.offline import offline
+
     folder = Path(checkpoint).expanduser() if is_local_path(checkpoint) else hub_snapshot(str(checkpoint), family)
     config, state = read_hub_folder(folder, family)
+    if check is not None:
+        check(config)
     cls = load_class()
-    try:
-        model = cls(**config)
-    except TypeError as err:
-        raise MaskAttnError(f"a {family} config.json of {cls.__name__}'s constructor arguments",
-                            got=_first_line(err), fix="download the folder again") from err
+    hub_dirs = hub() if callable(hub) else hub
+    around = around or contextlib.nullcontext
+
+    def build(**where):
+        import copy
+
+        try:
+            with around(), offline(f"{family} from {folder}", hub_dirs):
+                if where:
+                    with torch.device("meta"):
+                        return cls(**copy.deepcopy(config))
+                return cls(**copy.deepcopy(config))
+        except MaskAttnError:
+            raise
+        except _BUILD_ERRORS as err:
+            raise MaskAttnError(f"a {family} config.json of {cls.__name__}'s constructor arguments",
+                                got=f"{folder / 'config.json'}: {_first_line(err)}",
+                                fix="download the folder again") from err
+
+    if max_parameters is not None:
+        n = sum(p.numel() for p in build(meta=True).parameters())
+        if n > max_parameters:
+            raise MaskAttnError(f"a {family} config.json of a model of at most {max_parameters:,} parameters",
+                                got=f"{n:,} parameters in {folder / 'config.json'}",
+                                fix="download the folder again (its config is not a released one)")
+    model = build()
     return load_weights(model, state, family=family, path=folder)
