@@ -274,3 +274,34 @@ def test_model_from_folder_closes_the_network_for_a_constructor_that_opens_a_url
     save_file(torch.nn.Linear(2, 2).state_dict(), str(d / "model.safetensors"))
     with pytest.raises(MaskAttnError, match="urllib.Request"):
         weights.model_from_folder(d, "toy", lambda: Fetches)
+
+
+def test_offline_refuses_a_tcp_connect_and_lets_local_ipc_through(tmp_path):
+    """The hook's two sides: a TCP connect (even to loopback) inside the block is refused and named; a unix
+    socket (this machine's IPC) is not the network and connects."""
+    import socket
+
+    from maskattn.errors import MaskAttnError
+    from maskattn.recon.offline import offline
+
+    path = str(tmp_path / "s")
+    server = socket.socket(socket.AF_UNIX)
+    server.bind(path)
+    server.listen(1)
+    with offline("a toy"):
+        client = socket.socket(socket.AF_UNIX)
+        client.connect(path)
+        client.close()
+    server.close()
+    with pytest.raises(MaskAttnError, match="socket.connect"):
+        with offline("a toy"):
+            s = socket.socket()
+            try:
+                s.connect(("127.0.0.1", 9))
+            finally:
+                s.close()
+    s = socket.socket()  # the twin: outside the block the same connect is the OS's business (refused by it)
+    with pytest.raises(OSError) as err:
+        s.connect(("127.0.0.1", 9))
+    s.close()
+    assert not isinstance(err.value, MaskAttnError)

@@ -106,7 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "`maskattn synth` folder (not a model); standin: the random-weight stand-in network; "
                    "learned: the small network shipped with its weights (trained on synthetic rooms; maskattn/models/MODEL.md)")
     s.add_argument("--checkpoint", default=_MAPANYTHING_HUB,
-                   help="model=mapanything: its checkpoint (default: facebook/map-anything); model=da3: a local "
+                   help="model=mapanything: a folder its save_pretrained wrote, or a hub repo hf:owner/name (default: "
+                   "facebook/map-anything; built offline either way, docs/MODELS.md); model=da3: a local "
                    "state-dict file; model=vggt / pi3: a local state dict of the full-size released model; "
                    "model=learned: weights written by `python -m maskattn.models.train` (default: the shipped ones)")
     s.add_argument("--random-init", action="store_true", help="model=da3 / vggt / pi3 / mapanything / learned: random weights, offline (for trials "

@@ -42,8 +42,16 @@ class NetworkRefused(OSError):
     """What a network call inside ``offline`` raises (an ``OSError``, so upstream's offline paths run)."""
 
 
+def _local_socket(event: str, args) -> bool:
+    """A connect / send on an AF_UNIX socket: this machine's IPC, not the network."""
+    import socket
+
+    sock = args[0] if event.startswith("socket.") and event != "socket.getaddrinfo" and args else None
+    return getattr(sock, "family", None) == getattr(socket, "AF_UNIX", object())
+
+
 def _hook(event: str, args) -> None:
-    if _OPEN and event in NETWORK_EVENTS:
+    if _OPEN and event in NETWORK_EVENTS and not _local_socket(event, args):
         text = f"{event} {args!r}"[:160]
         for seen in _OPEN:
             seen.append(text)
