@@ -273,7 +273,7 @@ def test_tied_tensors_stored_once_load(tmp_path):
     assert len(stored) == 2 and len(src.state_dict()) == 4  # the twin: two names are not in the file
     model = weights.load_weights(_Tied(), weights.read_weights(p, "toy"), family="toy", path=p)
     assert torch.equal(model.head.weight, src.head.weight) and model.alias[0] is model.head
-    assert weights.tied_names(model) == [["alias.0.bias", "head.bias"], ["alias.0.weight", "head.weight"]]
+    assert sorted(weights.tied_names(model)) == [["alias.0.bias", "head.bias"], ["alias.0.weight", "head.weight"]]
 
 
 def test_tied_tensors_stored_twice_with_different_values_are_refused():
