@@ -105,8 +105,17 @@ def _fingerprints(rows: list[torch.Tensor] | torch.Tensor, ys: slice, xs: slice)
         sample = rows.detach()[:, :, ys, xs].flatten(2)
     else:
         sample = torch.stack([r.detach()[:, ys, xs].flatten(1) for r in rows])
-    a = sample.cpu().numpy().astype(np.float64)
+    # widened on the device before the copy: numpy has no bfloat16 (a bf16 patch embedding reads bf16 rows)
+    a = sample.to(dtype=torch.float64).cpu().numpy()
     return a - a.mean(-1, keepdims=True)
+
+
+def tolerance(*tensors: torch.Tensor) -> float:
+    """The relative residual two renderings of one frame may differ by: ``TOL``, or a few rounding steps of the
+    narrowest floating dtype among ``tensors`` (a bf16 patch embedding receives the fp32 input rounded to
+    8 significant bits, then scaled and shifted in bf16; distinct frames differ by far more)."""
+    eps = max((torch.finfo(t.dtype).eps for t in tensors if t.dtype.is_floating_point), default=0.0)
+    return max(TOL, 4 * eps)
 
 
 def _affine_match(xc: np.ndarray, yc: np.ndarray, tol: float) -> np.ndarray:
@@ -165,17 +174,18 @@ def check_order(consumed: torch.Tensor, frames: InputFrames, order: str, where: 
         if _same_memory(consumed, frames, order):
             return
         ys, xs = _grid(*consumed.shape[-2:])
+        tol = tolerance(consumed, *expected[:1])
         xc, yc = _fingerprints(consumed, ys, xs), _fingerprints(expected, ys, xs)
-        if _ambiguous(yc, TOL):
-            bad = [r for r in range(B * S) if not same_frame(consumed[r], expected[r])]
+        if _ambiguous(yc, tol):
+            bad = [r for r in range(B * S) if not same_frame(consumed[r], expected[r], tol)]
         else:
-            ok = _affine_match(xc, yc, TOL)
-            bad = [r for r in range(B * S) if not bool(ok[r]) and not same_frame(consumed[r], expected[r])]
+            ok = _affine_match(xc, yc, tol)
+            bad = [r for r in range(B * S) if not bool(ok[r]) and not same_frame(consumed[r], expected[r], tol)]
     if not bad:
         return
     found = {}
     for r in bad[:8]:
-        found[r] = next((j for j in range(B * S) if same_frame(consumed[r], expected[j])), None)
+        found[r] = next((j for j in range(B * S) if same_frame(consumed[r], expected[j], tol)), None)
     described = ", ".join(f"row {r} holds {'input frame ' + str(j) if j is not None else 'no input frame'}"
                           for r, j in found.items())
     raise LayoutError(
