@@ -19,8 +19,8 @@ math kernel. Only a model's own float mask reaches SDPA as a float mask.
 ``flex`` runs where flex_attention can take the call: 3- or 4-d (rows, [heads,] L, D) tensors with
 one batch row per key-mask row, no mask of the model's own, no dropout; ``scale`` and ``enable_gqa``
 are passed on. Anything else is refused (``MaskAttnError``; fix: ``backend="auto"``), never computed
-some other way. On CUDA it runs compiled (``torch.compile(flex_attention)``: the fused kernel, compiled
-once per shape); on the CPU it runs torch's unfused eager implementation — exact but slower than SDPA,
+some other way. On CUDA it runs compiled (``torch.compile(flex_attention, dynamic=False)``: the fused kernel,
+compiled once per call signature, and refused past dynamo's recompile limit rather than run unfused); on the CPU it runs torch's unfused eager implementation — exact but slower than SDPA,
 and compiling it on the CPU costs tens of seconds per shape — so ``auto`` never picks it there.
 """
 
@@ -205,17 +205,56 @@ def flex_block_mask(keep: torch.Tensor, q_len: int):
                                     seq_lengths=(q_len, n))
 
 
-_COMPILED = {}
+# ---- compiled flex: an explicit shape policy and a refusal, never dynamo's silent fallback --------------------
+# Policy: static shapes (``dynamic=False``): the fused kernel is specialised to each call signature ``flex_key``
+# (dtype, q / k / v shapes, autocast, GQA, grad), compiled once per signature; a block uses a handful (frame rows,
+# the global row, one per layout). Dynamo keeps ``recompile_limit`` graphs of one function and past that runs it
+# eagerly — the unfused path that materialises every score — without a word. So the signatures are counted here and
+# the one past the limit is refused (``MaskAttnError``) before it is compiled, and every compiled call runs with
+# ``fail_on_recompile_limit_hit``, so a recompile dynamo makes that this count did not foresee raises too.
+COMPILED_ON = ("cuda",)  # device types where flex runs compiled (the CPU runs torch's eager implementation)
+FLEX_DYNAMIC = False
+_COMPILED: dict = {}  # device type -> the one compiled flex_attention
+_SIGNATURES: dict = {}  # device type -> the call signatures compiled so far (in order)
+_compiler = torch.compile  # (a name of this module's own, so a test can record the compile without running it)
 
 
-def _flex_function(device_type: str):
+def flex_key(q, k, v, *, scale=None, enable_gqa=False) -> tuple:
+    """The call signature one static-shape graph of compiled flex serves."""
+    ac = torch.is_autocast_enabled(q.device.type)
+    return (q.dtype, tuple(q.shape), tuple(k.shape), tuple(v.shape), k.dtype, v.dtype,
+            (ac, torch.get_autocast_dtype(q.device.type) if ac else None), bool(enable_gqa), scale is None,
+            torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or v.requires_grad))
+
+
+def recompile_limit() -> int:
+    cfg = torch._dynamo.config
+    return int(getattr(cfg, "recompile_limit", None) or getattr(cfg, "cache_size_limit", 8))
+
+
+def flex_compiles(device_type: str = "cuda") -> int:
+    """How many call signatures compiled flex has been compiled for in this process (the GPU benchmark reports it)."""
+    return len(_SIGNATURES.get(device_type, ()))
+
+
+def _flex_function(device_type: str, key: tuple | None = None, where: str = "attention"):
     from torch.nn.attention import flex_attention as fa
 
-    if device_type != "cuda":
+    if device_type not in COMPILED_ON:
         return fa.flex_attention  # looked up per call: the eager (unfused) implementation
-    if "cuda" not in _COMPILED:
-        _COMPILED["cuda"] = torch.compile(fa.flex_attention)
-    return _COMPILED["cuda"]
+    seen = _SIGNATURES.setdefault(device_type, [])
+    if key is not None and key not in seen:
+        if len(seen) >= recompile_limit():
+            raise MaskAttnError(
+                f"{where}: compiled flex_attention to stay compiled (one static-shape graph per call signature, "
+                f"at most torch._dynamo.config.recompile_limit = {recompile_limit()} in a process)",
+                got=f"a {len(seen) + 1}th signature (dtype {key[0]}, query {key[1]}, keys {key[2]}); dynamo would run it "
+                    "unfused, materialising every attention score",
+                fix='pass backend="auto" (or "bias"), or raise torch._dynamo.config.recompile_limit')
+        seen.append(key)
+    if device_type not in _COMPILED:
+        _COMPILED[device_type] = _compiler(fa.flex_attention, dynamic=FLEX_DYNAMIC)
+    return _COMPILED[device_type]
 
 
 def flex_sdpa(q, k, v, block_mask, *, scale=None, enable_gqa=False, where: str = "attention"):
@@ -224,10 +263,21 @@ def flex_sdpa(q, k, v, block_mask, *, scale=None, enable_gqa=False, where: str =
     three = q.ndim == 3
     if three:
         q, k, v = q.unsqueeze(1), k.unsqueeze(1), v.unsqueeze(1)
+    device_type = q.device.type
+    fn = _flex_function(device_type, flex_key(q, k, v, scale=scale, enable_gqa=enable_gqa), where)
     try:
-        out = _flex_function(q.device.type)(q, k, v, block_mask=block_mask, scale=scale, enable_gqa=bool(enable_gqa))
+        if device_type in COMPILED_ON:
+            with torch._dynamo.config.patch(fail_on_recompile_limit_hit=True):
+                out = fn(q, k, v, block_mask=block_mask, scale=scale, enable_gqa=bool(enable_gqa))
+        else:
+            out = fn(q, k, v, block_mask=block_mask, scale=scale, enable_gqa=bool(enable_gqa))
     except torch.OutOfMemoryError:
         raise
+    except torch._dynamo.exc.FailOnRecompileLimitHit as err:
+        raise MaskAttnError(f"{where}: compiled flex_attention to stay compiled",
+                            got=f"dynamo hit its recompile limit ({str(err).splitlines()[0][:200]}); it would have run "
+                                "the call unfused",
+                            fix='pass backend="auto" (or "bias"), or raise torch._dynamo.config.recompile_limit') from err
     except (RuntimeError, ValueError, NotImplementedError, AssertionError) as err:
         raise MaskAttnError(f"{where}: an attention call flex_attention can run",
                             got=f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"[:300],
