@@ -152,7 +152,9 @@ def run_sam2(predictor, jpeg_folder, spec, num_frames: int, where=None, staging=
     autocast = where.autocast() if where is not None else torch.autocast(device.type, dtype=torch.bfloat16)
     out: dict[int, dict[int, np.ndarray]] = {}
     with torch.inference_mode(), autocast:
-        state = predictor.init_state(str(jpeg_folder), offload_video_to_cpu=device.type != "cuda")
+        # the frames stay in host memory and SAM2 uploads each as it reaches it: on the GPU every frame of the
+        # video at once would be resident (12.6 MB each at 1024², gigabytes for a long video)
+        state = predictor.init_state(str(jpeg_folder), offload_video_to_cpu=True)
         if state["num_frames"] != num_frames:
             raise MaskAttnError(f"SAM2 to load the {num_frames} staged frames", got=f"{state['num_frames']}")
         for o in objects:
@@ -171,7 +173,7 @@ def run_sam2(predictor, jpeg_folder, spec, num_frames: int, where=None, staging=
         if saved is not None:
             meta, tensors = saved
             predictor.propagate_in_video_preflight(state)  # the prompts' frames, as propagate_in_video makes them
-            _restore_memory(state, meta, tensors)
+            _restore_memory(state, meta, tensors, device)
             out = staging.read_frames(meta["frames"])
             first_pass, first_frame = meta["pass"], meta["next"]
         window = _memory_window(predictor)
@@ -232,8 +234,13 @@ def _checkpoint(staging, state, k: int, t: int, reverse: bool, start: int, windo
     staging.checkpoint(tensors, meta)
 
 
-def _restore_memory(state, meta: dict, tensors: dict) -> None:
+def _restore_memory(state, meta: dict, tensors: dict, device) -> None:
+    """Put the saved memory back into ``state``: what was on the host back on the host, what was on the
+    accelerator onto this run's ``device`` — not the saved ``cuda:N``, which the resume settings (device type
+    only) do not pin: a rerun on another GPU would get its memory on the first one."""
     import torch
+
+    device = torch.device(device)
 
     if list(state["obj_ids"]) != meta["obj_ids"]:
         raise MaskAttnError(f"the objects of the interrupted run ({meta['obj_ids']})", got=str(list(state["obj_ids"])),
@@ -241,7 +248,8 @@ def _restore_memory(state, meta: dict, tensors: dict) -> None:
     entries: dict = {}
     for name, v in tensors.items():
         obj_idx, f, key, *i = name.split("/")
-        v = v.to(torch.device(meta["devices"][name]))
+        saved = torch.device(meta["devices"][name])
+        v = v.to(saved if saved.type == "cpu" else device)
         entry = entries.setdefault((int(obj_idx), int(f)), {})
         if i:
             entry.setdefault(key, {})[int(i[0])] = v
