@@ -22,6 +22,13 @@ def _slow_first(shared, job):
     return job
 
 
+def _marking(shared, job):
+    import os
+
+    shared.append(job)  # a worker that keeps its shared object sees its earlier jobs' marks
+    return os.getpid(), list(shared)
+
+
 class _Counting:
     def __init__(self, n):
         self.n, self.pulled = n, 0
@@ -57,6 +64,21 @@ def test_ray_same_results_in_job_order(ray_executor):
     want = list(SequentialExecutor().map(_scaled, shared, range(5)))
     assert all(np.array_equal(a, b) for a, b in zip(got, want)) and len(got) == 5
     assert list(ray_executor.map(_slow_first, None, range(4))) == [0, 1, 2, 3]
+
+
+def test_ray_workers_deserialise_the_shared_object_once_per_map(ray_executor):
+    """Issue 35, defect 6: each task got a fresh unpickled copy of the shared reconstructor (and uploaded its
+    weights again). Kept per worker, a worker's later tasks see the object its earlier ones used."""
+    got = list(ray_executor.map(_marking, [], range(6)))
+    by_worker: dict = {}
+    for job, (pid, marks) in enumerate(got):
+        assert marks[-1] == job
+        by_worker.setdefault(pid, []).append(marks)
+    assert any(len(runs) > 1 for runs in by_worker.values())  # 6 jobs on 2 CPUs: some worker ran several
+    for runs in by_worker.values():
+        assert sorted(map(len, runs)) == list(range(1, len(runs) + 1))  # one object, growing: never a fresh copy
+    again = list(ray_executor.map(_marking, [], range(2)))  # twin: a new map gets its own new object
+    assert all(len(marks) <= 2 for _, marks in again)
 
 
 def test_ray_pulls_jobs_only_as_the_window_frees(ray_executor):

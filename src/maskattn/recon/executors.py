@@ -21,6 +21,7 @@ With Ray (``pip install 'maskattn[ray]'``)::
 
 from __future__ import annotations
 
+import itertools
 import os
 from collections import deque
 from typing import Any, Callable, Iterable, Iterator
@@ -30,6 +31,7 @@ from maskattn.errors import MaskAttnError
 __all__ = ["SequentialExecutor", "RayExecutor", "executor_from", "EXECUTORS"]
 
 EXECUTORS = ("sequential", "ray")
+_MAPS = itertools.count()
 
 
 class SequentialExecutor:
@@ -54,8 +56,22 @@ class SequentialExecutor:
         self.close()
 
 
-def _task(fn, shared, job, threads):
-    """What a Ray worker runs: ``fn`` with torch's thread count pinned to the CPUs the task holds."""
+_WORKER_SHARED: dict = {}  # in a Ray worker process: map token -> its shared object, deserialised once
+
+
+def _task(fn, token, boxed, job, threads):
+    """What a Ray worker runs: ``fn`` with torch's thread count pinned to the CPUs the task holds.
+
+    ``boxed`` holds the shared object's ref inside a list, so that Ray does not resolve it for every task: the
+    worker fetches it once per map (``token``) and keeps it, as ``SequentialExecutor`` keeps its one object.
+    Resolved per task, each chunk unpickled a fresh CPU copy of the model and uploaded all its weights to the GPU
+    again; kept, the model ``Placement.prepare`` moved stays where it was moved."""
+    shared = _WORKER_SHARED.get(token, _WORKER_SHARED)
+    if shared is _WORKER_SHARED:
+        import ray
+
+        _WORKER_SHARED.clear()  # an earlier map's object (its model, its GPU memory) is let go first
+        shared = _WORKER_SHARED[token] = ray.get(boxed[0])
     try:
         import torch
 
@@ -149,12 +165,13 @@ class RayExecutor:
         window = self._window or max(2, 2 * self._slots(gpus))
         remote = ray.remote(_task).options(num_cpus=self.cpus_per_task, num_gpus=gpus, max_retries=self.retries)
         shared_ref = ray.put(shared)
+        token = f"{os.getpid()}:{id(self)}:{next(_MAPS)}"  # this map's shared object, for the workers' cache
         threads = max(1, int(self.cpus_per_task))
         pending: deque = deque()
         jobs = iter(jobs)
         try:
             for job in jobs:
-                pending.append(remote.remote(fn, shared_ref, job, threads))
+                pending.append(remote.remote(fn, token, [shared_ref], job, threads))
                 if len(pending) >= window:
                     yield self._get(pending.popleft())
             while pending:
