@@ -4,8 +4,8 @@
 float32 on the CPU and, on CUDA, bfloat16 where the GPU supports it (compute capability >= 8) else
 float16 — what the VGGT and π³ demos do. A ``Placement`` then moves a model there once
 (``prepare``), moves each chunk's inputs once (``inputs``), runs the forward under autocast
-(``autocast``) and brings outputs back as float32 on the CPU (``to_host``), so a chunk file holds the
-same dtypes whatever the device.
+(``autocast``) and brings outputs back to the CPU, bf16 / fp16 widened to float32 and float64 kept
+(``to_host``), so a chunk file holds the same dtypes whatever the device and precision.
 
 What enters a chunk's identity (``Placement.identity``): the precision and the device *type*. The
 precision changes results by far more than rounding; CPU and CUDA float32 differ beyond the last bits
@@ -89,7 +89,8 @@ class Placement:
         index = torch.device(self.device).index
         if index is not None and index >= torch.cuda.device_count():
             raise MaskAttnError(f"--device {self.device}", got=available(), fix="pass one of the devices listed")
-        if self.precision == "bf16" and not torch.cuda.is_bf16_supported():
+        # on the placement's GPU, not the current one (is_bf16_supported asks about the current device)
+        if self.precision == "bf16" and torch.cuda.get_device_capability(torch.device(self.device))[0] < 8:
             raise MaskAttnError(f"--precision bf16 on {self.device}", got=f"{available()}: no bfloat16 support",
                                 fix="pass --precision fp16 (or fp32)")
 
@@ -118,9 +119,19 @@ class Placement:
             raise MaskAttnError("float16 weights on a CUDA device", got="--device cpu",
                                 fix="pass --device cuda, or load the weights into a float32 model (model.float())")
         here = next(model.parameters(), None)
-        if here is None or here.device != torch.device(self.device):
+        if here is None or not self.holds(here.device):
             model = model.to(self.device)
         return model
+
+    def holds(self, device: torch.device) -> bool:
+        """Whether a tensor on ``device`` is on this placement's device: ``cuda`` is the current GPU, so a model
+        on ``cuda:0`` is there already (``cuda:0 != cuda`` as ``torch.device``s, which moved it every chunk)."""
+        want = torch.device(self.device)
+        if device.type != want.type:
+            return False
+        if want.index is None:
+            return want.type != "cuda" or device.index == torch.cuda.current_device()
+        return device.index == want.index
 
     def inputs(self, x: torch.Tensor) -> torch.Tensor:
         """A chunk's input tensor on this device (one copy per chunk)."""
@@ -192,14 +203,17 @@ def resolve(device: str = "auto", precision: str = "auto", *, here: bool = True)
 
 
 def to_host(value):
-    """Tensors in ``value`` (a tensor, or dicts / lists / tuples of them) on the CPU, floating ones as float32.
+    """Tensors in ``value`` (a tensor, or dicts / lists / tuples of them) on the CPU, narrower floating ones
+    (bf16, fp16) widened to float32; float64 stays float64 (a model that computes its poses in double keeps them).
 
     >>> to_host({"depth": torch.ones(2, dtype=torch.bfloat16), "ids": [torch.arange(2)]})
     {'depth': tensor([1., 1.]), 'ids': [tensor([0, 1])]}
     """
     if isinstance(value, torch.Tensor):
         value = value.detach()
-        return value.to("cpu", torch.float32) if value.is_floating_point() else value.cpu()
+        if value.is_floating_point():
+            return value.to("cpu", torch.float64 if value.dtype == torch.float64 else torch.float32)
+        return value.cpu()
     if isinstance(value, dict):
         return {k: to_host(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
