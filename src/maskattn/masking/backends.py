@@ -114,19 +114,30 @@ def compact_sdpa(func, q, k, v, keymask: torch.Tensor, **kw):
     return compact_with(compact_plan(keymask), func, q, k, v, **kw)
 
 
-def compact_plan(keymask: torch.Tensor) -> tuple:
+def compact_plan(keymask: torch.Tensor, device=None) -> tuple:
     """What ``compact`` needs of a (rows, N) key mask, computed once per key mask (``KeyMask.compact``):
-    ("one", kept indices) for one row; ("rows", order (rows, n_max), padding keep-mask (rows, n_max) or None)."""
+    ("one", kept indices) for one row; ("rows", order (rows, n_max), padding keep-mask (rows, n_max) or None).
+
+    The kept counts decide the plan's shapes, so they are read on the host: given the key mask where it was built
+    (the CPU) and the ``device`` the attention runs on, the plan is made there and uploaded once — no host sync;
+    given a device mask, its counts come back in one copy, not one sync per count."""
+    device = keymask.device if device is None else torch.device(device)
     rows, N = keymask.shape
     keep = ~keymask
     if rows == 1:
-        return ("one", keep[0].nonzero().squeeze(1))
+        return ("one", _upload(keep[0].nonzero().squeeze(1), device))
     counts = keep.sum(dim=1)
-    n_max = int(counts.max())
+    host_counts = counts.cpu() if counts.device.type != "cpu" else counts  # the one read back
+    n_max = int(host_counts.max())
     order = torch.argsort(keymask.to(torch.int8), dim=1, stable=True)[:, :n_max]
-    if bool((counts == n_max).all()):
-        return ("rows", order, None)
-    return ("rows", order, torch.arange(n_max, device=keymask.device).unsqueeze(0) < counts.unsqueeze(1))
+    if bool((host_counts == n_max).all()):
+        return ("rows", _upload(order, device), None)
+    pad_keep = torch.arange(n_max, device=keymask.device).unsqueeze(0) < counts.unsqueeze(1)
+    return ("rows", _upload(order, device), _upload(pad_keep, device))
+
+
+def _upload(t: torch.Tensor, device: torch.device) -> torch.Tensor:
+    return t if t.device == device else t.to(device, non_blocking=True)
 
 
 def compact_with(plan: tuple, func, q, k, v, **kw):

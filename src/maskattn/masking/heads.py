@@ -144,7 +144,7 @@ def _replace(session, name, path, t: torch.Tensor, span) -> torch.Tensor:
         flat = t.flatten(d, d + 1)
         sub = provenance.Span(d, 0, 0, 1, span.h, span.w, span.order, span.axes, span.view, span.row0)
         return _replace(session, name, path, flat, sub).reshape(t.shape)
-    b_idx, s_idx = _frame_index(session, name, path, t, span)
+    b_idx, s_idx = _frame_index(session, name, path, t, span, tokens.device)
     out = t.clone()
     for f in range(span.count):
         a = span.start + f * span.period
@@ -155,8 +155,10 @@ def _replace(session, name, path, t: torch.Tensor, span) -> torch.Tensor:
     return out
 
 
-def _frame_index(session, name, path, t, span):
-    """Index tensors (b, s), broadcastable over ``t``'s non-token axes, of the frame each row holds (s None: ``span.view``)."""
+def _frame_index(session, name, path, t, span, device=None):
+    """Index tensors (b, s) on ``device`` (the token masks'), broadcastable over ``t``'s non-token axes, of the frame
+    each row holds (s None: ``span.view``). Made where they index: host index tensors into a device mask are an
+    upload per head input per forward."""
     B, S, hw = session.tokens.shape
     others = [i for i in range(t.ndim) if i != span.dim]
     shape = [t.shape[i] for i in others]
@@ -167,7 +169,7 @@ def _frame_index(session, name, path, t, span):
         view = [1] * len(shape)
         view[j] = n
         r0 = span.row0 if label in provenance.ROWS and span.row0 is not None else 0  # rows cut from this axis
-        r = torch.arange(n).view(view) + r0
+        r = torch.arange(n, device=device).view(view) + r0
         full = {"b": B, "s": S, "bs": B * S, "sb": B * S, "1": 1}.get(label)
         fits = n == full if span.row0 is None or label == "1" else 0 < n and r0 + n <= full
         if not fits or (label in ("b", "bs", "sb") and b is not None) or (label in ("s", "bs", "sb") and s is not None):
@@ -183,12 +185,12 @@ def _frame_index(session, name, path, t, span):
     if b is None:
         if B != 1:
             raise _cannot(name, path, t, span)
-        b = torch.zeros([1] * len(shape), dtype=torch.long)
+        b = torch.zeros([1] * len(shape), dtype=torch.long, device=device)
     if s is None:
         if span.view is None and S != 1:
             raise _cannot(name, path, t, span)
         if span.view is None:
-            s = torch.zeros([1] * len(shape), dtype=torch.long)
+            s = torch.zeros([1] * len(shape), dtype=torch.long, device=device)
     elif span.count != 1:
         raise _cannot(name, path, t, span)
     if s is None and span.view is not None and span.view + span.count > S:

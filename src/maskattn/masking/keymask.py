@@ -26,6 +26,7 @@ class KeyMask:
     fraction: float
     full_rows: int
     views: dict = field(default_factory=dict)  # (ndim, kind, dtype) -> broadcast view (rows, 1…, 1, N)
+    host: torch.Tensor | None = None  # the same mask on the CPU, where it was built: what the compact plan reads
 
     def view(self, ndim: int, kind: str = "keep", dtype=None) -> torch.Tensor:
         """The key mask shaped (rows, 1…, 1, N) for an ndim-dim call: ``keep`` (bool, True = attend),
@@ -48,7 +49,8 @@ class KeyMask:
         """The kept-key indices of this key mask for ``compact`` (``backends.compact_plan``): made once, then reused."""
         plan = self.views.get("compact")
         if plan is None:
-            plan = self.views["compact"] = backends.compact_plan(self.keymask)
+            source = self.host if self.host is not None else self.keymask
+            plan = self.views["compact"] = backends.compact_plan(source, self.keymask.device)
         return plan
 
     def block_mask(self, q_len: int):
@@ -78,4 +80,4 @@ def build(label: str, keymask: torch.Tensor, device, *, where: str, policy: str,
         keymask[dead] = False
     any_masked = bool(keymask.any())
     return KeyMask(label, keymask.to(device) if any_masked else None, int(keymask.sum()),
-                   float(keymask.float().mean()), full_rows)
+                   float(keymask.float().mean()), full_rows, host=keymask if any_masked and keymask.device.type == "cpu" else None)

@@ -97,11 +97,13 @@ class ConvDenseHead(nn.Module):
         return rearrange(self.conv(grid), "n (p q) h w -> n (h p) (w q)", p=self.patch_size)
 
 
-def _sincos_2d(h: int, w: int, dim: int) -> torch.Tensor:
-    """Fixed 2-D sin/cos position embedding (h·w, dim): works at any grid size, no interpolation."""
+def _sincos_2d(h: int, w: int, dim: int, device=None) -> torch.Tensor:
+    """Fixed 2-D sin/cos position embedding (h·w, dim): works at any grid size, no interpolation. Built in float32
+    on ``device`` (the tokens'), never on the host and uploaded each forward."""
     quarter = dim // 4
-    freq = 1.0 / (100.0 ** (torch.arange(quarter, dtype=torch.float32) / quarter))
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
+    freq = 1.0 / (100.0 ** (torch.arange(quarter, dtype=torch.float32, device=device) / quarter))
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32, device=device),
+                            torch.arange(w, dtype=torch.float32, device=device), indexing="ij")
     parts = [torch.sin(ys.reshape(-1, 1) * freq), torch.cos(ys.reshape(-1, 1) * freq),
              torch.sin(xs.reshape(-1, 1) * freq), torch.cos(xs.reshape(-1, 1) * freq)]
     emb = torch.cat(parts, dim=1)
@@ -176,7 +178,7 @@ class TinyReconstructor(nn.Module):
             raise MaskAttnError(f"H and W multiples of patch_size {P}", got=f"{H}×{W}")
         h, w, k, g = H // P, W // P, self.n_special, self.n_global_tokens
         x = self.patch_embed(rearrange(images, "b s c hh ww -> (b s) c hh ww") * 2 - 1)
-        x = rearrange(x, "bs c h w -> bs (h w) c") + _sincos_2d(h, w, self.dim).to(x)
+        x = rearrange(x, "bs c h w -> bs (h w) c") + _sincos_2d(h, w, self.dim, x.device).to(x.dtype)
         # Frame 0 gets its own special tokens (as VGGT's reference frame does).
         spec = torch.cat([self.special_tokens[:1], self.special_tokens[1:].expand(S - 1, -1, -1)])
         spec = spec.unsqueeze(0).expand(B, -1, -1, -1).reshape(B * S, k, self.dim)
