@@ -24,6 +24,15 @@ def _first_tensor(args, kwargs):
     return next((a for a in list(args) + list(kwargs.values()) if isinstance(a, torch.Tensor)), None)
 
 
+def _logits_dtype(x: torch.Tensor) -> torch.dtype:
+    """The dtype the module's attention logits will have: the autocast dtype where autocast would cast the float32
+    hidden state's projections (a float32 bias would promote every bf16 logit to float32), else the state's own."""
+    kind = x.device.type
+    if x.dtype == torch.float32 and torch.is_autocast_enabled(kind):
+        return torch.get_autocast_dtype(kind)
+    return x.dtype
+
+
 def open_door(session, site, args, kwargs, record):
     """New (args, kwargs) carrying the key mask through ``site``'s own keyword, or None when nothing is masked."""
     if site.door == "key_padding_mask":
@@ -36,7 +45,7 @@ def open_door(session, site, args, kwargs, record):
     record.entry = entry
     if entry is None or entry.keymask is None:
         return None
-    bias, twin = entry.view(4, "bias", x.dtype), entry.view(4, "keep")
+    bias, twin = entry.view(4, "bias", _logits_dtype(x)), entry.view(4, "keep")
     given = kwargs.get(site.mask_arg)
     if given is not None:  # always additive here: timm's manual path adds the mask to its logits
         twin = backends.combine(twin, given, False, None, None) if given.dtype == torch.bool else None
