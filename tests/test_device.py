@@ -134,18 +134,22 @@ def test_fp32_cpu_chunk_files_are_identical_across_runs_and_record_the_placement
     assert prov["reconstructor"]["params"]["placement"] == {"device_type": "cpu", "precision": "fp32"}
 
 
-def test_resume_never_mixes_precisions(frames, tmp_path, capsys):
+@pytest.mark.xfail(strict=True, reason="issue 35 defect 8: the rerun rule (other options refused naming them unless "
+                   "--overwrite) lands with branch run-integrity; on main a rerun in another precision still recomputes "
+                   "with exit 0. Drop this mark when run-integrity merges (strict: an XPASS fails, to say so)")
+def test_another_precision_is_refused_naming_it_and_overwrite_never_mixes(frames, tmp_path, capsys):
     run = tmp_path / "run"
     assert main(_recon(frames, run, "--device", "cpu", "--precision", "fp32")) == 0
     fp32 = _chunks(run)
     capsys.readouterr()
-    assert main(_recon(frames, run, "--device", "cpu", "--precision", "bf16")) == 0
-    said = capsys.readouterr().out
-    n = len(fp32)
-    assert f"recomputed {n} that differ" in said and "placement.precision: fp32 → bf16" in said
-    assert _chunks(run).keys() == fp32.keys() and all(_chunks(run)[k] != fp32[k] for k in fp32)
+    assert main(_recon(frames, run, "--device", "cpu", "--precision", "bf16")) != 0
+    assert "--precision 'fp32' → 'bf16'" in capsys.readouterr().err and _chunks(run) == fp32  # refused, untouched
+    assert main(_recon(frames, run, "--device", "cpu", "--precision", "bf16", "--overwrite")) == 0
+    bf16 = _chunks(run)
+    assert bf16.keys() == fp32.keys() and all(bf16[k] != fp32[k] for k in fp32)  # every chunk recomputed: none mixed
+    capsys.readouterr()
     assert main(_recon(frames, run, "--device", "cpu", "--precision", "bf16")) == 0  # twin: same precision reuses
-    assert f"reused {n} of {n}" in capsys.readouterr().out
+    assert _chunks(run) == bf16
 
 
 @no_cuda
