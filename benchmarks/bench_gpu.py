@@ -485,9 +485,14 @@ def main(argv=None) -> int:
               "not measured.", file=sys.stderr)
         return 2
     device = "cpu" if args.dry_run else "cuda"
+    # the run compiles flex for each precision, head size and sequence shape it measures (one static graph per
+    # signature): more than dynamo's default 8, which maskattn refuses past. Raised for this run only, and recorded.
+    limit = max(64, torch._dynamo.config.recompile_limit) if not args.dry_run else torch._dynamo.config.recompile_limit
     info = {**machine(), "gpu": torch.cuda.get_device_name() if device == "cuda" else None,
+            "recompile_limit": limit,
             "mode": "dry run (CPU, toy sizes: not a measurement)" if args.dry_run else ("quick" if args.quick else "full")}
-    results = run_steps(steps(args, device), args.out, info, args.budget_s)
+    with torch._dynamo.config.patch(recompile_limit=limit):
+        results = run_steps(steps(args, device), args.out, info, args.budget_s)
     print(f"results: {args.out} ({'complete' if results['complete'] else 'partial'})", flush=True)
     if may_write(args, results):
         rows = results["steps"]["forward"]["rows"]
