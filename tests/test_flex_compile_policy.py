@@ -59,7 +59,7 @@ def test_the_signature_past_the_recompile_limit_is_refused(fake_compile, monkeyp
     with torch._dynamo.config.patch(recompile_limit=8):
         for n in range(8):
             _call(16 + n)  # eight signatures: each its own graph
-        with pytest.raises(MaskAttnError, match="recompile_limit = 8.*9th signature.*unfused"):
+        with pytest.raises(MaskAttnError, match="recompile_limit = 8.*signature #9.*unfused"):
             _call(99)
         assert backends.flex_compiles("cpu") == 8
         _call(16)  # twin: a signature already compiled still runs
@@ -68,7 +68,7 @@ def test_the_signature_past_the_recompile_limit_is_refused(fake_compile, monkeyp
 def test_twin_a_new_dtype_is_a_new_signature(fake_compile, monkeypatch):
     with torch._dynamo.config.patch(recompile_limit=1):
         _call(16)
-        with pytest.raises(MaskAttnError, match="2th signature"):
+        with pytest.raises(MaskAttnError, match="signature #2"):
             _call(16, torch.bfloat16)
 
 

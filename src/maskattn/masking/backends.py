@@ -19,9 +19,10 @@ math kernel. Only a model's own float mask reaches SDPA as a float mask.
 ``flex`` runs where flex_attention can take the call: 3- or 4-d (rows, [heads,] L, D) tensors with
 one batch row per key-mask row, no mask of the model's own, no dropout; ``scale`` and ``enable_gqa``
 are passed on. Anything else is refused (``MaskAttnError``; fix: ``backend="auto"``), never computed
-some other way. On CUDA it runs compiled (``torch.compile(flex_attention, dynamic=False)``: the fused kernel,
-compiled once per call signature, and refused past dynamo's recompile limit rather than run unfused); on the CPU it runs torch's unfused eager implementation — exact but slower than SDPA,
-and compiling it on the CPU costs tens of seconds per shape — so ``auto`` never picks it there.
+some other way. On CUDA it runs compiled (``torch.compile(flex_attention, dynamic=False)``: the fused
+kernel, compiled once per call signature, refused past dynamo's recompile limit rather than run unfused);
+on the CPU it runs torch's unfused eager implementation — exact but slower than SDPA, and compiling it on
+the CPU costs tens of seconds per shape — so ``auto`` never picks it there.
 """
 
 from __future__ import annotations
@@ -259,7 +260,7 @@ def _flex_function(device_type: str, key: tuple | None = None, where: str = "att
             raise MaskAttnError(
                 f"{where}: compiled flex_attention to stay compiled (one static-shape graph per call signature, "
                 f"at most torch._dynamo.config.recompile_limit = {recompile_limit()} in a process)",
-                got=f"a {len(seen) + 1}th signature (dtype {key[0]}, query {key[1]}, keys {key[2]}); dynamo would run it "
+                got=f"signature #{len(seen) + 1} (dtype {key[0]}, query {key[1]}, keys {key[2]}); dynamo would run it "
                     "unfused, materialising every attention score",
                 fix='pass backend="auto" (or "bias"), or raise torch._dynamo.config.recompile_limit')
         seen.append(key)
