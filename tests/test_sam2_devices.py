@@ -38,16 +38,16 @@ def test_the_video_stays_in_host_memory_on_every_device(device):
     assert predictor.calls == [{"offload_video_to_cpu": True}]
 
 
-def _state():
-    return {"obj_ids": [7], "output_dict_per_obj": {0: {"non_cond_frame_outputs": {}}}}
+def _state(device):
+    return {"obj_ids": [7], "device": torch.device(device), "output_dict_per_obj": {0: {"non_cond_frame_outputs": {}}}}
 
 
 def test_restored_memory_goes_to_this_runs_device_not_the_saved_index():
     meta = {"obj_ids": [7], "nones": [],
             "devices": {"0/3/maskmem_features": "cuda:0", "0/3/obj_ptr": "cpu", "0/3/maskmem_pos_enc/0": "cuda:0"}}
     tensors = {k: torch.zeros(2) for k in meta["devices"]}
-    state = _state()
-    sam2._restore_memory(state, meta, tensors, torch.device("meta"))  # the rerun's accelerator
+    state = _state("meta")  # SAM2's compute device of the rerun: meta stands in for its GPU
+    sam2._restore_memory(state, meta, tensors)
     entry = state["output_dict_per_obj"][0]["non_cond_frame_outputs"][3]
     assert entry["maskmem_features"].device.type == "meta"
     assert entry["maskmem_pos_enc"][0].device.type == "meta"

@@ -173,7 +173,7 @@ def run_sam2(predictor, jpeg_folder, spec, num_frames: int, where=None, staging=
         if saved is not None:
             meta, tensors = saved
             predictor.propagate_in_video_preflight(state)  # the prompts' frames, as propagate_in_video makes them
-            _restore_memory(state, meta, tensors, device)
+            _restore_memory(state, meta, tensors)
             out = staging.read_frames(meta["frames"])
             first_pass, first_frame = meta["pass"], meta["next"]
         window = _memory_window(predictor)
@@ -234,13 +234,13 @@ def _checkpoint(staging, state, k: int, t: int, reverse: bool, start: int, windo
     staging.checkpoint(tensors, meta)
 
 
-def _restore_memory(state, meta: dict, tensors: dict, device) -> None:
+def _restore_memory(state, meta: dict, tensors: dict) -> None:
     """Put the saved memory back into ``state``: what was on the host back on the host, what was on the
-    accelerator onto this run's ``device`` — not the saved ``cuda:N``, which the resume settings (device type
-    only) do not pin: a rerun on another GPU would get its memory on the first one."""
+    accelerator onto this run's compute device (SAM2's ``state["device"]``) — not the saved ``cuda:N``, which the
+    resume settings (device type only) do not pin: a rerun on another GPU would get its memory on the first one."""
     import torch
 
-    device = torch.device(device)
+    device = torch.device(state["device"])
 
     if list(state["obj_ids"]) != meta["obj_ids"]:
         raise MaskAttnError(f"the objects of the interrupted run ({meta['obj_ids']})", got=str(list(state["obj_ids"])),
