@@ -51,8 +51,8 @@ BACKENDS = ("auto", "bias", "compact", "flex")
 CALIBRATION = Path(__file__).resolve().parents[1] / "src" / "maskattn" / "masking" / "calibration.json"
 NOT_MEASURED = ("not measured: no GPU lent (run `python benchmarks/bench_gpu.py` on a CUDA machine, ≤ 8 minutes, to "
                 "fill this table: exactness per backend in fp32 / bf16 / fp16, masked ÷ unmasked forward and peak memory "
-                "per backend, host syncs per forward, flex compiles, a reconstruct chunk; its results go to "
-                "benchmarks/gpu_results.json. No number here is carried over from the CPU; `--dry-run` checks the script "
+                "per backend, host syncs per forward, flex compiles, a reconstruct chunk; its results go to the file "
+                "`--out` names. No number here is carried over from the CPU; `--dry-run` checks the script "
                 "on the CPU and measures nothing)")
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
