@@ -134,7 +134,7 @@ def test_fp32_cpu_chunk_files_are_identical_across_runs_and_record_the_placement
     assert prov["reconstructor"]["params"]["placement"] == {"device_type": "cpu", "precision": "fp32"}
 
 
-def test_resume_never_mixes_precisions(frames, tmp_path, capsys):
+def test_another_precision_is_refused_naming_it_and_overwrite_never_mixes(frames, tmp_path, capsys):
     run = tmp_path / "run"
     assert main(_recon(frames, run, "--device", "cpu", "--precision", "fp32")) == 0
     fp32 = _chunks(run)
