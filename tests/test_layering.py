@@ -1,12 +1,16 @@
 """The floors of the package (issue 25, docs/ARCHITECTURE.md), read from the imports with ``ast``.
 
-- floor 0, ``errors`` and ``tokens``: import nothing of the package above them;
-- floor 1, ``masking`` (with ``verification`` and the package root, which re-exports them): imports floor 0 only —
-  nothing of ``recon``, ``models``, ``testing``, ``io`` or ``cli``;
+- floor 0, ``errors``, ``tokens`` and ``extras``: import nothing of the package above them;
+- floor 1, ``masking`` (with ``verification``, ``tiny`` — the stand-in model — and the package root, which
+  re-exports them): imports floor 0 only — nothing of ``recon``, ``models``, ``testing``, ``io`` or ``cli``;
 - floor 2, everything else of the library (``models``, ``recon``, ``io``, ``prior``, ``metrics``, ``segment``,
   ``testing``, the helpers): never ``cli``; ``recon`` never ``testing``;
 - floor 3, ``cli``: on top, imported by nothing of the library;
-- no circle anywhere, module by module (the package's modules and the benchmarks alike).
+- no circle anywhere, module by module (the package's modules and the benchmarks alike);
+- folder by folder (issue 36: a core that installs with torch and numpy alone): the core's folders (``CORE_FOLDERS``)
+  import no other folder, and have no circle among themselves; the circles left among the pipeline's folders are
+  the ones listed in ``PIPELINE_FOLDER_CIRCLE`` (a new folder joining them, or one leaving, fails until the list
+  says so).
 
 Imports are every ``import`` / ``from … import`` statement of a module (module level, inside functions, relative
 ones resolved); ``from pkg import name`` is an import of ``pkg.name`` where that is a module, else of ``pkg``.
@@ -90,9 +94,9 @@ def _only_module_names(text: str, package: str, sources) -> bool:
 
 
 def floor(module: str) -> int:
-    if module in ("maskattn.errors", "maskattn.tokens"):
+    if module in ("maskattn.errors", "maskattn.tokens", "maskattn.extras"):
         return 0
-    if module in ("maskattn", "maskattn.verification") or module.startswith("maskattn.masking"):
+    if module in ("maskattn", "maskattn.verification", "maskattn.tiny") or module.startswith("maskattn.masking"):
         return 1
     if module == "maskattn.cli" or module.startswith("maskattn.cli."):
         return 3
@@ -264,10 +268,111 @@ def test_the_masking_core_loads_no_model_and_no_recon():
             "import maskattn.masking.session\n")
     for module in ("maskattn.recon", "maskattn.models", "maskattn.testing", "maskattn.cli"):
         assert not _loads(code, module), module
-    assert _loads(code + "import maskattn.testing\n", "maskattn.models.standin")  # twin: the probe sees it
+    # the core's stand-in model comes through maskattn.testing without the pipeline (issue 36)
+    standin = code + "from maskattn.testing import TinyReconstructor\nTinyReconstructor()\n"
+    for module in ("maskattn.recon", "maskattn.models", "maskattn.io", "maskattn.testing.simulate"):
+        assert not _loads(standin, module), module
+    assert _loads(code + "from maskattn.testing import StandinReconstructor\n", "maskattn.models.standin")  # twin
 
 
 def test_the_moved_reconstructors_are_importable_from_testing():
     from maskattn.testing import SimulatedReconstructor, StandinReconstructor
 
     assert SimulatedReconstructor.name == "simulated" and StandinReconstructor.name == "standin"
+
+
+# --- folders (issue 36) -----------------------------------------------------------------------------------------
+# A folder is a top-level subpackage (maskattn.recon) or a top-level module (maskattn.errors); the root is "maskattn".
+CORE_FOLDERS = {"maskattn", "maskattn.errors", "maskattn.tokens", "maskattn.extras", "maskattn.masking",
+                "maskattn.verification", "maskattn.tiny"}
+# The pipeline's folders that still import each other around a circle (recon <-> io, recon <-> metrics, recon <->
+# models, models <-> testing, metrics <-> testing, guards -> recon -> ...): one strongly connected set. Untangling it
+# moves code inside recon/, io/ and metrics/; the core does not need it, as none of these is imported by the core.
+PIPELINE_FOLDER_CIRCLE = {"maskattn.recon", "maskattn.io", "maskattn.metrics", "maskattn.models", "maskattn.testing",
+                          "maskattn.families"}
+
+
+def folder(module: str) -> str:
+    return ".".join(module.split(".")[:2])
+
+
+def folder_graph(graph: dict[str, set[str]]) -> dict[str, set[str]]:
+    out: dict[str, set[str]] = {}
+    for m, edges in graph.items():
+        out.setdefault(folder(m), set()).update(folder(n) for n in edges if folder(n) != folder(m))
+    return out
+
+
+def folder_circles(fgraph: dict[str, set[str]]) -> list[set[str]]:
+    """The strongly connected sets of more than one folder (Tarjan's algorithm)."""
+    index, low, on, stack, found, counter = {}, {}, set(), [], [], [0]
+
+    def visit(v):
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on.add(v)
+        for w in sorted(fgraph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = set()
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.add(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                found.append(comp)
+
+    for v in sorted(fgraph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def core_leaks(fgraph: dict[str, set[str]]) -> list[str]:
+    """Every arrow from a core folder to a folder outside the core."""
+    return sorted(f"{a} imports {b}" for a in CORE_FOLDERS for b in fgraph.get(a, ()) if b not in CORE_FOLDERS)
+
+
+def test_the_core_folders_import_only_core_folders():
+    fgraph = folder_graph(package_graph())
+    assert CORE_FOLDERS <= set(fgraph)
+    assert core_leaks(fgraph) == []
+
+
+def test_no_circle_among_the_core_folders_and_none_through_them():
+    circles = folder_circles(folder_graph(package_graph()))
+    assert all(not (c & CORE_FOLDERS) for c in circles), circles
+
+
+def test_the_pipeline_folder_circle_is_the_known_one():
+    assert folder_circles(folder_graph(package_graph())) == [PIPELINE_FOLDER_CIRCLE]
+
+
+def test_twin_a_core_folder_importing_the_pipeline_is_caught():
+    graph = package_graph()
+    for m, n in [("maskattn.tiny", "maskattn.models.standin"),  # the stand-in's home before issue 36
+                 ("maskattn.masking.session", "maskattn.recon.pipeline"),
+                 ("maskattn.verification", "maskattn.testing.synthetic"),
+                 ("maskattn.extras", "maskattn.cli.main")]:
+        fgraph = folder_graph({**graph, m: graph[m] | {n}})
+        assert f"{folder(m)} imports {folder(n)}" in core_leaks(fgraph), (m, n)
+    # masking -> recon closes a circle through the core (models, in the pipeline's circle, imports masking)
+    m = "maskattn.masking.session"
+    circles = folder_circles(folder_graph({**graph, m: graph[m] | {"maskattn.recon.pipeline"}}))
+    assert any("maskattn.masking" in c for c in circles), circles
+
+
+def test_twin_a_folder_circle_is_found():
+    assert folder_circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [{"a", "b", "c"}]
+    assert folder_circles({"a": {"b"}, "b": {"c"}, "c": set()}) == []
+    # prior joins the pipeline's circle if recon's import of it were answered by an import of recon
+    graph = package_graph()
+    m = "maskattn.prior.dynamic"
+    assert folder_circles(folder_graph({**graph, m: graph[m] | {"maskattn.recon.types"}})) != [PIPELINE_FOLDER_CIRCLE]

@@ -26,7 +26,7 @@ prior D_t), ``maskattn.recon`` (chunks, Sim(3) stitching, fusion), ``maskattn.me
 from maskattn.errors import MaskAttnError
 
 __all__ = ["mask_dynamic", "verify", "MaskAttnError", "MaskSession", "TokenLayout", "VerifyReport"]
-__version__ = "0.1.0"
+__version__ = "0.2.0"  # the one source of the version: pyproject.toml reads it (tool.setuptools.dynamic)
 
 _LAZY = {"mask_dynamic": "masking", "MaskSession": "masking", "TokenLayout": "masking",
          "verify": "verification", "VerifyReport": "verification"}

@@ -47,3 +47,10 @@ class WriteError(MaskAttnError, OSError):
 
     def __str__(self) -> str:  # the message, not OSError's "[Errno …] strerror: filename"
         return BaseException.__str__(self)
+
+
+class MissingExtraError(MaskAttnError, ImportError):
+    """A module of the pipeline or the command line imported where the extra it needs is not installed (a core
+    install: torch and numpy only). Names the extra, the missing modules and the ``pip install`` that adds them
+    (``maskattn.extras.require``). Also an ``ImportError``, so ``pytest.importorskip`` and ``except ImportError``
+    keep working."""

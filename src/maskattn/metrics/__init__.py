@@ -6,6 +6,10 @@ Beyond the paper: the fused map against static ground truth (``fused_map_scores`
 and a run folder end to end (``evaluate_run``: metrics.json and reprojection.png).
 """
 
+from maskattn.extras import require
+
+require("recon", "maskattn.metrics")  # before any import that needs the extra: one message naming it
+
 from maskattn.metrics.contamination import contamination, multi_surface_ratio
 from maskattn.metrics.coverage import depth_coverage
 from maskattn.metrics.evaluate import evaluate, format_tables

@@ -9,6 +9,10 @@ Example::
     (1, 2, 2)
 """
 
+from maskattn.extras import require
+
+require("recon", "maskattn.prior")  # before any import that needs the extra: one message naming it
+
 from maskattn.prior.activation import MODES, normalise_onsets
 from maskattn.prior.dynamic import dynamic_prior, evaluation_masks, keep_near_hand, near_hand_region
 from maskattn.prior.instances import InstanceMasks, as_instances

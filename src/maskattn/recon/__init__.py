@@ -7,6 +7,10 @@ Example::
     7
 """
 
+from maskattn.extras import require
+
+require("recon", "maskattn.recon")  # before any import that needs the extra: one message naming it
+
 from maskattn.recon.plan.chunks import overlap_frames, plan_chunks
 from maskattn.recon.stitching.sim3 import apply_sim3, apply_to_poses, umeyama
 from maskattn.recon.stitching.sequential import METHODS, StitchResult, Transition

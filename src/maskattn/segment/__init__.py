@@ -10,6 +10,10 @@ Example::
     'hand'
 """
 
+from maskattn.extras import require
+
+require("recon", "maskattn.segment")  # before any import that needs the extra: one message naming it
+
 from maskattn.segment.output import write_segmentation
 from maskattn.segment.prompts import PromptSpec, parse_prompts, read_prompts
 from maskattn.segment.run import MODELS, segment_video

@@ -1,0 +1,119 @@
+"""What a repository that depends on maskattn relies on (issue 36): one version, a licence file, shipped types, and
+install layers — the core (torch, numpy) and the ``recon`` extra — that say which is missing.
+
+The core-install probes run in a subprocess where every module the ``recon`` extra provides is made unimportable
+(``sys.modules[name] = None``, as for a package that is not installed); ``make test`` also installs the core alone
+into a fresh venv (tests/core_venv.sh) and runs the core's exactness tests and examples/downstream there.
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import maskattn
+from maskattn.extras import EXTRAS
+
+ROOT = Path(__file__).parents[1]
+PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
+# every subpackage of maskattn but the core's: each calls maskattn.extras.require first
+PIPELINE = ["recon", "io", "metrics", "prior", "segment", "models", "cli"]
+
+
+def _name(requirement: str) -> str:
+    return re.split(r"[<>=!~\[; ]", requirement, maxsplit=1)[0].lower()
+
+
+def test_one_source_of_the_version():
+    project = PYPROJECT["project"]
+    assert "version" not in project and "version" in project["dynamic"]
+    assert PYPROJECT["tool"]["setuptools"]["dynamic"]["version"] == {"attr": "maskattn.__version__"}
+    assert re.fullmatch(r"\d+\.\d+\.\d+", maskattn.__version__)
+    releases = re.findall(r"^## (\d+\.\d+\.\d+)", (ROOT / "CHANGELOG.md").read_text(), re.M)
+    assert releases[0] == maskattn.__version__  # the changelog's newest entry is this version
+
+
+def test_the_licence_file_is_the_licence_the_metadata_names_and_the_types_ship():
+    assert PYPROJECT["project"]["license"] == "MIT" and PYPROJECT["project"]["license-files"] == ["LICENSE"]
+    assert (ROOT / "LICENSE").read_text().startswith("MIT License")
+    assert (ROOT / "src/maskattn/py.typed").exists()
+    assert "py.typed" in PYPROJECT["tool"]["setuptools"]["package-data"]["maskattn"]
+    assert "Typing :: Typed" in PYPROJECT["project"]["classifiers"]
+
+
+def extra_mismatch(pyproject: dict, extra: str) -> set[str]:
+    """Distributions in pyproject's extra but not in maskattn.extras.EXTRAS (which the import guard checks), or back."""
+    declared = {_name(r) for r in pyproject["project"]["optional-dependencies"][extra]}
+    return declared ^ {d.lower() for d in EXTRAS[extra].values()}
+
+
+def test_the_core_needs_torch_and_numpy_only_and_the_extra_is_the_one_the_guard_checks():
+    assert {_name(r) for r in PYPROJECT["project"]["dependencies"]} == {"torch", "numpy"}
+    assert extra_mismatch(PYPROJECT, "recon") == set()
+    assert all("maskattn[recon]" in PYPROJECT["project"]["optional-dependencies"][e] for e in ("io", "segment"))
+
+
+def test_twin_an_extra_out_of_step_with_the_guard_is_caught():
+    changed = {"project": {"optional-dependencies": {"recon": ["scipy>=1", "einops>=0.7", "rich"]}}}
+    assert {"rich", "opencv-python-headless", "pillow"} <= extra_mismatch(changed, "recon")
+
+
+def test_every_subpackage_is_the_core_or_guarded():
+    subpackages = {p.parent.name for p in (ROOT / "src/maskattn").glob("*/__init__.py")}
+    assert subpackages == set(PIPELINE) | {"masking", "testing"}
+    for pkg in PIPELINE:
+        text = (ROOT / f"src/maskattn/{pkg}/__init__.py").read_text()
+        assert f'require("recon", "maskattn.{pkg}")' in text, pkg
+
+
+def _core_probe(code: str, blocked) -> subprocess.CompletedProcess:
+    block = "import sys\n" + "".join(f"sys.modules[{m!r}] = None\n" for m in blocked)
+    return subprocess.run([sys.executable, "-c", block + code], capture_output=True, text=True, timeout=300)
+
+
+CORE_USE = """
+import torch
+from maskattn import mask_dynamic, verify, TokenLayout, MaskAttnError
+from maskattn.testing import TinyReconstructor
+model = TinyReconstructor()
+images = torch.rand(1, 2, 3, 28, 28)
+masks = torch.zeros(1, 2, 28, 28, dtype=torch.bool); masks[..., :14, :14] = True
+with mask_dynamic(model, masks, audit=True) as session:
+    model(images)
+assert session.max_masked_weight() == 0.0
+assert verify(model, images, masks).exact
+"""
+
+REFUSALS = """
+import importlib
+from maskattn.errors import MissingExtraError
+for name in {names!r}:
+    try:
+        exec(name) if name.startswith("from ") else importlib.import_module(name)
+    except MissingExtraError as err:
+        assert "pip install 'maskattn[recon]'" in str(err) and isinstance(err, ImportError), err
+        print("refused", name, "|", err)
+    else:
+        print("imported", name)
+"""
+
+
+def test_a_core_install_masks_and_verifies_and_each_pipeline_import_names_the_extra():
+    names = [f"maskattn.{p}" for p in PIPELINE] + ["from maskattn.testing import SimulatedReconstructor"]
+    out = _core_probe(CORE_USE + REFUSALS.format(names=names), EXTRAS["recon"])
+    assert out.returncode == 0, out.stderr
+    assert [line.split(" |")[0] for line in out.stdout.splitlines()] == [f"refused {n}" for n in names]
+    assert "opencv-python-headless" in out.stdout and "einops" in out.stdout
+
+
+def test_twin_with_the_extra_nothing_is_refused_and_one_missing_module_is_named():
+    names = ["maskattn.recon", "maskattn.cli"]
+    out = _core_probe(REFUSALS.format(names=names), [])
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["imported", "maskattn.recon", "imported", "maskattn.cli"]
+    out = _core_probe(REFUSALS.format(names=["maskattn.metrics"]), ["cv2"])
+    assert out.returncode == 0, out.stderr
+    assert "got opencv-python-headless not installed" in out.stdout and "einops" not in out.stdout
