@@ -5,7 +5,7 @@
   re-exports them): imports floor 0 only — nothing of ``recon``, ``models``, ``testing``, ``io`` or ``cli``;
 - floor 2, everything else of the library (``models``, ``recon``, ``io``, ``prior``, ``metrics``, ``segment``,
   ``testing``, the helpers): never ``cli``; ``recon`` never ``testing``;
-- floor 3, ``cli``: on top, imported by nothing of the library;
+- floor 3, ``cli`` (and ``_command``, the console script): on top, imported by nothing of the library;
 - no circle anywhere, module by module (the package's modules and the benchmarks alike);
 - folder by folder (issue 36: a core that installs with torch and numpy alone): the core's folders (``CORE_FOLDERS``)
   import no other folder, and have no circle among themselves; the circles left among the pipeline's folders are
@@ -98,7 +98,7 @@ def floor(module: str) -> int:
         return 0
     if module in ("maskattn", "maskattn.verification", "maskattn.tiny") or module.startswith("maskattn.masking"):
         return 1
-    if module == "maskattn.cli" or module.startswith("maskattn.cli."):
+    if module in ("maskattn.cli", "maskattn._command") or module.startswith("maskattn.cli."):
         return 3
     return 2
 
@@ -254,6 +254,17 @@ def _loads(code: str, module: str) -> bool:
     return out.stdout.strip().splitlines()[-1] == "True"
 
 
+def _loaded(code: str, modules) -> list[str]:
+    """Which of ``modules`` running ``code`` loads, in one fresh process."""
+    import subprocess
+    import sys
+
+    probe = code + f"\nimport sys\nprint([m for m in {list(modules)!r} if m in sys.modules])"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    return eval(out.stdout.strip().splitlines()[-1])
+
+
 def test_the_learned_reconstructor_loads_no_testing_module():
     # models/learned_reconstructor.py imports maskattn.models (whose training data does come from maskattn.testing):
     # building the reconstructor with its shipped weights must not pull that in, even indirectly
@@ -266,13 +277,12 @@ def test_the_masking_core_loads_no_model_and_no_recon():
     # what other recon repos ship: mask_dynamic on a model, with nothing of models/, recon/ or testing/ loaded
     code = ("import torch\nfrom maskattn import mask_dynamic\nm = torch.nn.MultiheadAttention(8, 2, batch_first=True)\n"
             "import maskattn.masking.session\n")
-    for module in ("maskattn.recon", "maskattn.models", "maskattn.testing", "maskattn.cli"):
-        assert not _loads(code, module), module
+    assert _loaded(code, ("maskattn.recon", "maskattn.models", "maskattn.testing", "maskattn.cli")) == []
     # the core's stand-in model comes through maskattn.testing without the pipeline (issue 36)
     standin = code + "from maskattn.testing import TinyReconstructor\nTinyReconstructor()\n"
-    for module in ("maskattn.recon", "maskattn.models", "maskattn.io", "maskattn.testing.simulate"):
-        assert not _loads(standin, module), module
-    assert _loads(code + "from maskattn.testing import StandinReconstructor\n", "maskattn.models.standin")  # twin
+    assert _loaded(standin, ("maskattn.recon", "maskattn.models", "maskattn.io", "maskattn.testing.simulate")) == []
+    assert _loaded(code + "from maskattn.testing import StandinReconstructor\n", ["maskattn.models.standin"]) == [
+        "maskattn.models.standin"]  # twin: the probes see a lazy name's import
 
 
 def test_the_moved_reconstructors_are_importable_from_testing():
