@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 TORCH  := torch==2.14.1 torchvision==0.29.1
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench clean
+.PHONY: demo test test-core bench clean
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -35,9 +35,37 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest src tests
 	MASKATTN_TEST_THREADS=1 MASKATTN_TEST_LAYOUT=channels_last $(PY) -m pytest tests -m exactness -p no:cacheprovider
+	$(MAKE) test-core
+
+# The core alone, as a repository that depends on it installs it (issue 36): its own venv with the oldest torch and
+# numpy pyproject.toml declares (torch 2.9.1 from PyPI brings its CUDA libraries: ~7 GB and ~3 min, once), maskattn
+# built from this tree as a wheel without extras (each run: the sources change), then the core's exactness tests
+# and examples/downstream's own test there, and mypy --strict on the public face as a dependent calls it. The
+# newest torch (2.14.1) runs the same tests in the suite above.
+CORE_VENV  := .venv-core
+CORE_PY    := $(CORE_VENV)/bin/python
+OLDEST     := torch==2.9.1 numpy==1.24.4
+CORE_TESTS := tests/test_mask_dynamic.py tests/test_no_silent_masking.py tests/test_backends.py tests/test_flex.py \
+              tests/test_verify_like_with_like.py tests/test_view_order.py
+
+$(CORE_VENV)/.installed: Makefile
+	rm -rf $(CORE_VENV)
+	$(PYTHON) -m venv $(CORE_VENV)
+	$(CORE_PY) -m pip install -q --upgrade pip
+	$(CORE_PY) -m pip install -q $(OLDEST) pytest hypothesis mypy==2.5.0
+	touch $@
+
+test-core: $(CORE_VENV)/.installed
+	rm -rf build
+	$(CORE_PY) -m pip uninstall -q -y maskattn multiview-depth
+	$(CORE_PY) -m pip install -q . ./examples/downstream
+	$(CORE_PY) tests/core_install_check.py
+	$(CORE_PY) -m pytest $(CORE_TESTS) -m exactness -p no:cacheprovider
+	cd examples/downstream && ../../$(CORE_PY) -m pytest -p no:cacheprovider --doctest-modules src tests
+	$(CORE_PY) tests/typecheck/run.py
 
 bench: $(STAMP)
 	$(PY) benchmarks/run_all.py
 
 clean:
-	rm -rf $(VENV) .pytest_cache .hypothesis
+	rm -rf $(VENV) $(CORE_VENV) build .pytest_cache .hypothesis

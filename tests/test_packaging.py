@@ -2,8 +2,9 @@
 install layers — the core (torch, numpy) and the ``recon`` extra — that say which is missing.
 
 The core-install probes run in a subprocess where every module the ``recon`` extra provides is made unimportable
-(``sys.modules[name] = None``, as for a package that is not installed); ``make test`` also installs the core alone
-into a fresh venv (tests/core_venv.sh) and runs the core's exactness tests and examples/downstream there.
+(``sys.modules[name] = None``, as for a package that is not installed); ``make test-core`` (part of ``make test``)
+also installs the core alone into a venv of its own (tests/core_install_check.py) and runs the core's exactness
+tests and examples/downstream there.
 """
 
 from __future__ import annotations
@@ -117,3 +118,12 @@ def test_twin_with_the_extra_nothing_is_refused_and_one_missing_module_is_named(
     out = _core_probe(REFUSALS.format(names=["maskattn.metrics"]), ["cv2"])
     assert out.returncode == 0, out.stderr
     assert "got opencv-python-headless not installed" in out.stdout and "einops" not in out.stdout
+
+
+def test_the_command_in_a_core_install_names_the_extra_and_exits_2():
+    assert PYPROJECT["project"]["scripts"]["maskattn"] == "maskattn._command:main"
+    code = "from maskattn._command import main\nraise SystemExit(main(['--help']))\n"
+    out = _core_probe(code, EXTRAS["recon"])
+    assert out.returncode == 2 and "pip install 'maskattn[recon]'" in out.stderr, out
+    out = _core_probe(code, [])  # twin: with the extra, it is the command line
+    assert out.returncode == 0 and "reconstruct" in out.stdout, out
