@@ -23,7 +23,13 @@ prior D_t), ``maskattn.recon`` (chunks, Sim(3) stitching, fusion), ``maskattn.me
 ``maskattn.testing`` (the stand-in model and the synthetic sequence).
 """
 
+from typing import TYPE_CHECKING
+
 from maskattn.errors import MaskAttnError
+
+if TYPE_CHECKING:  # what a type checker reads for the lazy names below (a module __getattr__ would make them Any)
+    from maskattn.masking import MaskSession, TokenLayout, mask_dynamic
+    from maskattn.verification import VerifyReport, verify
 
 __all__ = ["mask_dynamic", "verify", "MaskAttnError", "MaskSession", "TokenLayout", "VerifyReport"]
 __version__ = "0.2.0"  # the one source of the version: pyproject.toml reads it (tool.setuptools.dynamic)

@@ -14,7 +14,15 @@ Example::
     14
 """
 
+from typing import TYPE_CHECKING
+
 from maskattn.tiny import TinyAttention, TinyReconstructor
+
+if TYPE_CHECKING:  # what a type checker reads for the lazy names below (a module __getattr__ would make them Any)
+    from maskattn.models.standin import StandinReconstructor
+    from maskattn.testing.example_run import example_run
+    from maskattn.testing.simulate import SimulatedReconstructor, simulate_chunk_outputs
+    from maskattn.testing.synthetic import SyntheticSequence, synthetic_sequence
 
 __all__ = ["example_run", "TinyReconstructor", "TinyAttention", "StandinReconstructor", "synthetic_sequence",
            "SyntheticSequence", "simulate_chunk_outputs", "SimulatedReconstructor"]
