@@ -42,7 +42,7 @@ def test_readme_says_how_to_get_maskattn_on_the_path():
     assert cmds[0] == ["source", ".venv/bin/activate"], "the block must start by activating the venv make created"
     # so .venv/bin/maskattn exists after the install (regex: tomllib is Python ≥ 3.11)
     pyproject = (ROOT / "pyproject.toml").read_text()
-    assert re.search(r'^\[project\.scripts\]\nmaskattn = "maskattn\.cli:main"', pyproject, re.M)
+    assert re.search(r'^\[project\.scripts\]\nmaskattn = "maskattn\._command:main"', pyproject, re.M)  # the CLI, or the extra it needs
     assert all(c[0] in ("maskattn", ".venv/bin/maskattn") for c in cmds[1:])
     assert cmds[1][:2] == ["maskattn", "synth"], "a fresh clone has no data: the block must synthesise some first"
     assert f"`--size {' '.join(TEST_SIZE)}`" in (ROOT / "README.md").read_text()
