@@ -127,3 +127,41 @@ def test_the_command_in_a_core_install_names_the_extra_and_exits_2():
     assert out.returncode == 2 and "pip install 'maskattn[recon]'" in out.stderr, out
     out = _core_probe(code, [])  # twin: with the extra, it is the command line
     assert out.returncode == 0 and "reconstruct" in out.stdout, out
+
+
+def undocumented(modules) -> list[str]:
+    """Public names (``__all__``, or a module's own classes) with no docstring of their own (a dataclass's generated
+    signature is none), and ``maskattn.…`` names in docstrings that do not resolve (test_doc_paths' checker)."""
+    import inspect
+
+    from tests.test_doc_paths import dangling
+
+    bad = []
+    for mod in modules:
+        names = getattr(mod, "__all__", None) or [n for n, o in vars(mod).items()
+                                                  if inspect.isclass(o) and o.__module__ == mod.__name__]
+        for name in names:
+            doc = inspect.getdoc(getattr(mod, name)) or ""
+            if not doc or doc.startswith(name + "("):
+                bad.append(f"{mod.__name__}.{name}: no docstring")
+            bad += [f"{mod.__name__}.{name}: {d}" for d in dangling(doc)]
+        bad += [f"{mod.__name__}: {d}" for d in dangling(mod.__doc__ or "")]
+    return bad
+
+
+def test_every_public_name_of_the_core_says_what_it_is():
+    import maskattn.errors
+    import maskattn.extras
+    import maskattn.testing
+
+    assert undocumented([maskattn, maskattn.testing, maskattn.errors, maskattn.extras]) == []
+
+
+def test_twin_a_bare_class_and_a_dangling_name_are_caught():
+    import dataclasses
+    import types
+
+    mod = types.ModuleType("fake", "See ``maskattn.recon.sim3``.")
+    mod.Bare = dataclasses.make_dataclass("Bare", [("x", int)])
+    mod.__all__ = ["Bare"]
+    assert undocumented([mod]) == ["fake.Bare: no docstring", "fake: maskattn.recon.sim3"]

@@ -66,6 +66,10 @@ class OutputCheck:
 
 @dataclass
 class VerifyReport:
+    """What ``verify`` found: ``exact`` (deterministic, every masked key at weight 0, static tokens and outputs
+    bit-identical), ``not_exact()`` (the outputs that moved), one ``OutputCheck`` per output, and ``str(report)``
+    as a table."""
+
     outputs: list[OutputCheck]
     max_masked_weight: float | None
     covered: bool
