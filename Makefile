@@ -46,7 +46,7 @@ CORE_VENV  := .venv-core
 CORE_PY    := $(CORE_VENV)/bin/python
 OLDEST     := torch==2.9.1 numpy==1.24.4
 CORE_TESTS := tests/test_mask_dynamic.py tests/test_no_silent_masking.py tests/test_backends.py tests/test_flex.py \
-              tests/test_verify_like_with_like.py tests/test_view_order.py
+              tests/test_verify_like_with_like.py tests/test_view_order.py tests/test_attention_patterns.py
 
 $(CORE_VENV)/.installed: Makefile
 	rm -rf $(CORE_VENV)
