@@ -22,7 +22,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from torch import nn
 
-from maskattn import mask_dynamic
+from maskattn import MaskAttnError, mask_dynamic
 from maskattn.errors import LayoutError, UnmaskableAttentionError
 from tests.conftest import as_test_layout, perturb, random_masks, token_grid
 
@@ -430,3 +430,56 @@ def test_a_cache_carried_from_an_earlier_block_is_refused(monkeypatch):
     static = _static(masks)
     a, b = per_step_blocks(images), per_step_blocks(perturb(images, masks, 7))
     assert not torch.equal(a[static], b[static])  # … silently wrong: the rule is what stops it
+
+
+# ---------------------------------------------------------------- the declared path: attention= and register
+class Mixer(nn.Module):
+    """Attention in a module whose class name says nothing, computed through a helper function."""
+
+    def __init__(self):
+        super().__init__()
+        self.qkv = nn.Linear(C, 3 * C)
+
+    def forward(self, x):
+        return _attend(*self.qkv(x).chunk(3, dim=-1))
+
+
+def _attend(q, k, v):
+    return F.scaled_dot_product_attention(q, k, v)
+
+
+def test_attention_named_by_pattern_is_a_site_and_a_pattern_naming_nothing_is_refused():
+    images, masks = _case(B=1)
+    model = Frames(Body(_hand_written, Mixer()))
+    with torch.no_grad(), mask_dynamic(model, masks, attention=["body.mods.0"]) as session:
+        model(images)
+    row = {r["name"]: r for r in session.report()}["body.mods.0"]
+    assert row["found"] == "named" and row["calls"] == 1 and row["passed"] == 0
+    assert _run(model, images, masks)[1]  # found by behaviour without the pattern: exact all the same
+    with pytest.raises(MaskAttnError, match="attention="):
+        mask_dynamic(model, masks, attention=["decoder.*"])
+
+
+def test_a_registered_adapter_is_asked_before_the_built_in_ones():
+    from maskattn.masking.adapters import ModelPlan, Site, register, unregister
+
+    class Adapter:
+        @staticmethod
+        def matches(model):
+            return isinstance(model, Frames)
+
+        @staticmethod
+        def plan(model):
+            return ModelPlan("frames", [Site("body.mods.0", model.body.mods[0], "auto")])
+
+    images, masks = _case(B=1)
+    model = Frames(Body(_hand_written, Mixer()))
+    register(Adapter)
+    try:
+        with torch.no_grad(), mask_dynamic(model, masks) as session:
+            model(images)
+    finally:
+        unregister(Adapter)
+    assert session.plan.adapter == "frames" and session.report()[0]["calls"] == 1
+    with pytest.raises(MaskAttnError, match="matches"):
+        register(object())

@@ -161,7 +161,8 @@ class MaskSession:
     def __init__(self, model: torch.nn.Module, masks, *, patch_size: int | None = None,
                  layout: TokenLayout | Mapping[str, TokenLayout] | None = None, backend: str = "auto",
                  skip: Iterable[str] = (), full_frame: str = "unmask", audit: bool = False,
-                 heads: bool | Iterable[str] = False, replay: bool = True, images=None):
+                 heads: bool | Iterable[str] = False, replay: bool = True, images=None,
+                 attention: Iterable[str] = ()):
         if not isinstance(model, torch.nn.Module):
             raise MaskAttnError("a torch.nn.Module", got=type(model).__name__)
         _refuse_compiled(model)
@@ -176,6 +177,7 @@ class MaskSession:
             raise MaskAttnError("replay= True or False", got=repr(replay))
         self.replay = replay
         self.plan = plan_for(model)
+        self._add_named_attention(attention)
         self.skip = tuple(skip)
         if not self.plan.sites and self.plan.adapter != "generic":
             raise MaskAttnError(
@@ -229,9 +231,26 @@ class MaskSession:
         self._origins = self.plan.adapter == "generic" or any(s.layout is None for s in self.sites)
         self.view_order = "not checked"
         self.replayed = 0  # forwards whose key ids came from an established forward of the same geometry
-        self._config = (tuple(skip), repr(layout), patch_size, self.pixel_shape)
+        self._config = (tuple(skip), repr(layout), patch_size, self.pixel_shape, tuple(attention))
 
     # ---- set-up -------------------------------------------------------------------------------
+    def _add_named_attention(self, patterns) -> None:
+        """``attention=``: module-name patterns of attention modules the adapter did not find (peft's
+        ``target_modules``), masked like any site; a pattern that names no module is refused."""
+        if isinstance(patterns, str) or not all(isinstance(p, str) for p in patterns):
+            raise MaskAttnError("attention= a list of module-name patterns", got=repr(patterns))
+        known = {id(s.module) for s in self.plan.sites}
+        for pattern in patterns:
+            named = [(n, m) for n, m in self.model.named_modules() if n and fnmatch.fnmatchcase(n, pattern)]
+            if not named:
+                raise MaskAttnError(f"attention=[{pattern!r}] to match modules of {type(self.model).__name__}",
+                                    got="no module", fix="use names as model.named_modules() gives them")
+            for n, m in named:
+                if id(m) not in known:
+                    door = "key_padding_mask" if isinstance(m, torch.nn.MultiheadAttention) else "intercept"
+                    self.plan.sites.append(Site(n, m, "auto", door, found="named"))
+                    known.add(id(m))
+
     def _skipped(self, name: str) -> bool:
         return any(fnmatch.fnmatchcase(name, pattern) for pattern in self.skip)
 
@@ -379,6 +398,11 @@ class MaskSession:
         with _RECORDINGS_LOCK:
             recording = _RECORDINGS.get(self.model, {}).get(key) if self.replay and not self.heads else None
         if recording is not None:
+            by_name = {n or "<model>": m for n, m in self.model.named_modules()}
+            for name in {c[0] for c in recording.calls} - set(self.stats):  # found by behaviour on that forward
+                if name in by_name and id(by_name[name]) not in self._skipped_ids:
+                    self._new_site(name, by_name[name])
+        if recording is not None and all(c[0] in self.stats for c in recording.calls):
             origins.stop()  # nothing to follow: the ids come from the recording
             self._tls.replay = _Replay(recording)
             self._tls.suspended = watch.suspend()  # and no op outside an attention module is seen
@@ -456,13 +480,18 @@ class MaskSession:
                         "not follow the tokens' origins (every site of this adapter declares its layout)",
                     fix=f"add the module to the {self.plan.adapter} adapter (maskattn.masking.adapters), or pass "
                         f"skip=['{name}'] if it is not attention over image tokens")
-            site = Site(name, module, "auto", "intercept", None)
-            self.sites.append(site)
-            self._by_module[id(module)] = site
-            self.stats[name] = _SiteStats("auto", "intercept", found="behaviour")
-            hooks.attach(module)
-            self._attached.append(module)
+            site = self._new_site(name, module)
         return self, site, _Call(site, [])
+
+    def _new_site(self, name: str, module) -> Site:
+        """A site found by behaviour (now, or on the forward a replayed record was made on)."""
+        site = Site(name, module, "auto", "intercept", None)
+        self.sites.append(site)
+        self._by_module[id(module)] = site
+        self.stats[name] = _SiteStats("auto", "intercept", found="behaviour")
+        hooks.attach(module)
+        self._attached.append(module)
+        return site
 
     def _looks_like_attention(self, softmax) -> bool:
         args, kwargs = softmax
@@ -909,7 +938,8 @@ def _refuse_compiled(model) -> None:
 def mask_dynamic(model: torch.nn.Module, masks, *, patch_size: int | None = None,
                  layout: TokenLayout | Mapping[str, TokenLayout] | None = None, backend: str = "auto",
                  skip: Iterable[str] = (), full_frame: str = "unmask", audit: bool = False,
-                 heads: bool | Iterable[str] = False, replay: bool = True, images=None) -> MaskSession:
+                 heads: bool | Iterable[str] = False, replay: bool = True, images=None,
+                 attention: Iterable[str] = ()) -> MaskSession:
     """Mask dynamic image tokens out of every attention call of ``model`` inside a ``with`` block.
 
     ``masks`` — bool (or 0/1, 0/255) tensor/array (S, H, W) or (B, S, H, W), True = dynamic, at the
@@ -933,7 +963,9 @@ def mask_dynamic(model: torch.nn.Module, masks, *, patch_size: int | None = None
     for a model fed one frame per call or entered through another method than ``forward`` (``model.inference``, a
     streaming loop): each patch embedding call's rows are matched against them on the pixels. One block may span a
     whole stream: keys read back from a KV cache or a memory keep the masks of the frames they came from; a cache
-    carried from an earlier block is refused (its origins are gone).
+    carried from an earlier block is refused (its origins are gone). ``attention`` — module-name patterns of
+    attention modules to mask that the adapter does not find (as peft's ``target_modules``; attention is also
+    found by behaviour); a whole family is described once with ``maskattn.masking.adapters.register``.
 
     Example::
 
@@ -947,4 +979,5 @@ def mask_dynamic(model: torch.nn.Module, masks, *, patch_size: int | None = None
         0.0
     """
     return MaskSession(model, masks, patch_size=patch_size, layout=layout, backend=backend, skip=skip,
-                       full_frame=full_frame, audit=audit, heads=heads, replay=replay, images=images)
+                       full_frame=full_frame, audit=audit, heads=heads, replay=replay, images=images,
+                       attention=attention)
