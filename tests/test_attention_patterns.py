@@ -483,3 +483,29 @@ def test_a_registered_adapter_is_asked_before_the_built_in_ones():
     assert session.plan.adapter == "frames" and session.report()[0]["calls"] == 1
     with pytest.raises(MaskAttnError, match="matches"):
         register(object())
+
+
+# ---------------------------------------------------------------- verify cannot vouch for a wrong mask
+def test_verify_audits_against_keys_found_from_the_pixels_not_the_sessions_mask(monkeypatch):
+    """A session whose masks land on the wrong view (what the query's-view guess did) audits clean against its
+    own masks; verify's independent audit — keys that change when only dynamic pixels change — catches it."""
+    from maskattn import verify
+    from maskattn.masking.session import MaskSession
+
+    class Pair(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.dec = PairDecoder()
+
+        def forward(self, images):
+            return self.dec(images[:, 0], images[:, 1])
+
+    images, masks = _case(B=1, S=2)
+    model = Pair()
+    report = verify(model, images, masks, seeds=1, replay=False)
+    assert report.exact and report.max_weight_on_changed_keys == 0.0, str(report)
+    true_tokens = MaskSession.tokens_in_input_order
+    monkeypatch.setattr(MaskSession, "tokens_in_input_order", lambda self: true_tokens(self).flip(1))  # the wrong view
+    wrong = verify(model, images, masks, seeds=1, replay=False)
+    assert wrong.max_masked_weight == 0.0  # the session's own audit uses the same wrong masks: clean
+    assert wrong.max_weight_on_changed_keys > 0.0 and not wrong.attention_exact and not wrong.exact

@@ -79,10 +79,14 @@ class VerifyReport:
     notes: list[str] = field(default_factory=list)
     deterministic: bool = True
     nondeterministic_at: str | None = None
+    # The independent audit: the largest weight any SDPA call gave a key that changed when only dynamic pixels
+    # changed — keys found from the pixels, call by call, not from the session's mask (None: no SDPA call ran).
+    max_weight_on_changed_keys: float | None = None
 
     @property
     def attention_exact(self) -> bool:
-        return self.covered and self.max_masked_weight in (None, 0.0)
+        return (self.covered and self.max_masked_weight in (None, 0.0)
+                and self.max_weight_on_changed_keys in (None, 0.0))
 
     @property
     def tokens_exact(self) -> bool:
@@ -103,6 +107,8 @@ class VerifyReport:
             "NOT DETERMINISTIC on this machine: two masked runs on the same inputs differ"
             + (f" (first at {self.nondeterministic_at})" if self.nondeterministic_at else "")
             + "; the comparisons below cannot tell masking from the model's own noise"]
+        lines += [f"independent audit: largest SDPA weight on a key that changed with the dynamic pixels "
+                  f"{self.max_weight_on_changed_keys}"]
         lines += [f"attention: largest weight on a masked key {self.max_masked_weight}; "
                  f"{'every attention module covered' if self.covered else 'NOT covered: ' + ', '.join(self.uncovered)}",
                  "attention outputs at static / special tokens: " + (
@@ -151,14 +157,22 @@ def verify(model: torch.nn.Module, inputs, masks, *, call=None, seeds: int = 2, 
     perturbed = [_perturb(inputs, found, pix4, seed, noise) for seed in range(seeds)]
 
     site_outputs: dict = {}
+    spy = _KeySpy()
     with torch.no_grad():
         session = MaskSession(model, masks, audit=True, **mask_dynamic_kwargs)
-        with session:
+        with spy, session:  # the spy is outside the block: it sees each SDPA call as the block made it
             hooks = _capture_sites(session, site_outputs)
             try:
+                spy.run = "base"
                 base = run(model, inputs)
+                spy.run = None
+                base_dynamic = {n: _dynamic_elements(t, session) for n, t in _flatten(base).items()}
                 again = run(model, inputs)  # the same inputs: what a model that is not bit-reproducible moves
-                masked = [run(model, p) for p in perturbed]
+                masked = []
+                for p in perturbed:
+                    spy.run = "perturbed"
+                    masked.append(run(model, p))
+                spy.run = None
             finally:
                 for h in hooks:
                     h.remove()
@@ -175,7 +189,8 @@ def verify(model: torch.nn.Module, inputs, masks, *, call=None, seeds: int = 2, 
             continue
         others = [_flatten(m).get(name) for m in masked]
         twins = [_flatten(p).get(name) for p in plain]
-        checks.append(_check(name, ref, others, flat_plain_base.get(name), twins, dyn_tokens, P, H, W))
+        checks.append(_check(name, ref, others, flat_plain_base.get(name), twins, dyn_tokens, P, H, W,
+                             base_dynamic.get(name)))
     mismatches = _token_mismatches(site_outputs, seeds, runs=seeds + 2, skip=1)
     idle = [s.name for s in session.sites if session.stats[s.name].calls == 0]
     notes = [f"view order {session.view_order}; patch size {session.patch_size} ({session.patch_source})"]
@@ -186,7 +201,66 @@ def verify(model: torch.nn.Module, inputs, masks, *, call=None, seeds: int = 2, 
     uncovered = [r["name"] for r in session.report() if r["passed"] and r.get("role") != "pass"
                  and not all("proven" in lay or "masked" in lay or "followed" in lay for lay in r["layouts"])]
     return VerifyReport(checks, session.max_masked_weight(), not uncovered, uncovered, mismatches, session.summary(),
-                        notes, deterministic, parted_at)
+                        notes, deterministic, parted_at, spy.worst)
+
+
+class _KeySpy(torch.overrides.TorchFunctionMode):
+    """Records every SDPA call's keys in the base run; in each perturbed run, finds the keys that changed (call by
+    call: derived from the dynamic pixels) and the weight the call as made gives them. Independent of the
+    session's masks: a wrong mask that lets changed keys in shows here even where the session's own audit is 0."""
+
+    def __init__(self):
+        super().__init__()
+        self.run, self.keys, self.worst, self.i = None, [], None, 0
+
+    @property
+    def run(self):
+        return self._run
+
+    @run.setter
+    def run(self, value):
+        self._run, self.i = value, 0  # each perturbed run is compared with the base run from its first call
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if self.run is not None and func in (F.scaled_dot_product_attention,
+                                             torch._C._nn.scaled_dot_product_attention):
+            call = dict(zip(("query", "key", "value", "attn_mask", "dropout_p", "is_causal", "scale"), args))
+            call.update(kwargs)
+            self._see(call)
+        return func(*args, **kwargs)
+
+    def _see(self, call) -> None:
+        k = call["key"]
+        if self.run == "base":
+            self.keys.append(k.detach().clone())
+            return
+        i, self.i = self.i, self.i + 1
+        if i >= len(self.keys) or self.keys[i].shape != k.shape:
+            return
+        changed = (self.keys[i] != k.detach()).flatten(0, -3).any(-1) if k.ndim >= 3 else None  # (rows·heads, N)
+        if changed is None or not bool(changed.any()):
+            return
+        q = call["query"].detach().float()
+        kk = k.detach().float()
+        if q.shape[-3:-2] != kk.shape[-3:-2] and q.ndim >= 3 and kk.ndim >= 3:
+            kk = kk.repeat_interleave(q.shape[-3] // kk.shape[-3], dim=-3)
+        scale = call.get("scale") or q.shape[-1] ** -0.5
+        logits = (q @ kk.transpose(-2, -1)) * scale
+        mask = call.get("attn_mask")
+        if mask is not None:
+            logits = logits.masked_fill(~mask, float("-inf")) if mask.dtype == torch.bool else logits + mask.float()
+        if call.get("is_causal"):
+            L, N = logits.shape[-2:]
+            logits = logits.masked_fill(torch.ones(L, N, dtype=torch.bool, device=logits.device).triu(1), float("-inf"))
+        w = logits.softmax(-1).flatten(0, -3)  # (rows·heads, L, N)
+        if changed.shape[0] != w.shape[0]:
+            changed = changed.repeat_interleave(w.shape[0] // changed.shape[0], dim=0) if w.shape[0] % changed.shape[0] == 0 else None
+        if changed is None:
+            return
+        on = w.masked_select(changed[:, None, :].expand_as(w))
+        top = float(on.nan_to_num(0.0).max()) if on.numel() else 0.0
+        self.worst = top if self.worst is None else max(self.worst, top)
 
 
 def _perturb(inputs, found, pix4, seed, noise):
@@ -326,7 +400,24 @@ def _spatial(t: torch.Tensor, H: int, W: int):
     return None
 
 
-def _check(name, ref, others, plain_ref, twins, dyn_tokens, P, H, W) -> OutputCheck:
+def _dynamic_elements(t, session):
+    """Bool, t's shape: the elements that belong to a dynamic patch token by their origin (a per-token output such
+    as (B, S, h·w, C) or one view's (B, N, C)), or None where t carries no followed origin. Everything else —
+    static tokens, special tokens, values that mix tokens — must stay."""
+    from maskattn.masking import origins
+
+    o = origins.of(t) if isinstance(t, torch.Tensor) else None
+    if o is None or o.lost or len(o.parts) != 1:
+        return None
+    ids = origins.expanded(o.parts[0], t.shape)
+    dyn = session.tokens_in_input_order().reshape(-1).to(ids.device)
+    valid = ids >= 0
+    out = torch.zeros(ids.shape, dtype=torch.bool)
+    out[valid] = dyn[ids[valid].long()]
+    return out
+
+
+def _check(name, ref, others, plain_ref, twins, dyn_tokens, P, H, W, dynamic=None) -> OutputCheck:
     kind = _spatial(ref, H, W)
     if kind is None and P > 1 and _spatial(ref, H // P, W // P) is not None:
         kind, H, W, P = _spatial(ref, H // P, W // P), H // P, W // P, 1  # a token-grid output
@@ -339,6 +430,8 @@ def _check(name, ref, others, plain_ref, twins, dyn_tokens, P, H, W) -> OutputCh
     moves = any(t is not None and plain_ref is not None and t.shape == plain_ref.shape and not torch.equal(t, plain_ref)
                 for t in twins)
     if kind is None:
+        if dynamic is not None and dynamic.shape == diff.shape:  # per-token: the dynamic tokens' own rows may move
+            diff = diff.masked_fill(dynamic.to(diff.device), 0.0)
         changed = int((diff > 0).sum())
         return OutputCheck(name, tuple(ref.shape), False, changed == 0, float(diff.max()) if diff.numel() else 0.0,
                            changed, moves)
@@ -405,9 +498,14 @@ def _capture_sites(session, store):
         def post(module, args, output, name=site.name):
             out = output[0] if isinstance(output, tuple) else output
             if isinstance(out, torch.Tensor):
-                entry = session.last_entry.get(name)
-                keymasks = [entry.keymask] if entry is not None and entry.keymask is not None else []
-                store.setdefault(name, []).append((out.detach().clone(), _static_rows(keymasks, out)))
+                dynamic = _dynamic_elements(out, session)
+                if dynamic is not None:  # the output's rows are its queries: their own origins say which are static
+                    static = ~dynamic.to(out.device)
+                else:
+                    entry = session.last_entry.get(name)
+                    keymasks = [entry.keymask] if entry is not None and entry.keymask is not None else []
+                    static = _static_rows(keymasks, out)
+                store.setdefault(name, []).append((out.detach().clone(), static))
         hooks.append(site.module.register_forward_hook(post))
     return hooks
 
