@@ -21,7 +21,6 @@ from maskattn.segment.resume import Staging, staging_path
 from maskattn.testing.prompts import prompts_from_truth
 
 T, H, W = 8, 32, 40
-_REAL_BUILD = None
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("sam2") is None or importlib.util.find_spec("iopath") is None,
                                 reason="sam2 not installed: pip install 'maskattn[segment]'")
 
@@ -32,11 +31,7 @@ class Killed(Exception):
 
 @pytest.fixture(scope="module")
 def clip(tmp_path_factory):
-    global _REAL_BUILD
-    import maskattn.segment.sam2 as s2
     from maskattn.cli.main import main
-
-    _REAL_BUILD = s2.build_sam2
 
     d = tmp_path_factory.mktemp("resume")
     assert main(["synth", "--out", str(d / "synth"), "--num-frames", str(T), "--size", str(H), str(W)]) == 0
@@ -46,25 +41,11 @@ def clip(tmp_path_factory):
     return d, ref
 
 
-_BUILT: dict = {}
-
-
-def _built_once(*args, **kwargs):
-    """``build_sam2`` once per argument set: the same random weights for every run of one seed (building SAM2 is
-    most of a run's time on a CPU; its predictor keeps no state between videos)."""
-    key = repr((args, sorted(kwargs.items())))
-    if key not in _BUILT:
-        _BUILT[key] = _REAL_BUILD(*args, **kwargs)
-    return _BUILT[key]
-
-
 def _segment(d, out, **kw):
-    import maskattn.segment.sam2 as s2
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(s2, "build_sam2", _built_once)
-        return segment_video(d / "synth" / "frames", d / "prompts.json", out, random_init=True, image_size=64,
-                             device="cpu", **{"seed": 0, **kw})
+    """One run as the command makes it: SAM2 built afresh for each run (a predictor shared across runs hid issue
+    38's crash: its first memory checkpoint failed on a fresh predictor only)."""
+    return segment_video(d / "synth" / "frames", d / "prompts.json", out, random_init=True, image_size=64,
+                         device="cpu", **{"seed": 0, **kw})
 
 
 def _frames(out) -> dict:
@@ -151,3 +132,44 @@ def test_a_run_stopped_before_its_first_frame_leaves_nothing(clip, tmp_path, mon
         _segment(d, out)
     restore()
     assert not out.exists() and not staging_path(out).exists()
+
+
+# ---------------------------------------------------------------- the checkpoint file itself (no SAM2 run)
+def _memory_like():
+    """Tensors laid out as SAM2 keeps its memory: an ``expand`` view (stride 0, as ``maskmem_pos_enc``), a
+    permuted view, a bfloat16 feature map, and an inference-mode tensor."""
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    pos = torch.randn(1, 8, 4, 4, generator=g)
+    with torch.inference_mode():
+        inf = torch.randn(2, 3, generator=g) * 2
+    return {"0/5/maskmem_pos_enc/0": pos.expand(3, -1, -1, -1),
+            "0/5/obj_ptr": torch.randn(4, 6, generator=g).t(),
+            "1/5/maskmem_features": torch.randn(3, 8, 4, 4, generator=g).to(torch.bfloat16),
+            "1/5/object_score_logits": inf}
+
+
+def test_a_checkpoint_restores_every_tensor_as_saved(tmp_path):
+    """Views with any strides (SAM2's ``maskmem_pos_enc`` is an expand) are saved and read back equal: same dtype,
+    shape and values (issue 38: `.clone()` kept the strides and safetensors refused them)."""
+    import torch
+
+    tensors = _memory_like()
+    assert not all(v.is_contiguous() for v in tensors.values())
+    staging = Staging(tmp_path / "seg", {"seed": 0})
+    staging.open()
+    staging.checkpoint(tensors, {"pass": 0, "next": 6})
+    meta, back = staging.read_checkpoint()
+    assert meta["next"] == 6 and back.keys() == tensors.keys()
+    for k, v in tensors.items():
+        assert back[k].dtype == v.dtype and back[k].shape == v.shape and torch.equal(back[k], v), k
+
+
+def test_a_clone_keeps_the_strides_that_safetensors_refuses(tmp_path):
+    """Twin: saved as before the fix (``.clone()``), the same tensors are refused — the fault the packing removes."""
+    from safetensors.torch import save_file
+
+    tensors = _memory_like()
+    with pytest.raises(ValueError, match="non contiguous"):
+        save_file({k: v.detach().cpu().clone() for k, v in tensors.items()}, str(tmp_path / "state.safetensors"))

@@ -29,10 +29,26 @@ import numpy as np
 from maskattn.atomic import atomic_path
 from maskattn.errors import MaskAttnError
 
-__all__ = ["Staging", "staging_path", "frames_digest", "EVERY"]
+__all__ = ["Staging", "staging_path", "frames_digest", "pack", "EVERY"]
 
 EVERY = 16  # frames between two checkpoints of the tracker's memory
 MARKER = "maskattn segment (resumable, unfinished)"
+
+
+def pack(tensor):
+    """A CPU copy of ``tensor`` with its own contiguous storage, as safetensors saves it and as it loads back.
+
+    SAM2 keeps views among its memory (``maskmem_pos_enc`` is an ``expand`` of one cached tensor, stride 0 on the
+    batch axis); ``.clone()`` keeps such strides and safetensors refuses them, so every tensor is packed here.
+
+    >>> import torch
+    >>> v = torch.arange(3.).reshape(1, 3).expand(2, 3)
+    >>> v.is_contiguous(), pack(v).is_contiguous(), torch.equal(pack(v), v)
+    (False, True, True)
+    """
+    import torch
+
+    return tensor.detach().to("cpu").clone(memory_format=torch.contiguous_format).contiguous()
 
 
 def staging_path(out) -> Path:
@@ -100,8 +116,9 @@ class Staging:
         """Save the tracker's memory ``tensors`` ({name: torch tensor}) and ``meta`` (JSON), state.json last."""
         from safetensors.torch import save_file
 
+        packed = {k: pack(v) for k, v in tensors.items()}
         with atomic_path(self.dir / "state.safetensors") as tmp:
-            save_file({k: v.detach().cpu().clone() for k, v in tensors.items()}, str(tmp))  # own storage each
+            save_file(packed, str(tmp))
         digest = hashlib.sha256((self.dir / "state.safetensors").read_bytes()).hexdigest()
         with atomic_path(self.dir / "state.json") as tmp:
             tmp.write_text(json.dumps({**meta, "state_sha256": digest}, indent=1))
