@@ -33,7 +33,9 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["quiet", "Held", "VERBOSE_HELP"]
+__all__ = ["quiet", "bars_hidden", "Held", "VERBOSE_HELP"]
+
+_HOLDING: list = []  # the Held of each open non-verbose quiet() block, innermost last
 
 VERBOSE_HELP = ("show third-party output (DA3's [INFO ] lines, torch / SAM2 warnings, other packages' log "
                 "records); without it they are hidden and counted in one line at the end")
@@ -127,13 +129,48 @@ def quiet(verbose: bool = False):
     root.addHandler(handler)
     if da3 is not None:
         da3.Logger.log = log
+    _HOLDING.append(held)
+    interrupted = False
     try:
         yield held
+    except KeyboardInterrupt:
+        interrupted = True  # the command's last line is the interrupt's (maskattn.interrupt)
+        raise
     finally:
+        _HOLDING.remove(held)
         warnings.showwarning, warnings.formatwarning = saved_show, saved_format
         root.removeHandler(handler)
         if da3 is not None:
             da3.Logger.log = da3_log
         line = held.summary()
-        if line:
+        if line and not interrupted:
             print(line, file=sys.stderr)
+
+
+@contextmanager
+def bars_hidden(*modules):
+    """Inside a ``quiet()`` block (not verbose), the tqdm progress bars that the named third-party modules draw
+    (each module's own ``tqdm`` name, e.g. SAM2's "propagate in video") are not drawn; each is counted as one
+    held line. Outside ``quiet()``, or with ``--verbose``, nothing changes. The modules must be imported."""
+    if not _HOLDING:
+        yield
+        return
+    held = _HOLDING[-1]
+    saved = {}
+    for name in modules:
+        mod = sys.modules.get(name)
+        real = getattr(mod, "tqdm", None)
+        if real is None:
+            continue
+
+        def hidden(*args, _real=real, _name=name, **kwargs):
+            held.lines.append(f"{_name.split('.')[0]} progress bar: {kwargs.get('desc') or 'unnamed'}")
+            return _real(*args, **{**kwargs, "disable": True})
+
+        saved[name] = real
+        mod.tqdm = hidden
+    try:
+        yield
+    finally:
+        for name, real in saved.items():
+            sys.modules[name].tqdm = real

@@ -257,10 +257,15 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     from maskattn.quiet import quiet
 
+    from maskattn import interrupt
+
     args = build_parser().parse_args(argv)
     try:
-        with quiet(args.verbose):  # third-party chatter held back and counted (maskattn.quiet)
+        with interrupt.handled(), quiet(args.verbose):  # SIGTERM as Ctrl-C; third-party chatter held back
             rc = args.func(args)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: every writer removed its temporary file on the way out
+        print(interrupt.message(args.command), file=sys.stderr)
+        return interrupt.EXIT_CODE
     except MaskAttnError as err:
         print(f"maskattn {args.command}: {err}", file=sys.stderr)
         return 2

@@ -191,6 +191,10 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
             yield c, idx, images, m, wanted, echo
             del images, m
 
+    from maskattn import interrupt
+
+    if out_dir is not None and resume:
+        interrupt.resumable()  # each chunk is saved as it comes and reused by a rerun
     results = executor.map(_infer, (reconstructor, suppression), jobs())
     outputs, pending = [], None
     wrap = _progress(progress, "chunks") or (lambda it: it)
@@ -199,6 +203,7 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
             pending = next(results, None)  # the generator decides every chunk before the one it yields
         if c in decided:
             outputs.append(decided.pop(c))
+            interrupt.note("chunk", c + 1, len(chunks))
             continue
         done, wanted, out, images = pending
         pending = None
@@ -211,6 +216,7 @@ def reconstruct_chunks(reconstructor, source, chunks, *, suppression="none", mas
             chunkstore.save_chunk(path, out, wanted, images if files is not None else None)
             out = ChunkHandle(path, files)  # every later stage reads what was saved: fresh run = resumed run
         outputs.append(out)
+        interrupt.note("chunk", c + 1, len(chunks))
         del images
     if report is not None:
         report.update({"reused": reused, "recomputed": recomputed})

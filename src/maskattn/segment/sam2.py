@@ -22,6 +22,8 @@ Example (needs ``sam2``; see ``tests/test_segment.py``)::
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import numpy as np
 
 from maskattn.errors import MaskAttnError
@@ -151,7 +153,13 @@ def run_sam2(predictor, jpeg_folder, spec, num_frames: int, where=None, staging=
     device = next(predictor.parameters()).device
     autocast = where.autocast() if where is not None else torch.autocast(device.type, dtype=torch.bfloat16)
     out: dict[int, dict[int, np.ndarray]] = {}
-    with torch.inference_mode(), autocast:
+    from maskattn import interrupt
+    from maskattn.quiet import bars_hidden
+
+    if staging is not None:
+        interrupt.resumable()  # its frames are kept as they come: a rerun continues from the last checkpoint
+    with torch.inference_mode(), autocast, _memory_widened(predictor), \
+            bars_hidden("sam2.sam2_video_predictor", "sam2.utils.misc"):
         state = predictor.init_state(str(jpeg_folder), offload_video_to_cpu=device.type != "cuda")
         if state["num_frames"] != num_frames:
             raise MaskAttnError(f"SAM2 to load the {num_frames} staged frames", got=f"{state['num_frames']}")
@@ -190,6 +198,7 @@ def run_sam2(predictor, jpeg_folder, spec, num_frames: int, where=None, staging=
                 if staging is None:
                     continue
                 staging.write_frame(int(t), out[int(t)], m.shape[1:])
+                interrupt.note("frame", len(out), num_frames)
                 since += 1
                 if since >= EVERY:
                     _checkpoint(staging, state, k, int(t), reverse, start, window, out)
@@ -199,6 +208,29 @@ def run_sam2(predictor, jpeg_folder, spec, num_frames: int, where=None, staging=
     if missing:
         raise MaskAttnError("a mask for every frame from SAM2's propagation", got=f"none for frames {missing[:5]}")
     return out
+
+
+@contextmanager
+def _memory_widened(predictor):
+    """SAM2 stores every frame's memory features in bfloat16 whatever the precision, so outside autocast
+    (``--precision fp32``) its memory attention multiplied them with float32 weights and failed ("mat1 and mat2
+    must have the same dtype"). While open, the memory attention's ``memory`` / ``memory_pos`` are widened
+    (exactly) to the query's dtype; under autocast nothing changes (autocast casts them to its dtype again)."""
+
+    def widen(module, args, kwargs):
+        curr = kwargs.get("curr", args[0] if args else None)
+        curr = curr[0] if isinstance(curr, (list, tuple)) else curr
+        for key in ("memory", "memory_pos"):
+            v = kwargs.get(key)
+            if curr is not None and v is not None and v.is_floating_point() and v.dtype != curr.dtype:
+                kwargs[key] = v.to(curr.dtype)
+        return args, kwargs
+
+    hook = predictor.memory_attention.register_forward_pre_hook(widen, with_kwargs=True)
+    try:
+        yield
+    finally:
+        hook.remove()
 
 
 def _memory_window(predictor) -> int:
