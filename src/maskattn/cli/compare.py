@@ -57,8 +57,8 @@ def cmd_compare(args) -> None:
 
 
 def _provenance_table(runs: dict) -> str:
-    cols = ("model", "network", "variant", "stitcher", "chunk/overlap/stride", "flagged transitions", "degenerate",
-            "fallbacks")
+    cols = ("model", "network", "variant", "stitcher", "chunk/overlap/stride", "fused points", "flagged transitions",
+            "degenerate", "fallbacks")
     lines = ["**Provenance** — what produced each run (from its summary.json) and its stitch flags", "",
              "| run | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for name, m in runs.items():
@@ -67,6 +67,7 @@ def _provenance_table(runs: dict) -> str:
         ckpt = p.get("checkpoint") or (p.get("reconstructor_identity") or {}).get("checkpoint")
         model = str(p.get("reconstructor")) + (f" ({ckpt})" if ckpt else "")
         vals = (model, net, p.get("variant"), p.get("stitcher"), f"{p.get('chunk')}/{p.get('overlap')}/{p.get('stride')}",
+                "–" if p.get("fused_points") is None else p["fused_points"],
                 ", ".join(map(str, st.get("flagged") or [])) or "none",
                 ", ".join(map(str, st.get("degenerate") or [])) or "none",
                 ", ".join(f"{k}→{v}" for k, v in (st.get("fallbacks") or {}).items()) or "none")

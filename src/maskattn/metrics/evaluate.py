@@ -138,12 +138,15 @@ def format_tables(runs: dict) -> str:
              "| run | " + " | ".join(TABLE2) + " |", "|---" * (len(TABLE2) + 1) + "|"]
     for name, m in runs.items():
         lines.append(f"| {name} | " + " | ".join(_fmt(m["table2"].get(k)) for k in TABLE2) + " |")
+    lines += _dashes(runs, [(k, ("table2", k), f"table2.{k}") for k in TABLE2])
     lines += ["", "**Table 3** — dynamic contamination (lower is better; coverage = share of pixels the mask calls dynamic)", ""]
     cols = [f"{k} ({mask[:4]})" for mask in ("instantaneous", "footprint") for k in TABLE3]
     lines += ["| run | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for name, m in runs.items():
         vals = [m["table3"].get(mask, {}).get(k) for mask in ("instantaneous", "footprint") for k in TABLE3]
         lines.append(f"| {name} | " + " | ".join(_fmt(v) for v in vals) + " |")
+    lines += _dashes(runs, [(f"{k} ({mask[:4]})", ("table3", mask, k), f"table3.{mask}.{k}")
+                            for mask in ("instantaneous", "footprint") for k in TABLE3])
     if any("trajectory" in m for m in runs.values()):
         lines += ["", "**Trajectory** — against ground truth (RMSE; lower is better)", "",
                   "| run | " + " | ".join(k for k, _ in TRAJ) + " |", "|---" * (len(TRAJ) + 1) + "|"]
@@ -156,4 +159,41 @@ def format_tables(runs: dict) -> str:
                   "| run | " + " | ".join(FUSED) + " |", "|---" * (len(FUSED) + 1) + "|"]
         for name, m in runs.items():
             lines.append(f"| {name} | " + " | ".join(_fmt(_get(m, ("fused_map", k))) for k in FUSED) + " |")
+    if not any("trajectory" in m for m in runs.values()):
+        lines += ["", "No trajectory table: `maskattn eval RUN --gt FILE` (a TUM trajectory of the video) or "
+                      "`--synthetic DIR` (a `maskattn synth` folder) adds ATE / RPE."]
+    if not any("fused_map" in m for m in runs.values()):
+        lines += ["", "No fused-map scores: `maskattn eval RUN --synthetic DIR` (the `maskattn synth` folder of the "
+                      "video) scores the fused map against the true static scene."]
     return "\n".join(lines)
+
+
+# the flag that fills a column left empty because an input was not given (metrics.json's "undefined" says so)
+_FILLS = {"instantaneous": "--masks-instant DIR (the instantaneous/ folder `maskattn prior` writes)",
+          "footprint": "--masks-footprint DIR (the footprint/ folder `maskattn prior` writes)"}
+
+
+def _dashes(runs: dict, columns) -> list[str]:
+    """One line per reason for the columns that are ``–`` in every run: why (metrics.json's ``undefined``) and,
+    where an input was missing, which ``maskattn eval`` flag fills them.
+
+    >>> m = {"table2": {}, "table3": {}, "undefined": {"table2.B_static": "no footprint evaluation mask was given"}}
+    >>> _dashes({"a": m}, [("B_static", ("table2", "B_static"), "table2.B_static")])
+    ['', '`–` in B_static: no footprint evaluation mask was given; `maskattn eval` with --masks-footprint DIR (the footprint/ folder `maskattn prior` writes) fills it.']
+    """
+    by_reason: dict = {}
+    for label, path, key in columns:
+        if any(_get(m, path) is not None for m in runs.values()):
+            continue
+        reasons = [(m.get("undefined") or {}).get(key) for m in runs.values()]
+        reason = next((r for r in reasons if r), None)
+        if reason is None and path[0] == "table3" and all(path[1] not in (m.get("table3") or {}) for m in runs.values()):
+            reason = f"no {path[1]} evaluation mask was given"
+        by_reason.setdefault(reason or "not computed", []).append(label)
+    out = []
+    for reason, labels in by_reason.items():
+        fill = next((f for mask, f in _FILLS.items() if f"no {mask} evaluation mask" in reason), None)
+        line = f"`–` in {', '.join(labels)}: {reason}"
+        line += f"; `maskattn eval` with {fill} fills {'it' if len(labels) == 1 else 'them'}." if fill else "."
+        out.append(line)
+    return [""] + out if out else []

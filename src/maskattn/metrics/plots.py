@@ -97,7 +97,8 @@ def plot_comparison(path, runs: dict) -> None:
     n = max(len(keep), 1)
     cols = min(n, 4)
     rows = int(np.ceil(n / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 2.9 * rows + 0.4), squeeze=False)
+    width = max(3.0 * cols, 7.5)  # one panel, or none, still leaves room for the notes and run names
+    fig, axes = plt.subplots(rows, cols, figsize=(width, 2.9 * rows + 1.0), squeeze=False)
     for ax in axes.ravel()[len(keep):]:
         ax.axis("off")
     for ax, (label, key, lower) in zip(axes.ravel(), keep):
@@ -113,12 +114,16 @@ def plot_comparison(path, runs: dict) -> None:
         ax.margins(y=0.15)
     missing = not_computed(list(runs.values()))
     if not keep:
-        axes.ravel()[0].text(0.5, 0.5, "no computed metric differs between these runs", ha="center", va="center")
+        axes.ravel()[0].text(0.5, 0.5, "no computed metric differs between these runs", ha="center", va="center",
+                             transform=axes.ravel()[0].transAxes, fontsize=9)
     notes = ([f"identical in every run (not drawn): {', '.join(same)}"] if same else []) + (
         [f"not computed in these runs: {', '.join(missing)}"] if missing else [])
+    import textwrap
+
+    text = "\n".join(textwrap.fill(n, width=int(width * 17)) for n in notes)  # ~17 characters an inch at 6 pt
     if notes:
-        fig.text(0.01, 0.005, "   ·   ".join(notes), fontsize=6)
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
+        fig.text(0.01, 0.005, text, fontsize=6, va="bottom")
+    fig.tight_layout(rect=(0, min(0.04 * (text.count("\n") + 1), 0.3) if notes else 0.0, 1, 1))
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)

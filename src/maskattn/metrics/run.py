@@ -29,7 +29,7 @@ from maskattn.errors import MaskAttnError
 __all__ = ["evaluate_run", "load_metrics", "provenance", "run_names", "PROVENANCE"]
 
 PROVENANCE = ("reconstructor", "is_network", "checkpoint", "variant", "suppression", "stitcher", "chunk", "overlap",
-              "stride", "num_frames", "num_chunks")
+              "stride", "num_frames", "num_chunks", "fused_points")
 
 
 def _summary(run: Path) -> dict:
