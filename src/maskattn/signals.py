@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import warnings
 
-__all__ = ["RunWarning", "run_checks", "unmasked_tracks", "emit", "DYNAMIC_MAX", "FUSED_MIN", "SCALE_RANGE"]
+__all__ = ["RunWarning", "run_checks", "single_chunk", "unmasked_tracks", "emit", "DYNAMIC_MAX", "FUSED_MIN", "SCALE_RANGE"]
 
 DYNAMIC_MAX = 0.5  # a prior that marks more than half of the pixels dynamic, on average, leaves little static
 FUSED_MIN = 0.01  # a fused map under 1 % of the points that went into it
@@ -59,6 +59,22 @@ def run_checks(*, dynamic_fraction=None, fused_points=None, points_in=None, scal
                               f"chunk scales outside {lo:g}..{hi:g} of the first chunk's ({shown}): the stitched "
                               "map shrinks or explodes there; see trajectory.png and the flagged transitions"))
     return out
+
+
+def single_chunk(chunks, chunk: int, overlap: int) -> list[dict]:
+    """A plan of one chunk: the whole video in one forward, nothing stitched, no overlap to check the poses by.
+
+    >>> [w["check"] for w in single_chunk([list(range(24))], 40, 20)], single_chunk([[0, 1, 2], [1, 2, 3]], 3, 2)
+    (['single_chunk'], [])
+    """
+    if len(chunks) != 1:
+        return []
+    m = len(chunks[0])
+    return [_entry("single_chunk",
+                   f"the plan has 1 chunk: --chunk {chunk} covers all {m} frames, so the video runs in one forward "
+                   "and nothing is stitched or checked across chunks; for several chunks pass a --chunk under "
+                   f"{m} with an --overlap under it (>= 3), e.g. --chunk {max(4, (2 * m) // 3)} "
+                   f"--overlap {max(3, m // 3)}")]
 
 
 def unmasked_tracks(track_ids, hands, onsets, mode: str) -> list[dict]:

@@ -48,7 +48,10 @@ class _Help(argparse.RawDescriptionHelpFormatter):
 def build_parser() -> argparse.ArgumentParser:
     from maskattn import __version__
 
-    p = argparse.ArgumentParser(prog="maskattn", description=__doc__, formatter_class=_Help)
+    import re
+
+    text = re.sub(r"``(.+?)``", r"\1", __doc__)  # the docstring's reST literals, as plain text in a terminal
+    p = argparse.ArgumentParser(prog="maskattn", description=text, formatter_class=_Help)
     p.add_argument("--version", action="version", version=f"maskattn {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -130,7 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Sim(3) stitching: overlap camera centres, dense static pixels, or dense + pose graph")
     s.add_argument("--gt", help="ground-truth TUM trajectory, one pose per frame (default: the synth folder's with "
                    "model=simulated, else none)")
-    s.add_argument("--fps", type=float, default=30.0, help="frame rate (> 0) for the TUM timestamps")
+    s.add_argument("--fps", type=float, help="frame rate (> 0) for the TUM timestamps (default: the video's own, "
+                   "as its file records it; 30 for a frames folder)")
     s.add_argument("--noise", type=float, default=0.5, help="simulator noise (model=simulated)")
     s.add_argument("--outliers", type=float, default=0.0, help="simulator outlier-frame fraction (model=simulated)")
     s.add_argument("--seed", type=int, default=0, help="seed of the simulator's noise (model=simulated) and of the "

@@ -371,7 +371,8 @@ def _reconstruct_locked(args, executor) -> None:
                                 fix="give the ground-truth trajectory of this very video")
     masks = _paired_masks(args, src) if args.masks else None
     res = run_pipeline(recon, src, chunk=args.chunk, overlap=args.overlap, stride=args.stride, variant=args.variant,
-                       masks=masks, stitch_method=args.stitch, out_dir=args.out, gt=gt, fps=args.fps,
+                       masks=masks, stitch_method=args.stitch, out_dir=args.out, gt=gt,
+                       fps=args.fps if args.fps is not None else (src.fps or 30.0),  # a video's own rate
                        resume=not args.no_resume, voxel=args.voxel, conf_quantile=args.conf_quantile,
                        executor=executor)
     if gt is not None:
@@ -385,7 +386,8 @@ def _reconstruct_locked(args, executor) -> None:
     if res.summary.get("retired_metrics"):
         print(f"removed {' and '.join(res.summary['retired_metrics'])} of the run this one replaced: "
               f"evaluate it again with `maskattn eval {args.out}`")
-    print(f"{res.summary['num_chunks']} chunks, {len(res.stitched.frames)} frames, {len(res.fusion)} fused points → {args.out}")
+    k = res.summary["num_chunks"]
+    print(f"{k} chunk{'' if k == 1 else 's'}, {len(res.stitched.frames)} frames, {len(res.fusion)} fused points → {args.out}")
     if tr:
         print(f"overlap centre RMSE before → after: {np.mean([t.rmse_before for t in tr]):.4g} → "
               f"{np.mean([t.rmse_after for t in tr]):.4g}; {transitions_line(tr)}")

@@ -40,7 +40,7 @@ from maskattn.recon.fusion.runs import VoxelRuns
 from maskattn.models.protocol import VARIANTS
 from maskattn.recon.stitching.sequential import METHODS
 from maskattn.recon.stitching.dispatch import stitch
-from maskattn.signals import emit, run_checks
+from maskattn.signals import emit, run_checks, single_chunk
 
 __all__ = ["run_pipeline", "reconstruct_chunks", "check_stitchable", "RunResult", "load_run", "fuse_streaming"]
 
@@ -293,6 +293,7 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
         raise MaskAttnError(f"a ground-truth pose for each of the {n} frames", got=f"{len(gt)} poses",
                             fix="give the ground truth of this very video (or leave --gt out)")
     chunks = plan_chunks(n, chunk, overlap, stride)
+    emit(single_chunk(chunks, chunk, overlap))  # said before the forward, and kept with the run's other warnings
     if prior is not None and hasattr(prior, "check"):
         prior.check()  # one size for every mask, from the headers
     check_stitchable(chunks, stitch_method, prior)  # before any chunk runs, and before anything is written
@@ -353,9 +354,9 @@ def _write_run(reconstructor, source, chunks, *, n, chunk, overlap, stride, vari
                "frames_sha256": frames_digest(read),  # which frames were read: runs of one video share it
                "chunk_bytes": int(sum((out_dir / "chunks" / f"chunk_{c:03d}.safetensors").stat().st_size
                                       for c in range(len(chunks))))}
-    summary["warnings"] = run_checks(dynamic_fraction=fused_report.get("dynamic_fraction"), fused_points=len(fusion),
+    summary["warnings"] = single_chunk(chunks, chunk, overlap) + run_checks(dynamic_fraction=fused_report.get("dynamic_fraction"), fused_points=len(fusion),
                                      points_in=fusion.points_in, scales=[float(sm[0]) for sm in stitched.sims])
-    emit(summary["warnings"])
+    emit(summary["warnings"][len(single_chunk(chunks, chunk, overlap)):])  # the plan's warning was said already
     if plots:
         try:
             from maskattn.recon.plots import plot_overlaps, plot_trajectory

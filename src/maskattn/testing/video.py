@@ -27,13 +27,13 @@ from maskattn.errors import MaskAttnError
 __all__ = ["write_mp4", "extract_frames"]
 
 
-def write_mp4(frames_dir, path) -> Path:
-    """The frames of ``frames_dir`` (numbered files, in their numeric order) as an MP4 at 30 fps."""
+def write_mp4(frames_dir, path, fps: float = 30) -> Path:
+    """The frames of ``frames_dir`` (numbered files, in their numeric order) as an MP4 at ``fps``."""
     import cv2
 
     files = sorted(Path(frames_dir).iterdir(), key=lambda p: int(re.findall(r"\d+", p.stem)[-1]))
     first = cv2.imread(str(files[0]))
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30, (first.shape[1], first.shape[0]))
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (first.shape[1], first.shape[0]))
     if not writer.isOpened():
         raise MaskAttnError("an MP4 writer (OpenCV with mp4v)", got="none opens here", fix="install opencv-python-headless")
     for f in files:

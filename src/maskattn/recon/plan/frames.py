@@ -97,8 +97,11 @@ def read_image(path) -> np.ndarray:
 class FrameSource:
     """Random access to the frames of a folder (ordered by frame number) or a video (``cv2.VideoCapture``).
 
-    ``numbers``: the frame number of each index (the file names' numbers; 0..N-1 for a video).
+    ``numbers``: the frame number of each index (the file names' numbers; 0..N-1 for a video); ``fps``: a video's
+    frame rate as its container records it (None for a folder, or a video that records none).
     """
+
+    fps = None
 
     def __init__(self, path):
         self.path = Path(path)
@@ -119,6 +122,8 @@ class FrameSource:
             if not self._video.isOpened():
                 raise MaskAttnError("a video OpenCV can read", got=str(self.path))
             self._count = int(self._video.get(cv2.CAP_PROP_FRAME_COUNT))
+            rate = float(self._video.get(cv2.CAP_PROP_FPS) or 0.0)
+            self.fps = rate if np.isfinite(rate) and 0 < rate < 1000 else None  # what the container says
             self.numbers = list(range(self._count))
             first = self[0]
         self.size = first.shape[:2]
