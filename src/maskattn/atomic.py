@@ -180,7 +180,7 @@ def atomic_dir(path, overwrite: bool = False, marker: str | None = None):
         raise MaskAttnError("an output folder", got=f"{path}, which is a file", fix="choose another output folder")
     if path.exists() and any(path.iterdir()) and not overwrite:
         raise MaskAttnError("an empty or new output folder", got=f"{path} with files in it",
-                            fix="choose another output folder, or pass overwrite=True")
+                            fix="choose another output folder, or pass --overwrite")
     if marker is not None:
         check_replaceable(path, marker)
     try:

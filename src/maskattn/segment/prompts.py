@@ -80,6 +80,11 @@ class SegmentObject:
     text: str | None = None
     frame: int = 0
 
+    @property
+    def label(self) -> str:
+        """How errors name it: by its id (what every output file uses), or by its text."""
+        return f"object id {self.id} ({self.name!r})" if self.text is None else f"text object {self.text!r}"
+
 
 @dataclass
 class PromptSpec:
@@ -104,21 +109,21 @@ class PromptSpec:
             frames = [p.frame for p in o.prompts] if o.text is None else [o.frame]
             for f in frames:
                 if f >= num_frames:
-                    raise MaskAttnError(f"object {k} ({o.name!r}): prompt frames in 0..{num_frames - 1} (the video's "
+                    raise MaskAttnError(f"{o.label}: prompt frames in 0..{num_frames - 1} (the video's "
                                         f"frames)", got=f"frame {f} in {where}", fix="prompt a frame the video has")
             if o.onset is not None:
                 from maskattn.prior.activation import normalise_onsets
 
                 last = max(max(s, e if e is not None else s) for s, e in normalise_onsets({0: o.onset})[0])
                 if last >= num_frames:
-                    raise MaskAttnError(f"object {k} ({o.name!r}): an onset and windows within the video's frames "
+                    raise MaskAttnError(f"{o.label}: an onset and windows within the video's frames "
                                         f"0..{num_frames - 1}", got=f"onset {o.onset!r} in {where}",
                                         fix="give the frame the object starts to move in this video")
             for p in o.prompts:
                 xs = [x for x, _ in p.points] + ([p.box[0], p.box[0] + p.box[2]] if p.box else [])
                 ys = [y for _, y in p.points] + ([p.box[1], p.box[1] + p.box[3]] if p.box else [])
                 if min(xs) < 0 or max(xs) > W or min(ys) < 0 or max(ys) > H:
-                    raise MaskAttnError(f"object {k} ({o.name!r}): points and boxes inside the {W}×{H} frames "
+                    raise MaskAttnError(f"{o.label}: points and boxes inside the {W}×{H} frames "
                                         "(x from 0 to W, y from 0 to H, pixels)",
                                         got=f"x {min(xs):g}..{max(xs):g}, y {min(ys):g}..{max(ys):g} at frame {p.frame} "
                                             f"in {where}", fix="give pixel coordinates of the frames as they are on disk")
@@ -198,7 +203,7 @@ def parse_prompts(data, where: str = "prompts") -> PromptSpec:
         raise _bad(where, "at least one object", "an empty list")
     objects, ids, texts = [], {}, {}
     for k, raw in enumerate(data["objects"]):
-        at = f"{where}, object {k}"
+        at = f"{where}, objects[{k}]" + (f" (id {raw['id']!r})" if isinstance(raw, dict) and "id" in raw else "")
         if not isinstance(raw, dict):
             raise _bad(at, "an object {…}", raw)
         hand = raw.get("hand", False)
@@ -218,7 +223,7 @@ def parse_prompts(data, where: str = "prompts") -> PromptSpec:
             frame = _int(raw.get("frame", 0), at, "frame", 0)
             key = " ".join(text.lower().split())
             if key in texts:
-                raise _bad(at, "a unique text per named object", f"{text!r} also given by object {texts[key]}",
+                raise _bad(at, "a unique text per named object", f"{text!r} also given by objects[{texts[key]}]",
                            fix="give each text once (SAM3 finds every instance of it)")
             texts[key] = k
             objects.append(SegmentObject(name=text.strip(), hand=hand, onset=onset, text=text.strip(), frame=frame))
@@ -228,7 +233,7 @@ def parse_prompts(data, where: str = "prompts") -> PromptSpec:
             raise _bad(at, f"a prompted object with fields among {sorted(_PROMPTED)}", f"{sorted(unknown)}")
         tid = _int(raw.get("id"), at, "id", 1, MAX_ID)
         if tid in ids:
-            raise _bad(at, "a unique id per object", f"id {tid} also used by object {ids[tid]}")
+            raise _bad(at, "a unique id per object", f"id {tid} also used by objects[{ids[tid]}]")
         ids[tid] = k
         name = raw.get("name")
         if not isinstance(name, str) or not name.strip():
