@@ -42,8 +42,8 @@ def clip(tmp_path_factory):
 
 
 def _segment(d, out, **kw):
-    """One run as the command makes it: SAM2 built afresh for each run (a predictor shared across runs hid issue
-    38's crash: its first memory checkpoint failed on a fresh predictor only)."""
+    """One run as the command makes it: SAM2 built afresh for each run, not one predictor shared across the runs
+    (not what a user runs; issue 38's crash at the first checkpoint went unseen with it)."""
     return segment_video(d / "synth" / "frames", d / "prompts.json", out, random_init=True, image_size=64,
                          device="cpu", **{"seed": 0, **kw})
 
