@@ -212,3 +212,37 @@ def test_third_party_bars_are_hidden_unless_verbose(capsys):
         assert mod.tqdm is tqdm  # put back
     finally:
         del sys.modules["fake_upstream"]
+
+
+# ---------------------------------------------------------------- SAM2 in fp32
+needs_sam2 = pytest.mark.skipif(__import__("importlib.util").util.find_spec("sam2") is None
+                                or __import__("importlib.util").util.find_spec("iopath") is None,
+                                reason="sam2 not installed: pip install 'maskattn[segment]'")
+
+
+def _late_prompts(tmp_path):
+    """A hand prompted on frame 1 and an object first prompted on frame 4: on frames 2-3 the object's memory has
+    no object pointers, only SAM2's bfloat16 memory features."""
+    assert main(["synth", "--out", str(tmp_path / "s"), "--num-frames", "6", "--size", "32", "40"]) == 0
+    p = tmp_path / "p.json"
+    p.write_text(json.dumps({"objects": [
+        {"id": 1, "name": "hand", "hand": True, "prompts": [{"frame": 1, "points": [[8, 28]]}]},
+        {"id": 3, "name": "cup", "prompts": [{"frame": 4, "points": [[30, 10]]}]}]}))
+    return tmp_path / "s" / "frames", p
+
+
+@needs_sam2
+def test_sam2_runs_in_fp32_where_an_object_is_prompted_late(tmp_path, monkeypatch):
+    """--precision fp32 failed with "mat1 and mat2 must have the same dtype" (issue 38, found measuring point 8);
+    the twin, without the widening of SAM2's bfloat16 memory, fails so."""
+    import maskattn.segment.sam2 as s2
+    from maskattn.segment import segment_video
+
+    frames, prompts = _late_prompts(tmp_path)
+    info = segment_video(frames, prompts, tmp_path / "seg", random_init=True, image_size=64, device="cpu",
+                         precision="fp32")
+    assert info["precision"] == "fp32" and len(list((tmp_path / "seg" / "instances").glob("*.npz"))) == 6
+    monkeypatch.setattr(s2, "_memory_widened", lambda predictor, enabled: __import__("contextlib").nullcontext())
+    with pytest.raises(RuntimeError, match="same dtype"):
+        segment_video(frames, prompts, tmp_path / "seg2", random_init=True, image_size=64, device="cpu",
+                      precision="fp32")

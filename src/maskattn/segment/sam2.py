@@ -158,7 +158,8 @@ def run_sam2(predictor, jpeg_folder, spec, num_frames: int, where=None, staging=
 
     if staging is not None:
         interrupt.resumable()  # its frames are kept as they come: a rerun continues from the last checkpoint
-    with torch.inference_mode(), autocast, _memory_widened(predictor), \
+    fp32 = where is not None and where.precision == "fp32"
+    with torch.inference_mode(), autocast, _memory_widened(predictor, fp32), \
             bars_hidden("sam2.sam2_video_predictor", "sam2.utils.misc"):
         state = predictor.init_state(str(jpeg_folder), offload_video_to_cpu=device.type != "cuda")
         if state["num_frames"] != num_frames:
@@ -211,11 +212,14 @@ def run_sam2(predictor, jpeg_folder, spec, num_frames: int, where=None, staging=
 
 
 @contextmanager
-def _memory_widened(predictor):
+def _memory_widened(predictor, enabled: bool):
     """SAM2 stores every frame's memory features in bfloat16 whatever the precision, so outside autocast
     (``--precision fp32``) its memory attention multiplied them with float32 weights and failed ("mat1 and mat2
-    must have the same dtype"). While open, the memory attention's ``memory`` / ``memory_pos`` are widened
-    (exactly) to the query's dtype; under autocast nothing changes (autocast casts them to its dtype again)."""
+    must have the same dtype"). While open and ``enabled`` (fp32 only: under autocast nothing is touched), the
+    memory attention's ``memory`` / ``memory_pos`` are widened (exactly) to the query's dtype."""
+    if not enabled:
+        yield
+        return
 
     def widen(module, args, kwargs):
         curr = kwargs.get("curr", args[0] if args else None)
