@@ -48,7 +48,10 @@ class _Help(argparse.RawDescriptionHelpFormatter):
 def build_parser() -> argparse.ArgumentParser:
     from maskattn import __version__
 
-    p = argparse.ArgumentParser(prog="maskattn", description=__doc__, formatter_class=_Help)
+    import re
+
+    text = re.sub(r"``(.+?)``", r"\1", __doc__)  # the docstring's reST literals, as plain text in a terminal
+    p = argparse.ArgumentParser(prog="maskattn", description=text, formatter_class=_Help)
     p.add_argument("--version", action="version", version=f"maskattn {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -131,7 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Sim(3) stitching: overlap camera centres, dense static pixels, or dense + pose graph")
     s.add_argument("--gt", help="ground-truth TUM trajectory, one pose per frame (default: the synth folder's with "
                    "model=simulated, else none)")
-    s.add_argument("--fps", type=float, default=30.0, help="frame rate (> 0) for the TUM timestamps")
+    s.add_argument("--fps", type=float, help="frame rate (> 0) for the TUM timestamps (default: the video's own, "
+                   "as its file records it; 30 for a frames folder)")
     s.add_argument("--noise", type=float, default=0.5, help="simulator noise (model=simulated)")
     s.add_argument("--outliers", type=float, default=0.0, help="simulator outlier-frame fraction (model=simulated)")
     s.add_argument("--seed", type=int, default=0, help="seed of the simulator's noise (model=simulated) and of the "
@@ -260,17 +264,18 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     from maskattn.quiet import quiet
 
+    from maskattn import interrupt
+
     args = build_parser().parse_args(argv)
     try:
-        with quiet(args.verbose):  # third-party chatter held back and counted (maskattn.quiet)
+        with interrupt.handled(), quiet(args.verbose):  # SIGTERM as Ctrl-C; third-party chatter held back
             rc = args.func(args)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: every writer removed its temporary file on the way out
+        print(interrupt.message(args.command), file=sys.stderr)
+        return interrupt.EXIT_CODE
     except MaskAttnError as err:
         print(f"maskattn {args.command}: {err}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:  # Ctrl-C: every file is written atomically, a rerun of `reconstruct` builds beside the run
-        print(f"maskattn {args.command}: interrupted; nothing half-written is left, and the same command continues "
-              "where it stopped", file=sys.stderr)
-        return 130
     except OSError as err:  # a path the checks could not foresee (permissions, a full disk, a vanished file)
         from maskattn.atomic import WRITE_ERRNOS, write_failed
 

@@ -400,7 +400,8 @@ def _reconstruct_locked(args, executor, out: Path | None = None, options: dict |
     masks = _paired_masks(args, src) if args.masks else None
     out = Path(args.out) if out is None else Path(out)
     res = run_pipeline(recon, src, chunk=args.chunk, overlap=args.overlap, stride=args.stride, variant=args.variant,
-                       masks=masks, stitch_method=args.stitch, out_dir=out, gt=gt, fps=args.fps,
+                       masks=masks, stitch_method=args.stitch, out_dir=out, gt=gt,
+                       fps=args.fps if args.fps is not None else (src.fps or 30.0),  # a video's own rate
                        resume=not args.no_resume, voxel=args.voxel, conf_quantile=args.conf_quantile,
                        executor=executor)
     if gt is not None:
