@@ -109,6 +109,25 @@ def reset() -> None:
     _TLS.on = False
     _TLS.limit = 4096
     _TLS.data_dependent = None
+    _TLS.taint = weakref.WeakValueDictionary()
+
+
+def _taint_table():
+    t = getattr(_TLS, "taint", None)
+    if t is None:
+        t = _TLS.taint = weakref.WeakValueDictionary()
+    return t
+
+
+def taint(t) -> None:
+    """Mark ``t`` as computed from this forward's inputs (its values, not only its tokens' places, depend on them:
+    a class token after attention is no patch token, yet an index computed from it moves patch tokens by data)."""
+    if isinstance(t, torch.Tensor):
+        _taint_table()[id(t)] = t
+
+
+def tainted(t) -> bool:
+    return isinstance(t, torch.Tensor) and _taint_table().get(id(t)) is t
 
 
 def data_dependent() -> str | None:
@@ -179,6 +198,7 @@ def of(t) -> Origin | None:
 def seed(t: torch.Tensor, ids: torch.Tensor) -> None:
     """Mark a patch embedding's (rows, C, h, w) output: ``ids`` (rows, 1, h, w) the token id of each position."""
     put(t, Origin((ids.to(torch.int32).cpu(),)))
+    taint(t)
 
 
 def lost(why: str) -> Origin:
@@ -325,16 +345,20 @@ def follow(func, args, kwargs, out) -> None:
         for a in _tensors(args, kwargs):
             if of(a) is None and _PAST.get(id(a)) is a:
                 put(a, lost(EARLIER))
-    hits = [a for a in _tensors(args, kwargs) if of(a) is not None]
+    tensors = list(_tensors(args, kwargs))
     name = _name(func)
     name = _ALIASES.get(name, name)
+    if any(tainted(a) for a in tensors):
+        if name in _TO_PYTHON:
+            _depends(f"{name} of a tensor computed from the inputs (a branch or an index on their values)")
+        for o in (out if isinstance(out, (tuple, list)) else (out,)):
+            taint(o)
+    hits = [a for a in tensors if of(a) is not None]
     if not hits:
         return
     carried = getattr(_TLS, "carried", None)
     if carried and any(id(a) in carried for a in hits):
         _depends("tokens carried from an earlier forward (a cache or a memory)")
-    if name in _TO_PYTHON:
-        _depends(f"{name} of a tensor computed from patch tokens")
     if name in _FRESH:
         return
     try:
@@ -474,8 +498,8 @@ def _setitem(args) -> None:
 
 def _cpu_index(idx):
     if isinstance(idx, torch.Tensor):
-        if of(idx) is not None:
-            _depends("tokens indexed by values computed from patch tokens")
+        if of(idx) is not None or tainted(idx):
+            _depends("tokens indexed by values computed from the inputs")
         return idx.detach().cpu()
     if isinstance(idx, tuple):
         return tuple(_cpu_index(i) for i in idx)
@@ -492,6 +516,8 @@ def _data_arg(a, role_data: bool):
             if not role_data:
                 _depends("tokens moved by indices computed from patch tokens")
             return expanded(flat(o, "a move").parts[0], a.shape) if role_data else a.detach().cpu()
+        if not role_data and tainted(a):
+            _depends("tokens moved by indices computed from the inputs")
         return none_like(a) if role_data else a.detach().cpu()
     return a
 
@@ -776,8 +802,10 @@ def key_ids(t: torch.Tensor, key_dim: int, feature_dims=()) -> tuple[torch.Tenso
     return ids, o
 
 
-def mark_output(out: torch.Tensor, query: torch.Tensor, feature_dim: int = -1) -> None:
+def mark_output(out: torch.Tensor, query: torch.Tensor, feature_dim: int = -1, inputs=()) -> None:
     """The output of an attention call belongs to its queries (each query token keeps its identity)."""
+    if any(tainted(t) for t in (query, *inputs)):
+        taint(out)
     o = of(query)
     if o is None:
         put(out, None)
@@ -792,6 +820,8 @@ def mark_output(out: torch.Tensor, query: torch.Tensor, feature_dim: int = -1) -
 
 def mark_weights(weights: torch.Tensor, logits: torch.Tensor) -> None:
     """Softmax weights of an attention call the block masked: rows and keys as the logits', marked attended."""
+    if tainted(logits):
+        taint(weights)
     o = of(logits)
     if o is not None and not o.lost:
         put(weights, replace(o, attended=True) if len(o.parts) == 2 else o)

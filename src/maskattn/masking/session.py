@@ -410,6 +410,8 @@ class MaskSession:
             return False
         origins.start()
         origins.new_forward()
+        for t in images.tensors_in((args, kwargs)):  # values computed from the inputs: an index from them is data
+            origins.taint(t)
         self._tls.recording = _Recording()
         return True
 

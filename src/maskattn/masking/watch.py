@@ -38,7 +38,7 @@ class Watcher(TorchFunctionMode):
         if func in SDPA_FUNCS:
             call = dict(zip(SDPA_ARGS, args))
             call.update(kwargs)
-            query = call.get("query")
+            query, key, value = call.get("query"), call.get("key"), call.get("value")
             where = _locate()
             if where is None:
                 out = func(**call)
@@ -46,8 +46,8 @@ class Watcher(TorchFunctionMode):
                 session, site, record = where
                 record.seen += 1
                 out = session.sdpa(site, func, call, record)
-            if origins.active():
-                origins.mark_output(out, query)  # each query keeps its identity through attention
+            if origins.active():  # each query keeps its identity through attention
+                origins.mark_output(out, query, inputs=(key, value))
             return out
         if func in SOFTMAX_FUNCS:
             where = _locate(softmax=(args, kwargs))
@@ -71,7 +71,7 @@ class Watcher(TorchFunctionMode):
             provenance.follow(func, args, kwargs, out)
         if origins.active():
             if func is F.multi_head_attention_forward and isinstance(out, tuple):
-                origins.mark_output(out[0], args[0] if args else kwargs.get("query"))
+                origins.mark_output(out[0], args[0] if args else kwargs.get("query"), inputs=args[1:3])
             else:
                 origins.follow(func, args, kwargs, out)
         return out
