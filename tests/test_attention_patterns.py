@@ -229,6 +229,30 @@ def test_pair_decoder_with_one_views_mask_on_the_other_moves():
     assert not torch.equal(a[static], b[static])
 
 
+class PositionsCast(nn.Module):
+    """A fixed positional table cast to the tokens' dtype and device with ``pe.to(x)`` (the tokens only a template)."""
+
+    def __init__(self, N=9):
+        super().__init__()
+        torch.manual_seed(0)
+        self.embed, self.attn = nn.Conv2d(3, C, P, P), Attention("sdpa")
+        self.register_buffer("pe", torch.randn(N, C).double())
+
+    def forward(self, images):
+        t = self.embed(images.flatten(0, 1)).flatten(2).transpose(1, 2)
+        t = t + self.pe.to(t)
+        return (t + self.attn(t)).reshape(*images.shape[:2], *t.shape[1:])
+
+
+def test_a_table_cast_like_the_tokens_holds_no_patch_token():
+    """``pe.to(x)`` takes only x's dtype and device: the table holds no patch token (it was read as lost, and every
+    attention after it refused); exact, with the twin."""
+    images, masks = _case(B=1, S=2)
+    session, same = _run(PositionsCast(), images, masks)
+    assert same and session.max_masked_weight() == 0.0
+    assert not _run(PositionsCast(), images, masks, block=False)[1]  # twin
+
+
 # ---------------------------------------------------------------- random compositions: exact or refused
 OPS = ("frame", "folded", "global", "chunks", "reference", "perm", "mix", "fft", "channels_first")
 

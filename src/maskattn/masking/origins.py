@@ -294,6 +294,8 @@ def _follow(func, name, args, kwargs, out, hits) -> None:
         src = of(args[0]) if args and isinstance(args[0], torch.Tensor) else None
         if isinstance(out, torch.Tensor) and src is not None and tuple(out.shape) == tuple(args[0].shape):
             put(out, src)
+        elif src is None and name in ("to", "type", "type_as") and isinstance(out, torch.Tensor):
+            put(out, None)  # ``pe.to(x)``: only the dtype / device template is tracked, no patch token is moved
         else:
             _mark(out, lost(name))
         return
