@@ -397,9 +397,12 @@ def _capture_sites(session, store):
         def post(module, args, output, name=site.name):
             out = output[0] if isinstance(output, tuple) else output
             if isinstance(out, torch.Tensor):
-                entry = session.last_entry.get(name)
-                keymasks = [entry.keymask] if entry is not None and entry.keymask is not None else []
-                store.setdefault(name, []).append((out.detach().clone(), _static_rows(keymasks, out)))
+                static = _static_queries(session, out)  # the queries' own origins (cross-attention: not the keys')
+                if static is None:
+                    entry = session.last_entry.get(name)
+                    keymasks = [entry.keymask] if entry is not None and entry.keymask is not None else []
+                    static = _static_rows(keymasks, out)
+                store.setdefault(name, []).append((out.detach().clone(), static))
         hooks.append(site.module.register_forward_hook(post))
     return hooks
 
@@ -435,6 +438,30 @@ def _token_mismatches(site_outputs, compared, runs, skip=0) -> list[str]:
             if bad and bad[-1] == name:
                 break
     return bad
+
+
+def _static_queries(session, out):
+    """Bool (rows, N) of the static and special query tokens of a (rows, N, C) attention output read from its own
+    origin map (an attention output belongs to its queries: for a cross-attention these are not its keys), or None
+    where the output carries no clean origin (then ``_static_rows``)."""
+    from maskattn.masking import origins
+
+    o = origins.of(out)
+    if out.ndim != 3 or o is None or o.lost or len(o.parts) != 1:
+        return None
+    try:
+        ids = origins.expanded(o.parts[0], out.shape)[..., 0]
+    except RuntimeError:
+        return None
+    if bool((ids == origins.MIXED).any()):
+        return None
+    dyn = session.tokens_in_input_order().reshape(-1).cpu()
+    if int(ids.max()) >= dyn.numel():
+        return None
+    static = torch.ones(ids.shape, dtype=torch.bool)
+    patch = ids >= 0
+    static[patch] = ~dyn[ids[patch].long()]
+    return static.to(out.device)
 
 
 def _static_rows(keymasks, out):
