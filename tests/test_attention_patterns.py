@@ -23,7 +23,7 @@ from hypothesis import strategies as st
 from torch import nn
 
 from maskattn import mask_dynamic
-from maskattn.errors import LayoutError, UnmaskableAttentionError
+from maskattn.errors import LayoutError, MaskAttnError, UnmaskableAttentionError
 from tests.conftest import as_test_layout, perturb, random_masks, token_grid
 
 pytestmark = pytest.mark.exactness
@@ -251,6 +251,75 @@ def test_a_table_cast_like_the_tokens_holds_no_patch_token():
     session, same = _run(PositionsCast(), images, masks)
     assert same and session.max_masked_weight() == 0.0
     assert not _run(PositionsCast(), images, masks, block=False)[1]  # twin
+
+
+class PairWithHeads(PairDecoder):
+    """PairDecoder with a DPT-like head per view: a 3×3 convolution over that view's token grid (a head that mixes
+    neighbouring tokens, dynamic ones into static ones, outside attention), as DUSt3R's heads read its decoders."""
+
+    def __init__(self, h=3, w=3):
+        super().__init__()
+        self.h, self.w = h, w
+        self.head1, self.head2 = (nn.Conv2d(C, 2, 3, padding=1) for _ in range(2))
+
+    def forward(self, img1, img2):
+        f = super().forward(img1, img2)
+        B = f.shape[0]
+        grid = lambda t: t.transpose(1, 2).reshape(B, C, self.h, self.w)  # noqa: E731
+        return torch.stack((self.head1(grid(f[:, 0])), self.head2(grid(f[:, 1]))), 1)  # (B, 2, 2, h, w)
+
+
+@pytest.mark.parametrize("B", [1, 2])
+def test_heads_place_the_tokens_of_views_in_separate_tensors_by_their_origins(B):
+    """heads=[...] on heads that read one view each from separate tensors (cut from a view-major batch): each
+    dynamic token placed by its origin (view, batch row, patch) and replaced by its frame's static mean, so every
+    output is bit-identical when only dynamic pixels change; the twin (heads=False) moves at static tokens."""
+    images, masks = _case(B=B, S=2)
+    other = perturb(images, masks, 7)
+    model = PairWithHeads()
+    static = _static(masks).reshape(B, 2, 1, 3, 3).expand(B, 2, 2, 3, 3)
+    with torch.no_grad():
+        with mask_dynamic(model, masks, heads=["head1", "head2"]) as session:
+            a = model(images[:, 0], images[:, 1])
+            b = model(other[:, 0], other[:, 1])
+        with mask_dynamic(model, masks):
+            c = model(images[:, 0], images[:, 1])
+            d = model(other[:, 0], other[:, 1])
+    assert torch.equal(a, b) and session.stats_heads == {"head1": 2, "head2": 2}
+    assert not torch.equal(c[static], d[static])  # twin: the convolution carries dynamic tokens into static ones
+
+
+def test_heads_refuse_a_head_input_that_mixes_patch_tokens():
+    class Mixed(PairWithHeads):
+        def forward(self, img1, img2):
+            f = PairDecoder.forward(self, img1, img2)
+            f = f + f.mean(2, keepdim=True)  # every token mixed with all the others before the heads
+            B = f.shape[0]
+            grid = lambda t: t.transpose(1, 2).reshape(B, C, self.h, self.w)  # noqa: E731
+            return torch.stack((self.head1(grid(f[:, 0])), self.head2(grid(f[:, 1]))), 1)
+
+    images, masks = _case(B=1, S=2)
+    model = Mixed()
+    with torch.no_grad(), pytest.raises(MaskAttnError, match="head1.*mean"):
+        with mask_dynamic(model, masks, heads=["head1", "head2"]):
+            model(images[:, 0], images[:, 1])
+
+
+def test_verify_reads_a_cross_attentions_static_rows_from_its_queries():
+    """verify compares each attention output at its static query tokens: for a cross-attention those are the
+    queries' view's, not its keys' (the other view's), so an exact pair decoder is not reported moved; twin: with
+    one cross-attention skipped, verify names it."""
+    from maskattn import verify
+
+    images, masks = _case(B=1, S=2)
+    masks[0, 1] = False
+    masks[0, 1, -P:, :P] = True  # the two views' dynamic tokens differ
+    model = PairDecoder()
+    run = lambda m, x: m(x[:, 0], x[:, 1])  # noqa: E731
+    report = verify(model, images, masks, call=run, seeds=1)
+    assert report.attention_exact and report.tokens_exact, str(report)
+    skipped = verify(model, images, masks, call=run, seeds=1, skip=["cross1"])
+    assert not skipped.tokens_exact and "cross1" in str(skipped)
 
 
 # ---------------------------------------------------------------- random compositions: exact or refused

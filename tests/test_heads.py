@@ -84,7 +84,8 @@ def test_a_head_whose_patch_tokens_cannot_be_followed_is_refused():
             self.head = torch.nn.Linear(32, 1)
 
         def forward(self, images):
-            tokens = self.inner(images)["patch_tokens"].flatten(1, 3).roll(1, dims=1)  # positions lost on purpose
+            # positions lost on purpose: an op the origins do not follow (a roll is followed: its tokens are placed)
+            tokens = torch.fft.fft(self.inner(images)["patch_tokens"].flatten(1, 3), dim=1).real
             return self.head(tokens)
 
     model = Opaque()

@@ -27,7 +27,7 @@ import weakref
 import torch
 
 from maskattn.errors import MaskAttnError
-from maskattn.masking import provenance
+from maskattn.masking import origins, provenance
 
 
 def neutralise(session, name: str, args, kwargs):
@@ -53,7 +53,11 @@ def neutralise(session, name: str, args, kwargs):
             if span is None:
                 if provenance.lost(x):
                     lost.append(path)
-                return x
+                    return x
+                out = _by_origins(session, name, path, x, lost)  # the keys' origin maps (``origins``) place them
+                if out is not x:
+                    count[0] += 1
+                return out
             out = _reused(session, x, span)
             if out is None:
                 out = _replace(session, name, path, x, span)
@@ -217,3 +221,62 @@ def _mean_fill(x: torch.Tensor, dyn: torch.Tensor, d: int) -> torch.Tensor:
     if torch.is_grad_enabled() and x.requires_grad:  # out= takes no gradient: the same values through a copy
         return x.copy_(torch.where(dyn, mean, x))
     return torch.where(dyn, mean, x, out=x)  # elementwise onto itself: no full-size temporary, no second copy
+
+
+def _by_origins(session, name, path, t: torch.Tensor, lost: list) -> torch.Tensor:
+    """``t`` with each dynamic patch token replaced by the mean of the static patch tokens of its frame in ``t``
+    (per channel), the tokens placed by their origin maps (``maskattn.masking.origins``: the same maps that give
+    every attention call its key mask); ``t`` itself when it holds no patch token. An input whose tokens mix
+    several patch tokens or were computed by an op not followed is added to ``lost`` (the head is refused).
+
+    The token axes are those along which the origin map varies; every other axis is a channel. A token id is
+    (b·S + s)·h·w + p of an input frame, so its frame is id // (h·w) and the mask ``tokens_in_input_order()``."""
+    o = origins.of(t)
+    if o is None or not isinstance(o.parts, tuple) or len(o.parts) != 1:
+        if o is not None:
+            lost.append(f"{path} (attention logits, not tokens)")
+        return t
+    ids = o.parts[0]
+    if o.lost or bool((ids == origins.MIXED).any()):
+        lost.append(f"{path} ({o.why or 'an op maskattn does not follow'})")
+        return t
+    if bool((ids == origins.NONE).all()):
+        return t
+    ids = ids.view((1,) * (t.ndim - ids.ndim) + tuple(ids.shape)) if ids.ndim < t.ndim else ids
+    token_axes = [d for d in range(t.ndim) if ids.shape[d] > 1]
+    if any(ids.shape[d] not in (1, t.shape[d]) for d in range(t.ndim)):
+        lost.append(f"{path} (an origin map of shape {tuple(ids.shape)} for a tensor {tuple(t.shape)})")
+        return t
+    channel_axes = [d for d in range(t.ndim) if d not in token_axes]
+    order = token_axes + channel_axes
+    x = t.permute(order)
+    n_tok = 1
+    for d in token_axes:
+        n_tok *= t.shape[d]
+    flat_ids = ids.permute(order).reshape(-1)[:n_tok] if not channel_axes else \
+        ids.permute(order).reshape(n_tok, -1)[:, 0]
+    dyn_all = session.tokens_in_input_order().reshape(-1).cpu()
+    hw = session.tokens.shape[-1]
+    if int(flat_ids.max()) >= dyn_all.numel():
+        lost.append(f"{path} (a token id {int(flat_ids.max())} outside the block's {dyn_all.numel()} patch tokens)")
+        return t
+    patch = flat_ids >= 0
+    dyn = torch.zeros(n_tok, dtype=torch.bool)
+    dyn[patch] = dyn_all[flat_ids[patch].long()]
+    if not bool(dyn.any()):
+        return t
+    frame = torch.where(patch, flat_ids // hw, torch.full_like(flat_ids, -1))
+    rows = x.reshape(n_tok, -1).clone()  # (tokens, channels): a copy, its dynamic rows rewritten
+    device = rows.device
+    for f in torch.unique(frame[dyn]).tolist():
+        static = ((frame == f) & ~dyn).to(device)
+        here = ((frame == f) & dyn).to(device)
+        n = int(static.sum())
+        if n:  # the static tokens of frame f, gathered in their order: a sum of static content only
+            mean = (rows[static].float().sum(0) / n).to(rows.dtype)
+        else:
+            mean = torch.zeros(rows.shape[1], dtype=rows.dtype, device=device)
+        rows[here] = mean
+    out = rows.reshape(x.shape).permute([order.index(d) for d in range(t.ndim)]).contiguous()
+    origins.put(out, o)
+    return out
