@@ -26,6 +26,9 @@ checkout, i.e. the folder that holds the package directory):
 - ``mapanything``: github.com/facebookresearch/map-anything, through ``MASKATTN_MAPANYTHING_PATH`` (the folder
   holding ``mapanything/`` and ``configs/``) and ``MASKATTN_DINOV2_PATH`` (a github.com/facebookresearch/dinov2
   checkout, for ``torch.hub``); it also needs ``hydra-core`` and ``uniception``.
+- ``dust3r``, ``mast3r``, ``monst3r``: github.com/naver/dust3r, naver/mast3r, Junyi42/monst3r (with their croco /
+  dust3r submodules), through ``MASKATTN_DUST3R_PATH``, ``MASKATTN_MAST3R_PATH``, ``MASKATTN_MONST3R_PATH``
+  (``maskattn.models.croco``; ``availability(MASKING_ONLY)``); masking and ``verify`` only, not ``reconstruct``.
 
 When a variable is unset, an already importable package is used. The checkout is put on
 ``sys.path`` only while the family is imported and while ``run`` runs (upstream code may import
@@ -44,6 +47,7 @@ is downloaded and the user's ``$TORCH_HOME`` is not touched.
 from __future__ import annotations
 
 from maskattn.errors import MaskAttnError
+from maskattn.models import croco
 from maskattn.models.da3 import _build_da3
 from maskattn.models.family import Family, _import
 from maskattn.models.mapanything import _build_mapanything, _dinov2_checkout
@@ -51,6 +55,9 @@ from maskattn.models.pi3 import _build_pi3
 from maskattn.models.vggt import _build_vggt
 
 FAMILIES = ("vggt", "pi3", "da3", "mapanything")
+# Families built for masking (``build``, ``verify``) that ``reconstruct --model`` does not run yet: the CroCo line,
+# called on a pair of views (``maskattn.models.croco``), and Fast3R (``maskattn.models.fast3r``).
+MASKING_ONLY = ("dust3r", "mast3r", "monst3r")
 
 
 _PROBE = {"vggt": ("vggt.models.vggt",), "pi3": ("pi3.models.pi3",),
@@ -58,7 +65,7 @@ _PROBE = {"vggt": ("vggt.models.vggt",), "pi3": ("pi3.models.pi3",),
           "mapanything": ("mapanything.models", "hydra", "uniception.models.encoders")}
 
 
-def availability() -> dict[str, str | None]:
+def availability(families=FAMILIES) -> dict[str, str | None]:
     """Per family: None when it can be built here, else the message saying how to make it importable.
 
     Example::
@@ -67,8 +74,12 @@ def availability() -> dict[str, str | None]:
         ['da3', 'mapanything', 'pi3', 'vggt']
     """
     out: dict[str, str | None] = {}
-    for family in FAMILIES:
+    for family in families:
         try:
+            if family in MASKING_ONLY:
+                croco.probe(family)
+                out[family] = None
+                continue
             _import(family, *_PROBE[family])
             if family == "mapanything":
                 _dinov2_checkout()
@@ -84,11 +95,13 @@ _BUILDERS = {"vggt": _build_vggt, "pi3": _build_pi3, "da3": _build_da3, "mapanyt
 
 
 def build(family: str, *, seed: int = 0) -> Family:
-    """Build ``family`` ("vggt", "pi3", "da3" or "mapanything") small with random weights from ``seed``.
+    """Build ``family`` ("vggt", "pi3", "da3", "mapanything"; or "dust3r", "mast3r", "monst3r") small with random weights from ``seed``.
 
     Raises ``MaskAttnError`` naming the environment variable or pip command when its code is not
     importable. The global RNG state is left as it was.
     """
+    if family in MASKING_ONLY:
+        return croco.build_croco(family, seed)
     if family not in _BUILDERS:
-        raise MaskAttnError(f"one of {', '.join(FAMILIES)}", got=repr(family))
+        raise MaskAttnError(f"one of {', '.join(FAMILIES + MASKING_ONLY)}", got=repr(family))
     return _BUILDERS[family](seed)
