@@ -25,6 +25,8 @@ $(STAMP): pyproject.toml Makefile
 	# without its CUDA extension against the torch above, plus what their code imports (hydra-core is above).
 	SAM2_BUILD_CUDA=0 $(PY) -m pip install -q --no-deps --no-build-isolation sam2==1.1.0
 	$(PY) -m pip install -q --no-deps sam3==0.1.4 iopath==0.1.10 portalocker==4.4.2 ftfy==6.3.1 wcwidth==0.9.6
+	# roma (rotations), imported by DUSt3R / MASt3R / MonST3R, whose code comes from checkouts (docs/MODELS.md): bare.
+	$(PY) -m pip install -q --no-deps roma==1.8.0
 	touch $(STAMP)
 
 demo: $(STAMP)
