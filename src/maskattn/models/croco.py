@@ -70,11 +70,14 @@ def checkout(family: str) -> str:
 
 
 @contextlib.contextmanager
-def _own_modules(path: str):
-    """Import a CroCo-line checkout under the shared top-level names: those cleared from ``sys.modules`` inside the
-    block, what the block imported under them dropped afterwards, and what was there before (and ``sys.path``) put back."""
+def _own_modules(path: str, extra=()):
+    """Import a CroCo-line checkout under the shared top-level names (and ``extra``): those cleared from
+    ``sys.modules`` inside the block, what the block imported under them dropped afterwards, and what was there
+    before (and ``sys.path``) put back."""
+    names = set(_SHARED) | set(extra)
+
     def shared(name):
-        return name.split(".")[0] in _SHARED
+        return name.split(".")[0] in names
 
     saved = {k: v for k, v in sys.modules.items() if shared(k)}
     saved_path = list(sys.path)

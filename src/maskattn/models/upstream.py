@@ -29,6 +29,8 @@ checkout, i.e. the folder that holds the package directory):
 - ``dust3r``, ``mast3r``, ``monst3r``: github.com/naver/dust3r, naver/mast3r, Junyi42/monst3r (with their croco /
   dust3r submodules), through ``MASKATTN_DUST3R_PATH``, ``MASKATTN_MAST3R_PATH``, ``MASKATTN_MONST3R_PATH``
   (``maskattn.models.croco``; ``availability(MASKING_ONLY)``); masking and ``verify`` only, not ``reconstruct``.
+- ``fast3r``: github.com/facebookresearch/fast3r through ``MASKATTN_FAST3R_PATH`` (``maskattn.models.fast3r``; it also
+  needs ``lightning-utilities``); masking and ``verify`` only.
 
 When a variable is unset, an already importable package is used. The checkout is put on
 ``sys.path`` only while the family is imported and while ``run`` runs (upstream code may import
@@ -47,7 +49,7 @@ is downloaded and the user's ``$TORCH_HOME`` is not touched.
 from __future__ import annotations
 
 from maskattn.errors import MaskAttnError
-from maskattn.models import croco
+from maskattn.models import croco, fast3r
 from maskattn.models.da3 import _build_da3
 from maskattn.models.family import Family, _import
 from maskattn.models.mapanything import _build_mapanything, _dinov2_checkout
@@ -57,7 +59,7 @@ from maskattn.models.vggt import _build_vggt
 FAMILIES = ("vggt", "pi3", "da3", "mapanything")
 # Families built for masking (``build``, ``verify``) that ``reconstruct --model`` does not run yet: the CroCo line,
 # called on a pair of views (``maskattn.models.croco``), and Fast3R (``maskattn.models.fast3r``).
-MASKING_ONLY = ("dust3r", "mast3r", "monst3r")
+MASKING_ONLY = ("dust3r", "mast3r", "monst3r", "fast3r")
 
 
 _PROBE = {"vggt": ("vggt.models.vggt",), "pi3": ("pi3.models.pi3",),
@@ -77,7 +79,7 @@ def availability(families=FAMILIES) -> dict[str, str | None]:
     for family in families:
         try:
             if family in MASKING_ONLY:
-                croco.probe(family)
+                fast3r.probe() if family == "fast3r" else croco.probe(family)
                 out[family] = None
                 continue
             _import(family, *_PROBE[family])
@@ -95,11 +97,13 @@ _BUILDERS = {"vggt": _build_vggt, "pi3": _build_pi3, "da3": _build_da3, "mapanyt
 
 
 def build(family: str, *, seed: int = 0) -> Family:
-    """Build ``family`` ("vggt", "pi3", "da3", "mapanything"; or "dust3r", "mast3r", "monst3r") small with random weights from ``seed``.
+    """Build ``family`` ("vggt", "pi3", "da3", "mapanything"; or "dust3r", "mast3r", "monst3r", "fast3r") small with random weights from ``seed``.
 
     Raises ``MaskAttnError`` naming the environment variable or pip command when its code is not
     importable. The global RNG state is left as it was.
     """
+    if family == "fast3r":
+        return fast3r.build_fast3r(seed)
     if family in MASKING_ONLY:
         return croco.build_croco(family, seed)
     if family not in _BUILDERS:

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from maskattn.masking.adapters import croco, da3, generic, hf, learned, mapanything, pi3, standin, timm, uniception, vggt
+from maskattn.masking.adapters import croco, da3, fast3r, generic, hf, learned, mapanything, pi3, standin, timm, uniception, vggt
 from maskattn.masking.adapters.base import ModelPlan, Site
 
 # Most specific first; generic last.
-ADAPTERS = [standin, learned, mapanything, da3, vggt, pi3, croco, uniception, timm, hf, generic]
+ADAPTERS = [standin, learned, mapanything, da3, vggt, pi3, croco, fast3r, uniception, timm, hf, generic]
 
 
 def plan_for(model) -> ModelPlan:
