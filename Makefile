@@ -27,6 +27,8 @@ $(STAMP): pyproject.toml Makefile
 	$(PY) -m pip install -q --no-deps sam3==0.1.4 iopath==0.1.10 portalocker==4.4.2 ftfy==6.3.1 wcwidth==0.9.6
 	# roma (rotations), imported by DUSt3R / MASt3R / MonST3R, whose code comes from checkouts (docs/MODELS.md): bare.
 	$(PY) -m pip install -q --no-deps roma==1.8.0
+	# lightning-utilities: Fast3R's model module imports its logger from it (the rest of Lightning is not needed).
+	$(PY) -m pip install -q --no-deps lightning-utilities==0.15.3
 	touch $(STAMP)
 
 demo: $(STAMP)
