@@ -289,6 +289,22 @@ def test_heads_place_the_tokens_of_views_in_separate_tensors_by_their_origins(B)
     assert not torch.equal(c[static], d[static])  # twin: the convolution carries dynamic tokens into static ones
 
 
+def test_heads_accept_a_view_without_dynamic_pixels():
+    """A head whose view has no dynamic pixel reads patch tokens that were placed, with nothing to replace: it runs
+    (it was refused as 'no patch tokens followed'), exact, and its output equals the one without heads=True."""
+    images, masks = _case(B=1, S=2)
+    masks[:, 1] = False
+    other = perturb(images, masks, 7)
+    model = PairWithHeads()
+    with torch.no_grad():
+        with mask_dynamic(model, masks, heads=["head1", "head2"]) as session:
+            a, b = model(images[:, 0], images[:, 1]), model(other[:, 0], other[:, 1])
+        with mask_dynamic(model, masks):
+            c = model(images[:, 0], images[:, 1])
+    assert torch.equal(a, b) and session.stats_heads == {"head1": 2, "head2": 2}
+    assert torch.equal(a[:, 1], c[:, 1]) and not torch.equal(a[:, 0], c[:, 0])  # twin: view 0's head input rewritten
+
+
 def test_heads_refuse_a_head_input_that_mixes_patch_tokens():
     class Mixed(PairWithHeads):
         def forward(self, img1, img2):

@@ -54,9 +54,8 @@ def neutralise(session, name: str, args, kwargs):
                 if provenance.lost(x):
                     lost.append(path)
                     return x
-                out = _by_origins(session, name, path, x, lost)  # the keys' origin maps (``origins``) place them
-                if out is not x:
-                    count[0] += 1
+                out, placed = _by_origins(session, name, path, x, lost)  # the origin maps (``origins``) place them
+                count[0] += placed
                 return out
             out = _reused(session, x, span)
             if out is None:
@@ -223,10 +222,11 @@ def _mean_fill(x: torch.Tensor, dyn: torch.Tensor, d: int) -> torch.Tensor:
     return torch.where(dyn, mean, x, out=x)  # elementwise onto itself: no full-size temporary, no second copy
 
 
-def _by_origins(session, name, path, t: torch.Tensor, lost: list) -> torch.Tensor:
-    """``t`` with each dynamic patch token replaced by the mean of the static patch tokens of its frame in ``t``
-    (per channel), the tokens placed by their origin maps (``maskattn.masking.origins``: the same maps that give
-    every attention call its key mask); ``t`` itself when it holds no patch token. An input whose tokens mix
+def _by_origins(session, name, path, t: torch.Tensor, lost: list) -> tuple[torch.Tensor, bool]:
+    """(``t`` with each dynamic patch token replaced by the mean of the static patch tokens of its frame in ``t``
+    (per channel), whether ``t`` holds patch tokens placed), the tokens placed by their origin maps
+    (``maskattn.masking.origins``: the same maps that give every attention call its key mask); ``t`` itself when
+    it holds no patch token, or no dynamic one (a view without dynamic pixels). An input whose tokens mix
     several patch tokens or were computed by an op not followed is added to ``lost`` (the head is refused).
 
     The token axes are those along which the origin map varies; every other axis is a channel. A token id is
@@ -235,18 +235,18 @@ def _by_origins(session, name, path, t: torch.Tensor, lost: list) -> torch.Tenso
     if o is None or not isinstance(o.parts, tuple) or len(o.parts) != 1:
         if o is not None:
             lost.append(f"{path} (attention logits, not tokens)")
-        return t
+        return t, False
     ids = o.parts[0]
     if o.lost or bool((ids == origins.MIXED).any()):
         lost.append(f"{path} ({o.why or 'an op maskattn does not follow'})")
-        return t
+        return t, False
     if bool((ids == origins.NONE).all()):
-        return t
+        return t, False
     ids = ids.view((1,) * (t.ndim - ids.ndim) + tuple(ids.shape)) if ids.ndim < t.ndim else ids
     token_axes = [d for d in range(t.ndim) if ids.shape[d] > 1]
     if any(ids.shape[d] not in (1, t.shape[d]) for d in range(t.ndim)):
         lost.append(f"{path} (an origin map of shape {tuple(ids.shape)} for a tensor {tuple(t.shape)})")
-        return t
+        return t, False
     channel_axes = [d for d in range(t.ndim) if d not in token_axes]
     order = token_axes + channel_axes
     x = t.permute(order)
@@ -259,12 +259,12 @@ def _by_origins(session, name, path, t: torch.Tensor, lost: list) -> torch.Tenso
     hw = session.tokens.shape[-1]
     if int(flat_ids.max()) >= dyn_all.numel():
         lost.append(f"{path} (a token id {int(flat_ids.max())} outside the block's {dyn_all.numel()} patch tokens)")
-        return t
+        return t, False
     patch = flat_ids >= 0
     dyn = torch.zeros(n_tok, dtype=torch.bool)
     dyn[patch] = dyn_all[flat_ids[patch].long()]
     if not bool(dyn.any()):
-        return t
+        return t, True  # placed: no dynamic token to replace
     frame = torch.where(patch, flat_ids // hw, torch.full_like(flat_ids, -1))
     rows = x.reshape(n_tok, -1).clone()  # (tokens, channels): a copy, its dynamic rows rewritten
     device = rows.device
@@ -279,4 +279,4 @@ def _by_origins(session, name, path, t: torch.Tensor, lost: list) -> torch.Tenso
         rows[here] = mean
     out = rows.reshape(x.shape).permute([order.index(d) for d in range(t.ndim)]).contiguous()
     origins.put(out, o)
-    return out
+    return out, True
