@@ -137,3 +137,16 @@ def test_a_checkout_without_its_submodule_is_refused_naming_it(tmp_path, monkeyp
     assert "croco/models/croco.py" in availability(("dust3r",))["dust3r"]
     monkeypatch.delenv("MASKATTN_DUST3R_PATH")
     assert "MASKATTN_DUST3R_PATH" in availability(("dust3r",))["dust3r"]
+
+
+def test_cli_verify_certifies_dust3r_with_heads(capsys):
+    """``maskattn verify --model dust3r --heads``: a pair (its second view static, as the command draws masks),
+    32×48, exit 0 and every output exact; a count of views other than 2 is refused naming the pair."""
+    _needs("dust3r")
+    from maskattn.cli.main import main
+
+    assert main(["verify", "--model", "dust3r", "--heads", "--seeds", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "exact: True" in out and "largest weight on a masked key 0.0" in out
+    assert main(["verify", "--model", "dust3r", "--num-frames", "3"]) != 0
+    assert "--num-frames 2" in capsys.readouterr().err

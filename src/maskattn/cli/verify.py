@@ -11,6 +11,14 @@ def cmd_verify(args) -> int:
     from maskattn import verify
     from maskattn.models.upstream import build
 
+    pairwise = args.model in ("dust3r", "mast3r", "monst3r")  # model(view1, view2): one pair per forward
+    if args.num_frames is None:
+        args.num_frames = 2 if pairwise else 3
+    if pairwise and args.num_frames != 2:
+        raise MaskAttnError(f"--num-frames 2 for {args.model} (a pair of views per forward)", got=str(args.num_frames),
+                            fix="--num-frames 2")
+    if args.size is None:
+        args.size = [32, 48] if args.model in ("dust3r", "mast3r", "monst3r", "fast3r") else [56, 70]
     for flag, value, least in (("--num-frames", args.num_frames, 1), ("--seeds", args.seeds, 1)):
         if value < least:
             raise MaskAttnError(f"{flag} >= {least}", got=str(value), fix=f"e.g. {flag} 2")
