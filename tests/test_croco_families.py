@@ -20,12 +20,13 @@ import pytest
 import torch
 
 from maskattn import mask_dynamic, verify
-from maskattn.models.croco import build_croco
-from maskattn.models.upstream import MASKING_ONLY, availability
+from maskattn.models.croco import ENV, build_croco
+from maskattn.models.upstream import availability
 
 pytestmark = pytest.mark.exactness
 
-AVAILABLE = availability(MASKING_ONLY)
+CROCO = tuple(ENV)  # dust3r, mast3r, monst3r
+AVAILABLE = availability(CROCO)
 H, W, P = 32, 48, 16
 
 
@@ -65,7 +66,7 @@ def _needs(name):
         pytest.skip(AVAILABLE[name])
 
 
-@pytest.fixture(scope="module", params=MASKING_ONLY)
+@pytest.fixture(scope="module", params=CROCO)
 def family(request):
     _needs(request.param)
     return build_croco(request.param, seed=0)
@@ -150,3 +151,33 @@ def test_cli_verify_certifies_dust3r_with_heads(capsys):
     assert "exact: True" in out and "largest weight on a masked key 0.0" in out
     assert main(["verify", "--model", "dust3r", "--num-frames", "3"]) != 0
     assert "--num-frames 2" in capsys.readouterr().err
+
+
+def test_symmetrized_pairs_are_followed_through_half_the_encoder_and_interleave():
+    """DUSt3R's ``inference`` on ``make_pairs(symmetrize=True)``: a batch (a, b), (b, a) is recognised by
+    ``is_symmetrized`` and only every other row is encoded, then ``interleave``d back; the keys' origins follow that
+    (row 1's tokens are row 0's), so the plain block is exact at static pixels — with the twin."""
+    _needs("dust3r")
+    fam = build_croco("dust3r", seed=0, head="linear")
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.rand(3, H, W, generator=g), torch.rand(3, H, W, generator=g)
+    ma, mb = torch.zeros(H, W, dtype=torch.bool), torch.zeros(H, W, dtype=torch.bool)
+    ma[:P, :P] = True
+    mb[P:, 2 * P:] = True
+    masks = torch.stack([torch.stack([ma, mb]), torch.stack([mb, ma])])  # (B = 2 pairs, 2 views)
+    a2, b2 = a.clone(), b.clone()
+    a2[:, ma] = torch.rand(3, int(ma.sum()), generator=g)
+    b2[:, mb] = torch.rand(3, int(mb.sum()), generator=g)
+
+    def views(a, b):
+        shape = torch.tensor([[H, W]] * 2)
+        return [dict(img=(torch.stack([a, b]) - 0.5) / 0.5, true_shape=shape, idx=[0, 1], instance=["a", "b"]),
+                dict(img=(torch.stack([b, a]) - 0.5) / 0.5, true_shape=shape, idx=[1, 0], instance=["b", "a"])]
+
+    with torch.no_grad():
+        with mask_dynamic(fam.model, masks):
+            r1, r2 = list(fam.model(*views(a, b))), list(fam.model(*views(a2, b2)))
+        u1, u2 = list(fam.model(*views(a, b))), list(fam.model(*views(a2, b2)))
+    moved = _moved(r1, r2, masks, ("pts3d", "conf"))
+    assert len(moved) == 4 and not any(moved.values()), moved
+    assert all(_moved(u1, u2, masks, ("pts3d", "conf")).values())  # twin
