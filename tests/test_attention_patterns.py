@@ -305,6 +305,38 @@ def test_heads_accept_a_view_without_dynamic_pixels():
     assert torch.equal(a[:, 1], c[:, 1]) and not torch.equal(a[:, 0], c[:, 0])  # twin: view 0's head input rewritten
 
 
+def test_heads_that_are_also_given_the_images_run_as_before():
+    """A head passed the input images beside the tokens (VGGT's DPT heads take them for their size): the images are
+    left as they are (as before origins placed head inputs), the tokens placed and replaced; exact, with the twin."""
+
+    class Head(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv = nn.Conv2d(C, 2, 3, padding=1)
+
+        def forward(self, grid, images):
+            return self.conv(grid)[..., : images.shape[-2] // P, : images.shape[-1] // P]
+
+    class WithImages(PairDecoder):
+        def __init__(self):
+            super().__init__()
+            self.head1 = Head()
+
+        def forward(self, img1, img2):
+            f = super().forward(img1, img2)[:, 0]
+            return self.head1(f.transpose(1, 2).reshape(f.shape[0], C, 3, 3), img1)
+
+    images, masks = _case(B=1, S=2)
+    other = perturb(images, masks, 7)
+    model = WithImages()
+    with torch.no_grad():
+        with mask_dynamic(model, masks, heads=["head1"]):
+            a, b = model(images[:, 0], images[:, 1]), model(other[:, 0], other[:, 1])
+        with mask_dynamic(model, masks):
+            c, d = model(images[:, 0], images[:, 1]), model(other[:, 0], other[:, 1])
+    assert torch.equal(a, b) and not torch.equal(c, d)
+
+
 def test_heads_refuse_a_head_input_that_mixes_patch_tokens():
     class Mixed(PairWithHeads):
         def forward(self, img1, img2):

@@ -232,12 +232,18 @@ def _by_origins(session, name, path, t: torch.Tensor, lost: list) -> tuple[torch
     The token axes are those along which the origin map varies; every other axis is a channel. A token id is
     (b·S + s)·h·w + p of an input frame, so its frame is id // (h·w) and the mask ``tokens_in_input_order()``."""
     o = origins.of(t)
-    if o is None or not isinstance(o.parts, tuple) or len(o.parts) != 1:
-        if o is not None:
-            lost.append(f"{path} (attention logits, not tokens)")
+    if o is None:
+        return t, False
+    if o.lost and (o.why or "").startswith("the input images"):
+        return t, False  # the images themselves (VGGT's DPT heads take them for their size): as without origins
+    if o.lost:
+        lost.append(f"{path} ({o.why or 'an op maskattn does not follow'})")
+        return t, False
+    if len(o.parts) != 1:
+        lost.append(f"{path} (attention logits, not tokens)")
         return t, False
     ids = o.parts[0]
-    if o.lost or bool((ids == origins.MIXED).any()):
+    if bool((ids == origins.MIXED).any()):
         lost.append(f"{path} ({o.why or 'an op maskattn does not follow'})")
         return t, False
     if bool((ids == origins.NONE).all()):
