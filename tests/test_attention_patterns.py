@@ -229,6 +229,147 @@ def test_pair_decoder_with_one_views_mask_on_the_other_moves():
     assert not torch.equal(a[static], b[static])
 
 
+class PositionsCast(nn.Module):
+    """A fixed positional table cast to the tokens' dtype and device with ``pe.to(x)`` (the tokens only a template)."""
+
+    def __init__(self, N=9):
+        super().__init__()
+        torch.manual_seed(0)
+        self.embed, self.attn = nn.Conv2d(3, C, P, P), Attention("sdpa")
+        self.register_buffer("pe", torch.randn(N, C).double())
+
+    def forward(self, images):
+        t = self.embed(images.flatten(0, 1)).flatten(2).transpose(1, 2)
+        t = t + self.pe.to(t)
+        return (t + self.attn(t)).reshape(*images.shape[:2], *t.shape[1:])
+
+
+def test_a_table_cast_like_the_tokens_holds_no_patch_token():
+    """``pe.to(x)`` takes only x's dtype and device: the table holds no patch token (it was read as lost, and every
+    attention after it refused); exact, with the twin."""
+    images, masks = _case(B=1, S=2)
+    session, same = _run(PositionsCast(), images, masks)
+    assert same and session.max_masked_weight() == 0.0
+    assert not _run(PositionsCast(), images, masks, block=False)[1]  # twin
+
+
+class PairWithHeads(PairDecoder):
+    """PairDecoder with a DPT-like head per view: a 3×3 convolution over that view's token grid (a head that mixes
+    neighbouring tokens, dynamic ones into static ones, outside attention), as DUSt3R's heads read its decoders."""
+
+    def __init__(self, h=3, w=3):
+        super().__init__()
+        self.h, self.w = h, w
+        self.head1, self.head2 = (nn.Conv2d(C, 2, 3, padding=1) for _ in range(2))
+
+    def forward(self, img1, img2):
+        f = super().forward(img1, img2)
+        B = f.shape[0]
+        grid = lambda t: t.transpose(1, 2).reshape(B, C, self.h, self.w)  # noqa: E731
+        return torch.stack((self.head1(grid(f[:, 0])), self.head2(grid(f[:, 1]))), 1)  # (B, 2, 2, h, w)
+
+
+@pytest.mark.parametrize("B", [1, 2])
+def test_heads_place_the_tokens_of_views_in_separate_tensors_by_their_origins(B):
+    """heads=[...] on heads that read one view each from separate tensors (cut from a view-major batch): each
+    dynamic token placed by its origin (view, batch row, patch) and replaced by its frame's static mean, so every
+    output is bit-identical when only dynamic pixels change; the twin (heads=False) moves at static tokens."""
+    images, masks = _case(B=B, S=2)
+    other = perturb(images, masks, 7)
+    model = PairWithHeads()
+    static = _static(masks).reshape(B, 2, 1, 3, 3).expand(B, 2, 2, 3, 3)
+    with torch.no_grad():
+        with mask_dynamic(model, masks, heads=["head1", "head2"]) as session:
+            a = model(images[:, 0], images[:, 1])
+            b = model(other[:, 0], other[:, 1])
+        with mask_dynamic(model, masks):
+            c = model(images[:, 0], images[:, 1])
+            d = model(other[:, 0], other[:, 1])
+    assert torch.equal(a, b) and session.stats_heads == {"head1": 2, "head2": 2}
+    assert not torch.equal(c[static], d[static])  # twin: the convolution carries dynamic tokens into static ones
+
+
+def test_heads_accept_a_view_without_dynamic_pixels():
+    """A head whose view has no dynamic pixel reads patch tokens that were placed, with nothing to replace: it runs
+    (it was refused as 'no patch tokens followed'), exact, and its output equals the one without heads=True."""
+    images, masks = _case(B=1, S=2)
+    masks[:, 1] = False
+    other = perturb(images, masks, 7)
+    model = PairWithHeads()
+    with torch.no_grad():
+        with mask_dynamic(model, masks, heads=["head1", "head2"]) as session:
+            a, b = model(images[:, 0], images[:, 1]), model(other[:, 0], other[:, 1])
+        with mask_dynamic(model, masks):
+            c = model(images[:, 0], images[:, 1])
+    assert torch.equal(a, b) and session.stats_heads == {"head1": 2, "head2": 2}
+    assert torch.equal(a[:, 1], c[:, 1]) and not torch.equal(a[:, 0], c[:, 0])  # twin: view 0's head input rewritten
+
+
+def test_heads_that_are_also_given_the_images_run_as_before():
+    """A head passed the input images beside the tokens (VGGT's DPT heads take them for their size): the images are
+    left as they are (as before origins placed head inputs), the tokens placed and replaced; exact, with the twin."""
+
+    class Head(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv = nn.Conv2d(C, 2, 3, padding=1)
+
+        def forward(self, grid, images):
+            return self.conv(grid)[..., : images.shape[-2] // P, : images.shape[-1] // P]
+
+    class WithImages(PairDecoder):
+        def __init__(self):
+            super().__init__()
+            self.head1 = Head()
+
+        def forward(self, img1, img2):
+            f = super().forward(img1, img2)[:, 0]
+            return self.head1(f.transpose(1, 2).reshape(f.shape[0], C, 3, 3), img1)
+
+    images, masks = _case(B=1, S=2)
+    other = perturb(images, masks, 7)
+    model = WithImages()
+    with torch.no_grad():
+        with mask_dynamic(model, masks, heads=["head1"]):
+            a, b = model(images[:, 0], images[:, 1]), model(other[:, 0], other[:, 1])
+        with mask_dynamic(model, masks):
+            c, d = model(images[:, 0], images[:, 1]), model(other[:, 0], other[:, 1])
+    assert torch.equal(a, b) and not torch.equal(c, d)
+
+
+def test_heads_refuse_a_head_input_that_mixes_patch_tokens():
+    class Mixed(PairWithHeads):
+        def forward(self, img1, img2):
+            f = PairDecoder.forward(self, img1, img2)
+            f = f + f.mean(2, keepdim=True)  # every token mixed with all the others before the heads
+            B = f.shape[0]
+            grid = lambda t: t.transpose(1, 2).reshape(B, C, self.h, self.w)  # noqa: E731
+            return torch.stack((self.head1(grid(f[:, 0])), self.head2(grid(f[:, 1]))), 1)
+
+    images, masks = _case(B=1, S=2)
+    model = Mixed()
+    with torch.no_grad(), pytest.raises(MaskAttnError, match="head1.*mean"):
+        with mask_dynamic(model, masks, heads=["head1", "head2"]):
+            model(images[:, 0], images[:, 1])
+
+
+def test_verify_reads_a_cross_attentions_static_rows_from_its_queries():
+    """verify compares each attention output at its static query tokens: for a cross-attention those are the
+    queries' view's, not its keys' (the other view's), so an exact pair decoder is not reported moved; twin: with
+    one cross-attention skipped, verify names it."""
+    from maskattn import verify
+
+    images, masks = _case(B=1, S=2)
+    masks[0, 1] = False
+    masks[0, 1, -P:, :P] = True  # the two views' dynamic tokens differ
+    model = PairDecoder()
+    run = lambda m, x: m(x[:, 0], x[:, 1])  # noqa: E731
+    report = verify(model, images, masks, call=run, seeds=1)
+    assert report.attention_exact and report.tokens_exact, str(report)
+    skipped = verify(model, images, masks, call=run, seeds=1, skip=["cross1"])
+    assert not skipped.tokens_exact and "cross1" in str(skipped)
+
+
 # ---------------------------------------------------------------- random compositions: exact or refused
 OPS = ("frame", "folded", "global", "chunks", "reference", "perm", "mix", "fft", "channels_first")
 

@@ -398,6 +398,8 @@ def _follow(func, name, args, kwargs, out, hits) -> None:
             return  # x.to(other), x.type_as(other): the values are x's, which holds no patch token
         if isinstance(out, torch.Tensor) and tuple(out.shape) == tuple(args[0].shape):
             put(out, src)
+        elif src is None and name in ("to", "type", "type_as") and isinstance(out, torch.Tensor):
+            put(out, None)  # ``pe.to(x)``: only the dtype / device template is tracked, no patch token is moved
         else:
             _mark(out, lost(name))
         return
