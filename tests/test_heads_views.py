@@ -116,8 +116,16 @@ def test_view_major_heads_are_exact_and_the_paper_method_moves_them(seed, B):
     assert "[0].pose" in moved and "[0].depth" in moved  # twin: heads=False lets the head see dynamic features
 
 
+def _spans_only(monkeypatch):
+    """The heads' inputs placed by spans alone (no fallback to the origin maps), so a span rule's twin shows."""
+    from maskattn.masking import heads as heads_door
+
+    monkeypatch.setattr(heads_door, "_by_origins", lambda session, name, path, t, lost: (t, False))
+
+
 def test_a_misread_row_order_would_move_them(monkeypatch):
     """Twin of the view-major rule: read the rows v·B + b as b·V + v and the outputs at static pixels move."""
+    _spans_only(monkeypatch)
     model = ViewMajor(1)
     images, masks = _case(5, 2)
     original = provenance._cat_views
@@ -140,13 +148,17 @@ def test_a_dropped_rule_refuses_instead_of_leaving_dynamic_tokens_in(monkeypatch
     layout = TokenLayout(suffix=1, global_end=1)  # given, so that only the heads depend on following the tokens
     assert verify(model, images, masks, heads=["head"], seeds=1, layout=layout).exact
     monkeypatch.setattr(provenance, rule, lambda *a, **k: False)
+    assert verify(model, images, masks, heads=["head"], seeds=1, layout=layout).exact  # the origin maps place them
+    _spans_only(monkeypatch)  # twin: without that fallback the dropped rule refuses
     with pytest.raises(MaskAttnError, match="head head.*does not follow"):
         verify(model, images, masks, heads=["head"], seeds=1, layout=layout)
 
 
-def test_one_unfollowed_input_among_followed_ones_is_refused_by_name():
+def test_one_unfollowed_input_among_followed_ones_is_refused_by_name(monkeypatch):
     model = ViewMajor(3, lose="roll")
     images, masks = _case(4, 1)
+    assert verify(model, images, masks, heads=["head"], seeds=1).exact  # spans lose the roll; origin maps follow it
+    _spans_only(monkeypatch)
     with pytest.raises(MaskAttnError, match=r"list_features\[1\]"):
         verify(model, images, masks, heads=["head"], seeds=1)
 

@@ -50,11 +50,10 @@ def neutralise(session, name: str, args, kwargs):
     def walk(x, path, depth):
         if isinstance(x, torch.Tensor):
             span = provenance.span_of(x)
-            if span is None:
-                if provenance.lost(x):
+            if span is None:  # no span (or one lost on the way): the origin maps (``origins``) place the tokens
+                out, placed = _by_origins(session, name, path, x, lost)
+                if not placed and provenance.lost(x) and path not in lost:
                     lost.append(path)
-                    return x
-                out, placed = _by_origins(session, name, path, x, lost)  # the origin maps (``origins``) place them
                 count[0] += placed
                 return out
             out = _reused(session, x, span)

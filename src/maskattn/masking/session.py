@@ -650,11 +650,7 @@ class MaskSession:
         self._check_tokenized(site)
         layout = site.layout
         if layout == PASS or site.role == PASS:
-            self.last_entry[site.name] = None
-            stats.calls += 1
-            stats.passed += 1
-            stats.layouts.add(f"passed through: {rows} rows × {n_keys} keys, no patch keys")
-            return None
+            return self._passed(site, f"passed through: {rows} rows × {n_keys} keys, no patch keys")
         key = (layout, rows, n_keys, device)
         entry = self._cache.get(key)
         if entry is None:
@@ -662,16 +658,27 @@ class MaskSession:
             kind = layout.kind_of(self.tokens, rows, n_keys)
             entry = build(f"{kind} {layout}", km, device, where=site.name, policy=self.full_frame, seen_warnings=self.warnings)
             self._cache[key] = entry
+        return self._counted(site, entry, rows * n_keys, entry.label)
+
+    def _passed(self, site: Site, label: str) -> None:
+        stats = self.stats[site.name]
+        self.last_entry[site.name] = None
+        stats.calls += 1
+        stats.passed += 1
+        stats.layouts.add(label)
+        return None
+
+    def _counted(self, site: Site, entry: KeyMask, n_row_keys: int, label: str) -> KeyMask:
+        stats = self.stats[site.name]
         self.last_entry[site.name] = entry
         stats.calls += 1
-        stats.keys += rows * n_keys
+        stats.keys += n_row_keys
         stats.masked += entry.n_masked
         stats.unmasked_full_rows += entry.full_rows
-        stats.layouts.add(entry.label)
+        stats.layouts.add(label)
         return entry
 
     def _entry_from_origins(self, site: Site, rows: int, n_keys: int, device, keys) -> KeyMask | None:
-        stats = self.stats[site.name]
         if keys is None or not self._origins:
             raise LayoutError(f"{site.name}: the keys of this attention call, to read their origins",
                               got="a call whose keys maskattn cannot see", fix="pass layout=TokenLayout(...) for it")
@@ -681,28 +688,24 @@ class MaskSession:
         else:
             ids = self._established_ids(site, rows, n_keys, keys)
         if ids is None:
-            self.last_entry[site.name] = None
-            stats.calls += 1
-            stats.passed += 1
-            stats.layouts.add(f"passed through: {rows} rows × {n_keys} keys, no patch keys (proven: none derives from an image patch)")
-            return None
-        dyn = self.tokens_in_input_order().reshape(-1)
+            return self._passed(site, f"passed through: {rows} rows × {n_keys} keys, no patch keys (proven: none "
+                                      "derives from an image patch)")
         key = ("origins", rows, n_keys, ids.numpy().tobytes(), str(device))
         entry = self._cache.get(key)
         if entry is None:
-            km = torch.zeros(rows, n_keys, dtype=torch.bool)
-            valid = ids >= 0
-            km[valid] = dyn[ids[valid].long()]
+            km = self._dynamic_at(ids)
             label = f"followed: the keys' own origins, {int(km.sum())} of {rows * n_keys} row keys dynamic"
             entry = build(label, km, device, where=site.name, policy=self.full_frame, seen_warnings=self.warnings)
             self._cache[key] = entry
-        self.last_entry[site.name] = entry
-        stats.calls += 1
-        stats.keys += rows * n_keys
-        stats.masked += entry.n_masked
-        stats.unmasked_full_rows += entry.full_rows
-        stats.layouts.add("followed: every key's own origin")
-        return entry
+        return self._counted(site, entry, rows * n_keys, "followed: every key's own origin")
+
+    def _dynamic_at(self, ids: torch.Tensor) -> torch.Tensor:
+        """Bool, ids' shape: True where the id is a dynamic patch token of the block's masks (NONE: False)."""
+        dyn = self.tokens_in_input_order().reshape(-1)
+        km = torch.zeros(ids.shape, dtype=torch.bool)
+        valid = ids >= 0
+        km[valid] = dyn[ids[valid].long()]
+        return km
 
     def _established_ids(self, site: Site, rows: int, n_keys: int, keys) -> torch.Tensor | None:
         self._check_tokenized(site)
@@ -722,13 +725,7 @@ class MaskSession:
     def _origin_keymask(self, site: Site, rows: int, n_keys: int, keys) -> torch.Tensor | None:
         """(rows, n_keys) bool, True = a dynamic patch key, read from the keys' origins; None: no key is a patch token."""
         ids = self._origin_ids(site, rows, n_keys, keys)
-        if ids is None:
-            return None
-        dyn = self.tokens_in_input_order().reshape(-1)
-        km = torch.zeros(rows, n_keys, dtype=torch.bool)
-        valid = ids >= 0
-        km[valid] = dyn[ids[valid].long()]
-        return km
+        return None if ids is None else self._dynamic_at(ids)
 
     def _origin_ids(self, site: Site, rows: int, n_keys: int, keys) -> torch.Tensor | None:
         """(rows, n_keys) int32 token ids of a call's keys (NONE: no patch token), or None: no key is a patch token."""
