@@ -506,3 +506,27 @@ def test_every_way_of_calling_attention_is_masked(how):
         assert torch.allclose(out, expected, atol=1e-6)
     assert session.report()[0]["calls"] == 3 and no_hooks_left(model)
     assert not torch.allclose(model(x), expected, atol=1e-4)  # twin
+
+
+def test_all_false_masks_on_multihead_attention_differ_only_by_its_fused_path():
+    """Where an all-False block is not bit-identical to no block, as the README states: nn.MultiheadAttention (and
+    the TransformerEncoderLayer around it) runs PyTorch's fused fast path only while no torch-function mode is
+    active, so inside a block it takes the reference path — the same arithmetic to rounding, not to the bit."""
+    torch.manual_seed(0)
+    embed, mha = torch.nn.Conv2d(3, 16, P, P), torch.nn.MultiheadAttention(16, 2, batch_first=True).eval()
+
+    class Model(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.embed, self.mha = embed, mha
+
+        def forward(self, x):
+            t = self.embed(x).flatten(2).transpose(1, 2)
+            return self.mha(t, t, t, need_weights=False)[0]
+
+    model, x = Model().eval(), torch.rand(2, 3, 4 * P, 4 * P)
+    with torch.no_grad():
+        plain = model(x)
+        with mask_dynamic(model, torch.zeros(2, 4 * P, 4 * P, dtype=torch.bool)):
+            blocked = model(x)
+    assert torch.allclose(plain, blocked, atol=1e-5)
