@@ -397,9 +397,10 @@ class MaskSession:
         self._tls.geometry = key
         with _RECORDINGS_LOCK:
             recording = _RECORDINGS.get(self.model, {}).get(key) if self.replay and not self.heads else None
-        if recording is not None:
+        missing = {c[0] for c in recording.calls} - set(self.stats) if recording is not None else ()
+        if missing:  # sites found by behaviour on the recorded forward: watched from the start this time
             by_name = {n or "<model>": m for n, m in self.model.named_modules()}
-            for name in {c[0] for c in recording.calls} - set(self.stats):  # found by behaviour on that forward
+            for name in missing:
                 if name in by_name and id(by_name[name]) not in self._skipped_ids:
                     self._new_site(name, by_name[name])
         if recording is not None and all(c[0] in self.stats for c in recording.calls):
