@@ -123,8 +123,8 @@ def test_code_that_does_not_import_is_refused_with_the_fix(monkeypatch, tmp_path
 
 
 def test_unknown_family_is_refused():
-    with pytest.raises(MaskAttnError, match="vggt, pi3, da3, mapanything"):
-        build("dust3r")
+    with pytest.raises(MaskAttnError, match="vggt, pi3, da3, mapanything, dust3r"):
+        build("dust4r")
 
 
 def test_example_refuses_sizes_that_are_not_multiples_of_the_patch():
