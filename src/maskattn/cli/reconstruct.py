@@ -1,4 +1,9 @@
-"""``maskattn reconstruct``: frames + prior → chunks → stitching → fusion → a run folder (one run or a manifest of runs)."""
+"""``maskattn reconstruct``: frames + prior → chunks → stitching → fusion → a run folder (one run or a manifest of runs).
+
+Why one file: it is the one command's flow — check the options, take the folder's lock, decide the rerun (reuse,
+refuse, or build beside and swap), run the pipeline, print its lines — and each step reads what the step before
+decided about the same folder; the rules themselves live apart (``recon.rerun``, ``recon.runlock``, ``recon.pipeline``).
+"""
 
 from __future__ import annotations
 

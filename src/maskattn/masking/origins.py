@@ -16,6 +16,10 @@ output belongs to the queries (a token keeps its identity through attention), an
 and the keys' (``Origin.parts``); a softmax over the axis along which one of them varies is attention
 over those keys, however the module is written.
 
+Why one file: the rules are one table over one ``Origin`` type — moves, per-token arithmetic, reductions,
+contractions and what an attention call reads all compute the same maps with the same ``combine`` / ``reduce``,
+and a rule split from the others could disagree with them about what NONE, MIXED and ``attended`` mean.
+
 Origins live on the CPU as int32 tensors broadcastable to their tensor (an axis along which the id does
 not change — channels, heads — has size 1), so following costs a few small ops per model op.
 

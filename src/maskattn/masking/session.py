@@ -179,7 +179,7 @@ class MaskSession:
         self.plan = plan_for(model)
         self._add_named_attention(attention)
         self.skip = tuple(skip)
-        if not self.plan.sites and self.plan.adapter != "generic":
+        if not self.plan.sites and (self.plan.adapter != "generic" or not images_mod.image_convs(model)):
             raise MaskAttnError(
                 "a model with attention modules", got=f"none found in {type(model).__name__} by the {self.plan.adapter} adapter",
                 fix="describe the model with an adapter, or check that this is a transformer")

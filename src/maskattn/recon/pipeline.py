@@ -6,6 +6,10 @@ released; stitching then reads only the overlap frames of neighbouring chunks (a
 chunk's depth once), fusion reads one chunk at a time, and the run keeps a ``ChunkHandle`` per chunk.
 Every later stage reads the saved chunks, so a fresh run and a resumed one compute from the same values.
 
+Why one file: the stages hand each other one run's state in order (the plan, the saved chunks and their digests,
+the stitched poses, the fused map, the summary that seals them), and a run's integrity rests on that order; each
+stage's mechanism lives apart (``plan``, ``stitching``, ``fusion``, ``io.chunkfile``).
+
 Example::
 
     >>> import tempfile

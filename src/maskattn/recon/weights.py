@@ -1,5 +1,9 @@
 """Checked weights loading: nothing in a weights file or folder runs, and every bad one is a ``MaskAttnError``.
 
+Why one file: every ``--checkpoint`` of every family passes the same three gates — read (tensors only), check
+against the model (names, shapes, dtypes, tied groups), copy — and one loader is what makes "nothing runs from
+data" checkable in one place; the offline guard for building a family lives in ``recon.offline``.
+
 Every ``--checkpoint`` of ``reconstruct`` and ``segment`` comes through here:
 
 - ``read_weights(path, family)``: a ``.safetensors`` file (read by safetensors: tensors only), or a
