@@ -215,5 +215,6 @@ def test_vggt_style_layout_through_the_generic_path():
         a, b = model(images), model(other)
     assert session.plan.adapter == "generic"
     assert torch.equal(a["pose"], b["pose"]) and torch.equal(a["patch_tokens"][~tok], b["patch_tokens"][~tok])
-    assert any("frame TokenLayout(prefix=5)" in r["layouts"] for r in session.report())
+    assert all(r["calls"] and not r["passed"] and r["layouts"] == ["followed: every key's own origin"]
+               for r in session.report())  # every call decided from its keys' origins, none passed
     session.assert_covered()
