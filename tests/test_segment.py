@@ -70,7 +70,7 @@ BAD = [
     ("not an object", [], 'a JSON object with a list "objects"'),
     ("extra key", {"objects": [], "version": 1}, 'only the key "objects"'),
     ("no objects", {"objects": []}, "at least one object"),
-    ("id 0", {"objects": [{"id": 0, "name": "a", "prompts": [{"frame": 0, "box": [0, 0, 1, 1]}]}]}, "object 0: id as an integer"),
+    ("id 0", {"objects": [{"id": 0, "name": "a", "prompts": [{"frame": 0, "box": [0, 0, 1, 1]}]}]}, "objects[0] (id 0): id as an integer"),
     ("id bool", {"objects": [{"id": True, "name": "a", "prompts": [{"frame": 0, "box": [0, 0, 1, 1]}]}]}, "id as an integer"),
     ("duplicate id", {"objects": [{"id": 1, "name": "a", "prompts": [{"frame": 0, "box": [0, 0, 1, 1]}]},
                                   {"id": 1, "name": "b", "prompts": [{"frame": 0, "box": [0, 0, 1, 1]}]}]}, "unique id"),
@@ -183,7 +183,7 @@ def _faults(clip):
     return [
         ("missing file", ["--frames", frames, "--prompts", str(d / "nope.json")], "--prompts as a JSON file"),
         ("bad json", ["--frames", frames, "--prompts", write("bad.json", "{objects: [")], "--prompts as valid JSON"),
-        ("schema", ["--frames", frames, "--prompts", write("s.json", {"objects": [{"id": 1}]})], "object 0: name"),
+        ("schema", ["--frames", frames, "--prompts", write("s.json", {"objects": [{"id": 1}]})], "objects[0] (id 1): name"),
         ("outside", ["--frames", frames, "--prompts", write("o.json", outside)], "inside the 40×32 frames"),
         ("late frame", ["--frames", frames, "--prompts", write("l.json", late)], f"prompt frames in 0..{T - 1}"),
         ("huge id", ["--frames", frames, "--prompts", write("h.json", huge_id), "--random-init"], "≤ 2147483647"),

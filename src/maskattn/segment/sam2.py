@@ -219,7 +219,8 @@ def _memory_widened(predictor, enabled: bool):
     (``--precision fp32``) its memory attention multiplied them with float32 weights and failed ("mat1 and mat2
     must have the same dtype"). While open and ``enabled`` (fp32 only: under autocast nothing is touched), the
     memory attention's ``memory`` / ``memory_pos`` are widened (exactly) to the query's dtype."""
-    if not enabled:
+    memory = getattr(predictor, "memory_attention", None)
+    if not enabled or memory is None:  # (a predictor without SAM2's memory attention has nothing to widen)
         yield
         return
 
@@ -232,7 +233,7 @@ def _memory_widened(predictor, enabled: bool):
                 kwargs[key] = v.to(curr.dtype)
         return args, kwargs
 
-    hook = predictor.memory_attention.register_forward_pre_hook(widen, with_kwargs=True)
+    hook = memory.register_forward_pre_hook(widen, with_kwargs=True)
     try:
         yield
     finally:
