@@ -367,7 +367,7 @@ def test_verify_reads_a_cross_attentions_static_rows_from_its_queries():
     report = verify(model, images, masks, call=run, seeds=1)
     assert report.attention_exact and report.tokens_exact, str(report)
     skipped = verify(model, images, masks, call=run, seeds=1, skip=["cross1"])
-    assert not skipped.exact and not skipped.attention_exact and "cross1" in str(skipped)
+    assert not skipped.exact and not skipped.attention_exact and "cross1" in skipped.summary
     assert skipped.max_weight_on_changed_keys > 0.0  # the independent audit sees the unmasked keys
 
 
