@@ -18,7 +18,8 @@ def test_masked_keys_get_no_attention_and_static_depth_ignores_the_moving_pixels
     with torch.no_grad(), mask_dynamic(model, moving) as session:
         model(images)
     session.assert_covered()  # both encoder layers' attention was masked (through key_padding_mask)
-    assert "SpanLayout(start=1, period=17)" in session.summary()  # the class token found before 16 patches per view
+    assert all(r["calls"] and not r["passed"] for r in session.report())  # every call masked: none passed through
+    assert "followed: every key's own origin" in session.summary()  # each call's key mask read from its keys
     report = verify(model, images, moving)  # maskattn's own check: static outputs bit-identical under noise
     assert report.exact and report.tokens_exact, str(report)
     noisy = torch.where(moving.unsqueeze(2), torch.rand_like(images) * 10 - 5, images)
