@@ -921,10 +921,6 @@ class MaskSession:
         return report.summary(self)
 
 
-def _tensor_inputs(values) -> list:
-    return [v for v in values if isinstance(v, torch.Tensor) and v.ndim == 3]
-
-
 def _refuse_compiled(model) -> None:
     compiled = type(model).__name__ == "OptimizedModule" or any(
         getattr(m, "_compiled_call_impl", None) is not None for m in model.modules())
