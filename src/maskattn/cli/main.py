@@ -102,24 +102,28 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--masks", help="the prior for the variant: a folder of 0/255 PNGs naming the same frame numbers as "
                    "--frames, or a .safetensors stack (required unless --variant none)")
     s.add_argument("--model", default="da3", choices=("da3", "mapanything", "vggt", "pi3", "learned", "simulated",
-                                                      "standin"),
+                                                      "standin", "dust3r", "mast3r", "monst3r", "fast3r", "cut3r",
+                                                      "streamvggt", "spann3r"),
                    help="da3 (the default: installed with maskattn) / mapanything / vggt / pi3: real networks, each "
                    "needing its weights (--checkpoint FILE) or --random-init (random weights: runs, meaningless "
                    "maps); mapanything, vggt, pi3 need their upstream code (MASKATTN_MAPANYTHING_PATH / "
                    "MASKATTN_VGGT_PATH / MASKATTN_PI3_PATH, see README); simulated: the chunk simulator replaying a "
                    "`maskattn synth` folder (not a model); standin: the random-weight stand-in network; "
-                   "learned: the small network shipped with its weights (trained on synthetic rooms; maskattn/models/MODEL.md)")
+                   "learned: the small network shipped with its weights (trained on synthetic rooms; maskattn/models/MODEL.md); "
+                   "dust3r / mast3r / monst3r / fast3r / cut3r / streamvggt / spann3r: the pointmap families' small "
+                   "random-weight builds from their upstream code (--random-init; MASKATTN_<FAMILY>_PATH, docs/MODELS.md)")
     s.add_argument("--checkpoint", default=_MAPANYTHING_HUB,
                    help="model=mapanything: a folder its save_pretrained wrote, or a hub repo hf:owner/name (default: "
                    "facebook/map-anything; built offline either way, docs/MODELS.md); model=da3: a local "
                    "state-dict file; model=vggt / pi3: a local state dict of the full-size released model; "
                    "model=learned: weights written by `python -m maskattn.models.train` (default: the shipped ones)")
-    s.add_argument("--random-init", action="store_true", help="model=da3 / vggt / pi3 / mapanything / learned: random weights, offline (for trials "
-                   "and tests; vggt, pi3 and mapanything are built small; for every model a nominal pinhole (focal = frame width) stands in for "
+    s.add_argument("--random-init", action="store_true", help="model=da3 / vggt / pi3 / mapanything / learned / the pointmap families: random weights, offline (for trials "
+                   "and tests; vggt, pi3, mapanything and the pointmap families are built small; for every model a nominal pinhole (focal = frame width) stands in for "
                    "the camera random weights cannot predict; summary.json records checkpoint random-init and intrinsics_source nominal)")
     s.add_argument("--input-size", type=int, help="the network's input size: model=da3: the longer side it resizes "
                    "to (default 504, upstream's process_res); model=vggt: the input width (default 518, upstream's); "
-                   "model=pi3: the input pixel limit (default 255000, upstream's); smaller runs faster")
+                   "model=pi3: the input pixel limit (default 255000, upstream's); the pointmap families (dust3r, ...): DUSt3R "
+                   "load_images' size (default 512; 224 = its short-side rule; streamvggt: VGGT's width, 518); smaller runs faster")
     s.add_argument("--heads", action="store_true",
                    help="also keep dynamic tokens out of the prediction heads (mask_dynamic(heads=True)): pooled poses "
                    "and per-pixel outputs at static pixels see static content only; off = the paper's method "

@@ -155,6 +155,20 @@ def _network(args, src):
                                  placement=_placement(args))
 
 
+def _pointmap_family(args):
+    """DUSt3R, MASt3R, MonST3R, Fast3R, CUT3R, StreamVGGT, Spann3R (upstream checkouts): their small random-weight
+    builds (--random-init), a nominal pinhole standing in for the camera random weights cannot predict."""
+    from maskattn.models.pointmaps import reconstructor
+
+    ckpt = None if args.checkpoint == _MAPANYTHING_HUB else args.checkpoint
+    if not args.random_init and not ckpt:
+        raise MaskAttnError(f"--model {args.model} with --random-init (its small random-weight build)", got="neither",
+                            fix="pass --random-init")
+    size = {} if args.input_size is None else {"input_size": args.input_size}
+    return reconstructor(args.model, checkpoint=ckpt, seed=args.seed, heads=args.heads, intrinsics="nominal",
+                         placement=_placement(args), **size)
+
+
 def _placement(args):
     """``--device`` / ``--precision`` resolved (``maskattn.recon.device``); None for the simulator, which runs no network.
 
@@ -369,8 +383,10 @@ def _reconstruct_locked(args, executor, out: Path | None = None, options: dict |
     from maskattn.recon.stitching.sequential import transitions_line
     from maskattn.testing import StandinReconstructor
 
-    if args.input_size is not None and args.model not in ("vggt", "pi3", "da3"):
-        raise MaskAttnError("--input-size only with --model da3, vggt or pi3", got=f"--model {args.model}",
+    from maskattn.models.pointmaps import FAMILIES as POINTMAP_FAMILIES
+
+    if args.input_size is not None and args.model not in ("vggt", "pi3", "da3") + POINTMAP_FAMILIES:
+        raise MaskAttnError("--input-size only with --model da3, vggt, pi3 or a pointmap family", got=f"--model {args.model}",
                             fix="drop --input-size")
     if args.input_size is not None and args.input_size < 14:
         raise MaskAttnError("--input-size >= 14 (one patch)", got=str(args.input_size), fix="e.g. --input-size 252")
@@ -387,6 +403,8 @@ def _reconstruct_locked(args, executor, out: Path | None = None, options: dict |
         recon = _network(args, src)
     elif args.model == "learned":
         recon = _learned(args)
+    elif args.model in POINTMAP_FAMILIES:
+        recon = _pointmap_family(args)
     elif args.random_init:  # MapAnything's own code built small from its hydra configs, random weights
         from maskattn.models.mapanything import MapAnythingReconstructor
         from maskattn.models.upstream import build

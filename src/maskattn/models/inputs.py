@@ -54,7 +54,8 @@ class InputGeometry:
     """How a frame of size ``frame`` (H, W) becomes the network input of size ``network`` (h, w).
 
     Resized to ``resized`` with PIL's ``interpolation``, then ``crop_top`` rows cut from the top of a
-    centre crop of the height to ``network[0]``, or padded by ``pad`` (top, bottom, left, right) with
+    centre crop of the height to ``network[0]`` (and ``crop_left`` columns from the left of a centre crop of
+    the width to ``network[1]``, DUSt3R's loader), or padded by ``pad`` (top, bottom, left, right) with
     ``pad_value`` (in [0, 1]). Padding carries no scene content: it is static in the masks.
     """
 
@@ -65,6 +66,7 @@ class InputGeometry:
     crop_top: int = 0
     pad: tuple[int, int, int, int] = (0, 0, 0, 0)
     pad_value: float = 1.0
+    crop_left: int = 0
 
     def steps(self) -> list:
         """The mask replay: ``maskattn.tokens`` steps, in upstream's order (no resize where the size stays)."""
@@ -72,8 +74,9 @@ class InputGeometry:
 
         # PIL's resize to the image's own size returns it unchanged: the masks then stay exactly as they are
         steps = [] if self.resized == self.frame else [Resize(self.resized, self.interpolation)]
-        if self.network[0] < self.resized[0]:
-            steps.append(CenterCrop((self.network[0], self.resized[1])))  # top = (h1 - h) // 2 = crop_top
+        if self.network[0] < self.resized[0] or self.network[1] < self.resized[1]:
+            # top = (h1 - h) // 2 = crop_top, left = (w1 - w) // 2 = crop_left
+            steps.append(CenterCrop((min(self.network[0], self.resized[0]), min(self.network[1], self.resized[1]))))
         if any(self.pad):
             steps.append(Pad(*self.pad))
         return steps
@@ -89,7 +92,7 @@ class InputGeometry:
         for im in images:
             pil = Image.fromarray(np.ascontiguousarray(im)).resize((w1, h1), flag)
             x = torch.from_numpy(np.array(pil)).permute(2, 0, 1).contiguous().float().div(255)  # ToTensor: NCHW
-            x = x[:, self.crop_top:self.crop_top + self.network[0]]
+            x = x[:, self.crop_top:self.crop_top + self.network[0], self.crop_left:self.crop_left + self.network[1]]
             if any(self.pad):
                 top, bottom, left, right = self.pad
                 x = F.pad(x, (left, right, top, bottom), mode="constant", value=self.pad_value)
@@ -109,9 +112,9 @@ class InputGeometry:
         h1, w1 = self.resized
         if any(self.pad):
             a = a[:, top:top + h1, left:left + w1]
-        if a.shape[1] != h1:  # rows a centre crop removed
+        if a.shape[1] != h1 or a.shape[2] != w1:  # rows / columns a centre crop removed
             canvas = np.full((a.shape[0], h1, w1) + a.shape[3:], fill, a.dtype)
-            canvas[:, self.crop_top:self.crop_top + a.shape[1]] = a
+            canvas[:, self.crop_top:self.crop_top + a.shape[1], self.crop_left:self.crop_left + a.shape[2]] = a
             a = canvas
         return at_frame_pixels(a, self.frame)
 
@@ -119,7 +122,7 @@ class InputGeometry:
         """(S, 3, 3) intrinsics of the network image (pixel centres at +0.5) → of the frames."""
         K = np.array(K, dtype=np.float64, copy=True)
         top, _, left, _ = self.pad
-        K[:, 0, 2] -= left
+        K[:, 0, 2] += self.crop_left - left
         K[:, 1, 2] += self.crop_top - top
         K[:, 0] *= self.frame[1] / self.resized[1]
         K[:, 1] *= self.frame[0] / self.resized[0]
