@@ -8,6 +8,7 @@ same checker a text with a path and a name of the layout before issue 25.
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import re
 from pathlib import Path
 
@@ -15,20 +16,15 @@ ROOT = Path(__file__).parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "benchmarks" / "README.md"]
 
 
-def _resolves(name: str) -> bool:
-    parts = name.split(".")
-    for i in range(len(parts), 0, -1):
-        try:
-            obj = importlib.import_module(".".join(parts[:i]))
-        except ImportError:
-            continue
-        try:
-            for a in parts[i:]:
-                obj = getattr(obj, a)
-        except AttributeError:
-            return False
-        return True
-    return False
+def _apiref():
+    """docs/apiref.py (what ``make docs`` runs), loaded from its file: its ``resolves`` is the one name checker."""
+    spec = importlib.util.spec_from_file_location("maskattn_apiref_paths", ROOT / "docs" / "apiref.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+_resolves = _apiref().resolves
 
 
 def dangling(text: str, here: Path = ROOT) -> list[str]:

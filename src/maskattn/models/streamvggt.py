@@ -22,10 +22,8 @@ imported, under that name cleared from ``sys.modules`` and put back afterwards (
 checkout in the same process is untouched. It imports ``huggingface_hub`` (``PyTorchModelHubMixin``) and
 ``transformers`` (``ModelOutput``) at module level; both are installed with maskattn's test extras.
 
-Shrinking: as for VGGT (``maskattn.models.vggt``) — the names ``Aggregator``, ``CameraHead``, ``DPTHead`` and
-``TrackHead`` looked up in ``streamvggt.models.streamvggt`` replaced by partials with small arguments for the
-build only: 4 aggregator blocks, a ViT-S/14-reg patch embedding cut to 2 blocks, one camera-trunk block, DPT
-widths 32.
+Shrinking: as for VGGT, by the same ``maskattn.models.vggt.small_vggt`` on ``streamvggt.models.streamvggt``: 4
+aggregator blocks, a ViT-S/14-reg patch embedding cut to 2 blocks, one camera-trunk block, DPT widths 32.
 """
 
 from __future__ import annotations
@@ -35,13 +33,13 @@ import importlib
 import io
 import os
 import warnings
-from functools import partial
 
 import torch
 
 from maskattn.errors import MaskAttnError
 from maskattn.models.croco import _own_modules
-from maskattn.models.family import Family, _patched
+from maskattn.models.family import Family
+from maskattn.models.vggt import small_vggt
 
 ENV = "MASKATTN_STREAMVGGT_PATH"
 GITHUB = "https://github.com/wzzheng/StreamVGGT"
@@ -88,25 +86,11 @@ def _views(images: torch.Tensor):
 
 def build_streamvggt(seed: int = 0) -> Family:
     root = checkout()
-    depth = 4
-    idx = list(range(depth))
-    small_dpt = dict(features=32, out_channels=[32, 64, 128, 128], intermediate_layer_idx=idx)
     with _own_modules(root, extra=("streamvggt",)):
         vm, th = _import(root)
-        with torch.random.fork_rng(), _patched(vm, Aggregator=vm.Aggregator, CameraHead=vm.CameraHead,
-                                               DPTHead=vm.DPTHead, TrackHead=vm.TrackHead) as orig, \
-                _patched(th, DPTHead=th.DPTHead) as orig_th, warnings.catch_warnings():
+        with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            torch.manual_seed(seed)
-            vm.Aggregator = partial(orig["Aggregator"], depth=depth, num_heads=6, patch_embed="dinov2_vits14_reg")
-            vm.CameraHead = partial(orig["CameraHead"], trunk_depth=1, num_heads=8)
-            vm.DPTHead = partial(orig["DPTHead"], **small_dpt)
-            th.DPTHead = partial(orig_th["DPTHead"], out_channels=[32, 64, 128, 128], intermediate_layer_idx=idx)
-            vm.TrackHead = partial(orig["TrackHead"], features=32, iters=1, hidden_size=64, corr_levels=2, corr_radius=1)
-            model = vm.StreamVGGT(embed_dim=384)
-            embed = model.aggregator.patch_embed
-            embed.blocks = embed.blocks[:2]
-            embed.n_blocks = len(embed.blocks)
+            model = small_vggt(vm, th, "StreamVGGT", seed)
     model.eval()
 
     def run(model, images):

@@ -136,8 +136,11 @@ class VGGTReconstructor:
 
 
 # ------------------------------------------------------------------ VGGT
-def _build_vggt(seed: int) -> Family:
-    path, (vm, th) = _import("vggt", "vggt.models.vggt", "vggt.heads.track_head")
+def small_vggt(vm, th, cls: str, seed: int) -> torch.nn.Module:
+    """``vm.<cls>(embed_dim=384)`` (VGGT, or StreamVGGT's copy of it) built small from ``seed``: the names
+    ``Aggregator``, ``CameraHead``, ``DPTHead``, ``TrackHead`` of its model module ``vm`` (and ``DPTHead`` of its track
+    head module ``th``) replaced by partials for the build only — 4 aggregator blocks, a ViT-S/14-reg patch
+    embedding cut to 2 blocks, one camera-trunk block, DPT widths 32. The global RNG is left as it was."""
     depth = 4
     idx = list(range(depth))
     small_dpt = dict(features=32, out_channels=[32, 64, 128, 128], intermediate_layer_idx=idx)
@@ -150,10 +153,16 @@ def _build_vggt(seed: int) -> Family:
         vm.DPTHead = partial(orig["DPTHead"], **small_dpt)
         th.DPTHead = partial(orig_th["DPTHead"], out_channels=[32, 64, 128, 128], intermediate_layer_idx=idx)
         vm.TrackHead = partial(orig["TrackHead"], features=32, iters=1, hidden_size=64, corr_levels=2, corr_radius=1)
-        model = vm.VGGT(embed_dim=384)  # ViT-S/14-reg patch embed: width 384, heads read 2*384
+        model = getattr(vm, cls)(embed_dim=384)  # ViT-S/14-reg patch embed: width 384, heads read 2*384
         embed = model.aggregator.patch_embed
         embed.blocks = embed.blocks[:2]
         embed.n_blocks = len(embed.blocks)
+    return model
+
+
+def _build_vggt(seed: int) -> Family:
+    path, (vm, th) = _import("vggt", "vggt.models.vggt", "vggt.heads.track_head")
+    model = small_vggt(vm, th, "VGGT", seed)
     model.eval()
 
     def run(model, images, query_points=None):
