@@ -9,12 +9,11 @@ What holds, per output:
   image decoder's self-attention over [pose token, patches], the state ← image cross-attention and the head's
   attention are masked from the keys' origins (the encoder's ``full_out[i][img_masks_flat] += …`` followed) —
   once the local memory's calls are left unmasked on purpose (``skip``; a single frame never reads the memory).
-- A stream (≥ 3 frames, B ∈ {1, 2}, either loop): refused at frame 0's memory write, naming
-  ``_get_img_level_feat``'s mean over the patch tokens, which no key mask can keep dynamic pixels out of; with the
-  memory skipped on purpose, refused again at frame 1, whose pose token the mean read from the memory. The twins
-  show the refusal is needed: without a block, frame 0's dynamic pixels move every later frame's outputs.
-  ``heads=['downstream_head']`` changes nothing of this (the mean is not in a head); ``heads=True`` is refused, no
-  adapter names CUT3R's heads.
+- A stream (4 frames, B ∈ {1, 2}, either loop, plain block and ``heads=True``): every output of every frame is
+  bit-identical at its static pixels. ``_get_img_level_feat``'s mean over a frame's patch tokens, which queries and
+  writes the local memory, is taken over its static tokens under a block (``maskattn.masking.adapters.cut3r``;
+  upstream's own where none is dynamic). The twins: without a block frame 0's dynamic pixels move every later
+  frame's outputs; with upstream's mean under the block the memory write is refused, naming the mean.
 
 Skipped unless ``MASKATTN_CUT3R_PATH`` names a checkout (docs/MODELS.md).
 """
@@ -22,6 +21,7 @@ Skipped unless ``MASKATTN_CUT3R_PATH`` names a checkout (docs/MODELS.md).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import importlib
 import io
 import os
@@ -108,45 +108,87 @@ def test_one_frame_every_output_exact_at_static_pixels(fam, B):
     assert all(_moved(c, d, masks).values())  # twin: without the block every output moves
 
 
+@contextlib.contextmanager
+def _upstreams_mean():
+    """The twin's setting: the adapter without its static mean (upstream's ``_get_img_level_feat`` under the block)."""
+    from maskattn.masking.adapters import cut3r as adapter
+
+    plan = adapter.plan
+    adapter.plan = lambda model: dataclasses.replace(plan(model), scopes=[])
+    try:
+        yield
+    finally:
+        adapter.plan = plan
+
+
 @pytest.mark.parametrize("loop, B, heads", [("forward", 1, False), ("forward", 2, False), ("forward_recurrent", 1, False),
-                                             ("forward_recurrent", 2, False), ("forward", 1, ["downstream_head"])])
-def test_a_stream_is_refused_at_the_memory_write_naming_the_mean(fam, loop, B, heads):
-    S = 3
+                                             ("forward_recurrent", 2, True), ("forward", 1, True)])
+def test_a_stream_is_exact_at_every_frames_static_pixels(fam, loop, B, heads):
+    """Four frames through either loop: every output of every frame bit-identical at its static pixels, the pose
+    token included — the image-level mean that queries and writes the local memory is taken over static tokens."""
+    S = 4
     images = fam.example(frames=S, height=H, width=W, batch=B)
     masks = _masks(B, S)
-    with pytest.raises(MaskAttnError) as caught:
-        with mask_dynamic(fam.model, masks, heads=heads, images=images if loop == "forward_recurrent" else None):
-            _recurrent(fam, images) if loop == "forward_recurrent" else fam.run(fam.model, images)
+    other = _changed(images, masks)
+
+    def run(x):
+        return _recurrent(fam, x) if loop == "forward_recurrent" else fam.run(fam.model, x)
+
+    with mask_dynamic(fam.model, masks, heads=heads, images=images if loop == "forward_recurrent" else None) as session:
+        a = run(images)
+    with mask_dynamic(fam.model, masks, heads=heads, images=other if loop == "forward_recurrent" else None):
+        b = run(other)
+    moved = _moved(a, b, masks)
+    assert len(moved) == S * len(OUTPUTS) and not any(moved.values()), moved
+    assert session.stats["pose_retriever.write_blocks.0.cross_attn"].calls > 0
+    assert all(_moved(run(images), run(other), masks).values())  # twin: without the block every output moves
+
+
+def test_twin_upstreams_mean_under_the_block_is_refused_naming_it(fam):
+    """Without the static mean the block meets upstream's mean at the memory write and refuses it: no key mask can
+    keep the dynamic tokens out of one token that averages them."""
+    images = fam.example(frames=3, height=H, width=W)
+    with _upstreams_mean(), pytest.raises(MaskAttnError) as caught:
+        with mask_dynamic(fam.model, _masks(1, 3)):
+            fam.run(fam.model, images)
     text = str(caught.value)
     assert "pose_retriever.write_blocks.0.cross_attn" in text and "mean over patch tokens" in text, text
     assert "no key mask can keep the dynamic ones out" in text and "Fix:" in text, text
 
 
-def test_a_refused_stream_stays_refused_in_the_next_block(fam):
-    """Nothing of a refused forward is recorded for replay: the same geometry in a second block is refused again."""
+def test_the_static_mean_is_upstreams_where_no_pixel_is_dynamic(fam):
     images = fam.example(frames=3, height=H, width=W)
-    for _ in range(2):
-        with pytest.raises(MaskAttnError, match="mean over patch tokens"):
-            with mask_dynamic(fam.model, _masks(1, 3)):
-                fam.run(fam.model, images)
+    with mask_dynamic(fam.model, torch.zeros(1, 3, H, W, dtype=torch.bool)):
+        a = fam.run(fam.model, images)
+    b = fam.run(fam.model, images)
+    assert all(torch.equal(a[s][k], b[s][k]) for s in range(3) for k in OUTPUTS)
+    with mask_dynamic(fam.model, _masks(1, 3)):  # twin: with dynamic pixels the outputs differ from upstream's
+        c = fam.run(fam.model, images)
+    assert any(not torch.equal(c[s][k], b[s][k]) for s in range(1, 3) for k in OUTPUTS)
 
 
-def test_heads_true_is_refused_no_adapter_names_cut3rs_heads(fam):
-    images = fam.example(frames=1, height=H, width=W)
-    with pytest.raises(MaskAttnError, match="names none for ARCroco3DStereo"):
-        with mask_dynamic(fam.model, _masks(1, 1), heads=True, skip=MEMORY):
+def test_a_frame_with_every_patch_dynamic_is_refused(fam):
+    images = fam.example(frames=2, height=H, width=W)
+    masks = torch.zeros(1, 2, H, W, dtype=torch.bool)
+    masks[0, 1] = True
+    with pytest.raises(MaskAttnError, match="at least one static patch"):
+        with mask_dynamic(fam.model, masks):
             fam.run(fam.model, images)
+    masks[0, 1, :P, :P] = False  # twin: one static patch is enough
+    with mask_dynamic(fam.model, masks):
+        fam.run(fam.model, images)
 
 
-def test_with_the_memory_skipped_a_stream_is_refused_at_the_next_frames_pose_token(fam):
-    S = 3
-    images = fam.example(frames=S, height=H, width=W)
-    masks = _masks(1, S)
-    with pytest.raises(MaskAttnError) as caught:
-        with mask_dynamic(fam.model, masks, skip=MEMORY):
-            fam.run(fam.model, images)
-    text = str(caught.value)
-    assert "dec_blocks_state.0.cross_attn" in text and "mean over patch tokens" in text, text
+def test_a_second_block_on_the_same_geometry_is_exact_again(fam):
+    images = fam.example(frames=3, height=H, width=W)
+    masks = _masks(1, 3)
+    other = _changed(images, masks)
+    outs = []
+    for x in (images, other, images):
+        with mask_dynamic(fam.model, masks):
+            outs.append(fam.run(fam.model, x))
+    assert not any(_moved(outs[0], outs[1], masks).values())
+    assert all(torch.equal(outs[0][s][k], outs[2][s][k]) for s in range(3) for k in OUTPUTS)
 
 
 def test_twin_frame_0s_dynamic_pixels_move_every_later_frames_outputs(fam):
@@ -193,15 +235,34 @@ def test_cpu_rope_is_croco_fallback_bit_for_bit_at_nonnegative_positions_and_inv
         assert not torch.equal(ours(tokens, pos.flip(-1)), theirs(tokens, pos))
 
 
-def test_verify_sees_the_skipped_memory_write_and_a_stream_is_refused(fam):
-    """``verify`` cannot vouch for the one-frame run with the memory skipped: every output is bit-identical at
-    static pixels, but its independent audit (keys that change with the dynamic pixels, found from the pixels) sees
-    the memory write give the mean — its one key — weight > 0. On a stream ``verify`` is refused like the block."""
-    images = fam.example(frames=1, height=H, width=W)
-    masks = _masks(1, 1)
-    report = verify(fam.model, images, masks, call=fam.run, seeds=1, skip=MEMORY)
+@pytest.mark.parametrize("heads", [False, True])
+def test_verify_certifies_a_stream(fam, heads):
+    """``verify`` on four frames: every output exact at static pixels, no weight on a masked key, and its independent
+    audit (keys that change with the dynamic pixels, found from the pixels) finds none weighted."""
+    report = verify(fam.model, fam.example(frames=4, height=H, width=W), _masks(1, 4), call=fam.run, seeds=1,
+                    heads=heads)
+    assert report.exact and report.max_weight_on_changed_keys == 0.0, str(report)
     assert all(o.identical and o.moves_unmasked for o in report.outputs), str(report)
-    assert report.max_masked_weight == 0.0 and report.tokens_exact, str(report)
+
+
+def test_twin_verify_sees_upstreams_mean_with_the_memory_skipped(fam):
+    """The audit can fail: with upstream's mean and the local memory left unmasked on purpose (``skip``), one frame's
+    outputs are bit-identical at static pixels, but the memory write gives the mean — its one key, which changes
+    with the dynamic pixels — weight > 0, so ``verify`` does not vouch for it."""
+    with _upstreams_mean():
+        report = verify(fam.model, fam.example(frames=1, height=H, width=W), _masks(1, 1), call=fam.run, seeds=1,
+                        skip=MEMORY)
+    assert all(o.identical for o in report.outputs), str(report)
     assert report.max_weight_on_changed_keys > 0 and not report.exact, str(report)
-    with pytest.raises(MaskAttnError, match="mean over patch tokens"):
-        verify(fam.model, fam.example(frames=3, height=H, width=W), _masks(1, 3), call=fam.run, seeds=1)
+
+
+def test_cli_verify(capsys):
+    """``maskattn verify --model cut3r`` (4 frames through its loop; ``verify``'s own twin, unmasked, moves every
+    output): exit 0 with every output of every frame exact, the pose token included."""
+    if AVAILABLE is not None:
+        pytest.skip(AVAILABLE)
+    from maskattn.cli.main import main
+
+    assert main(["verify", "--model", "cut3r", "--seeds", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "exact: True" in out and "largest weight on a masked key 0.0" in out and "[3].camera_pose" in out

@@ -230,11 +230,12 @@ def build_parser() -> argparse.ArgumentParser:
                       "tokens and outputs bit-identical (exit 1 if attention or tokens are not exact; with --heads, "
                       "also if any output at static pixels moved)")
     s.add_argument("--model", required=True, choices=["standin", "vggt", "pi3", "da3", "mapanything", "dust3r", "mast3r",
-                                                      "monst3r", "fast3r", "streamvggt", "spann3r"],
+                                                      "monst3r", "fast3r", "cut3r", "streamvggt", "spann3r"],
                    help="the family to build small with random weights (GitHub-only code: see the README)")
     s.add_argument("--num-frames", type=int, default=None,
                    help="views per forward (default 3; the pairwise dust3r / mast3r / monst3r take 2; the streaming "
-                        "streamvggt runs 4 through its own loop, spann3r 4 through its forward; was --frames, deprecated)")
+                        "streamvggt runs 4 through its own loop, spann3r and cut3r 4 through their forward; was --frames, "
+                        "deprecated)")
     s.add_argument("--frames", dest="num_frames", type=int, action=_Deprecated, new="--num-frames")
     s.add_argument("--size", type=int, nargs=2, default=None, metavar=("H", "W"),
                    help="image size (default 56 70; 32 48 for the families with 16-pixel patches; 28 42 for the streaming ones)")

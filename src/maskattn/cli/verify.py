@@ -14,7 +14,7 @@ def cmd_verify(args) -> int:
     pairwise = args.model in ("dust3r", "mast3r", "monst3r")  # model(view1, view2): one pair per forward
     streaming = args.model in STREAMING  # their own loop over the frames, one block over it (images= the frames)
     if args.num_frames is None:
-        args.num_frames = 2 if pairwise else 4 if streaming or args.model == "spann3r" else 3
+        args.num_frames = 2 if pairwise else 4 if streaming or args.model in ("spann3r", "cut3r") else 3
     if pairwise and args.num_frames != 2:
         raise MaskAttnError(f"--num-frames 2 for {args.model} (a pair of views per forward)", got=str(args.num_frames),
                             fix="--num-frames 2")
@@ -22,7 +22,7 @@ def cmd_verify(args) -> int:
         raise MaskAttnError("--num-frames >= 2 for spann3r (its forward runs pairs of consecutive frames)",
                             got=str(args.num_frames), fix="--num-frames 4")
     if args.size is None:
-        patch16 = ("dust3r", "mast3r", "monst3r", "fast3r", "spann3r")
+        patch16 = ("dust3r", "mast3r", "monst3r", "fast3r", "spann3r", "cut3r")
         args.size = [32, 48] if args.model in patch16 else [28, 42] if streaming else [56, 70]
     for flag, value, least in (("--num-frames", args.num_frames, 1), ("--seeds", args.seeds, 1)):
         if value < least:

@@ -37,7 +37,7 @@ checkout, i.e. the folder that holds the package directory):
   its vendored ``dust3r/``, ``croco/``; ``maskattn.models.spann3r``): ``run`` is its ``forward`` over the stream,
   spatial memory; masking only, ``heads=True`` required.
 - ``cut3r``: github.com/CUT3R/CUT3R through ``MASKATTN_CUT3R_PATH`` (``maskattn.models.cut3r``; it also needs
-  ``transformers``); masking only (a stream is refused: docs/MODELS.md).
+  ``transformers``); a stream exact under a block, its image-level mean taken over static tokens (docs/MODELS.md).
 
 When a variable is unset, an already importable package is used. The checkout is put on
 ``sys.path`` only while the family is imported and while ``run`` runs (upstream code may import

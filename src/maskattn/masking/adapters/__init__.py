@@ -22,12 +22,12 @@ A family maintained elsewhere registers its own adapter — any object with ``ma
 
 from __future__ import annotations
 
-from maskattn.masking.adapters import (croco, da3, fast3r, generic, hf, learned, mapanything, pi3, spann3r, standin,
+from maskattn.masking.adapters import (croco, cut3r, da3, fast3r, generic, hf, learned, mapanything, pi3, spann3r, standin,
                                        streamvggt, timm, uniception, vggt)
 from maskattn.masking.adapters.base import ModelPlan, Site
 
 # Most specific first; generic last.
-ADAPTERS = [standin, learned, mapanything, da3, vggt, pi3, spann3r, croco, fast3r, streamvggt, uniception, timm, hf, generic]
+ADAPTERS = [standin, learned, mapanything, da3, vggt, pi3, spann3r, cut3r, croco, fast3r, streamvggt, uniception, timm, hf, generic]
 
 """The built-in adapters (modules with ``matches`` and ``plan``), in the order ``plan_for`` asks them, after the
 registered ones: most specific first, ``generic`` (attention found by behaviour) last."""
