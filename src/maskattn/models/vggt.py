@@ -56,21 +56,23 @@ def vggt_geometry(size_hw, mode: str = "crop", target_size: int = 518) -> InputG
     return InputGeometry((H, W), (new_h, new_w), "bicubic", (target_size, target_size), pad=pad, pad_value=1.0)
 
 
-def vggt_cameras(pose_enc, size_hw) -> tuple[np.ndarray, np.ndarray]:
+def vggt_cameras(pose_enc, size_hw, decode=None) -> tuple[np.ndarray, np.ndarray]:
     """VGGT's pose encoding (S, 9) → OpenCV cam2world (S, 4, 4) and intrinsics (S, 3, 3) of its (h, w) input.
 
     Decoded by upstream's ``pose_encoding_to_extri_intri`` (world-to-camera [R|t], OpenCV axes), then
     inverted as [Rᵀ | −Rᵀt]. Upstream places the principal point at (W/2, H/2) on integer pixel indices
     (its ``unproject_depth_map_to_point_map`` uses u = 0 … W−1); maskattn puts pixel centres at +0.5, so
-    the principal point moves by half a pixel and both unprojections give the same points.
+    the principal point moves by half a pixel and both unprojections give the same points. ``decode``: another
+    copy of ``pose_encoding_to_extri_intri`` (StreamVGGT's), else VGGT's.
     """
-    from maskattn.models.family import _import
+    if decode is None:
+        from maskattn.models.family import _import
 
-    _, (pe,) = _import("vggt", "vggt.utils.pose_enc")
+        decode = _import("vggt", "vggt.utils.pose_enc")[1][0].pose_encoding_to_extri_intri
     enc = torch.as_tensor(pose_enc).float()
     if enc.ndim != 2 or enc.shape[-1] != 9:
         raise MaskAttnError("a VGGT pose encoding of shape (S, 9)", got=f"shape {tuple(enc.shape)}")
-    extr, intr = pe.pose_encoding_to_extri_intri(enc[None], tuple(size_hw))
+    extr, intr = decode(enc[None], tuple(size_hw))
     R, t = extr[0, :, :3, :3].double().numpy(), extr[0, :, :3, 3].double().numpy()
     cam = np.tile(np.eye(4), (len(R), 1, 1))
     cam[:, :3, :3] = R.transpose(0, 2, 1)

@@ -145,21 +145,23 @@ class Placement:
 
 
 def forward(placement: "Placement | None", model: torch.nn.Module, x, *, masks=None, heads=False, call=None,
-            skip=()):
+            skip=(), images=None):
     """One chunk's forward where ``placement`` says: ``(call or model)(x)`` under ``torch.no_grad`` and its
     autocast, inside ``mask_dynamic(model, masks, heads=heads, skip=skip)`` when masks are given, outputs back
     on the CPU as float32 (``to_host``). ``x``: a tensor, or a list of dicts of tensors (MapAnything's views);
     masks stay on the CPU — ``mask_dynamic`` moves each key mask to the device once per block.
-    ``placement=None``: the CPU in float32."""
+    ``placement=None``: the CPU in float32. ``images``: the frames the masks describe, passed to ``mask_dynamic``
+    (moved with ``x``) for families run through their own loop, whose forward is not what ``call`` calls."""
     from maskattn import mask_dynamic
 
     placement = placement or Placement("cpu", "fp32")
     model = placement.prepare(model)
     x = _to(x, placement.device)
+    named = {} if images is None else {"images": _to(images, placement.device)}
     with torch.no_grad(), placement.autocast():
         if masks is None:
             return to_host((call or model)(x))
-        with mask_dynamic(model, torch.as_tensor(masks), heads=heads, skip=skip):
+        with mask_dynamic(model, torch.as_tensor(masks), heads=heads, skip=skip, **named):
             return to_host((call or model)(x))
 
 
