@@ -56,7 +56,8 @@ def test_gating_keeps_static_outputs_and_poses_exact_with_heads(family):
     assert not any(moved.values()), moved
     twin = _moved(r(frames, rgb, masks, "none"), r(frames, other, masks, "none"), ~masks)
     assert all(twin.values()), twin
-    plain = reconstructor(family, input_size=SIZE[family], heads=False, intrinsics="nominal")
+    plain = r
+    plain.heads = False  # the same build (building costs more than a chunk)
     moved = _moved(plain(frames, rgb, masks, "gating"), plain(frames, other, masks, "gating"), ~masks)
     assert moved["depth"] and moved["points"], moved
     if family == "streamvggt":  # its camera head reads the camera token only: exact without heads=True
