@@ -75,8 +75,11 @@ class InputGeometry:
         # PIL's resize to the image's own size returns it unchanged: the masks then stay exactly as they are
         steps = [] if self.resized == self.frame else [Resize(self.resized, self.interpolation)]
         if self.network[0] < self.resized[0] or self.network[1] < self.resized[1]:
-            # top = (h1 - h) // 2 = crop_top, left = (w1 - w) // 2 = crop_left
-            steps.append(CenterCrop((min(self.network[0], self.resized[0]), min(self.network[1], self.resized[1]))))
+            size = (min(self.network[0], self.resized[0]), min(self.network[1], self.resized[1]))
+            if (self.crop_top, self.crop_left) == ((self.resized[0] - size[0]) // 2, (self.resized[1] - size[1]) // 2):
+                steps.append(CenterCrop(size))  # top = (h1 - h) // 2 = crop_top, left = (w1 - w) // 2 = crop_left
+            else:  # a loader that rounds its offsets otherwise (Spann3R's np.round of half the margin)
+                steps.append(_Crop(self.crop_top, self.crop_left, size))
         if any(self.pad):
             steps.append(Pad(*self.pad))
         return steps
@@ -127,6 +130,22 @@ class InputGeometry:
         K[:, 0] *= self.frame[1] / self.resized[1]
         K[:, 1] *= self.frame[0] / self.resized[0]
         return K
+
+
+@dataclass(frozen=True)
+class _Crop:
+    """The window (top, left, size) of a mask, as ``InputGeometry.images`` cuts it from the image."""
+
+    top: int
+    left: int
+    size: tuple[int, int]
+
+    def __call__(self, mask: np.ndarray) -> np.ndarray:
+        h, w = self.size
+        if self.top < 0 or self.left < 0 or self.top + h > mask.shape[-2] or self.left + w > mask.shape[-1]:
+            raise MaskAttnError(f"a crop window inside the mask ({mask.shape[-2]}×{mask.shape[-1]})",
+                                got=f"{h}×{w} at ({self.top}, {self.left})")
+        return mask[..., self.top:self.top + h, self.left:self.left + w]
 
 
 def _size(size_hw) -> tuple[int, int]:

@@ -33,8 +33,8 @@ from maskattn.recon.types import ChunkOutput
 __all__ = ["FAMILIES", "dust3r_geometry", "Prediction", "PointmapReconstructor", "reconstructor"]
 
 # family -> the module that holds its ``reconstructor(family, model, **options)``
-_MODULES = {"dust3r": "croco", "mast3r": "croco", "monst3r": "croco", "fast3r": "fast3r", "cut3r": "cut3r",
-            "streamvggt": "streamvggt", "spann3r": "spann3r"}
+_MODULES = {"dust3r": "croco", "mast3r": "croco", "monst3r": "croco", "fast3r": "fast3r", "cut3r": "cut3r_recon",
+            "streamvggt": "streamvggt", "spann3r": "spann3r_recon"}
 FAMILIES = tuple(_MODULES)
 
 

@@ -330,6 +330,8 @@ def run_pipeline(reconstructor, source, *, chunk: int, overlap: int, stride: int
     if prior is not None and hasattr(prior, "check"):
         prior.check()  # one size for every mask, from the headers
     check_stitchable(chunks, stitch_method, prior)  # before any chunk runs, and before anything is written
+    if hasattr(reconstructor, "check_chunks"):  # what a family refuses of this plan (CUT3R's gated streams), said now
+        reconstructor.check_chunks(chunks, suppression)
     if hasattr(source, "check"):
         source.check()  # one resolution for every frame (stitching needs it), from the headers
     from maskattn.recon.runlock import run_lock
@@ -375,6 +377,7 @@ def _write_run(reconstructor, source, chunks, *, n, chunk, overlap, stride, vari
                "reconstructor": getattr(reconstructor, "name", "custom"),
                "checkpoint": getattr(reconstructor, "checkpoint", None),
                "intrinsics_source": getattr(reconstructor, "intrinsics_source", None),
+               "state_across_chunks": getattr(reconstructor, "state_across_chunks", None),
                "is_network": bool(getattr(reconstructor, "is_network", True)), "chunk": chunk, "overlap": overlap,
                "stride": stride, "num_frames": n, "num_chunks": len(chunks), "fps": fps,
                "chunks": [c.tolist() for c in chunks], "fused_points": len(fusion), "points_in": fusion.points_in,
