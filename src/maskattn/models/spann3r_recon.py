@@ -11,8 +11,9 @@ Outputs: frame 0's ``pts3d``, later frames' ``pts3d_in_other_view`` (all in fram
 ``conf``. Cameras as ``demo.py`` (:148-185): one focal for every frame from upstream's
 ``dust3r.post_process.estimate_focal_knowing_depth(pts3d of frame 0, pp=(w/2, h/2), focal_mode="weiszfeld")``, each
 pose from ``cv2.solvePnPRansac(points, integer pixel grid, K, zeros(4))`` inverted to cam2world; upstream's pixel
-grid has its centres at integers, so the principal point is ``(w/2 + 0.5, h/2 + 0.5)`` here. Depth is the z of each
-frame's points in its own camera from that pose. Under gating the dynamic pixels are left out of the focal (their
+grid has its centres at integers, so the principal point is ``(w/2 + 0.5, h/2 + 0.5)`` here. Given ``intrinsics``
+(a K of the frames, or ``"nominal"``) replace that focal in PnP too, so the poses agree with the K the chunk
+carries. Depth is the z of each frame's points in its own camera from that pose. Under gating the dynamic pixels are left out of the focal (their
 points set to (0, 0, 1), which adds nothing to either sum of the Weiszfeld fit) and of PnP, so poses and depth
 at static pixels depend on static content only, as the points do.
 
@@ -31,7 +32,7 @@ import numpy as np
 import torch
 
 from maskattn.errors import MaskAttnError
-from maskattn.models.inputs import InputGeometry, _size, check_focal
+from maskattn.models.inputs import InputGeometry, _size, check_focal, frames_intrinsics
 from maskattn.models.pointmaps import PointmapReconstructor, Prediction
 
 __all__ = ["spann3r_geometry", "Spann3RReconstructor", "reconstructor"]
@@ -114,21 +115,39 @@ class Spann3RReconstructor(PointmapReconstructor):
         pts = torch.stack([p["pts3d" if s == 0 else "pts3d_in_other_view"][0] for s, p in enumerate(preds)]).double()
         conf = torch.stack([p["conf"][0] for p in preds]).numpy()
         static = np.ones((S, h, w), bool) if masks is None else ~np.asarray(masks, bool)
-        first = pts[0].float().clone()
-        first[torch.from_numpy(~static[0])] = torch.tensor([0.0, 0.0, 1.0])  # adds nothing to the fit's sums
-        focal = float(self._focal(first[None], torch.tensor((w / 2, h / 2)), focal_mode="weiszfeld"))
-        K = np.array([[focal, 0, w / 2], [0, focal, h / 2], [0, 0, 1]])  # upstream's: pixel centres at integers
-        # PnP needs it whatever K the output carries: refuse a focal that explains nothing
-        check_focal(K[None], [0], "a Spann3R focal length > 0 (estimate_focal_knowing_depth on frame 0's points)",
-                    fix="check the weights (--checkpoint) and the frames")
+        if self.intrinsics is not None:  # the given camera, at the network's pixels: poses agree with the K output
+            K = _to_network(frames_intrinsics(self.intrinsics, S, self._geo.frame), self._geo)
+        else:
+            first = pts[0].float().clone()
+            first[torch.from_numpy(~static[0])] = torch.tensor([0.0, 0.0, 1.0])  # adds nothing to the fit's sums
+            focal = float(self._focal(first[None], torch.tensor((w / 2, h / 2)), focal_mode="weiszfeld"))
+            K = np.array([[focal, 0, w / 2], [0, focal, h / 2], [0, 0, 1]])  # upstream's: pixel centres at integers
+            check_focal(K[None], [0], "a Spann3R focal length > 0 (estimate_focal_knowing_depth on frame 0's points)",
+                        fix="pass intrinsics=K (the frames' camera), or check the weights")
+            K = np.broadcast_to(K, (S, 3, 3))
         cam2world, depth = _poses(pts.numpy(), K, static)
         Kh = K.copy()
-        Kh[:2, 2] += 0.5  # the same camera with pixel centres at +0.5
-        return Prediction(pts.numpy(), depth, conf, np.broadcast_to(Kh, (S, 3, 3)).copy(), cam2world)
+        Kh[:, :2, 2] += 0.5  # the same camera with pixel centres at +0.5
+        return Prediction(pts.numpy(), depth, conf, Kh, cam2world)
+
+    def __call__(self, frames, images, masks, suppression="none"):
+        self._geo = self.geometry(images.shape[1:3])  # predict maps a given K to the network's pixels with it
+        return super().__call__(frames, images, masks, suppression)
+
+
+def _to_network(K: np.ndarray, geo: InputGeometry) -> np.ndarray:
+    """(S, 3, 3) K of the frames (pixel centres at +0.5) → of the network image with centres at integers
+    (``InputGeometry.intrinsics_to_frames`` undone, then −0.5: upstream's pixel grid)."""
+    K = np.array(K, dtype=np.float64, copy=True)
+    K[:, 0] *= geo.resized[1] / geo.frame[1]
+    K[:, 1] *= geo.resized[0] / geo.frame[0]
+    K[:, 0, 2] -= geo.crop_left + 0.5
+    K[:, 1, 2] -= geo.crop_top + 0.5
+    return K
 
 
 def _poses(pts: np.ndarray, K: np.ndarray, static: np.ndarray):
-    """demo.py's PnP-RANSAC per frame on its static pixels → (cam2world (S, 4, 4), depth (S, h, w))."""
+    """demo.py's PnP-RANSAC per frame (K (S, 3, 3), pixel centres at integers) on its static pixels → (cam2world (S, 4, 4), depth (S, h, w))."""
     import cv2
 
     S, h, w, _ = pts.shape
@@ -141,7 +160,7 @@ def _poses(pts: np.ndarray, K: np.ndarray, static: np.ndarray):
             raise MaskAttnError("at least 6 static pixels per frame for Spann3R's PnP pose", got=f"{int(sel.sum())}",
                                 fix="use a prior that leaves part of each frame static, or variant none / blackout")
         ok, rvec, tvec, _ = cv2.solvePnPRansac(pts[s][sel].reshape(-1, 3).astype(np.float32),
-                                               grid[sel].reshape(-1, 2).astype(np.float32), K.astype(np.float32),
+                                               grid[sel].reshape(-1, 2).astype(np.float32), K[s].astype(np.float32),
                                                np.zeros(4).astype(np.float32))
         if not ok:
             raise MaskAttnError("a PnP-RANSAC pose for every frame of a Spann3R chunk (demo.py's)",
