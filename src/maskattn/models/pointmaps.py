@@ -33,7 +33,7 @@ from maskattn.recon.types import ChunkOutput
 __all__ = ["FAMILIES", "dust3r_geometry", "Prediction", "PointmapReconstructor", "reconstructor"]
 
 # family -> the module that holds its ``reconstructor(family, model, **options)``
-_MODULES = {"dust3r": "croco", "mast3r": "croco", "monst3r": "croco", "fast3r": "fast3r", "cut3r": "cut3r",
+_MODULES = {"dust3r": "croco_recon", "mast3r": "croco_recon", "monst3r": "croco_recon", "fast3r": "fast3r", "cut3r": "cut3r",
             "streamvggt": "streamvggt", "spann3r": "spann3r"}
 FAMILIES = tuple(_MODULES)
 
