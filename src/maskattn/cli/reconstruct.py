@@ -155,6 +155,9 @@ def _network(args, src):
                                  placement=_placement(args))
 
 
+_ALIGNED = ("dust3r", "mast3r", "monst3r")  # --align-iters: their global alignment's iterations
+
+
 def _pointmap_family(args):
     """DUSt3R, MASt3R, MonST3R, Fast3R, CUT3R, StreamVGGT, Spann3R (upstream checkouts): their small random-weight
     builds (--random-init), a nominal pinhole standing in for the camera random weights cannot predict."""
@@ -165,6 +168,8 @@ def _pointmap_family(args):
         raise MaskAttnError(f"--model {args.model} with --random-init (its small random-weight build)", got="neither",
                             fix="pass --random-init")
     size = {} if args.input_size is None else {"input_size": args.input_size}
+    if args.model in _ALIGNED:  # the pairwise families: upstream's global alignment of the chunk's pairs
+        size["niter"] = 300 if args.align_iters is None else args.align_iters
     return reconstructor(args.model, checkpoint=ckpt, seed=args.seed, heads=args.heads, intrinsics="nominal",
                          placement=_placement(args), **size)
 
@@ -388,6 +393,12 @@ def _reconstruct_locked(args, executor, out: Path | None = None, options: dict |
     if args.input_size is not None and args.model not in ("vggt", "pi3", "da3") + POINTMAP_FAMILIES:
         raise MaskAttnError("--input-size only with --model da3, vggt, pi3 or a pointmap family", got=f"--model {args.model}",
                             fix="drop --input-size")
+    align_iters = getattr(args, "align_iters", None)
+    if align_iters is not None and args.model not in _ALIGNED:
+        raise MaskAttnError("--align-iters only with --model dust3r, mast3r or monst3r (their global alignment)",
+                            got=f"--model {args.model}", fix="drop --align-iters")
+    if align_iters is not None and align_iters < 1:
+        raise MaskAttnError("--align-iters >= 1", got=str(align_iters), fix="e.g. --align-iters 300 (upstream's)")
     if args.input_size is not None and args.input_size < 14:
         raise MaskAttnError("--input-size >= 14 (one patch)", got=str(args.input_size), fix="e.g. --input-size 252")
     src = FrameSource(args.frames)
