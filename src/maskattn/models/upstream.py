@@ -28,7 +28,8 @@ checkout, i.e. the folder that holds the package directory):
   checkout, for ``torch.hub``); it also needs ``hydra-core`` and ``uniception``.
 - ``dust3r``, ``mast3r``, ``monst3r``: github.com/naver/dust3r, naver/mast3r, Junyi42/monst3r (with their croco /
   dust3r submodules), through ``MASKATTN_DUST3R_PATH``, ``MASKATTN_MAST3R_PATH``, ``MASKATTN_MONST3R_PATH``
-  (``maskattn.models.croco``; ``availability(MASKING_ONLY)``); masking and ``verify`` only, not ``reconstruct``.
+  (``maskattn.models.croco``; ``availability(MASKING_ONLY)``); ``reconstruct --model`` through
+  ``maskattn.models.croco_recon`` (all pairs, upstream's global aligner).
 - ``fast3r``: github.com/facebookresearch/fast3r through ``MASKATTN_FAST3R_PATH`` (``maskattn.models.fast3r``; it also
   needs ``lightning-utilities``); masking and ``verify`` only.
 - ``streamvggt``: github.com/wzzheng/StreamVGGT through ``MASKATTN_STREAMVGGT_PATH`` (the clone, holding
