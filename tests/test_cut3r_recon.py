@@ -2,7 +2,7 @@
 CPU): its loader (``dust3r_geometry``) pixel for pixel against CUT3R's own ``load_images``, the chunk's geometry
 against ``demo.py``'s ``prepare_output`` recipe on the same network outputs (upstream's ``pose_encoding_to_camera``,
 ``geotrf``, ``estimate_focal_knowing_depth``) and a hand check of the quaternion, the CLI end to end for variants
-none and blackout (resume, eval), and gating over a chunk refused before anything is written. Skipped unless
+none, blackout and cumulative (resume, eval), and a gated chunk exact at static pixels (one frame and a stream). Skipped unless
 ``MASKATTN_CUT3R_PATH`` names a checkout."""
 
 from __future__ import annotations
@@ -90,20 +90,31 @@ def test_the_chunk_is_prepare_outputs_recipe_on_the_same_outputs(recon, upstream
     assert not np.allclose(p.points[1], self_pts[1].numpy(), atol=1e-4)  # twin: the pose moved them
 
 
-def test_one_frame_gating_is_exact_and_a_stream_is_refused(recon):
+@pytest.mark.parametrize("S", [1, 4])
+def test_gating_a_chunk_is_exact_at_static_pixels(recon, S):
+    """One frame and a stream of four: points, depth, confidence at static pixels and every camera bit-identical when
+    only dynamic pixels change; the twin (no gating) moves them. (The stream runs with a nominal K: random weights
+    give some frames a zero focal, which is refused; the gated focal fit is checked on the one frame.)"""
+    if S > 1:
+        from maskattn.models.pointmaps import reconstructor
+
+        recon = reconstructor("cut3r", input_size=64, intrinsics="nominal")
     rng = np.random.default_rng(1)
-    images = _clip(S=1)
-    masks = np.zeros((1, 48, 64), bool)
-    masks[0, 16:32, 16:32] = True  # one 16-pixel patch at --input-size 64 (48 × 64, no resize)
+    images = _clip(S=S)
+    masks = np.zeros((S, 48, 64), bool)
+    for s in range(S):
+        masks[s, 16:32, 16:32] = True  # a 16-pixel patch at --input-size 64 (48 × 64, no resize)
     other = images.copy()
     other[masks] = rng.integers(0, 256, (int(masks.sum()), 3), dtype=np.uint8)
-    a, b = recon(np.arange(1), images, masks, "gating"), recon(np.arange(1), other, masks, "gating")
-    c, d = recon(np.arange(1), images, masks, "none"), recon(np.arange(1), other, masks, "none")
+    frames = np.arange(S)
+    a, b = recon(frames, images, masks, "gating"), recon(frames, other, masks, "gating")
+    c, d = recon(frames, images, masks, "none"), recon(frames, other, masks, "none")
     for k in ("points", "depth", "conf"):
         assert np.array_equal(getattr(a, k)[~masks], getattr(b, k)[~masks]), k
         assert not np.array_equal(getattr(c, k)[~masks], getattr(d, k)[~masks]), k  # twin
-    with pytest.raises(MaskAttnError, match="_get_img_level_feat"):
-        recon(np.arange(2), np.concatenate([images, other]), np.concatenate([masks, masks]), "gating")
+    assert np.array_equal(a.cam2world, b.cam2world) and np.array_equal(a.intrinsics, b.intrinsics)
+    if S > 1:
+        assert not np.array_equal(c.cam2world, d.cam2world)  # twin: frame 0's dynamic pixels reach later poses
     assert recon.state_across_chunks is False
 
 
@@ -124,7 +135,7 @@ def _argv(clip, variant, out):
             "--chunk", "6", "--overlap", "3", "--out", str(out)]
 
 
-@pytest.mark.parametrize("variant", ["none", "blackout"])
+@pytest.mark.parametrize("variant", ["none", "blackout", "cumulative"])
 def test_cli_end_to_end_resume_and_eval(clip, tmp_path, capsys, variant):
     from maskattn.cli.main import main
 
@@ -132,6 +143,8 @@ def test_cli_end_to_end_resume_and_eval(clip, tmp_path, capsys, variant):
     argv = _argv(clip, variant, run)
     if variant == "none":
         argv = [a for a in argv if a not in ("--masks", str(clip / "p" / "cumulative"))]
+    if variant == "cumulative":  # 3×4 patches: at --input-size 32 (1×2) the cumulative masks cover whole frames
+        argv[argv.index("--input-size") + 1] = "64"
     assert main(argv) == 0
     summary = json.loads((run / "summary.json").read_text())
     assert summary["reconstructor"] == "cut3r" and summary["num_chunks"] >= 2 and summary["variant"] == variant
@@ -144,14 +157,3 @@ def test_cli_end_to_end_resume_and_eval(clip, tmp_path, capsys, variant):
     assert main(["eval", str(run), "--masks-instant", str(clip / "p" / "instantaneous"),
                  "--masks-footprint", str(clip / "p" / "footprint")]) == 0
     assert json.loads((run / "metrics.json").read_text())
-
-
-def test_cli_gating_is_refused_before_anything_is_written(clip, tmp_path, capsys):
-    from maskattn.cli.main import main
-
-    run = tmp_path / "run"
-    capsys.readouterr()
-    assert main(_argv(clip, "cumulative", run)) == 2
-    err = capsys.readouterr().err
-    assert "_get_img_level_feat" in err and "--variant none" in err and "Traceback" not in err
-    assert not run.exists()  # no run folder, no chunk file

@@ -9,11 +9,11 @@ pts3d_in_self_view)``, confidence ``conf_self``, depth the z of ``pts3d_in_self_
 ``dust3r.post_process.estimate_focal_knowing_depth(pts3d_in_self_view, pp=(w//2, h//2), focal_mode="weiszfeld")``
 (upstream's pixel grid has its centres at integers: the principal point is ``(w//2 + 0.5, h//2 + 0.5)`` here).
 
-Masking: one frame is exact under the plain block with its local memory left unmasked (a single frame never reads
-it). A stream of two or more frames cannot be: the pose token each frame reads from (and writes to) the local
-memory is keyed by ``_get_img_level_feat``, the mean over all of the frame's patch tokens, which no key mask keeps
-dynamic pixels out of, and no adapter names CUT3R's heads (``heads=True`` is refused). So the gating variants are
-refused for any chunk of two or more frames, before anything is written; ``none`` and ``blackout`` run.
+Masking: the whole stream is exact under a block — every attention call masked from its keys' origins, and the
+image-level mean that keys its local memory (``_get_img_level_feat``) taken over the frame's static patch tokens
+(``maskattn.masking.adapters.cut3r``); ``heads=True`` names ``downstream_head`` (a per-token linear head, exact
+without it). Under gating the focal fit leaves dynamic pixels out, so the chunk's static outputs and cameras do not
+depend on them; without masks it is upstream's.
 
 Example::
 
@@ -36,21 +36,8 @@ from maskattn.models.pointmaps import PointmapReconstructor, Prediction
 
 __all__ = ["CUT3RReconstructor", "reconstructor"]
 
-MEMORY = ["pose_retriever.*"]  # the local memory's read and write blocks, unmasked on purpose for one frame
-
-
-def _refusal(frames: int) -> MaskAttnError:
-    return MaskAttnError(
-        "a CUT3R chunk of one frame under the gating variants (dynamic, cumulative): in a stream each frame's pose "
-        "token is read from and written to its local memory keyed by _get_img_level_feat, the mean over all of the "
-        "frame's patch tokens, which no key mask keeps the dynamic ones out of (heads=True does not help: no adapter "
-        "names CUT3R's heads)", got=f"a chunk of {frames} frames",
-        fix="pass --variant none or --variant blackout for CUT3R, or a gating-exact family (e.g. --model spann3r "
-            "--heads)")
-
-
 class CUT3RReconstructor(PointmapReconstructor):
-    """CUT3R on one chunk (module docstring): ``none`` and ``blackout``; gating only for one-frame chunks."""
+    """CUT3R on one chunk, a fresh stream (module docstring): every variant."""
 
     name = "cut3r"
     own_intrinsics = "fit"
@@ -60,20 +47,12 @@ class CUT3RReconstructor(PointmapReconstructor):
         self._run, self._post = run, post
         super().__init__(model, **options)
 
-    def check_chunks(self, chunks, suppression) -> None:
-        """Refuse, before anything is written, gating over a chunk of two or more frames (module docstring)."""
-        longest = max((len(c) for c in chunks), default=0)
-        if suppression == "gating" and longest >= 2:
-            raise _refusal(longest)
-
     def predict(self, x, masks) -> Prediction:
         from maskattn.recon.device import forward
 
         S, _, h, w = x.shape
-        if masks is not None:
-            self.check_chunks([range(S)], "gating")
         res = forward(self.placement, self.model, x[None], masks=None if masks is None else masks[None],
-                      heads=self.heads, call=lambda v: self._run(self.model, v), skip=MEMORY if masks is not None else ())
+                      heads=self.heads, call=lambda v: self._run(self.model, v))
         to_camera, focal_of, geotrf = self._post
         self_pts = torch.cat([r["pts3d_in_self_view"] for r in res])  # (S, h, w, 3)
         c2w = torch.cat([to_camera(r["camera_pose"].clone()) for r in res])  # (S, 4, 4)
