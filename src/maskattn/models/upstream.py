@@ -28,17 +28,19 @@ checkout, i.e. the folder that holds the package directory):
   checkout, for ``torch.hub``); it also needs ``hydra-core`` and ``uniception``.
 - ``dust3r``, ``mast3r``, ``monst3r``: github.com/naver/dust3r, naver/mast3r, Junyi42/monst3r (with their croco /
   dust3r submodules), through ``MASKATTN_DUST3R_PATH``, ``MASKATTN_MAST3R_PATH``, ``MASKATTN_MONST3R_PATH``
-  (``maskattn.models.croco``; ``availability(MASKING_ONLY)``); ``reconstruct --model`` through
+  (``maskattn.models.croco``; ``availability(POINTMAP_FAMILIES)``); ``reconstruct --model`` through
   ``maskattn.models.croco_recon`` (all pairs, upstream's global aligner).
 - ``fast3r``: github.com/facebookresearch/fast3r through ``MASKATTN_FAST3R_PATH`` (``maskattn.models.fast3r``; it also
-  needs ``lightning-utilities``); masking and ``verify`` only.
+  needs ``lightning-utilities``); ``reconstruct --model`` through ``maskattn.models.fast3r_recon``.
 - ``streamvggt``: github.com/wzzheng/StreamVGGT through ``MASKATTN_STREAMVGGT_PATH`` (the clone, holding
-  ``src/streamvggt/``; ``maskattn.models.streamvggt``): ``run`` is its streaming ``inference`` loop; masking only.
+  ``src/streamvggt/``; ``maskattn.models.streamvggt``): ``run`` is its streaming ``inference`` loop;
+  ``reconstruct --model`` through ``maskattn.models.streamvggt_recon``.
 - ``spann3r``: github.com/HengyiWang/spann3r through ``MASKATTN_SPANN3R_PATH`` (the clone, holding ``spann3r/`` and
   its vendored ``dust3r/``, ``croco/``; ``maskattn.models.spann3r``): ``run`` is its ``forward`` over the stream,
-  spatial memory; masking only, ``heads=True`` required.
+  spatial memory; ``heads=True`` required; ``reconstruct --model`` through ``maskattn.models.spann3r_recon``.
 - ``cut3r``: github.com/CUT3R/CUT3R through ``MASKATTN_CUT3R_PATH`` (``maskattn.models.cut3r``; it also needs
-  ``transformers``); a stream exact under a block, its image-level mean taken over static tokens (docs/MODELS.md).
+  ``transformers``); a stream exact under a block, its image-level mean taken over static tokens (docs/MODELS.md);
+  ``reconstruct --model`` through ``maskattn.models.cut3r_recon``.
 
 When a variable is unset, an already importable package is used. The checkout is put on
 ``sys.path`` only while the family is imported and while ``run`` runs (upstream code may import
@@ -65,11 +67,11 @@ from maskattn.models.pi3 import _build_pi3
 from maskattn.models.vggt import _build_vggt
 
 FAMILIES = ("vggt", "pi3", "da3", "mapanything")
-# Families built for masking (``build``, ``verify``) that ``reconstruct --model`` does not run yet: the CroCo line,
-# called on a pair of views (``maskattn.models.croco``), Fast3R (``maskattn.models.fast3r``), CUT3R
+# The pointmap families (``build``, ``verify``, ``reconstruct --model`` through ``maskattn.models.pointmaps``): the
+# CroCo line, called on a pair of views (``maskattn.models.croco``), Fast3R (``maskattn.models.fast3r``), CUT3R
 # (``maskattn.models.cut3r``) and the streaming families, run through their own loops (``maskattn.models.streamvggt``)
 # or their own forward over the stream (``maskattn.models.spann3r``).
-MASKING_ONLY = ("dust3r", "mast3r", "monst3r", "fast3r", "cut3r", "streamvggt", "spann3r")
+POINTMAP_FAMILIES = ("dust3r", "mast3r", "monst3r", "fast3r", "cut3r", "streamvggt", "spann3r")
 _STREAMING = {"streamvggt": streamvggt}
 STREAMING = tuple(_STREAMING)  # run through their own loop: a block over it names its frames (images=)
 _PROBES = {"fast3r": fast3r.probe, "cut3r": cut3r.probe, "spann3r": spann3r.probe,
@@ -92,7 +94,7 @@ def availability(families=FAMILIES) -> dict[str, str | None]:
     out: dict[str, str | None] = {}
     for family in families:
         try:
-            if family in MASKING_ONLY:
+            if family in POINTMAP_FAMILIES:
                 _PROBES.get(family, lambda: croco.probe(family))()
                 out[family] = None
                 continue
@@ -111,7 +113,7 @@ _BUILDERS = {"vggt": _build_vggt, "pi3": _build_pi3, "da3": _build_da3, "mapanyt
 
 
 def build(family: str, *, seed: int = 0) -> Family:
-    """Build ``family`` ("vggt", "pi3", "da3", "mapanything"; or ``MASKING_ONLY``'s) small with random weights from ``seed``.
+    """Build ``family`` ("vggt", "pi3", "da3", "mapanything"; or ``POINTMAP_FAMILIES``'s) small with random weights from ``seed``.
 
     Raises ``MaskAttnError`` naming the environment variable or pip command when its code is not
     importable. The global RNG state is left as it was.
@@ -124,8 +126,8 @@ def build(family: str, *, seed: int = 0) -> Family:
         return getattr(_STREAMING[family], f"build_{family}")(seed)
     if family == "cut3r":
         return cut3r.build_cut3r(seed)
-    if family in MASKING_ONLY:
+    if family in POINTMAP_FAMILIES:
         return croco.build_croco(family, seed)
     if family not in _BUILDERS:
-        raise MaskAttnError(f"one of {', '.join(FAMILIES + MASKING_ONLY)}", got=repr(family))
+        raise MaskAttnError(f"one of {', '.join(FAMILIES + POINTMAP_FAMILIES)}", got=repr(family))
     return _BUILDERS[family](seed)
