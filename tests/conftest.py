@@ -214,3 +214,17 @@ def masked_twin_runs(model, masks, run, inputs, changed, spy, **mask_kw):
             b = run(changed)
         plain_a, plain_b = run(inputs), run(changed)
     return session, a, b, plain_a, plain_b
+
+
+def synth_clip(folder, frames: int = 10, size=(48, 64)):
+    """A ``maskattn synth`` clip of ``frames`` frames at ``size`` in ``folder/s`` and its prior in ``folder/p`` (through
+    the CLI, as a user makes them); returns ``folder``. Its frames: ``folder/s/frames``; masks: ``folder/p/<mode>``."""
+    from pathlib import Path
+
+    from maskattn.cli.main import main
+
+    folder = Path(folder)
+    assert main(["synth", "--out", str(folder / "s"), "--num-frames", str(frames), "--size", *map(str, size)]) == 0
+    assert main(["prior", "--instances", str(folder / "s" / "instances"), "--hands", "hand", "--onsets",
+                 str(folder / "s" / "onsets.json"), "--out", str(folder / "p")]) == 0
+    return folder

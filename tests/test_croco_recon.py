@@ -16,6 +16,7 @@ import torch
 
 from maskattn.geometry import backproject
 from maskattn.testing.families import availability
+from tests.conftest import synth_clip
 
 FAMILIES = ("dust3r", "mast3r", "monst3r")
 AVAILABLE = availability(FAMILIES)
@@ -180,9 +181,7 @@ def _quiet():
 def test_reconstruct_resume_and_eval_through_the_cli(tmp_path, capsys, family):
     from maskattn.cli.main import main
 
-    assert main(["synth", "--out", str(tmp_path / "s"), "--num-frames", "10", "--size", "48", "64"]) == 0
-    assert main(["prior", "--instances", str(tmp_path / "s" / "instances"), "--hands", "hand", "--onsets",
-                 str(tmp_path / "s" / "onsets.json"), "--out", str(tmp_path / "p")]) == 0
+    synth_clip(tmp_path)
     run = tmp_path / "run"
     argv = ["reconstruct", "--frames", str(tmp_path / "s" / "frames"), "--masks", str(tmp_path / "p" / "cumulative"),
             "--model", family, "--random-init", "--input-size", "64", "--align-iters", "20", "--heads",

@@ -16,8 +16,8 @@ import pytest
 import torch
 from PIL import Image
 
-from maskattn.errors import MaskAttnError
 from maskattn.testing.families import availability
+from tests.conftest import synth_clip
 
 AVAILABLE = availability(("cut3r",))["cut3r"]
 pytestmark = pytest.mark.skipif(AVAILABLE is not None, reason=str(AVAILABLE))
@@ -120,12 +120,8 @@ def test_gating_a_chunk_is_exact_at_static_pixels(recon, S):
 
 @pytest.fixture(scope="module")
 def clip(tmp_path_factory):
-    from maskattn.cli.main import main
-
     tmp = tmp_path_factory.mktemp("cut3r")
-    assert main(["synth", "--out", str(tmp / "s"), "--num-frames", "10", "--size", "48", "64"]) == 0
-    assert main(["prior", "--instances", str(tmp / "s" / "instances"), "--hands", "hand", "--onsets",
-                 str(tmp / "s" / "onsets.json"), "--out", str(tmp / "p")]) == 0
+    synth_clip(tmp)
     return tmp
 
 

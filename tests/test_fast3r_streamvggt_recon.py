@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from maskattn.models.upstream import availability
+from tests.conftest import synth_clip
 
 AVAILABLE = availability(("fast3r", "streamvggt"))
 SIZE = {"fast3r": 64, "streamvggt": 56}  # a 48×64 frame: 48×64 (3×4 patches of 16), 42×56 (3×4 of 14)
@@ -130,9 +131,7 @@ def test_streamvggt_cameras_are_upstreams_decoding_inverted():
 def test_reconstruct_resume_and_eval_end_to_end(tmp_path, family, capsys):
     from maskattn.cli.main import main
 
-    assert main(["synth", "--out", str(tmp_path / "s"), "--num-frames", "10", "--size", "48", "64"]) == 0
-    assert main(["prior", "--instances", str(tmp_path / "s" / "instances"), "--hands", "hand", "--onsets",
-                 str(tmp_path / "s" / "onsets.json"), "--out", str(tmp_path / "p")]) == 0
+    synth_clip(tmp_path)
     run = tmp_path / "run"
     argv = ["reconstruct", "--frames", str(tmp_path / "s" / "frames"), "--masks", str(tmp_path / "p" / "cumulative"),
             "--model", family, "--random-init", "--input-size", str(SIZE[family]), "--heads", "--variant", "cumulative",

@@ -17,6 +17,7 @@ import torch
 
 from maskattn.errors import MaskAttnError
 from maskattn.testing.families import availability
+from tests.conftest import synth_clip
 
 AVAILABLE = availability(("spann3r",))["spann3r"]
 pytestmark = pytest.mark.skipif(AVAILABLE is not None, reason=str(AVAILABLE))
@@ -185,9 +186,7 @@ def test_without_heads_gating_is_refused_naming_heads_and_one_frame_is_refused(r
 def test_cli_end_to_end_cumulative_with_heads_resume_and_eval(tmp_path, capsys):
     from maskattn.cli.main import main
 
-    assert main(["synth", "--out", str(tmp_path / "s"), "--num-frames", "10", "--size", "48", "64"]) == 0
-    assert main(["prior", "--instances", str(tmp_path / "s" / "instances"), "--hands", "hand", "--onsets",
-                 str(tmp_path / "s" / "onsets.json"), "--out", str(tmp_path / "p")]) == 0
+    synth_clip(tmp_path)
     run = tmp_path / "run"
     argv = ["reconstruct", "--frames", str(tmp_path / "s" / "frames"), "--masks", str(tmp_path / "p" / "cumulative"),
             "--model", "spann3r", "--random-init", "--input-size", "32", "--variant", "cumulative",

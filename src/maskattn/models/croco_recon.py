@@ -37,7 +37,6 @@ Example::
 from __future__ import annotations
 
 import contextlib
-import copy
 import io
 import warnings
 

@@ -30,7 +30,6 @@ import os
 import numpy as np
 import torch
 
-from maskattn.errors import MaskAttnError
 from maskattn.models.inputs import check_focal
 from maskattn.models.pointmaps import PointmapReconstructor, Prediction
 

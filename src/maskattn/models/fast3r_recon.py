@@ -171,9 +171,7 @@ class Fast3RReconstructor(PointmapReconstructor):
         return Prediction(pts, depth, conf, K, cam)
 
 
-def reconstructor(name, family, *, checkpoint, input_size=512, heads=False, placement=None, intrinsics=None):
-    """``maskattn.models.pointmaps.reconstructor``'s Fast3R: its loader is DUSt3R's ``load_images(size=512)``."""
-    if name != "fast3r":
-        raise MaskAttnError("'fast3r'", got=repr(name))
-    return Fast3RReconstructor(family, input_size=input_size, checkpoint=checkpoint, heads=heads,
-                               placement=placement, intrinsics=intrinsics)
+def reconstructor(name, family, **options) -> Fast3RReconstructor:
+    """``maskattn.models.pointmaps.reconstructor``'s Fast3R (``options``: the reconstructor's); its loader is DUSt3R's
+    ``load_images(size=512)``."""
+    return Fast3RReconstructor(family, **options)

@@ -84,9 +84,7 @@ class StreamVGGTReconstructor(PointmapReconstructor):
         return Prediction(pts, depth, conf, K, cam)
 
 
-def reconstructor(name, family, *, checkpoint, input_size=518, heads=False, placement=None, intrinsics=None):
-    """``maskattn.models.pointmaps.reconstructor``'s StreamVGGT: VGGT's loader at width ``input_size``."""
-    if name != "streamvggt":
-        raise MaskAttnError("'streamvggt'", got=repr(name))
-    return StreamVGGTReconstructor(family, input_size=input_size, checkpoint=checkpoint, heads=heads,
-                                   placement=placement, intrinsics=intrinsics)
+def reconstructor(name, family, **options) -> StreamVGGTReconstructor:
+    """``maskattn.models.pointmaps.reconstructor``'s StreamVGGT (``options``: the reconstructor's); VGGT's loader at
+    width ``input_size`` (518, upstream's)."""
+    return StreamVGGTReconstructor(family, **{"input_size": 518, **options})

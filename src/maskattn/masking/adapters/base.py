@@ -114,3 +114,20 @@ def check_images_match_masks(args, kwargs, session) -> None:
             got=f"images of shape {tuple(images.shape)}",
             fix="pass one mask per frame, at the images' resolution",
         )
+
+
+def dynamic_tokens(session, t, what: str):
+    """Bool (…, P) over the tokens of ``t`` (…, P, C), placed by their origins: True where the token is a dynamic patch
+    token; ``LayoutError`` naming ``what`` where they cannot be placed (for adapters that keep dynamic tokens out of a
+    value taken outside attention: Spann3R's ``check_sim``, CUT3R's image-level mean)."""
+    from maskattn.errors import LayoutError
+    from maskattn.masking import origins
+
+    ids, origin = origins.key_ids(t, -2, (t.ndim - 1,))
+    if ids is None:
+        raise LayoutError(f"the tokens of {what} placed (followed from the patch embedding)",
+                          got=(origin.why if origin is not None else "no patch token in them")
+                          or "an op maskattn does not follow", fix="report the model")
+    ids = origins.expanded(ids, t.shape[:-1] + (1,))[..., 0]
+    return session._dynamic_at(ids.contiguous())
+

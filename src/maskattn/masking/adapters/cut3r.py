@@ -29,12 +29,10 @@ from __future__ import annotations
 
 import contextlib
 
-import torch
-
-from maskattn.errors import LayoutError, MaskAttnError
+from maskattn.errors import MaskAttnError
 from maskattn.masking import origins
 from maskattn.masking.adapters import generic
-from maskattn.masking.adapters.base import ModelPlan, heads_named
+from maskattn.masking.adapters.base import ModelPlan, dynamic_tokens, heads_named
 
 HEADS = ("downstream_head",)
 
@@ -48,17 +46,6 @@ def plan(model) -> ModelPlan:
     return ModelPlan("cut3r", generic.sites_of(model), None, heads=heads_named(model, HEADS), scopes=[_static_mean])
 
 
-def _dynamic(session, feat: torch.Tensor) -> torch.Tensor:
-    """Bool (B, P): True where a token of ``feat`` (B, P, C) is a dynamic patch token."""
-    ids, origin = origins.key_ids(feat, -2, (feat.ndim - 1,))
-    if ids is None:
-        raise LayoutError("CUT3R's _get_img_level_feat: the frame's patch tokens placed (followed from the patch "
-                          "embedding)", got=(origin.why if origin is not None else "no patch token in them")
-                          or "an op maskattn does not follow", fix="report the model")
-    ids = origins.expanded(ids, feat.shape[:-1] + (1,))[..., 0]
-    return session._dynamic_at(ids.contiguous())
-
-
 @contextlib.contextmanager
 def _static_mean(session):
     model = session.model
@@ -66,7 +53,7 @@ def _static_mean(session):
     own = vars(model).get("_get_img_level_feat")
 
     def static_mean(feat):
-        dynamic = _dynamic(session, feat).to(feat.device)
+        dynamic = dynamic_tokens(session, feat, "CUT3R's _get_img_level_feat (the frame's patch tokens)").to(feat.device)
         if not bool(dynamic.any()):
             out = upstream(feat)  # no dynamic token: upstream's own expression
         else:

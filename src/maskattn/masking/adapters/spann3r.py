@@ -35,10 +35,10 @@ import contextlib
 
 import torch
 
-from maskattn.errors import LayoutError, MaskAttnError
+from maskattn.errors import MaskAttnError
 from maskattn.masking import origins
 from maskattn.masking.adapters import generic
-from maskattn.masking.adapters.base import ModelPlan
+from maskattn.masking.adapters.base import ModelPlan, dynamic_tokens
 
 HEADS = ("downstream_head1", "downstream_head2")
 
@@ -64,17 +64,6 @@ def _needs_heads(args, kwargs, session) -> None:
             fix="pass heads=True (mask_dynamic(model, masks, heads=True); maskattn verify --heads)")
 
 
-def _dynamic(session, t: torch.Tensor, what: str) -> torch.Tensor:
-    """Bool (…, P) over the tokens of ``t`` (…, P, C): True where the token is a dynamic patch token."""
-    ids, origin = origins.key_ids(t, -2, (t.ndim - 1,))
-    if ids is None:
-        raise LayoutError(f"Spann3R's SpatialMemory.check_sim: the tokens of {what} placed (followed from the patch "
-                          "embedding)", got=(origin.why if origin is not None else "no patch token in them")
-                          or "an op maskattn does not follow", fix="report the model")
-    ids = origins.expanded(ids, t.shape[:-1] + (1,))[..., 0]
-    return session._dynamic_at(ids.contiguous())
-
-
 @contextlib.contextmanager
 def _memory(session):
     model = session.model
@@ -97,8 +86,9 @@ def _memory(session):
             """(B, T): upstream's mean cosine similarity of ``feat_k``'s tokens to each working-memory frame's, over
             the patches static in both (-inf where none is)."""
             wm = self.mem_k[:, -self.wm * self.num_patches:]
-            static = ~_dynamic(session, feat_k, "the frame's key")[:, None] \
-                & ~_dynamic(session, wm, "the working memory").reshape(wm.shape[0], -1, self.num_patches)
+            where = "Spann3R's SpatialMemory.check_sim: "
+            static = ~dynamic_tokens(session, feat_k, where + "the frame's key")[:, None] \
+                & ~dynamic_tokens(session, wm, where + "the working memory").reshape(wm.shape[0], -1, self.num_patches)
             wm = wm.reshape(wm.shape[0], -1, self.num_patches, wm.shape[-1])
             corr = torch.einsum("bpc,btpc->btp", torch.nn.functional.normalize(feat_k, p=2, dim=-1),
                                 torch.nn.functional.normalize(wm, p=2, dim=-1))
