@@ -49,12 +49,16 @@ import torch
 
 from maskattn.errors import MaskAttnError
 
-__all__ = ["read_weights", "read_hub_folder", "load_weights", "model_from_folder", "hub_snapshot", "checkpoint_digest",
+__all__ = ["read_weights", "read_release", "read_hub_folder", "load_weights", "model_from_folder", "hub_snapshot", "checkpoint_digest",
            "is_local_path", "hub_id", "tied_names", "TORCH_SUFFIXES", "CONVERT_FIX", "KNOWN_HUB_IDS"]
 
 TORCH_SUFFIXES = (".pt", ".pth", ".bin", ".ckpt")
 CONVERT_FIX = ("convert it to safetensors where it was made (safetensors.torch.save_file(model.state_dict(), "
                "'weights.safetensors')) and pass that file")
+OMEGACONF_FIX = ("its args are an OmegaConf DictConfig (a Hydra run), which torch.load(weights_only=True) does not build: "
+                 "convert it where it was made — ckpt = torch.load(f, weights_only=False); "
+                 "safetensors.torch.save_file(ckpt['model'], 'DIR/model.safetensors'); "
+                 "json.dump({'model': ckpt['args'].model}, open('DIR/config.json', 'w')) — and pass DIR")
 _FIRST = 5  # names listed per kind of mismatch
 _HUB_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*/[A-Za-z0-9][A-Za-z0-9_.-]*$")
 _FILE_KEY = re.compile(r"(checkpoint|ckpt|weights?_path|pretrained_path|state_dict_path)", re.I)
@@ -113,6 +117,38 @@ def read_weights(path, family: str, configuration: str | None = None) -> dict:
     reader refuses (empty, truncated, not weights, a pickle of anything but tensors), a state that is not a flat
     dict of named tensors.
     """
+    state, _ = _read(path, family, configuration, False)
+    return state
+
+
+def _torch_file(p: Path, where: str, fmt: str, namespace: bool):
+    """``torch.load(weights_only=True)`` of ``p``; with ``namespace``, ``argparse.Namespace`` allowed too."""
+    import argparse
+    import contextlib
+
+    allowed = torch.serialization.safe_globals([argparse.Namespace]) if namespace else contextlib.nullcontext()
+    try:
+        with warnings.catch_warnings(), allowed:  # its note on pickle protocols: the refusal below says what matters
+            warnings.filterwarnings("ignore", message="Detected pickle protocol")
+            return torch.load(str(p), map_location="cpu", weights_only=True)
+    except Exception as err:  # includes what weights_only refuses: nothing in the pickle ran
+        msg = _unpickling(err)
+        fix = OMEGACONF_FIX if "omegaconf" in str(err).lower() else CONVERT_FIX
+        raise _bad(where, f"{fmt} readable with torch.load(weights_only=True)", p, msg, fix=fix) from err
+
+
+def read_release(path, family: str) -> tuple[dict, str | None]:
+    """``(state, model string)`` of an upstream training checkpoint ``{'args': Namespace(model="Cls(...)", ...),
+    'model': state, ...}`` (DUSt3R's, MASt3R's, MonST3R's, CUT3R's and Spann3R's ``.pth`` releases): read by
+    ``torch.load(weights_only=True)`` with ``argparse.Namespace`` the one class its unpickler may build besides
+    tensors and containers (optimiser and scaler states are plain containers). The model string is
+    ``args.model`` when ``args`` is a Namespace holding a string there, else None; it is returned as text —
+    parsing it (never ``eval``) is the caller's (``maskattn.models.releases``). A plain state dict, or a
+    ``.safetensors`` file, reads too (model string None)."""
+    return _read(path, family, None, True)
+
+
+def _read(path, family: str, configuration, namespace: bool):
     p = Path(path)
     where = f"{family}" + (f" ({configuration})" if configuration else "")
     if not p.is_file():
@@ -131,16 +167,17 @@ def read_weights(path, family: str, configuration: str | None = None) -> dict:
                        fix="download the file again (it is damaged or not safetensors)") from err
     elif p.suffix in TORCH_SUFFIXES:
         fmt = "a torch state dict"
-        try:
-            with warnings.catch_warnings():  # its note on pickle protocols: the refusal below says what matters
-                warnings.filterwarnings("ignore", message="Detected pickle protocol")
-                state = torch.load(str(p), map_location="cpu", weights_only=True)
-        except Exception as err:  # includes what weights_only refuses: nothing in the pickle ran
-            msg = _unpickling(err)
-            raise _bad(where, f"{fmt} readable with torch.load(weights_only=True)", p, msg) from err
+        state = _torch_file(p, where, fmt, namespace)
     else:
         raise _bad(where, f".safetensors or a torch state dict ({', '.join(TORCH_SUFFIXES)})", p,
                    f"suffix {p.suffix or '(none)'!r}")
+    model_string = None
+    if isinstance(state, dict):
+        import argparse
+
+        args = state.get("args")
+        if isinstance(args, argparse.Namespace) and isinstance(getattr(args, "model", None), str):
+            model_string = args.model
     state = _unwrap(state)
     if not isinstance(state, dict) or not state:
         raise _bad(where, f"{fmt} holding a state dict {{name: tensor}}",
@@ -153,7 +190,7 @@ def read_weights(path, family: str, configuration: str | None = None) -> dict:
     if checkpoint_digest(p) != digest:
         raise _bad(where, "a file that stays the same while it is read", p, "it changed while being read",
                    fix="wait until it is fully written, then run again")
-    return state
+    return state, model_string
 
 
 def _unpickling(err: BaseException) -> str:
