@@ -42,6 +42,7 @@ __all__ = ["Fast3RReconstructor", "reconstructor", "NITER_PNP", "ALIGN_PERCENTIL
 NITER_PNP = 100  # README / viewer (estimate_camera_poses' default is 10)
 ALIGN_PERCENTILE = 85  # demo.py:457
 FOCAL_PERCENTILE = 10  # estimate_focal's
+IMAGE_IDX_SEED = 0  # torch's seed before each forward (random_image_idx_embedding draws from it)
 
 
 def _upstream():
@@ -156,7 +157,11 @@ class Fast3RReconstructor(PointmapReconstructor):
     def predict(self, x, masks) -> Prediction:
         from maskattn.recon.device import forward
 
-        with np.errstate(all="ignore"):
+        # random_image_idx_embedding (the release's True): each forward draws its views' image-index embeddings from
+        # torch's global CPU RNG (a torch.randint seeds the decoder's generator): seeded here, so a chunk is a function
+        # of its frames and a resumed run recomputes the same bits; the global RNG is put back afterwards
+        with np.errstate(all="ignore"), torch.random.fork_rng(devices=[]):
+            torch.manual_seed(IMAGE_IDX_SEED)
             out = forward(self.placement, self.model, x[None], masks=None if masks is None else masks[None],
                           heads=self.heads, call=lambda inp: self.family.run(self.model, inp))
         preds = [{k: v[0].numpy() for k, v in o.items() if k in self.family.outputs} for o in out]
