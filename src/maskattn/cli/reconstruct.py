@@ -160,18 +160,21 @@ _ALIGNED = ("dust3r", "mast3r", "monst3r")  # --align-iters: their global alignm
 
 def _pointmap_family(args):
     """DUSt3R, MASt3R, MonST3R, Fast3R, CUT3R, StreamVGGT, Spann3R (upstream checkouts): their small random-weight
-    builds (--random-init), a nominal pinhole standing in for the camera random weights cannot predict."""
+    builds (--random-init), a nominal pinhole standing in for the camera random weights cannot predict, or their
+    released weights (--checkpoint FILE / DIR, the formats maskattn.models.releases reads), with their own cameras."""
     from maskattn.models.pointmaps import reconstructor
 
     ckpt = None if args.checkpoint == _MAPANYTHING_HUB else args.checkpoint
-    if not args.random_init and not ckpt:
-        raise MaskAttnError(f"--model {args.model} with --random-init (its small random-weight build)", got="neither",
-                            fix="pass --random-init")
+    if args.random_init == bool(ckpt):
+        raise MaskAttnError(f"--model {args.model} with either --random-init (its small random-weight build) or "
+                            "--checkpoint (its released weights)", got="both" if ckpt else "neither",
+                            fix="pass --random-init, or --checkpoint the release (docs/MODELS.md, '--checkpoint')")
     size = {} if args.input_size is None else {"input_size": args.input_size}
     if args.model in _ALIGNED:  # the pairwise families: upstream's global alignment of the chunk's pairs
         size["niter"] = 300 if args.align_iters is None else args.align_iters
-    return reconstructor(args.model, checkpoint=ckpt, seed=args.seed, heads=args.heads, intrinsics="nominal",
-                         placement=_placement(args), **size)
+    placement = _placement(args)  # before reading the weights
+    return reconstructor(args.model, checkpoint=ckpt, seed=args.seed, heads=args.heads,
+                         intrinsics="nominal" if args.random_init else None, placement=placement, **size)
 
 
 def _placement(args):

@@ -140,7 +140,8 @@ class PointmapReconstructor:
 
 def reconstructor(name: str, *, checkpoint: str | None = None, seed: int = 0, **options) -> PointmapReconstructor:
     """The chunk reconstructor of pointmap family ``name`` (``FAMILIES``): its small random-weight build
-    (``maskattn.models.upstream.build``; ``checkpoint=None``, recorded as ``"random-init"``). ``options``: the
+    (``maskattn.models.upstream.build``; ``checkpoint=None``, recorded as ``"random-init"``), or the released
+    weights ``checkpoint`` names, in the release formats ``maskattn.models.releases`` reads. ``options``: the
     reconstructor's (``input_size``, ``heads``, ``placement``, ``intrinsics``). Raises ``MaskAttnError`` naming
     the variable to set when the family's code is not importable.
 
@@ -151,12 +152,13 @@ def reconstructor(name: str, *, checkpoint: str | None = None, seed: int = 0, **
     """
     if name not in _MODULES:
         raise MaskAttnError(f"a pointmap family ({', '.join(FAMILIES)})", got=repr(name))
-    if checkpoint is not None:
-        raise MaskAttnError(f"--model {name} with --random-init (its small random-weight build)",
-                            got=f"--checkpoint {checkpoint}",
-                            fix=f"pass --random-init; reading {name}'s released weights is not supported yet")
     from maskattn.models.upstream import build
 
     module = importlib.import_module(f"maskattn.models.{_MODULES[name]}")
     family = build(name, seed=seed)
+    if checkpoint is not None:  # the release's architecture and weights (maskattn.models.releases: checked, nothing runs)
+        from maskattn.models.releases import load_family
+
+        family, _ = load_family(name, checkpoint, family)
+        return module.reconstructor(name, family, checkpoint=str(checkpoint), **options)
     return module.reconstructor(name, family, checkpoint="random-init", **options)

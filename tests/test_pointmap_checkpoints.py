@@ -1,0 +1,295 @@
+"""The pointmap families' released checkpoint formats through the one checked loader (``maskattn.models.releases``).
+
+On the architecture made small for both loaders alike (the release format written by the test from a small build:
+a training ``.pth`` ``{'args': Namespace(model="Cls(...)"), 'model': state}``, a ``save_pretrained`` folder, the
+converted folder), each loads strictly and bit-identically to upstream's own ``load_model`` (which ``eval``s the
+string: called here only, on files the test wrote) or ``from_pretrained``; each refusal has its twin. The args
+string is parsed, never evaluated: a non-literal, another class, an unknown key or an out-of-range value is refused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import pickle
+import warnings
+
+import pytest
+import torch
+
+from maskattn.errors import MaskAttnError
+from maskattn.models import releases
+from maskattn.testing.families import availability
+
+AVAILABLE = availability(("dust3r", "cut3r", "fast3r"))
+
+SMALL = ("AsymmetricCroCo3DStereo(pos_embed='RoPE100', patch_embed_cls='ManyAR_PatchEmbed', img_size=(64, 64), "
+         "head_type='linear', output_mode='pts3d', depth_mode=('exp', -inf, inf), conf_mode=('exp', 1, inf), "
+         "enc_embed_dim=32, enc_depth=1, enc_num_heads=2, dec_embed_dim=32, dec_depth=2, dec_num_heads=2)")
+SMALL_CUT3R = ("ARCroco3DStereo(ARCroco3DStereoConfig(state_size=16, local_mem_size=8, state_pe='2d', "
+               "state_dec_num_heads=2, ray_enc_depth=1, pos_embed='RoPE100', rgb_head=True, pose_head=True, "
+               "patch_embed_cls='ManyAR_PatchEmbed', img_size=(64, 64), head_type='linear', output_mode='pts3d+pose', "
+               "depth_mode=('exp', -inf, inf), conf_mode=('exp', 1, inf), pose_mode=('exp', -inf, inf), "
+               "enc_embed_dim=64, enc_depth=1, enc_num_heads=2, dec_embed_dim=32, dec_depth=2, dec_num_heads=2))")
+
+
+def needs(family):
+    return pytest.mark.skipif(AVAILABLE[family] is not None, reason=str(AVAILABLE[family]))
+
+
+@contextlib.contextmanager
+def _quiet():
+    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+        warnings.simplefilter("ignore")
+        yield
+
+
+# ------------------------------------------------------------------ the parser (no checkout needed)
+def test_the_args_string_is_parsed_with_upstreams_rewrites():
+    name, kw = releases.parse_model_string(SMALL, "dust3r")
+    assert name == "AsymmetricCroCo3DStereo" and kw["depth_mode"] == ("exp", -float("inf"), float("inf"))
+    releases.check_kwargs("dust3r", kw)
+    kw = releases.load_model_rewrites(kw)
+    assert kw["patch_embed_cls"] == "PatchEmbedDust3R" and kw["landscape_only"] is False
+    name, kw = releases.parse_model_string(SMALL_CUT3R, "cut3r")  # the nested config call
+    assert kw["state_size"] == 16
+    releases.check_kwargs("cut3r", kw)
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("__import__('os').system('touch x')", "a call of __import__('os').system"),
+    ("AsymmetricCroCo3DStereo(enc_depth=__import__('os').getpid())", "__import__('os').getpid()"),
+    ("AsymmetricCroCo3DStereo(enc_depth=open('x'))", "open('x')"),
+    ("AsymmetricMASt3R(enc_depth=1)", "a call of AsymmetricMASt3R"),
+    ("AsymmetricCroCo3DStereo(**dict(enc_depth=1))", "**dict(enc_depth=1)"),
+    ("AsymmetricCroCo3DStereo(1)", "positional"),
+    ("AsymmetricCroCo3DStereo(enc_depth=1, enc_depth=2)", "given twice"),
+    ("AsymmetricCroCo3DStereo(img_size=(64, os.sep))", "os.sep"),
+])
+def test_a_non_literal_or_another_call_is_refused(text, fragment):
+    with pytest.raises(MaskAttnError) as err:
+        releases.parse_model_string(text, "dust3r")
+    assert fragment in str(err.value)
+    releases.parse_model_string("AsymmetricCroCo3DStereo(enc_depth=1, img_size=(64, 64))", "dust3r")  # the twin
+
+
+@pytest.mark.parametrize("key, value, fragment", [
+    ("foo", 1, "key 'foo'"), ("enc_depth", 48, "enc_depth = 48"), ("enc_embed_dim", 4096, "enc_embed_dim = 4096"),
+    ("img_size", (1024, 1024), "img_size"), ("head_type", "catmlp+dpt", "head_type"), ("enc_depth", True, "enc_depth"),
+])
+def test_a_key_or_value_outside_the_release_is_refused(key, value, fragment):
+    kw = releases.parse_model_string(SMALL, "dust3r")[1]
+    with pytest.raises(MaskAttnError) as err:
+        releases.check_kwargs("dust3r", {**kw, key: value})
+    assert fragment in str(err.value)
+    releases.check_kwargs("dust3r", kw)  # the twin
+
+
+def test_fast3r_config_refuses_dino_and_a_missing_local_head():
+    enc = dict(encoder_type="croco", img_size=512, patch_size=16, patch_embed_cls="PatchEmbedDust3R", embed_dim=1024,
+               num_heads=16, depth=24, mlp_ratio=4, pos_embed="RoPE100", attn_implementation="flash_attention")
+    dec = dict(decoder_type="fast3r", random_image_idx_embedding=True, enc_embed_dim=1024, embed_dim=1024, num_heads=16,
+               depth=24, mlp_ratio=4.0, qkv_bias=True, drop=0.0, attn_drop=0.0, attn_implementation="flash_attention")
+    head = dict(head_type="dpt", output_mode="pts3d", landscape_only=False, depth_mode=["exp", -float("inf"), float("inf")],
+                conf_mode=["exp", 1, float("inf")], patch_size=16, with_local_head=True)
+    releases._fast3r_check(dict(encoder_args=enc, decoder_args=dec, head_args=head))  # the release's: accepted
+    for bad, fragment in ((dict(encoder_args={**enc, "encoder_type": "dino_v2"}), "encoder_type"),
+                          (dict(head_args={**head, "with_local_head": False}), "with_local_head"),
+                          (dict(decoder_args={**dec, "depth": 64}), "depth = 64"), (dict(extra={}), "keys")):
+        with pytest.raises(MaskAttnError) as err:
+            releases._fast3r_check({**dict(encoder_args=enc, decoder_args=dec, head_args=head), **bad})
+        assert fragment in str(err.value)
+
+
+# ------------------------------------------------------------------ the pickle (no checkout needed)
+class _Payload:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_a_namespace_of_plain_values_reads_and_anything_else_is_refused(tmp_path):
+    from maskattn.recon.weights import read_release
+
+    state = {"w": torch.ones(2)}
+    good = tmp_path / "good.pth"
+    torch.save({"args": argparse.Namespace(model=SMALL, lr=1e-4, betas=(0.9, 0.95)), "model": state,
+                "optimizer": {"state": {0: {"step": torch.tensor(3.0), "exp_avg": torch.ones(2)}},
+                              "param_groups": [{"lr": 1e-4, "params": [0]}]}, "scaler": {"scale": 65536.0}, "epoch": 3}, good)
+    got, text = read_release(good, "dust3r")
+    assert text == SMALL and torch.equal(got["w"], state["w"]) and set(got) == {"w"}
+    marker = tmp_path / "ran"
+    bad = tmp_path / "bad.pth"
+    torch.save({"args": argparse.Namespace(model=SMALL, hook=_Payload(str(marker))), "model": state}, bad)
+    with pytest.raises(MaskAttnError) as err:
+        read_release(bad, "dust3r")
+    assert "nothing in it ran" in str(err.value) or "not a torch state dict" in str(err.value)
+    assert not marker.exists()
+    with open(bad, "rb") as f:  # the twin: a plain unpickler runs it
+        torch.load(f, weights_only=False)
+    assert marker.exists()
+
+
+def test_omegaconf_args_are_refused_with_the_conversion():
+    omegaconf = pytest.importorskip("omegaconf")
+    import tempfile
+    from pathlib import Path
+
+    from maskattn.recon.weights import read_release
+
+    p = Path(tempfile.mkdtemp()) / "cut3r.pth"
+    torch.save({"args": omegaconf.OmegaConf.create({"model": SMALL_CUT3R}), "model": {"w": torch.ones(1)}}, p)
+    with pytest.raises(MaskAttnError) as err:
+        read_release(p, "cut3r")
+    assert "OmegaConf" in err.value.fix and "config.json" in err.value.fix
+
+
+# ------------------------------------------------------------------ DUSt3R: the three forms vs upstream's loaders
+def _small_dust3r():
+    from maskattn.models.croco import _import_model_module, _own_modules, checkout
+
+    path = checkout("dust3r")
+    kw = releases.load_model_rewrites(releases.parse_model_string(SMALL, "dust3r")[1])
+    with _own_modules(path), _quiet():
+        mod, _ = _import_model_module("dust3r", path)
+        torch.manual_seed(3)
+        return mod.AsymmetricCroCo3DStereo(**kw).eval()
+
+
+def _pth(tmp_path, text=SMALL, state=None, name="small.pth"):
+    model = _small_dust3r()
+    p = tmp_path / name
+    torch.save({"args": argparse.Namespace(model=text, epoch=1), "model": state or model.state_dict()}, p)
+    return p, model
+
+
+def _same(a, b):
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def _outputs(model):
+    from maskattn.models.croco import _views
+
+    x = torch.rand(1, 2, 3, 48, 64, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad(), _quiet():
+        return [v for r in model(*_views(x)) for v in r.values()]
+
+
+@needs("dust3r")
+def test_dust3r_pth_hub_folder_and_converted_folder_load_as_upstreams_loaders(tmp_path):
+    from safetensors.torch import save_file
+
+    from maskattn.models.croco import _import_model_module, _own_modules, checkout
+
+    p, made = _pth(tmp_path)
+    ours, how = releases._croco_model("dust3r", p)
+    assert how == "pth" and _same(ours, made) and not ours.training
+    path = checkout("dust3r")
+    with _own_modules(path), _quiet():
+        mod, _ = _import_model_module("dust3r", path)
+        with torch.serialization.safe_globals([argparse.Namespace]):  # torch >= 2.6 loads weights_only by default
+            ref = mod.load_model(str(p), "cpu").eval()  # upstream's (eval of the string): on the file this test wrote
+        hub = tmp_path / "hub"
+        made.save_pretrained(str(hub))
+        ref_hub = mod.AsymmetricCroCo3DStereo.from_pretrained(str(hub)).eval()
+    assert _same(ours, ref) and all(torch.equal(a, b) for a, b in zip(_outputs(ours), _outputs(ref)))
+    assert type(ours.patch_embed).__name__ == type(ref.patch_embed).__name__ == "PatchEmbedDust3R"
+    from_hub, how = releases._croco_model("dust3r", hub)
+    assert how == "hub-folder" and _same(from_hub, ref_hub)
+    assert all(torch.equal(a, b) for a, b in zip(_outputs(from_hub), _outputs(ref_hub)))
+    conv = tmp_path / "converted"
+    conv.mkdir()
+    save_file(made.state_dict(), str(conv / "model.safetensors"))
+    (conv / "config.json").write_text(json.dumps({"model": SMALL}))
+    from_conv, how = releases._croco_model("dust3r", conv)
+    assert how == "converted" and _same(from_conv, ref)
+    # the twin: one tensor changed is seen to differ
+    state = made.state_dict()
+    k = sorted(n for n, v in state.items() if v.is_floating_point() and v.numel() > 1)[0]
+    p2, _ = _pth(tmp_path, state={**state, k: state[k] + 1}, name="edited.pth")
+    assert not _same(releases._croco_model("dust3r", p2)[0], ref)
+
+
+@needs("dust3r")
+@pytest.mark.parametrize("text, fragment", [
+    (SMALL.replace("enc_depth=1", "enc_depth=1, foo=1"), "key 'foo'"),
+    (SMALL.replace("enc_depth=1", "enc_depth=48"), "enc_depth = 48"),
+    (SMALL.replace("enc_depth=1", "enc_depth=__import__('os').getpid()"), "__import__"),
+    (SMALL.replace("AsymmetricCroCo3DStereo", "AsymmetricMASt3R"), "a call of AsymmetricMASt3R"),
+    (SMALL.replace("enc_depth=1", "enc_depth=2"), "missing"),  # the kwargs are checked against the state, too
+])
+def test_dust3r_pth_refusals(tmp_path, text, fragment):
+    p, _ = _pth(tmp_path, text=text)
+    with pytest.raises(MaskAttnError) as err:
+        releases._croco_model("dust3r", p)
+    assert fragment in str(err.value)
+
+
+@needs("dust3r")
+def test_a_state_dict_without_args_is_refused_with_the_conversion(tmp_path):
+    p = tmp_path / "plain.pth"
+    torch.save(_small_dust3r().state_dict(), p)
+    with pytest.raises(MaskAttnError) as err:
+        releases._croco_model("dust3r", p)
+    assert "no args.model" in str(err.value) and "config.json" in err.value.fix
+
+
+# ------------------------------------------------------------------ CUT3R: the nested string
+@needs("cut3r")
+def test_cut3r_pth_loads_as_upstreams_load_model(tmp_path):
+    import os
+
+    from maskattn.models.croco import _own_modules
+    from maskattn.models.cut3r import _import, checkout
+
+    path = checkout()
+    kw = releases.load_model_rewrites(releases.parse_model_string(SMALL_CUT3R, "cut3r")[1])
+    with _own_modules(os.path.join(path, "src")), _quiet():
+        M = _import(path)
+        torch.manual_seed(2)
+        made = M.ARCroco3DStereo(M.ARCroco3DStereoConfig(**kw))
+        p = tmp_path / "cut3r.pth"
+        torch.save({"args": argparse.Namespace(model=SMALL_CUT3R), "model": made.state_dict()}, p)
+        with torch.serialization.safe_globals([argparse.Namespace]):
+            ref = M.load_model(str(p), "cpu")
+    ours, how = releases._cut3r_model(p)
+    assert how == "pth" and _same(ours, ref)
+    bad = tmp_path / "other.pth"
+    torch.save({"args": argparse.Namespace(model=SMALL_CUT3R.replace("ARCroco3DStereoConfig(", "dict(")),
+                "model": made.state_dict()}, bad)
+    with pytest.raises(MaskAttnError) as err:
+        releases._cut3r_model(bad)
+    assert "a call of dict" in str(err.value)
+
+
+# ------------------------------------------------------------------ the CLI
+@needs("dust3r")
+@pytest.mark.parametrize("form", ["pth", "hub-folder"])
+def test_reconstruct_with_a_dust3r_checkpoint_through_the_cli(tmp_path, capsys, form):
+    from maskattn.cli.main import main
+
+    p, made = _pth(tmp_path)
+    if form == "hub-folder":
+        with _quiet():
+            made.save_pretrained(str(tmp_path / "hub"))
+        p = tmp_path / "hub"
+    assert main(["synth", "--out", str(tmp_path / "s"), "--num-frames", "10", "--size", "48", "64"]) == 0
+    run = tmp_path / "run"
+    argv = ["reconstruct", "--frames", str(tmp_path / "s" / "frames"), "--model", "dust3r", "--checkpoint", str(p),
+            "--input-size", "64", "--align-iters", "10", "--variant", "none", "--chunk", "6", "--overlap", "3",
+            "--out", str(run)]
+    # small random weights predict no usable camera, and a checkpoint runs with the family's own cameras (no nominal
+    # pinhole): the chunk is refused loudly (non-finite aligned points), after the file was read, checked and run
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(argv) == 2
+    assert "finite dust3r points" in capsys.readouterr().err
+    assert main(argv + ["--random-init"]) == 2  # the twin of the dispatch: not both
+    assert "either --random-init" in capsys.readouterr().err
+    assert main([a for a in argv if a not in ("--checkpoint", str(p))]) == 2  # nor neither
+    assert "got neither" in capsys.readouterr().err
