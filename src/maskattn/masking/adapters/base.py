@@ -41,6 +41,10 @@ class Site:
         ('frame', 'key_padding_mask', None, 'adapter')
         >>> Site("blocks.0.mixer", nn.Linear(8, 8), "auto").door   # SDPA and softmax intercepted while it runs
         'intercept'
+        >>> Site("blocks.0.mixer", nn.Linear(8, 8), "cross_view")
+        Traceback (most recent call last):
+        ...
+        maskattn.errors.MaskAttnError: a Site role in ('frame', 'global', 'cross', 'encoder', 'auto', 'pass'); got role='cross_view' for 'blocks.0.mixer'. Fix: pass one of frame, global, cross, encoder, auto, pass
     """
 
     name: str
@@ -53,7 +57,12 @@ class Site:
     found: str = "adapter"  # adapter / code (its forward names SDPA) / name / type (nn.MultiheadAttention) / behaviour
 
     def __post_init__(self):
-        assert self.role in ROLES and self.door in DOORS, (self.role, self.door)
+        from maskattn.errors import MaskAttnError
+
+        for what, value, allowed in (("role", self.role, ROLES), ("door", self.door, DOORS)):
+            if value not in allowed:
+                raise MaskAttnError(f"a Site {what} in {allowed}", got=f"{what}={value!r} for {self.name!r}",
+                                    fix=f"pass one of {', '.join(allowed)}")
 
 
 @dataclass
