@@ -148,3 +148,17 @@ def test_a_gain_is_named_before_a_bigger_loss():
                            "through fusion dropping masked pixels"), line
     del runs["cum"]  # the twin: with no gain left, the loss is named, and said to be one
     assert "F-score 0.5 (none) → 0.1 (black), higher is better (worse in black), through" in masking_bought(runs)
+
+
+def test_a_baseline_per_stitcher_gives_a_line_each():
+    """``demo --full`` runs each variant with centres and dense stitching, so two baselines: each masked run is
+    compared with the baseline stitched as it is, a line per stitcher (the twin: one baseline leaves the other's out)."""
+    runs = {"none-dense": run("none", **fused(0.2)), "cum-dense": run("cumulative", **fused(0.05)),
+            "none-centers": run("none", stitcher="centers", **fused(0.4)),
+            "cum-centers": run("cumulative", stitcher="centers", **fused(0.3))}
+    lines = masking_bought(runs).split("\n")
+    assert len(lines) == 2, lines
+    assert "0.2 (none-dense) → 0.05 (cum-dense)," in lines[0] and "centers" not in lines[0], lines
+    assert "0.4 (none-centers) → 0.3 (cum-centers)," in lines[1] and "dense" not in lines[1], lines
+    one = masking_bought({n: m for n, m in runs.items() if n != "none-centers"})
+    assert "\n" not in one and "left out, stitched otherwise than none-dense: cum-centers" in one, one

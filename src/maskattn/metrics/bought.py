@@ -137,8 +137,11 @@ def masking_bought(runs: dict) -> str:
                      ("no masked run", "a `maskattn reconstruct --masks PRIOR` run"))
         return (f"What masking bought: not measured — {have} among these runs ({fix} of the same video, evaluated "
                 "and compared beside them).")
-    b = base[0]
     stitcher = {n: (m.get("provenance") or {}).get("stitcher") for n, m in runs.items()}
+    kinds = list(dict.fromkeys(stitcher[n] for n in base if stitcher[n] is not None))
+    if len(kinds) > 1:  # a baseline per stitcher (demo --full: centres and dense): a line each, its own runs beside it
+        return "\n".join(masking_bought({n: m for n, m in runs.items() if stitcher[n] in (k, None)}) for k in kinds)
+    b = base[0]
     other = [n for n in masked if None not in (stitcher[n], stitcher[b]) and stitcher[n] != stitcher[b]]
     masked = [n for n in masked if n not in other]  # a move between stitchers is not masking's
     if not masked:
