@@ -171,7 +171,7 @@ def test_a_frame_with_every_patch_dynamic_is_refused(fam):
     images = fam.example(frames=2, height=H, width=W)
     masks = torch.zeros(1, 2, H, W, dtype=torch.bool)
     masks[0, 1] = True
-    with pytest.raises(MaskAttnError, match="at least one static patch"):
+    with pytest.raises(MaskAttnError, match=r"at least one static patch.*every patch dynamic in frame 1 \(batch row 0\)"):
         with mask_dynamic(fam.model, masks):
             fam.run(fam.model, images)
     masks[0, 1, :P, :P] = False  # twin: one static patch is enough

@@ -60,12 +60,11 @@ def _static_mean(session):
             static = (~dynamic).to(feat.dtype)[..., None]
             n = static.sum(dim=1, keepdim=True)
             if bool((n == 0).any()):
-                row = int((n.flatten() == 0).nonzero()[0])
                 raise MaskAttnError(
                     "a CUT3R frame with at least one static patch: its image-level token (the mean of its patch "
                     "tokens, which queries and writes the local memory) is taken over the static ones under a block",
-                    got=f"every patch dynamic in batch row {row} of a frame",
-                    fix="drop that frame, or mask fewer of its pixels")
+                    got=f"every patch dynamic in {_which(session, feat, int((n.flatten() == 0).nonzero()[0]))}",
+                    fix="drop that frame, or mask fewer of its pixels (or pass a larger input size: more patches)")
             out = (feat * static).sum(dim=1, keepdim=True) / n
         origins.put(out, None)  # static content only: nothing read from it needs a key mask
         return out
@@ -77,3 +76,14 @@ def _static_mean(session):
         del model._get_img_level_feat
         if own is not None:
             model._get_img_level_feat = own
+
+
+def _which(session, feat, row: int) -> str:
+    """'frame s (batch row b)' of row ``row`` of ``feat`` (B, P, C), from its first token's id (input order B, S, h, w)."""
+    from maskattn.masking import origins
+
+    ids, _ = origins.key_ids(feat, -2, (feat.ndim - 1,))
+    S, (h, w) = session.pixel_shape[1], session.grid
+    token = int(origins.expanded(ids, feat.shape[:-1] + (1,))[row, 0, 0])
+    return f"frame {token // (h * w) % S} (batch row {token // (S * h * w)})"
+
