@@ -148,19 +148,19 @@ def test_omegaconf_args_are_refused_with_the_conversion():
 
 
 # ------------------------------------------------------------------ DUSt3R: the three forms vs upstream's loaders
-def _small_dust3r():
+def _small_dust3r(seed=3, text=SMALL):
     from maskattn.models.croco import _import_model_module, _own_modules, checkout
 
     path = checkout("dust3r")
-    kw = releases.load_model_rewrites(releases.parse_model_string(SMALL, "dust3r")[1])
+    kw = releases.load_model_rewrites(releases.parse_model_string(text, "dust3r")[1])
     with _own_modules(path), _quiet():
         mod, _ = _import_model_module("dust3r", path)
-        torch.manual_seed(3)
+        torch.manual_seed(seed)
         return mod.AsymmetricCroCo3DStereo(**kw).eval()
 
 
-def _pth(tmp_path, text=SMALL, state=None, name="small.pth"):
-    model = _small_dust3r()
+def _pth(tmp_path, text=SMALL, state=None, name="small.pth", seed=3):
+    model = _small_dust3r(seed)
     p = tmp_path / name
     torch.save({"args": argparse.Namespace(model=text, epoch=1), "model": state or model.state_dict()}, p)
     return p, model
@@ -267,28 +267,78 @@ def test_cut3r_pth_loads_as_upstreams_load_model(tmp_path):
 
 
 # ------------------------------------------------------------------ the CLI
+def _clip(tmp_path):
+    from maskattn.cli.main import main
+
+    assert main(["synth", "--out", str(tmp_path / "s"), "--num-frames", "10", "--size", "48", "64"]) == 0
+    assert main(["prior", "--instances", str(tmp_path / "s" / "instances"), "--hands", "hand", "--onsets",
+                 str(tmp_path / "s" / "onsets.json"), "--out", str(tmp_path / "p")]) == 0
+
+
+def _dust3r_argv(tmp_path, form, seed=3):
+    made = _small_dust3r(seed)
+    p = tmp_path / f"small-{seed}.pth"
+    torch.save({"args": argparse.Namespace(model=SMALL, epoch=1), "model": made.state_dict()}, p)
+    if form == "hub-folder":
+        with _quiet():
+            made.save_pretrained(str(tmp_path / f"hub-{seed}"))
+        p = tmp_path / f"hub-{seed}"
+    return ["reconstruct", "--frames", str(tmp_path / "s" / "frames"), "--model", "dust3r", "--checkpoint", str(p),
+            "--input-size", "64", "--align-iters", "10", "--variant", "none", "--chunk", "6", "--overlap", "3"]
+
+
 @needs("dust3r")
 @pytest.mark.parametrize("form", ["pth", "hub-folder"])
 def test_reconstruct_with_a_dust3r_checkpoint_through_the_cli(tmp_path, capsys, form):
+    """Small random weights (a linear head) make DUSt3R's global alignment of a chunk's pairs non-finite: the chunk
+    is refused loudly, after the file was read, checked and run. It is the alignment's points, not the cameras:
+    ``--intrinsics nominal`` (which replaces K after the alignment) is refused the same way."""
     from maskattn.cli.main import main
 
-    p, made = _pth(tmp_path)
-    if form == "hub-folder":
-        with _quiet():
-            made.save_pretrained(str(tmp_path / "hub"))
-        p = tmp_path / "hub"
-    assert main(["synth", "--out", str(tmp_path / "s"), "--num-frames", "10", "--size", "48", "64"]) == 0
-    run = tmp_path / "run"
-    argv = ["reconstruct", "--frames", str(tmp_path / "s" / "frames"), "--model", "dust3r", "--checkpoint", str(p),
-            "--input-size", "64", "--align-iters", "10", "--variant", "none", "--chunk", "6", "--overlap", "3",
-            "--out", str(run)]
-    # small random weights predict no usable camera, and a checkpoint runs with the family's own cameras (no nominal
-    # pinhole): the chunk is refused loudly (non-finite aligned points), after the file was read, checked and run
+    _clip(tmp_path)
+    argv = _dust3r_argv(tmp_path, form) + ["--out", str(tmp_path / "run")]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        assert main(argv) == 2
-    assert "finite dust3r points" in capsys.readouterr().err
+        for extra in ([], ["--intrinsics", "nominal"]):
+            assert main(argv + extra) == 2
+            assert "finite dust3r points" in capsys.readouterr().err
     assert main(argv + ["--random-init"]) == 2  # the twin of the dispatch: not both
     assert "either --random-init" in capsys.readouterr().err
-    assert main([a for a in argv if a not in ("--checkpoint", str(p))]) == 2  # nor neither
+    k = argv.index("--checkpoint")
+    assert main(argv[:k] + argv[k + 2:]) == 2  # nor neither
     assert "got neither" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--model", "simulated", "--intrinsics", "nominal"], "only with a network --model"),
+    (["--model", "standin", "--intrinsics", "nominal"], "only with a network --model"),
+    (["--model", "learned", "--intrinsics", "500", "500", "32"], "FX FY CX CY"),
+    (["--model", "learned", "--intrinsics", "500", "500", "32", "x"], "four numbers"),
+    (["--model", "learned", "--intrinsics", "-5", "500", "32", "24"], "positive focal"),
+    (["--model", "learned", "--intrinsics", "500", "500", "70", "24"], "inside the frames"),
+    (["--model", "learned", "--intrinsics", "nan", "500", "32", "24"], "finite values"),
+])
+def test_bad_intrinsics_are_refused_before_any_work(tmp_path, capsys, argv, says):
+    from maskattn.cli.main import main
+
+    assert main(["synth", "--out", str(tmp_path / "s"), "--num-frames", "6", "--size", "48", "64"]) == 0
+    rc = main(["reconstruct", "--frames", str(tmp_path / "s" / "frames"), *argv, "--variant", "none",
+               "--chunk", "6", "--overlap", "3", "--out", str(tmp_path / "run")])
+    assert rc == 2 and says in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_given_intrinsics_reach_the_reconstructor_and_the_run_options():
+    import numpy as np
+
+    from maskattn.cli.main import build_parser
+    from maskattn.cli.reconstruct import _camera, run_options
+
+    args = build_parser().parse_args(["reconstruct", "--frames", "f", "--model", "learned", "--out", "o",
+                                      "--intrinsics", "500", "510", "31.5", "23.5"])
+    K = _camera(args, None)
+    assert np.array_equal(K, [[500, 0, 31.5], [0, 510, 23.5], [0, 0, 1]])
+    assert run_options(args)["intrinsics"] == "500 510 31.5 23.5"  # another camera is another run (no resume)
+    none = build_parser().parse_args(["reconstruct", "--frames", "f", "--model", "learned", "--out", "o"])
+    assert _camera(none, "nominal") == "nominal" and _camera(none, None) is None  # the twin: absent, the default
+    assert "intrinsics" not in run_options(none)

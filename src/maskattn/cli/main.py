@@ -124,6 +124,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "to (default 504, upstream's process_res); model=vggt: the input width (default 518, upstream's); "
                    "model=pi3: the input pixel limit (default 255000, upstream's); the pointmap families (dust3r, ...): DUSt3R "
                    "load_images' size (default 512; 224 = its short-side rule; streamvggt: VGGT's width, 518); smaller runs faster")
+    s.add_argument("--intrinsics", nargs="+", metavar="K",
+                   help="the frames' camera for a network model: nominal (the pinhole --random-init uses, focal = frame "
+                   "width, principal point at the centre) or FX FY CX CY in pixels of the frames; replaces the model's "
+                   "own cameras (default: its own; --random-init: nominal; summary.json records intrinsics_source "
+                   "nominal / given)")
     s.add_argument("--align-iters", type=int, help="model=dust3r / mast3r / monst3r: the iterations of upstream's global "
                    "alignment of each chunk's pairs (default 300, upstream's demos); fewer runs faster")
     s.add_argument("--heads", action="store_true",

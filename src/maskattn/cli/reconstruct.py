@@ -125,7 +125,7 @@ def _da3(args):
     # random weights predict no usable camera: a nominal pinhole of the frames stands in (recorded in summary.json)
     size = {} if args.input_size is None else {"process_res": args.input_size}
     return DA3Reconstructor(model.eval(), checkpoint=ckpt or "random-init", heads=args.heads,
-                            intrinsics=None if ckpt else "nominal", placement=_placement(args), **size)
+                            intrinsics=_camera(args, None if ckpt else "nominal"), placement=_placement(args), **size)
 
 
 def _learned(args):
@@ -135,7 +135,7 @@ def _learned(args):
     placement = _placement(args)  # before reading the weights
     ckpt = None if args.checkpoint == _MAPANYTHING_HUB else args.checkpoint
     return learned_reconstructor(ckpt, random_init=args.random_init, seed=args.seed, heads=args.heads,
-                                 placement=placement)
+                                 intrinsics=_camera(args, None), placement=placement)
 
 
 def _network(args, src):
@@ -151,8 +151,50 @@ def _network(args, src):
                                 "the folder of config.json + model.safetensors its save_pretrained writes)")
     # random weights predict no usable camera: a nominal pinhole of the frames stands in (recorded in summary.json)
     return network_reconstructor(args.model, checkpoint=ckpt, seed=args.seed, heads=args.heads,
-                                 input_size=args.input_size, intrinsics=None if ckpt else "nominal",
+                                 input_size=args.input_size, intrinsics=_camera(args, None if ckpt else "nominal"),
                                  placement=_placement(args))
+
+
+def _camera(args, default):
+    """The ``intrinsics=`` for a network reconstructor: ``--intrinsics`` (``"nominal"``, or the (3, 3) K of
+    ``FX FY CX CY`` in pixels of the frames) when given, else ``default`` (``"nominal"`` for --random-init, whose
+    weights predict no usable camera; ``None``: the family's own cameras)."""
+    given = getattr(args, "intrinsics", None)
+    if given is None:
+        return default
+    if given == ["nominal"]:
+        return "nominal"
+    expected = "--intrinsics nominal, or FX FY CX CY (the frames' pinhole, in pixels of the frames)"
+    if len(given) != 4:
+        raise MaskAttnError(expected, got="--intrinsics " + " ".join(given), fix="e.g. --intrinsics 525 525 319.5 239.5")
+    try:
+        fx, fy, cx, cy = (float(v) for v in given)
+    except ValueError:
+        raise MaskAttnError(expected, got="--intrinsics " + " ".join(given),
+                            fix="four numbers, or the one word nominal") from None
+    if not all(np.isfinite([fx, fy, cx, cy])) or fx <= 0 or fy <= 0:
+        raise MaskAttnError(expected + " with finite values and positive focal lengths",
+                            got="--intrinsics " + " ".join(given), fix="e.g. --intrinsics 525 525 319.5 239.5")
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def _check_intrinsics(args, src) -> None:
+    """``--intrinsics`` only for a network model, and a principal point inside the frames (values in pixels of the
+    frames, not normalised ones)."""
+    if getattr(args, "intrinsics", None) is None:
+        return
+    if args.model in ("simulated", "standin"):
+        raise MaskAttnError("--intrinsics only with a network --model (da3, mapanything, vggt, pi3, learned, the "
+                            "pointmap families)", got=f"--model {args.model} (" + (
+                                "no network: it replays the synthetic cameras)" if args.model == "simulated"
+                                else "its fixed pinhole)"), fix="drop --intrinsics")
+    K = _camera(args, None)
+    if isinstance(K, np.ndarray):
+        H, W = src.size
+        if not (0 < K[0, 2] < W and 0 < K[1, 2] < H):
+            raise MaskAttnError(f"--intrinsics CX CY inside the frames ({W} x {H} pixels)",
+                                got=f"cx={K[0, 2]:g}, cy={K[1, 2]:g}",
+                                fix="give FX FY CX CY in pixels of the frames (not normalised by their size)")
 
 
 _ALIGNED = ("dust3r", "mast3r", "monst3r")  # --align-iters: their global alignment's iterations
@@ -174,7 +216,8 @@ def _pointmap_family(args):
         size["niter"] = 300 if args.align_iters is None else args.align_iters
     placement = _placement(args)  # before reading the weights
     return reconstructor(args.model, checkpoint=ckpt, seed=args.seed, heads=args.heads,
-                         intrinsics="nominal" if args.random_init else None, placement=placement, **size)
+                         intrinsics=_camera(args, "nominal" if args.random_init else None), placement=placement,
+                         **size)
 
 
 def _placement(args):
@@ -375,6 +418,10 @@ def run_options(args) -> dict:
     unless ``--overwrite``. Where it runs (executor, address, resources) and ``--no-resume`` are not among them."""
     out = {}
     for key, value in sorted(vars(args).items()):
+        if key == "intrinsics":  # a list of words; absent: not recorded, so folders written before it still resume
+            if value is None:
+                continue
+            value = " ".join(value)
         if key in _NOT_OPTIONS or key.startswith("_") or not isinstance(value, (bool, int, float, str, type(None))):
             continue
         if key in _PATHS and value is not None:
@@ -405,6 +452,7 @@ def _reconstruct_locked(args, executor, out: Path | None = None, options: dict |
     if args.input_size is not None and args.input_size < 14:
         raise MaskAttnError("--input-size >= 14 (one patch)", got=str(args.input_size), fix="e.g. --input-size 252")
     src = FrameSource(args.frames)
+    _check_intrinsics(args, src)
     gt = None
     if args.model == "simulated":
         _placement(args)  # refuses --device / --precision: the simulator runs no network
@@ -427,7 +475,8 @@ def _reconstruct_locked(args, executor, out: Path | None = None, options: dict |
             raise MaskAttnError("--model mapanything with either --random-init or --checkpoint", got="both",
                                 fix="drop one of them")
         recon = MapAnythingReconstructor(build("mapanything", seed=args.seed).model.eval(), checkpoint="random-init",
-                                         heads=args.heads, intrinsics="nominal", placement=_placement(args))
+                                         heads=args.heads, intrinsics=_camera(args, "nominal"),
+                                         placement=_placement(args))
     else:
         from maskattn.models.mapanything import MapAnythingReconstructor, mapanything_from_folder
 
@@ -435,7 +484,8 @@ def _reconstruct_locked(args, executor, out: Path | None = None, options: dict |
         # never from_pretrained: its config may name a pickle that MapAnything's constructor would unpickle, or
         # fetch code and weights; mapanything_from_folder checks the config and builds with the network closed
         recon = MapAnythingReconstructor(mapanything_from_folder(args.checkpoint),
-                                         checkpoint=args.checkpoint, heads=args.heads, placement=placement)
+                                         checkpoint=args.checkpoint, heads=args.heads,
+                                         intrinsics=_camera(args, None), placement=placement)
     if args.gt:
         from maskattn.io.tum import read_tum
 
