@@ -342,3 +342,47 @@ def test_given_intrinsics_reach_the_reconstructor_and_the_run_options():
     none = build_parser().parse_args(["reconstruct", "--frames", "f", "--model", "learned", "--out", "o"])
     assert _camera(none, "nominal") == "nominal" and _camera(none, None) is None  # the twin: absent, the default
     assert "intrinsics" not in run_options(none)
+
+
+@needs("cut3r")
+def test_reconstruct_with_a_cut3r_checkpoint_resumes_and_evaluates(tmp_path, capsys):
+    """A released-format CUT3R ``.pth`` (Namespace args string + state, written here from a small build) through
+    ``maskattn reconstruct --checkpoint F --intrinsics nominal`` under gating: exit 0, the checkpoint recorded by
+    content, the rerun reuses every chunk, ``eval`` exits 0. The twin: the same file with one tensor changed is
+    another checkpoint, so its chunks are recomputed, not reused."""
+    import os
+
+    from maskattn.cli.main import main
+    from maskattn.models.croco import _own_modules
+    from maskattn.models.cut3r import _import, checkout
+    from tests.conftest import synth_clip
+
+    path = checkout()
+    kw = releases.load_model_rewrites(releases.parse_model_string(SMALL_CUT3R, "cut3r")[1])
+    with _own_modules(os.path.join(path, "src")), _quiet():
+        M = _import(path)
+        torch.manual_seed(2)
+        state = M.ARCroco3DStereo(M.ARCroco3DStereoConfig(**kw)).state_dict()
+    ckpt = tmp_path / "cut3r.pth"
+    torch.save({"args": argparse.Namespace(model=SMALL_CUT3R), "model": state}, ckpt)
+    clip = synth_clip(tmp_path / "clip")
+    run = tmp_path / "run"
+    argv = ["reconstruct", "--frames", str(clip / "s" / "frames"), "--masks", str(clip / "p" / "cumulative"),
+            "--model", "cut3r", "--checkpoint", str(ckpt), "--intrinsics", "nominal", "--input-size", "64",
+            "--variant", "cumulative", "--chunk", "6", "--overlap", "3", "--out", str(run)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # CUT3R's torch.cuda.amp.autocast
+        assert main(argv) == 0
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["reconstructor"] == "cut3r" and summary["checkpoint"] == str(ckpt.resolve())
+        assert summary["num_chunks"] >= 2 and summary["intrinsics_source"] == "nominal"
+        capsys.readouterr()
+        assert main(argv) == 0
+        assert "unchanged" in capsys.readouterr().out
+        assert main(["eval", str(run), "--masks-instant", str(clip / "p" / "instantaneous"),
+                     "--masks-footprint", str(clip / "p" / "footprint")]) == 0
+        state["downstream_head.proj.weight" if "downstream_head.proj.weight" in state else next(iter(state))] += 1.0
+        torch.save({"args": argparse.Namespace(model=SMALL_CUT3R), "model": state}, ckpt)
+        capsys.readouterr()
+        assert main(argv) == 0
+    assert "recomputed" in capsys.readouterr().out  # twin: other weights under the same name are not reused
