@@ -22,7 +22,7 @@ from maskattn.errors import MaskAttnError
 from maskattn.models import releases
 from maskattn.testing.families import availability
 
-AVAILABLE = availability(("dust3r", "cut3r", "fast3r"))
+AVAILABLE = availability(("dust3r", "mast3r", "monst3r", "cut3r", "fast3r", "streamvggt", "spann3r"))
 
 SMALL = ("AsymmetricCroCo3DStereo(pos_embed='RoPE100', patch_embed_cls='ManyAR_PatchEmbed', img_size=(64, 64), "
          "head_type='linear', output_mode='pts3d', depth_mode=('exp', -inf, inf), conf_mode=('exp', 1, inf), "
@@ -386,3 +386,60 @@ def test_reconstruct_with_a_cut3r_checkpoint_resumes_and_evaluates(tmp_path, cap
         capsys.readouterr()
         assert main(argv) == 0
     assert "recomputed" in capsys.readouterr().out  # twin: other weights under the same name are not reused
+
+
+# ------------------------------------------------------------------ MASt3R, MonST3R: the .pth and hub forms vs upstream's
+# its catmlp+dpt head asserts dec_depth > 9 (mast3r/catmlp_dpt_head.py:213)
+SMALL_MAST3R = ("AsymmetricMASt3R(pos_embed='RoPE100', patch_embed_cls='ManyAR_PatchEmbed', img_size=(64, 64), "
+                "head_type='catmlp+dpt', output_mode='pts3d+desc24', depth_mode=('exp', -inf, inf), "
+                "conf_mode=('exp', 1, inf), enc_embed_dim=32, enc_depth=1, enc_num_heads=2, dec_embed_dim=32, "
+                "dec_depth=10, dec_num_heads=2, two_confs=True, desc_conf_mode=('exp', 0, inf))")
+TEXTS = {"mast3r": SMALL_MAST3R, "monst3r": SMALL}
+
+
+def _small_croco(family, text, seed=3):
+    from maskattn.models.croco import _import_model_module, _own_modules, checkout
+
+    path = checkout(family)
+    name, kw = releases.parse_model_string(text, family)
+    with _own_modules(path), _quiet():
+        mod, _ = _import_model_module(family, path)
+        torch.manual_seed(seed)
+        return getattr(mod, name)(**releases.load_model_rewrites(kw)).eval()
+
+
+@pytest.mark.parametrize("family", [pytest.param(f, marks=needs(f)) for f in ("mast3r", "monst3r")])
+def test_mast3r_and_monst3r_pth_and_hub_folder_load_as_upstreams_loaders(tmp_path, family):
+    """MASt3R's ``load_model`` reads with ``weights_only=False`` itself; MonST3R's (``dust3r/model.py:26``) reads with
+    torch's default, which on torch >= 2.6 needs ``argparse.Namespace`` allowed. Both ``eval`` the string: run here
+    only on the file this test wrote."""
+    from maskattn.models.croco import _import_model_module, _own_modules, checkout
+
+    text = TEXTS[family]
+    made = _small_croco(family, text)
+    p = tmp_path / f"{family}.pth"
+    torch.save({"args": argparse.Namespace(model=text, epoch=1), "model": made.state_dict()}, p)
+    hub = tmp_path / "hub"
+    path = checkout(family)
+    with _own_modules(path), _quiet():
+        mod, _ = _import_model_module(family, path)
+        with torch.serialization.safe_globals([argparse.Namespace]):
+            ref = mod.load_model(str(p), "cpu").eval()
+        made.save_pretrained(str(hub))
+        ref_hub = getattr(mod, releases.CLASSES[family][0]).from_pretrained(str(hub)).eval()
+    ours, how = releases._croco_model(family, p)
+    assert how == "pth" and type(ours).__name__ == type(ref).__name__ and _same(ours, ref) and not ours.training
+    assert type(ours.patch_embed).__name__ == type(ref.patch_embed).__name__ == "PatchEmbedDust3R"
+    out, out_ref = _outputs(ours), _outputs(ref)
+    assert len(out) == len(out_ref) and all(torch.equal(a, b) for a, b in zip(out, out_ref))
+    from_hub, how = releases._croco_model(family, hub)
+    assert how == "hub-folder" and _same(from_hub, ref_hub) and _same(from_hub, made)
+    assert all(torch.equal(a, b) for a, b in zip(_outputs(from_hub), _outputs(ref_hub)))
+    # the twin: one tensor changed is seen to differ, in the weights and in the outputs
+    state = made.state_dict()
+    k = sorted(n for n, v in state.items() if v.is_floating_point() and v.numel() > 1 and "head" in n)[0]
+    p2 = tmp_path / "edited.pth"
+    torch.save({"args": argparse.Namespace(model=text), "model": {**state, k: state[k] + 1}}, p2)
+    edited = releases._croco_model(family, p2)[0]
+    assert not _same(edited, ref)
+    assert not all(torch.equal(a, b) for a, b in zip(_outputs(edited), out_ref))
