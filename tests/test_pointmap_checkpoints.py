@@ -443,3 +443,60 @@ def test_mast3r_and_monst3r_pth_and_hub_folder_load_as_upstreams_loaders(tmp_pat
     edited = releases._croco_model(family, p2)[0]
     assert not _same(edited, ref)
     assert not all(torch.equal(a, b) for a, b in zip(_outputs(edited), out_ref))
+
+
+# ------------------------------------------------------------------ Fast3R: the hub folder vs upstream's from_pretrained
+def _fast3r_config(depth=10):
+    """Small widths, the release's structure: its head's DPT widths (feature_dim 256) and hooks
+    (``[0, l2*2//4, l2*3//4, l2]``) are fixed in ``Fast3R.head_factory``, so they stay upstream's defaults; the DPT
+    asserts a decoder depth > 9."""
+    inf = float("inf")
+    return dict(
+        encoder_args=dict(encoder_type="croco", img_size=64, patch_size=16, patch_embed_cls="PatchEmbedDust3R",
+                          embed_dim=32, num_heads=2, depth=1, mlp_ratio=4, pos_embed="RoPE100",
+                          attn_implementation="pytorch_naive"),
+        decoder_args=dict(decoder_type="fast3r", random_image_idx_embedding=True, enc_embed_dim=32, embed_dim=32,
+                          num_heads=2, depth=depth, mlp_ratio=4.0, qkv_bias=True, drop=0.0, attn_drop=0.0,
+                          attn_implementation="pytorch_naive"),
+        head_args=dict(head_type="dpt", output_mode="pts3d", landscape_only=False, depth_mode=("exp", -inf, inf),
+                       conf_mode=("exp", 1, inf), patch_size=16, with_local_head=True))
+
+
+def _fast3r_outputs(model):
+    from maskattn.models.fast3r import _views
+
+    x = torch.rand(1, 3, 3, 48, 64, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad(), _quiet(), torch.random.fork_rng():
+        torch.manual_seed(0)  # random_image_idx_embedding draws from torch's RNG (as the reconstructor, seeded)
+        return [v for r in model(_views(x)) for v in r.values() if torch.is_tensor(v)]
+
+
+@needs("fast3r")
+def test_fast3r_hub_folder_loads_as_upstreams_from_pretrained(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    from maskattn.models.croco import _own_modules
+    from maskattn.models.fast3r import _import, checkout
+    from maskattn.recon.offline import offline
+
+    path = checkout()
+    hub = tmp_path / "hub"
+    with _own_modules(path, extra=("fast3r",)), _quiet():
+        F = _import(path)
+        torch.manual_seed(4)
+        made = F.Fast3R(**_fast3r_config()).eval()
+        made.save_pretrained(str(hub))
+        with offline("upstream's Fast3R.from_pretrained of a local folder"):
+            ref = F.Fast3R.from_pretrained(str(hub)).eval()
+    assert json.loads((hub / "config.json").read_text())["decoder_args"]["depth"] == 10
+    ours, how = releases._fast3r_model(hub)
+    assert how == "hub-folder" and _same(ours, ref) and _same(ours, made) and not ours.training
+    out, out_ref = _fast3r_outputs(ours), _fast3r_outputs(ref)
+    assert len(out) == len(out_ref) >= 4 and all(torch.equal(a, b) for a, b in zip(out, out_ref))
+    # the twin: one tensor changed in the folder is seen to differ, in the weights and in the outputs
+    state = load_file(str(hub / "model.safetensors"))
+    k = sorted(n for n, v in state.items() if v.is_floating_point() and v.numel() > 1 and "head" in n)[0]
+    state[k] = state[k] + 1
+    save_file(state, str(hub / "model.safetensors"), metadata={"format": "pt"})
+    edited = releases._fast3r_model(hub)[0]
+    assert not _same(edited, ref) and not all(torch.equal(a, b) for a, b in zip(_fast3r_outputs(edited), out_ref))
