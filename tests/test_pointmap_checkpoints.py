@@ -500,3 +500,62 @@ def test_fast3r_hub_folder_loads_as_upstreams_from_pretrained(tmp_path):
     save_file(state, str(hub / "model.safetensors"), metadata={"format": "pt"})
     edited = releases._fast3r_model(hub)[0]
     assert not _same(edited, ref) and not all(torch.equal(a, b) for a, b in zip(_fast3r_outputs(edited), out_ref))
+
+
+# ------------------------------------------------------------------ StreamVGGT: its state dict vs upstream's demo loading
+def _small_streamvggt_import(monkeypatch, seed=5):
+    """``maskattn.models.streamvggt._import`` made to return its model module with ``StreamVGGT`` a small build
+    (``small_vggt``'s partials: the architecture made small for both loaders alike — ours, and upstream's demo lines
+    run on the same import)."""
+    import maskattn.models.streamvggt as sv
+    from maskattn.models.family import _patched
+    from maskattn.models.vggt import small_vggt
+
+    real = sv._import
+
+    def _import(root):
+        vm, th = real(root)
+        full = vm.StreamVGGT
+
+        def small(*args, **kwargs):
+            assert not args and not kwargs  # as both loaders call it: StreamVGGT()
+            with _patched(vm, StreamVGGT=full):
+                return small_vggt(vm, th, "StreamVGGT", seed)
+
+        vm.StreamVGGT = small  # on this import only (_own_modules drops it after the block)
+        return vm, th
+
+    monkeypatch.setattr(sv, "_import", _import)
+    return sv
+
+
+@needs("streamvggt")
+def test_streamvggt_state_dict_loads_as_upstreams_demo(tmp_path, monkeypatch):
+    from maskattn.models.croco import _own_modules
+
+    sv = _small_streamvggt_import(monkeypatch)
+    root = sv.checkout()
+    p = tmp_path / "checkpoints.pth"
+    with _own_modules(root, extra=("streamvggt",)), _quiet():
+        vm, _ = sv._import(root)
+        made = vm.StreamVGGT()
+        torch.save(made.state_dict(), p)
+        ref = vm.StreamVGGT()  # upstream's demo_gradio.py:34-36, on the file this test wrote
+        ref.load_state_dict(torch.load(p, map_location="cpu"), strict=True)
+        ref.eval()
+    ours, how = releases._streamvggt_model(p)
+    assert how == "state-dict" and _same(ours, ref) and _same(ours, made) and not ours.training
+    x = torch.rand(1, 2, 3, 28, 42, generator=torch.Generator().manual_seed(1))
+
+    def outputs(model):
+        with torch.no_grad(), _quiet():
+            return [v for r in model.inference(sv._views(x)).ress for v in r.values() if torch.is_tensor(v)]
+
+    out, out_ref = outputs(ours), outputs(ref)
+    assert len(out) == len(out_ref) >= 2 and all(torch.equal(a, b) for a, b in zip(out, out_ref))
+    # the twin: one tensor changed is seen to differ, in the weights and in the outputs
+    state = made.state_dict()
+    k = sorted(n for n, v in state.items() if v.is_floating_point() and v.numel() > 1 and "head" in n)[0]
+    torch.save({**state, k: state[k] + 1}, p)
+    edited = releases._streamvggt_model(p)[0]
+    assert not _same(edited, ref) and not all(torch.equal(a, b) for a, b in zip(outputs(edited), out_ref))
