@@ -559,3 +559,86 @@ def test_streamvggt_state_dict_loads_as_upstreams_demo(tmp_path, monkeypatch):
     torch.save({**state, k: state[k] + 1}, p)
     edited = releases._streamvggt_model(p)[0]
     assert not _same(edited, ref) and not all(torch.equal(a, b) for a, b in zip(outputs(edited), out_ref))
+
+
+# ------------------------------------------------------------------ Spann3R: spann3r.pth vs upstream's demo loading
+SMALL_SPANN3R_DUST3R = ("AsymmetricCroCo3DStereo(pos_embed='RoPE100', patch_embed_cls='ManyAR_PatchEmbed', "
+                        "img_size=(64, 64), head_type='dpt', output_mode='pts3d', depth_mode=('exp', -inf, inf), "
+                        "conf_mode=('exp', 1, inf), enc_embed_dim=32, enc_depth=1, enc_num_heads=2, dec_embed_dim=32, "
+                        "dec_depth=10, dec_num_heads=2, landscape_only=True)")  # the dpt head asserts dec_depth > 9
+
+
+def _small_spann3r_import(monkeypatch, dim=32):
+    """``maskattn.models.spann3r._import`` made to return a Spann3R whose memory encoder and attention head are
+    small (one block, width ``dim``; its norms ``LayerNorm(dim)``; DPT widths 32), as ``build_spann3r`` makes them: the
+    architecture made small for both loaders alike (ours, and upstream's demo lines run on the same import)."""
+    import maskattn.models.spann3r as s3
+
+    real = s3._import
+
+    def _import():
+        mod, heads = real()
+        cls = mod.Spann3R
+        memory, attn_head = cls.set_memory_encoder, cls.set_attn_head
+
+        def small_memory(self, **k):
+            memory(self, **{**k, "enc_depth": 1, "enc_embed_dim": dim, "out_dim": dim, "enc_num_heads": 2})
+            self.norm_q, self.norm_k, self.norm_v = (torch.nn.LayerNorm(dim) for _ in range(3))
+
+        cls.set_memory_encoder = small_memory  # on this import only (_own_modules drops it after the block)
+        cls.set_attn_head = lambda self, **k: attn_head(self, enc_embed_dim=2 * dim, out_dim=dim)
+        dpt = heads.PixelwiseTaskWithDPT  # DPT widths 32 / 16, as build_spann3r (its class keeps its name)
+        init = dpt.__init__
+        dpt.__init__ = lambda self, *a, **k: init(self, *a, **{**k, "feature_dim": 32, "last_dim": 16})
+        return mod, heads
+
+    monkeypatch.setattr(s3, "_import", _import)
+    return s3
+
+
+@needs("spann3r")
+def test_spann3r_pth_loads_as_upstreams_demo(tmp_path, monkeypatch):
+    """Upstream's demo.py:81-84: ``Spann3R(dus3r_name=FILE, use_feat=False)`` (FILE a DUSt3R ``.pth`` this test
+    wrote, small), then ``load_state_dict(torch.load(ckpt)['model'])``; ours builds that DUSt3R from the same kwargs
+    (``landscape_only=True``, as upstream ends up: see ``releases.SPANN3R_DUST3R``) instead of loading FILE."""
+    from maskattn.models.croco import _own_modules
+
+    s3 = _small_spann3r_import(monkeypatch)
+    path = s3.checkout()
+    d3 = tmp_path / "dust3r_small_dpt.pth"
+    ckpt = tmp_path / "spann3r.pth"
+    with _own_modules(path, extra=("spann3r",)), _quiet(), torch.serialization.safe_globals([argparse.Namespace]):
+        mod, _ = s3._import()
+        torch.manual_seed(6)
+        torch.save({"args": argparse.Namespace(model=SMALL_SPANN3R_DUST3R),
+                    "model": mod.AsymmetricCroCo3DStereo(**releases.parse_model_string(SMALL_SPANN3R_DUST3R, "dust3r")[1]
+                                                         ).state_dict()}, d3)
+        made = mod.Spann3R(dus3r_name=str(d3), use_feat=False)
+        for k, v in made.state_dict().items():  # the release file's DUSt3R tensors its own, not FILE's
+            if k.startswith("dust3r.") and v.is_floating_point():
+                v.add_(0.01 * torch.randn(v.shape))
+        torch.save({"model": made.state_dict(), "optimizer": {}, "scaler": {}, "args": argparse.Namespace(lr=1e-4),
+                    "epoch": 1}, ckpt)
+        ref = mod.Spann3R(dus3r_name=str(d3), use_feat=False)
+        ref.load_state_dict(torch.load(ckpt, map_location="cpu")["model"])
+        ref.eval()
+    kw = releases.parse_model_string(SMALL_SPANN3R_DUST3R, "dust3r")[1]
+    ours, how = releases._spann3r_model(ckpt, dust3r_kwargs={**kw, "patch_embed_cls": "PatchEmbedDust3R"})
+    assert how == "pth" and _same(ours, ref) and _same(ours, made) and not ours.training
+    assert type(ours.dust3r.patch_embed).__name__ == type(ref.dust3r.patch_embed).__name__ == "PatchEmbedDust3R"
+
+    def outputs(model, h=48, w=64):
+        x = torch.rand(1, 2, 3, h, w, generator=torch.Generator().manual_seed(1))
+        with torch.no_grad(), _quiet():
+            preds, _ = model(s3._views(x))
+            return [v for r in preds for v in r.values() if torch.is_tensor(v)]
+
+    for h, w in ((48, 64), (64, 48)):  # a portrait clip too: the heads' landscape_only transposition agrees
+        out, out_ref = outputs(ours, h, w), outputs(ref, h, w)
+        assert len(out) == len(out_ref) >= 4 and all(torch.equal(a, b) for a, b in zip(out, out_ref))
+    # the twin: one tensor changed is seen to differ, in the weights and in the outputs
+    state = made.state_dict()
+    k = sorted(n for n, v in state.items() if v.is_floating_point() and v.numel() > 1 and "downstream_head" in n)[0]
+    torch.save({"model": {**state, k: state[k] + 1}}, ckpt)
+    edited = releases._spann3r_model(ckpt, dust3r_kwargs={**kw, "patch_embed_cls": "PatchEmbedDust3R"})[0]
+    assert not _same(edited, ref) and not all(torch.equal(a, b) for a, b in zip(outputs(edited, h, w), out_ref))

@@ -358,7 +358,11 @@ def _streamvggt_model(checkpoint):
     return model.eval(), "state-dict"
 
 
-# DUSt3R's 512 dpt release, which Spann3R's constructor loads (spann3r/model.py:222, landscape_only=True)
+# DUSt3R's 512 dpt release, which Spann3R's constructor loads. landscape_only=True is what upstream ends up with:
+# spann3r/model.py:222 calls AsymmetricCroCo3DStereo.from_pretrained(dus3r_name, landscape_only=True); for a file,
+# spann3r/dust3r/model.py:85-87 passes kw['landscape_only'] on to load_model, whose lines 36-44 first rewrite the
+# string to landscape_only=False (as every load_model does) and then, landscape_only being true, back to True.
+# (tests/test_pointmap_checkpoints.py compares portrait and landscape outputs with upstream's demo loading.)
 SPANN3R_DUST3R = dict(pos_embed="RoPE100", patch_embed_cls="PatchEmbedDust3R", img_size=(512, 512), head_type="dpt",
                       output_mode="pts3d", depth_mode=("exp", -INF, INF), conf_mode=("exp", 1, INF), enc_embed_dim=1024,
                       enc_depth=24, enc_num_heads=16, dec_embed_dim=768, dec_depth=12, dec_num_heads=12,
