@@ -72,6 +72,7 @@ FAMILIES = ("vggt", "pi3", "da3", "mapanything")
 # (``maskattn.models.cut3r``) and the streaming families, run through their own loops (``maskattn.models.streamvggt``)
 # or their own forward over the stream (``maskattn.models.spann3r``).
 POINTMAP_FAMILIES = ("dust3r", "mast3r", "monst3r", "fast3r", "cut3r", "streamvggt", "spann3r")
+MASKING_ONLY = POINTMAP_FAMILIES  # its name before they reconstructed; deprecated, removed in 0.4
 _STREAMING = {"streamvggt": streamvggt}
 STREAMING = tuple(_STREAMING)  # run through their own loop: a block over it names its frames (images=)
 _PROBES = {"fast3r": fast3r.probe, "cut3r": cut3r.probe, "spann3r": spann3r.probe,
