@@ -66,6 +66,7 @@ class LearnedConfig:
     head_dim: int = 48        # channels of the depth head
     head_layers: tuple = (0, 2)  # blocks (0-based pair index) whose tokens the depth head reads
     max_grid: int = 32        # largest token grid side the position embedding covers
+    camera_head: str = "pooled"  # "pooled" (learned-v2) or "compare" (+ a cross-attention of every frame to frame 0)
 
     def as_dict(self) -> dict:
         """The fields as JSON values (tuples as lists): what a weights file's metadata stores (``from_dict`` reads)."""
@@ -92,6 +93,9 @@ class LearnedConfig:
         block = 2 * 2 * D + (3 * D * D + 3 * D) + 2 * 2 * (D // self.num_heads) + (D * D + D) \
             + (4 * D * D + 4 * D) + (4 * D * D + D)
         camera = 2 * D + (2 * D * D + D) + (D * D + D) + (D * 10 + 10)
+        if self.camera_head == "compare":  # CompareAttention: q, k, their norms; its 6·heads moments widen the MLP's input
+            H = self.num_heads
+            camera += 2 * D + 2 * (D * D + D) + 2 * 2 * (D // H) + 6 * H * D
         depth_head = L * 2 * D + L * (D * C + C) + (C * C * 9 + C)
         c = C
         for _ in range(int(math.log2(P))):
@@ -130,6 +134,9 @@ _RANGES = {"dim": (1, 4096), "depth": (1, 64), "num_heads": (1, 256), "patch_siz
            "head_dim": (1, 4096), "max_grid": (1, 1024)}
 
 
+CAMERA_HEADS = ("pooled", "compare")
+
+
 def _check_fields(d: dict) -> None:
     bad = []
     for k, (lo, hi) in _RANGES.items():
@@ -141,6 +148,8 @@ def _check_fields(d: dict) -> None:
     hl = d.get("head_layers")
     if not isinstance(hl, (tuple, list)) or not 1 <= len(hl) <= 64 or any(type(i) is not int for i in hl):
         bad.append(f"head_layers = {hl!r} (1 to 64 integers)")
+    if d.get("camera_head") not in CAMERA_HEADS:
+        bad.append(f"camera_head = {d.get('camera_head')!r} (one of {', '.join(CAMERA_HEADS)})")
     if bad:
         raise MaskAttnError("a LearnedReconstructor config of integers in range", got="; ".join(bad),
                             fix="retrain with `python -m maskattn.models.train --out FILE`")
@@ -189,21 +198,67 @@ def rotation_from_6d(r: torch.Tensor) -> torch.Tensor:
     return torch.stack([x, y, torch.cross(x, y, dim=-1)], dim=-1)
 
 
+class CompareAttention(nn.Module):
+    """Frame i's patch tokens attend to frame 0's: where in frame 0 each patch of frame i is found.
+
+    (B, S·hw, C) queries (every frame's patch tokens) × (B, hw, C) keys (frame 0's) through one
+    ``F.scaled_dot_product_attention`` call per head whose values are the keys' grid coordinates, so each
+    query's output is the soft position of its match in frame 0; minus its own position, a flow. Per frame
+    the flow's moments — its mean and its products with the query's coordinates (an affine flow fit:
+    pan / tilt, roll, zoom from forward motion) — are (B·S, 6·heads), what the pose MLP reads beside the
+    camera token. The keys are frame 0's patch tokens only: the call's key mask comes from their origins
+    (``maskattn/masking/adapters/learned.py`` declares this site without a layout).
+
+    >>> att = CompareAttention(16, 2)
+    >>> tuple(att(torch.rand(3, 2, 6, 16), 2, 3).shape)        # B=3, S=2 frames of a 2×3 grid → (B·S, 6·heads)
+    (6, 12)
+    """
+
+    def __init__(self, dim: int, num_heads: int):
+        super().__init__()
+        self.num_heads = num_heads
+        self.norm = nn.LayerNorm(dim)
+        self.q, self.k = nn.Linear(dim, dim), nn.Linear(dim, dim)
+        self.q_norm = nn.LayerNorm(dim // num_heads)
+        self.k_norm = nn.LayerNorm(dim // num_heads)
+
+    def forward(self, patches: torch.Tensor, h: int, w: int) -> torch.Tensor:
+        B, S, N, _ = patches.shape
+        x = self.norm(patches)
+        q = rearrange(self.q(x), "b s n (g d) -> b g (s n) d", g=self.num_heads)
+        k = rearrange(self.k(x[:, 0]), "b n (g d) -> b g n d", g=self.num_heads)
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, dtype=x.dtype, device=x.device),
+                                torch.linspace(-1, 1, w, dtype=x.dtype, device=x.device), indexing="ij")
+        grid = torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=-1)  # (hw, 2): x, y in [-1, 1]
+        values = grid.expand(B, self.num_heads, N, 2)
+        match = F.scaled_dot_product_attention(self.q_norm(q), self.k_norm(k), values)  # (B, g, S·hw, 2)
+        flow = rearrange(match, "b g (s n) two -> (b s) n (g two)", s=S) - grid.repeat(1, self.num_heads)
+        gx, gy = grid[:, :1], grid[:, 1:]
+        return torch.cat([flow.mean(1), (flow * gx).mean(1), (flow * gy).mean(1)], dim=-1)
+
+
 class CameraHead(nn.Module):
     """(B·S, T, C) tokens → (B·S, 10): translation (3), 6-D rotation (6), log focal in image widths (1).
 
-    Reads the camera token and the mean of the patch tokens (a pooled head, as π³'s and MapAnything's are)."""
+    Reads the camera token and the mean of the patch tokens (a pooled head, as π³'s and MapAnything's are);
+    ``compare=True`` adds what ``CompareAttention`` finds of each frame's patches in frame 0's."""
 
-    def __init__(self, dim: int, patch_start: int):
+    def __init__(self, dim: int, patch_start: int, compare: bool = False, num_heads: int = 4):
         super().__init__()
         self.patch_start = patch_start
         self.norm = nn.LayerNorm(dim)
-        self.mlp = nn.Sequential(nn.Linear(2 * dim, dim), nn.GELU(), nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, 10))
+        self.compare = CompareAttention(dim, num_heads) if compare else None
+        extra = 6 * num_heads if compare else 0
+        self.mlp = nn.Sequential(nn.Linear(2 * dim + extra, dim), nn.GELU(), nn.Linear(dim, dim), nn.GELU(),
+                                 nn.Linear(dim, 10))
 
-    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+    def forward(self, tokens: torch.Tensor, frames: int = 1, h: int = 0, w: int = 0) -> torch.Tensor:
         x = self.norm(tokens)
-        pooled = torch.cat([x[:, 0], x[:, self.patch_start:].mean(dim=1)], dim=-1)
-        return self.mlp(pooled)
+        pooled = [x[:, 0], x[:, self.patch_start:].mean(dim=1)]
+        if self.compare is not None:
+            patches = tokens[:, self.patch_start:]
+            pooled.append(self.compare(patches.reshape(-1, frames, *patches.shape[1:]), h, w))
+        return self.mlp(torch.cat(pooled, dim=-1))
 
 
 class DepthHead(nn.Module):
@@ -266,7 +321,8 @@ class LearnedReconstructor(nn.Module):
             self.special_tokens = nn.Parameter(torch.randn(2, self.patch_start, cfg.dim) * 0.02)
             self.frame_blocks = nn.ModuleList(Block(cfg.dim, cfg.num_heads) for _ in range(cfg.depth))
             self.global_blocks = nn.ModuleList(Block(cfg.dim, cfg.num_heads) for _ in range(cfg.depth))
-            self.camera_head = CameraHead(cfg.dim, self.patch_start)
+            self.camera_head = CameraHead(cfg.dim, self.patch_start, compare=cfg.camera_head == "compare",
+                                          num_heads=cfg.num_heads)
             self.depth_head = DepthHead(cfg.dim, cfg.head_dim, len(cfg.head_layers), self.patch_start, P)
         self.eval()
 
@@ -291,7 +347,7 @@ class LearnedReconstructor(nn.Module):
             x = global_block(x.reshape(B, S * T, C)).reshape(B * S, T, C)
             if i in self.config.head_layers:
                 taps.append(x)
-        cam = self.camera_head(x).reshape(B, S, 10)
+        cam = self.camera_head(x, S, h, w).reshape(B, S, 10)
         dense = self.depth_head(taps, h, w)
         dense = rearrange(dense, "(b s) two hh ww -> two b s hh ww", b=B)
         pose = torch.eye(4, dtype=cam.dtype, device=cam.device).repeat(B, S, 1, 1)  # on the input's device (CUDA)

@@ -374,6 +374,9 @@ def main(argv=None) -> int:
                    help="stop when the held-out poses vary by less than this share of the truth's (0: never)")
     p.add_argument("--motion-scale", type=float, default=1.0,
                    help="multiply the clips' camera motion per frame (wider baselines; held-out checks use it too)")
+    p.add_argument("--camera-head", choices=("pooled", "compare"), default="pooled",
+                   help="pooled: camera token + mean patch token (learned-v2); compare: + every frame's patches "
+                        "attending to frame 0's (LearnedConfig.camera_head)")
     p.add_argument("--checkpoint-every", type=int, default=0, help="write <out>.step<N>.ckpt every N steps (0: never)")
     p.add_argument("--resume", default=None, help="a .ckpt of this run (same settings) to go on from")
     p.add_argument("--no-progress", action="store_true")
@@ -385,7 +388,7 @@ def main(argv=None) -> int:
                        size=args.size, lr=args.lr, pool=args.pool, warmup=args.warmup, threads=args.threads,
                        eval_every=args.eval_every, eval_clips=args.eval_clips, progress=not args.no_progress,
                        collapse_below=args.collapse_below, checkpoint_every=args.checkpoint_every, resume=args.resume,
-                       motion_scale=args.motion_scale,
+                       motion_scale=args.motion_scale, config=LearnedConfig(camera_head=args.camera_head),
                        command="python -m maskattn.models.train " + " ".join(sys.argv[1:] if argv is None else argv))
     except MaskAttnError as err:
         print(f"error: {err}", file=sys.stderr)
