@@ -1,4 +1,4 @@
-"""``LearnedConfig(camera_head="compare")``: the camera head that compares every frame with frame 0 by attention.
+"""``LearnedConfig(camera_head="compare" | "compare-embed")``: camera heads that compare every frame with frame 0 by attention.
 
 Its shapes; its config through a weights file's metadata (and a refused value); ``mask_dynamic`` covers its
 attention call (``camera_head.compare``, keys read from their origins) so that, with dynamic pixels in frame 0
@@ -17,6 +17,8 @@ from maskattn.models.checkpoint import load_learned, read_record, save_learned
 from maskattn.models.learned import LearnedConfig, LearnedReconstructor
 
 SMALL = LearnedConfig(dim=32, depth=2, num_heads=2, head_dim=16, head_layers=(1,), camera_head="compare")
+EMBED = LearnedConfig(**{**SMALL.as_dict(), "head_layers": (1,), "camera_head": "compare-embed"})
+both = pytest.mark.parametrize("config", [SMALL, EMBED], ids=["compare", "compare-embed"])
 
 
 def _frame0_dynamic(S=3, H=32, W=48, seed=0):
@@ -29,25 +31,27 @@ def _frame0_dynamic(S=3, H=32, W=48, seed=0):
     return images, noisy, masks
 
 
-def test_shapes_and_parameter_count():
-    model = LearnedReconstructor(SMALL, seed=0)
-    assert SMALL.parameters_count() == sum(p.numel() for p in model.parameters())
-    assert SMALL.parameters_count() > LearnedConfig(**{**SMALL.as_dict(), "head_layers": (1,),
-                                                       "camera_head": "pooled"}).parameters_count()
+@both
+def test_shapes_and_parameter_count(config):
+    model = LearnedReconstructor(config, seed=0)
+    assert config.parameters_count() == sum(p.numel() for p in model.parameters())
+    assert config.parameters_count() > LearnedConfig(**{**config.as_dict(), "head_layers": (1,),
+                                                        "camera_head": "pooled"}).parameters_count()
     with torch.no_grad():
         out = model(torch.rand(2, 3, 3, 32, 48))
         feats = model.camera_head.compare(torch.rand(2, 3, 24, 32), 4, 6)
     assert tuple(out["cam2world"].shape) == (2, 3, 4, 4) and tuple(out["focal"].shape) == (2, 3)
-    assert tuple(feats.shape) == (6, 6 * SMALL.num_heads)
+    assert tuple(feats.shape) == (6, 6 * config.num_heads)
     assert bool((out["cam2world"][:, 0] == torch.eye(4)).all())
 
 
-def test_config_round_trip_through_the_weights_metadata(tmp_path):
-    model = LearnedReconstructor(SMALL, seed=1)
+@both
+def test_config_round_trip_through_the_weights_metadata(tmp_path, config):
+    model = LearnedReconstructor(config, seed=1)
     save_learned(model, tmp_path / "w.safetensors", {"steps": 0})
-    config, _ = read_record(tmp_path / "w.safetensors")
+    stored, _ = read_record(tmp_path / "w.safetensors")
     back, _ = load_learned(tmp_path / "w.safetensors")
-    assert config == SMALL and back.config.camera_head == "compare" and back.camera_head.compare is not None
+    assert stored == config and back.config.camera_head == config.camera_head and back.camera_head.compare is not None
     x = torch.rand(1, 2, 3, 32, 48)
     with torch.no_grad():
         assert torch.equal(back(x)["cam2world"], model(x)["cam2world"])
@@ -57,8 +61,9 @@ def test_config_round_trip_through_the_weights_metadata(tmp_path):
         LearnedConfig.from_dict({**SMALL.as_dict(), "camera_head": "cost-volume"})
 
 
-def test_masking_covers_the_compare_call():
-    model = LearnedReconstructor(SMALL, seed=0)
+@both
+def test_masking_covers_the_compare_call(config):
+    model = LearnedReconstructor(config, seed=0)
     names = [s.name for s in plan_for(model).sites]
     assert names[-1] == "camera_head.compare" and "camera_head.compare" not in [
         s.name for s in plan_for(LearnedReconstructor(LearnedConfig(**{**SMALL.as_dict(), "camera_head": "pooled"}))).sites]
@@ -72,8 +77,9 @@ def test_masking_covers_the_compare_call():
     assert torch.equal(poses[0][:, 1:], poses[1][:, 1:])  # gating alone: frames 1… see no dynamic pixel
 
 
-def test_twin_skipping_the_compare_call_lets_frame_0s_dynamic_pixels_move_the_poses():
-    model = LearnedReconstructor(SMALL, seed=0)
+@both
+def test_twin_skipping_the_compare_call_lets_frame_0s_dynamic_pixels_move_the_poses(config):
+    model = LearnedReconstructor(config, seed=0)
     images, noisy, masks = _frame0_dynamic()
     poses = []
     for x in (images, noisy):
@@ -82,8 +88,9 @@ def test_twin_skipping_the_compare_call_lets_frame_0s_dynamic_pixels_move_the_po
     assert not torch.equal(poses[0][:, 1:], poses[1][:, 1:])
 
 
-def test_heads_true_is_exact_with_the_compare_head():
+@both
+def test_heads_true_is_exact_with_the_compare_head(config):
     images, _, masks = _frame0_dynamic()
     masks[0, 2, 16:32, 24:48] = True
-    report = verify(LearnedReconstructor(SMALL, seed=0), images, masks, heads=True, seeds=1)
+    report = verify(LearnedReconstructor(config, seed=0), images, masks, heads=True, seeds=1)
     assert report.exact, str(report)

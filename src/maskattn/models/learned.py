@@ -66,7 +66,7 @@ class LearnedConfig:
     head_dim: int = 48        # channels of the depth head
     head_layers: tuple = (0, 2)  # blocks (0-based pair index) whose tokens the depth head reads
     max_grid: int = 32        # largest token grid side the position embedding covers
-    camera_head: str = "pooled"  # "pooled" (learned-v2) or "compare" (+ a cross-attention of every frame to frame 0)
+    camera_head: str = "pooled"  # "pooled" (learned-v2), "compare" / "compare-embed" (+ every frame attending to frame 0)
 
     def as_dict(self) -> dict:
         """The fields as JSON values (tuples as lists): what a weights file's metadata stores (``from_dict`` reads)."""
@@ -93,9 +93,10 @@ class LearnedConfig:
         block = 2 * 2 * D + (3 * D * D + 3 * D) + 2 * 2 * (D // self.num_heads) + (D * D + D) \
             + (4 * D * D + 4 * D) + (4 * D * D + D)
         camera = 2 * D + (2 * D * D + D) + (D * D + D) + (D * 10 + 10)
-        if self.camera_head == "compare":  # CompareAttention: q, k, their norms; its 6·heads moments widen the MLP's input
+        if self.camera_head != "pooled":  # CompareAttention: q, k, their norms; its 6·heads moments widen the MLP's input
             H = self.num_heads
-            camera += 2 * D + 2 * (D * D + D) + 2 * 2 * (D // H) + 6 * H * D
+            shared = self.camera_head == "compare-embed"  # one projection for q and k, and a temperature
+            camera += 2 * D + (1 if shared else 2) * (D * D + D) + 2 * 2 * (D // H) + 6 * H * D + shared
         depth_head = L * 2 * D + L * (D * C + C) + (C * C * 9 + C)
         c = C
         for _ in range(int(math.log2(P))):
@@ -134,7 +135,7 @@ _RANGES = {"dim": (1, 4096), "depth": (1, 64), "num_heads": (1, 256), "patch_siz
            "head_dim": (1, 4096), "max_grid": (1, 1024)}
 
 
-CAMERA_HEADS = ("pooled", "compare")
+CAMERA_HEADS = ("pooled", "compare", "compare-embed")
 
 
 def _check_fields(d: dict) -> None:
@@ -209,54 +210,65 @@ class CompareAttention(nn.Module):
     camera token. The keys are frame 0's patch tokens only: the call's key mask comes from their origins
     (``maskattn/masking/adapters/learned.py`` declares this site without a layout).
 
+    ``shared=True`` (``camera_head="compare-embed"``, which feeds it the patch embedding before the position
+    embedding: appearance only) projects queries and keys by one map, so a patch matches its own appearance
+    from the first step, sharpens the match by a learned temperature (from 4×) and scales the moments by
+    10 (a flow of a few pixels is a few hundredths of the grid).
+
     >>> att = CompareAttention(16, 2)
     >>> tuple(att(torch.rand(3, 2, 6, 16), 2, 3).shape)        # B=3, S=2 frames of a 2×3 grid → (B·S, 6·heads)
     (6, 12)
     """
 
-    def __init__(self, dim: int, num_heads: int):
+    def __init__(self, dim: int, num_heads: int, shared: bool = False):
         super().__init__()
         self.num_heads = num_heads
         self.norm = nn.LayerNorm(dim)
-        self.q, self.k = nn.Linear(dim, dim), nn.Linear(dim, dim)
+        self.q = nn.Linear(dim, dim)
+        self.k = None if shared else nn.Linear(dim, dim)  # shared: q's own map (not an alias: safetensors refuses shared tensors)
         self.q_norm = nn.LayerNorm(dim // num_heads)
         self.k_norm = nn.LayerNorm(dim // num_heads)
+        self.log_temperature = nn.Parameter(torch.tensor(math.log(4.0))) if shared else None
+        self.gain = 10.0 if shared else 1.0
 
     def forward(self, patches: torch.Tensor, h: int, w: int) -> torch.Tensor:
         B, S, N, _ = patches.shape
         x = self.norm(patches)
         q = rearrange(self.q(x), "b s n (g d) -> b g (s n) d", g=self.num_heads)
-        k = rearrange(self.k(x[:, 0]), "b n (g d) -> b g n d", g=self.num_heads)
+        k = rearrange((self.q if self.k is None else self.k)(x[:, 0]), "b n (g d) -> b g n d", g=self.num_heads)
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, dtype=x.dtype, device=x.device),
                                 torch.linspace(-1, 1, w, dtype=x.dtype, device=x.device), indexing="ij")
         grid = torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=-1)  # (hw, 2): x, y in [-1, 1]
         values = grid.expand(B, self.num_heads, N, 2)
-        match = F.scaled_dot_product_attention(self.q_norm(q), self.k_norm(k), values)  # (B, g, S·hw, 2)
+        q = self.q_norm(q) if self.log_temperature is None else self.q_norm(q) * self.log_temperature.exp()
+        match = F.scaled_dot_product_attention(q, self.k_norm(k), values)  # (B, g, S·hw, 2)
         flow = rearrange(match, "b g (s n) two -> (b s) n (g two)", s=S) - grid.repeat(1, self.num_heads)
         gx, gy = grid[:, :1], grid[:, 1:]
-        return torch.cat([flow.mean(1), (flow * gx).mean(1), (flow * gy).mean(1)], dim=-1)
+        return self.gain * torch.cat([flow.mean(1), (flow * gx).mean(1), (flow * gy).mean(1)], dim=-1)
 
 
 class CameraHead(nn.Module):
     """(B·S, T, C) tokens → (B·S, 10): translation (3), 6-D rotation (6), log focal in image widths (1).
 
     Reads the camera token and the mean of the patch tokens (a pooled head, as π³'s and MapAnything's are);
-    ``compare=True`` adds what ``CompareAttention`` finds of each frame's patches in frame 0's."""
+    ``compare="compare"`` adds what ``CompareAttention`` finds of each frame's patch tokens in frame 0's;
+    ``compare="compare-embed"`` compares the patch embeddings (``embed``, before the position embedding)."""
 
-    def __init__(self, dim: int, patch_start: int, compare: bool = False, num_heads: int = 4):
+    def __init__(self, dim: int, patch_start: int, compare: str | None = None, num_heads: int = 4):
         super().__init__()
         self.patch_start = patch_start
         self.norm = nn.LayerNorm(dim)
-        self.compare = CompareAttention(dim, num_heads) if compare else None
+        self.on_embed = compare == "compare-embed"
+        self.compare = CompareAttention(dim, num_heads, shared=self.on_embed) if compare else None
         extra = 6 * num_heads if compare else 0
         self.mlp = nn.Sequential(nn.Linear(2 * dim + extra, dim), nn.GELU(), nn.Linear(dim, dim), nn.GELU(),
                                  nn.Linear(dim, 10))
 
-    def forward(self, tokens: torch.Tensor, frames: int = 1, h: int = 0, w: int = 0) -> torch.Tensor:
+    def forward(self, tokens: torch.Tensor, frames: int = 1, h: int = 0, w: int = 0, embed=None) -> torch.Tensor:
         x = self.norm(tokens)
         pooled = [x[:, 0], x[:, self.patch_start:].mean(dim=1)]
         if self.compare is not None:
-            patches = tokens[:, self.patch_start:]
+            patches = embed if self.on_embed else tokens[:, self.patch_start:]
             pooled.append(self.compare(patches.reshape(-1, frames, *patches.shape[1:]), h, w))
         return self.mlp(torch.cat(pooled, dim=-1))
 
@@ -321,8 +333,8 @@ class LearnedReconstructor(nn.Module):
             self.special_tokens = nn.Parameter(torch.randn(2, self.patch_start, cfg.dim) * 0.02)
             self.frame_blocks = nn.ModuleList(Block(cfg.dim, cfg.num_heads) for _ in range(cfg.depth))
             self.global_blocks = nn.ModuleList(Block(cfg.dim, cfg.num_heads) for _ in range(cfg.depth))
-            self.camera_head = CameraHead(cfg.dim, self.patch_start, compare=cfg.camera_head == "compare",
-                                          num_heads=cfg.num_heads)
+            self.camera_head = CameraHead(cfg.dim, self.patch_start, num_heads=cfg.num_heads,
+                                          compare=None if cfg.camera_head == "pooled" else cfg.camera_head)
             self.depth_head = DepthHead(cfg.dim, cfg.head_dim, len(cfg.head_layers), self.patch_start, P)
         self.eval()
 
@@ -337,7 +349,8 @@ class LearnedReconstructor(nn.Module):
                                 got=f"{H}×{W}", fix=f"resize the frames, e.g. to {8 * P}×{10 * P}")
         x = self.patch_embed(rearrange(images, "b s c hh ww -> (b s) c hh ww") * 4 - 2)
         pos = (self.row_embed[:h, None] + self.col_embed[None, :w]).reshape(h * w, C)
-        x = rearrange(x, "bs c h w -> bs (h w) c") + pos
+        embed = rearrange(x, "bs c h w -> bs (h w) c")  # appearance only: what camera_head="compare-embed" matches
+        x = embed + pos
         special = torch.cat([self.special_tokens[:1], self.special_tokens[1:].expand(S - 1, -1, -1)])
         special = special.unsqueeze(0).expand(B, -1, -1, -1).reshape(B * S, k, C)
         x = torch.cat([special, x], dim=1)  # (B·S, T, C)
@@ -347,7 +360,7 @@ class LearnedReconstructor(nn.Module):
             x = global_block(x.reshape(B, S * T, C)).reshape(B * S, T, C)
             if i in self.config.head_layers:
                 taps.append(x)
-        cam = self.camera_head(x, S, h, w).reshape(B, S, 10)
+        cam = self.camera_head(x, S, h, w, embed if self.camera_head.on_embed else None).reshape(B, S, 10)
         dense = self.depth_head(taps, h, w)
         dense = rearrange(dense, "(b s) two hh ww -> two b s hh ww", b=B)
         pose = torch.eye(4, dtype=cam.dtype, device=cam.device).repeat(B, S, 1, 1)  # on the input's device (CUDA)
