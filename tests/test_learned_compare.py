@@ -18,7 +18,8 @@ from maskattn.models.learned import LearnedConfig, LearnedReconstructor
 
 SMALL = LearnedConfig(dim=32, depth=2, num_heads=2, head_dim=16, head_layers=(1,), camera_head="compare")
 EMBED = LearnedConfig(**{**SMALL.as_dict(), "head_layers": (1,), "camera_head": "compare-embed"})
-both = pytest.mark.parametrize("config", [SMALL, EMBED], ids=["compare", "compare-embed"])
+GATED = LearnedConfig(**{**SMALL.as_dict(), "head_layers": (1,), "camera_head": "compare-gated"})
+both = pytest.mark.parametrize("config", [SMALL, EMBED, GATED], ids=["compare", "compare-embed", "compare-gated"])
 
 
 def _frame0_dynamic(S=3, H=32, W=48, seed=0):
@@ -41,7 +42,7 @@ def test_shapes_and_parameter_count(config):
         out = model(torch.rand(2, 3, 3, 32, 48))
         feats = model.camera_head.compare(torch.rand(2, 3, 24, 32), 4, 6)
     assert tuple(out["cam2world"].shape) == (2, 3, 4, 4) and tuple(out["focal"].shape) == (2, 3)
-    assert tuple(feats.shape) == (6, 6 * config.num_heads)
+    assert tuple(feats.shape) == (6, 6 * config.num_heads)  # without gates: the flow's moments
     assert bool((out["cam2world"][:, 0] == torch.eye(4)).all())
 
 

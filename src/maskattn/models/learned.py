@@ -66,7 +66,7 @@ class LearnedConfig:
     head_dim: int = 48        # channels of the depth head
     head_layers: tuple = (0, 2)  # blocks (0-based pair index) whose tokens the depth head reads
     max_grid: int = 32        # largest token grid side the position embedding covers
-    camera_head: str = "pooled"  # "pooled" (learned-v2), "compare" / "compare-embed" (+ every frame attending to frame 0)
+    camera_head: str = "pooled"  # "pooled" (learned-v2); "compare", "compare-embed", "compare-gated": + frame i → frame 0
 
     def as_dict(self) -> dict:
         """The fields as JSON values (tuples as lists): what a weights file's metadata stores (``from_dict`` reads)."""
@@ -95,8 +95,10 @@ class LearnedConfig:
         camera = 2 * D + (2 * D * D + D) + (D * D + D) + (D * 10 + 10)
         if self.camera_head != "pooled":  # CompareAttention: q, k, their norms; its 6·heads moments widen the MLP's input
             H = self.num_heads
-            shared = self.camera_head == "compare-embed"  # one projection for q and k, and a temperature
+            shared = self.camera_head != "compare"  # one projection for q and k, and a temperature
             camera += 2 * D + (1 if shared else 2) * (D * D + D) + 2 * 2 * (D // H) + 6 * H * D + shared
+            if self.camera_head == "compare-gated":  # GATES pooling weights from the final tokens, 2·heads flows each
+                camera += (D * GATES + GATES) + GATES * 2 * H * D
         depth_head = L * 2 * D + L * (D * C + C) + (C * C * 9 + C)
         c = C
         for _ in range(int(math.log2(P))):
@@ -135,7 +137,8 @@ _RANGES = {"dim": (1, 4096), "depth": (1, 64), "num_heads": (1, 256), "patch_siz
            "head_dim": (1, 4096), "max_grid": (1, 1024)}
 
 
-CAMERA_HEADS = ("pooled", "compare", "compare-embed")
+CAMERA_HEADS = ("pooled", "compare", "compare-embed", "compare-gated")
+GATES = 4  # camera_head="compare-gated": flow poolings weighted by the final tokens (which know depth: parallax)
 
 
 def _check_fields(d: dict) -> None:
@@ -231,7 +234,7 @@ class CompareAttention(nn.Module):
         self.log_temperature = nn.Parameter(torch.tensor(math.log(4.0))) if shared else None
         self.gain = 10.0 if shared else 1.0
 
-    def forward(self, patches: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    def forward(self, patches: torch.Tensor, h: int, w: int, weights=None) -> torch.Tensor:
         B, S, N, _ = patches.shape
         x = self.norm(patches)
         q = rearrange(self.q(x), "b s n (g d) -> b g (s n) d", g=self.num_heads)
@@ -244,7 +247,10 @@ class CompareAttention(nn.Module):
         match = F.scaled_dot_product_attention(q, self.k_norm(k), values)  # (B, g, S·hw, 2)
         flow = rearrange(match, "b g (s n) two -> (b s) n (g two)", s=S) - grid.repeat(1, self.num_heads)
         gx, gy = grid[:, :1], grid[:, 1:]
-        return self.gain * torch.cat([flow.mean(1), (flow * gx).mean(1), (flow * gy).mean(1)], dim=-1)
+        moments = [flow.mean(1), (flow * gx).mean(1), (flow * gy).mean(1)]
+        if weights is not None:  # (B·S, hw, G), summing to 1 over the tokens: G weighted mean flows
+            moments.append(torch.einsum("bng,bnc->bgc", weights, flow).flatten(1))
+        return self.gain * torch.cat(moments, dim=-1)
 
 
 class CameraHead(nn.Module):
@@ -252,15 +258,19 @@ class CameraHead(nn.Module):
 
     Reads the camera token and the mean of the patch tokens (a pooled head, as π³'s and MapAnything's are);
     ``compare="compare"`` adds what ``CompareAttention`` finds of each frame's patch tokens in frame 0's;
-    ``compare="compare-embed"`` compares the patch embeddings (``embed``, before the position embedding)."""
+    ``compare="compare-embed"`` compares the patch embeddings (``embed``, before the position embedding);
+    ``compare="compare-gated"`` adds ``GATES`` means of that flow weighted by sigmoid gates of the final patch
+    tokens (normalised by their sum — no softmax, which ``mask_dynamic`` would take for attention): flows
+    weighted by what the tokens know of depth, the parallax that tells translation from rotation."""
 
     def __init__(self, dim: int, patch_start: int, compare: str | None = None, num_heads: int = 4):
         super().__init__()
         self.patch_start = patch_start
         self.norm = nn.LayerNorm(dim)
-        self.on_embed = compare == "compare-embed"
+        self.on_embed = compare in ("compare-embed", "compare-gated")
         self.compare = CompareAttention(dim, num_heads, shared=self.on_embed) if compare else None
-        extra = 6 * num_heads if compare else 0
+        self.gates = nn.Linear(dim, GATES) if compare == "compare-gated" else None
+        extra = (6 * num_heads if compare else 0) + (GATES * 2 * num_heads if self.gates is not None else 0)
         self.mlp = nn.Sequential(nn.Linear(2 * dim + extra, dim), nn.GELU(), nn.Linear(dim, dim), nn.GELU(),
                                  nn.Linear(dim, 10))
 
@@ -269,7 +279,11 @@ class CameraHead(nn.Module):
         pooled = [x[:, 0], x[:, self.patch_start:].mean(dim=1)]
         if self.compare is not None:
             patches = embed if self.on_embed else tokens[:, self.patch_start:]
-            pooled.append(self.compare(patches.reshape(-1, frames, *patches.shape[1:]), h, w))
+            weights = None
+            if self.gates is not None:
+                g = torch.sigmoid(self.gates(x[:, self.patch_start:]))
+                weights = g / g.sum(dim=1, keepdim=True)
+            pooled.append(self.compare(patches.reshape(-1, frames, *patches.shape[1:]), h, w, weights))
         return self.mlp(torch.cat(pooled, dim=-1))
 
 

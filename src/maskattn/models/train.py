@@ -374,9 +374,10 @@ def main(argv=None) -> int:
                    help="stop when the held-out poses vary by less than this share of the truth's (0: never)")
     p.add_argument("--motion-scale", type=float, default=1.0,
                    help="multiply the clips' camera motion per frame (wider baselines; held-out checks use it too)")
-    p.add_argument("--camera-head", choices=("pooled", "compare", "compare-embed"), default="pooled",
+    p.add_argument("--camera-head", choices=("pooled", "compare", "compare-embed", "compare-gated"), default="pooled",
                    help="pooled: camera token + mean patch token (learned-v2); compare: + every frame's patch tokens "
-                        "attending to frame 0's; compare-embed: the same on the patch embeddings (LearnedConfig.camera_head)")
+                        "attending to frame 0's; compare-embed: the same on the patch embeddings; compare-gated: + flows pooled by "
+                        "gates of the final tokens (LearnedConfig.camera_head)")
     p.add_argument("--checkpoint-every", type=int, default=0, help="write <out>.step<N>.ckpt every N steps (0: never)")
     p.add_argument("--resume", default=None, help="a .ckpt of this run (same settings) to go on from")
     p.add_argument("--no-progress", action="store_true")
