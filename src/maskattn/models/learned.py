@@ -66,6 +66,7 @@ class LearnedConfig:
     head_dim: int = 48        # channels of the depth head
     head_layers: tuple = (0, 2)  # blocks (0-based pair index) whose tokens the depth head reads
     max_grid: int = 32        # largest token grid side the position embedding covers
+    camera_head: str = "pooled"  # "pooled" (learned-v2); "compare", "compare-embed", "compare-gated": + frame i → frame 0
 
     def as_dict(self) -> dict:
         """The fields as JSON values (tuples as lists): what a weights file's metadata stores (``from_dict`` reads)."""
@@ -92,6 +93,12 @@ class LearnedConfig:
         block = 2 * 2 * D + (3 * D * D + 3 * D) + 2 * 2 * (D // self.num_heads) + (D * D + D) \
             + (4 * D * D + 4 * D) + (4 * D * D + D)
         camera = 2 * D + (2 * D * D + D) + (D * D + D) + (D * 10 + 10)
+        if self.camera_head != "pooled":  # CompareAttention: q, k, their norms; its 6·heads moments widen the MLP's input
+            H = self.num_heads
+            shared = self.camera_head != "compare"  # one projection for q and k, and a temperature
+            camera += 2 * D + (1 if shared else 2) * (D * D + D) + 2 * 2 * (D // H) + 6 * H * D + shared
+            if self.camera_head == "compare-gated":  # GATES pooling weights from the final tokens, 2·heads flows each
+                camera += (D * GATES + GATES) + GATES * 2 * H * D
         depth_head = L * 2 * D + L * (D * C + C) + (C * C * 9 + C)
         c = C
         for _ in range(int(math.log2(P))):
@@ -130,6 +137,10 @@ _RANGES = {"dim": (1, 4096), "depth": (1, 64), "num_heads": (1, 256), "patch_siz
            "head_dim": (1, 4096), "max_grid": (1, 1024)}
 
 
+CAMERA_HEADS = ("pooled", "compare", "compare-embed", "compare-gated")
+GATES = 4  # camera_head="compare-gated": flow poolings weighted by the final tokens (which know depth: parallax)
+
+
 def _check_fields(d: dict) -> None:
     bad = []
     for k, (lo, hi) in _RANGES.items():
@@ -141,6 +152,8 @@ def _check_fields(d: dict) -> None:
     hl = d.get("head_layers")
     if not isinstance(hl, (tuple, list)) or not 1 <= len(hl) <= 64 or any(type(i) is not int for i in hl):
         bad.append(f"head_layers = {hl!r} (1 to 64 integers)")
+    if d.get("camera_head") not in CAMERA_HEADS:
+        bad.append(f"camera_head = {d.get('camera_head')!r} (one of {', '.join(CAMERA_HEADS)})")
     if bad:
         raise MaskAttnError("a LearnedReconstructor config of integers in range", got="; ".join(bad),
                             fix="retrain with `python -m maskattn.models.train --out FILE`")
@@ -189,21 +202,89 @@ def rotation_from_6d(r: torch.Tensor) -> torch.Tensor:
     return torch.stack([x, y, torch.cross(x, y, dim=-1)], dim=-1)
 
 
+class CompareAttention(nn.Module):
+    """Frame i's patch tokens attend to frame 0's: where in frame 0 each patch of frame i is found.
+
+    (B, S·hw, C) queries (every frame's patch tokens) × (B, hw, C) keys (frame 0's) through one
+    ``F.scaled_dot_product_attention`` call per head whose values are the keys' grid coordinates, so each
+    query's output is the soft position of its match in frame 0; minus its own position, a flow. Per frame
+    the flow's moments — its mean and its products with the query's coordinates (an affine flow fit:
+    pan / tilt, roll, zoom from forward motion) — are (B·S, 6·heads), what the pose MLP reads beside the
+    camera token. The keys are frame 0's patch tokens only: the call's key mask comes from their origins
+    (``maskattn/masking/adapters/learned.py`` declares this site without a layout).
+
+    ``shared=True`` (``camera_head="compare-embed"``, which feeds it the patch embedding before the position
+    embedding: appearance only) projects queries and keys by one map, so a patch matches its own appearance
+    from the first step, sharpens the match by a learned temperature (from 4×) and scales the moments by
+    10 (a flow of a few pixels is a few hundredths of the grid).
+
+    >>> att = CompareAttention(16, 2)
+    >>> tuple(att(torch.rand(3, 2, 6, 16), 2, 3).shape)        # B=3, S=2 frames of a 2×3 grid → (B·S, 6·heads)
+    (6, 12)
+    """
+
+    def __init__(self, dim: int, num_heads: int, shared: bool = False):
+        super().__init__()
+        self.num_heads = num_heads
+        self.norm = nn.LayerNorm(dim)
+        self.q = nn.Linear(dim, dim)
+        self.k = None if shared else nn.Linear(dim, dim)  # shared: q's own map (not an alias: safetensors refuses shared tensors)
+        self.q_norm = nn.LayerNorm(dim // num_heads)
+        self.k_norm = nn.LayerNorm(dim // num_heads)
+        self.log_temperature = nn.Parameter(torch.tensor(math.log(4.0))) if shared else None
+        self.gain = 10.0 if shared else 1.0
+
+    def forward(self, patches: torch.Tensor, h: int, w: int, weights=None) -> torch.Tensor:
+        B, S, N, _ = patches.shape
+        x = self.norm(patches)
+        q = rearrange(self.q(x), "b s n (g d) -> b g (s n) d", g=self.num_heads)
+        k = rearrange((self.q if self.k is None else self.k)(x[:, 0]), "b n (g d) -> b g n d", g=self.num_heads)
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, dtype=x.dtype, device=x.device),
+                                torch.linspace(-1, 1, w, dtype=x.dtype, device=x.device), indexing="ij")
+        grid = torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=-1)  # (hw, 2): x, y in [-1, 1]
+        values = grid.expand(B, self.num_heads, N, 2)
+        q = self.q_norm(q) if self.log_temperature is None else self.q_norm(q) * self.log_temperature.exp()
+        match = F.scaled_dot_product_attention(q, self.k_norm(k), values)  # (B, g, S·hw, 2)
+        flow = rearrange(match, "b g (s n) two -> (b s) n (g two)", s=S) - grid.repeat(1, self.num_heads)
+        gx, gy = grid[:, :1], grid[:, 1:]
+        moments = [flow.mean(1), (flow * gx).mean(1), (flow * gy).mean(1)]
+        if weights is not None:  # (B·S, hw, G), summing to 1 over the tokens: G weighted mean flows
+            moments.append(torch.einsum("bng,bnc->bgc", weights, flow).flatten(1))
+        return self.gain * torch.cat(moments, dim=-1)
+
+
 class CameraHead(nn.Module):
     """(B·S, T, C) tokens → (B·S, 10): translation (3), 6-D rotation (6), log focal in image widths (1).
 
-    Reads the camera token and the mean of the patch tokens (a pooled head, as π³'s and MapAnything's are)."""
+    Reads the camera token and the mean of the patch tokens (a pooled head, as π³'s and MapAnything's are);
+    ``compare="compare"`` adds what ``CompareAttention`` finds of each frame's patch tokens in frame 0's;
+    ``compare="compare-embed"`` compares the patch embeddings (``embed``, before the position embedding);
+    ``compare="compare-gated"`` adds ``GATES`` means of that flow weighted by sigmoid gates of the final patch
+    tokens (normalised by their sum — no softmax, which ``mask_dynamic`` would take for attention): flows
+    weighted by what the tokens know of depth, the parallax that tells translation from rotation."""
 
-    def __init__(self, dim: int, patch_start: int):
+    def __init__(self, dim: int, patch_start: int, compare: str | None = None, num_heads: int = 4):
         super().__init__()
         self.patch_start = patch_start
         self.norm = nn.LayerNorm(dim)
-        self.mlp = nn.Sequential(nn.Linear(2 * dim, dim), nn.GELU(), nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, 10))
+        self.on_embed = compare in ("compare-embed", "compare-gated")
+        self.compare = CompareAttention(dim, num_heads, shared=self.on_embed) if compare else None
+        self.gates = nn.Linear(dim, GATES) if compare == "compare-gated" else None
+        extra = (6 * num_heads if compare else 0) + (GATES * 2 * num_heads if self.gates is not None else 0)
+        self.mlp = nn.Sequential(nn.Linear(2 * dim + extra, dim), nn.GELU(), nn.Linear(dim, dim), nn.GELU(),
+                                 nn.Linear(dim, 10))
 
-    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+    def forward(self, tokens: torch.Tensor, frames: int = 1, h: int = 0, w: int = 0, embed=None) -> torch.Tensor:
         x = self.norm(tokens)
-        pooled = torch.cat([x[:, 0], x[:, self.patch_start:].mean(dim=1)], dim=-1)
-        return self.mlp(pooled)
+        pooled = [x[:, 0], x[:, self.patch_start:].mean(dim=1)]
+        if self.compare is not None:
+            patches = embed if self.on_embed else tokens[:, self.patch_start:]
+            weights = None
+            if self.gates is not None:
+                g = torch.sigmoid(self.gates(x[:, self.patch_start:]))
+                weights = g / g.sum(dim=1, keepdim=True)
+            pooled.append(self.compare(patches.reshape(-1, frames, *patches.shape[1:]), h, w, weights))
+        return self.mlp(torch.cat(pooled, dim=-1))
 
 
 class DepthHead(nn.Module):
@@ -266,7 +347,8 @@ class LearnedReconstructor(nn.Module):
             self.special_tokens = nn.Parameter(torch.randn(2, self.patch_start, cfg.dim) * 0.02)
             self.frame_blocks = nn.ModuleList(Block(cfg.dim, cfg.num_heads) for _ in range(cfg.depth))
             self.global_blocks = nn.ModuleList(Block(cfg.dim, cfg.num_heads) for _ in range(cfg.depth))
-            self.camera_head = CameraHead(cfg.dim, self.patch_start)
+            self.camera_head = CameraHead(cfg.dim, self.patch_start, num_heads=cfg.num_heads,
+                                          compare=None if cfg.camera_head == "pooled" else cfg.camera_head)
             self.depth_head = DepthHead(cfg.dim, cfg.head_dim, len(cfg.head_layers), self.patch_start, P)
         self.eval()
 
@@ -281,7 +363,8 @@ class LearnedReconstructor(nn.Module):
                                 got=f"{H}×{W}", fix=f"resize the frames, e.g. to {8 * P}×{10 * P}")
         x = self.patch_embed(rearrange(images, "b s c hh ww -> (b s) c hh ww") * 4 - 2)
         pos = (self.row_embed[:h, None] + self.col_embed[None, :w]).reshape(h * w, C)
-        x = rearrange(x, "bs c h w -> bs (h w) c") + pos
+        embed = rearrange(x, "bs c h w -> bs (h w) c")  # appearance only: what camera_head="compare-embed" matches
+        x = embed + pos
         special = torch.cat([self.special_tokens[:1], self.special_tokens[1:].expand(S - 1, -1, -1)])
         special = special.unsqueeze(0).expand(B, -1, -1, -1).reshape(B * S, k, C)
         x = torch.cat([special, x], dim=1)  # (B·S, T, C)
@@ -291,7 +374,7 @@ class LearnedReconstructor(nn.Module):
             x = global_block(x.reshape(B, S * T, C)).reshape(B * S, T, C)
             if i in self.config.head_layers:
                 taps.append(x)
-        cam = self.camera_head(x).reshape(B, S, 10)
+        cam = self.camera_head(x, S, h, w, embed if self.camera_head.on_embed else None).reshape(B, S, 10)
         dense = self.depth_head(taps, h, w)
         dense = rearrange(dense, "(b s) two hh ww -> two b s hh ww", b=B)
         pose = torch.eye(4, dtype=cam.dtype, device=cam.device).repeat(B, S, 1, 1)  # on the input's device (CUDA)
