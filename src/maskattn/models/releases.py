@@ -23,6 +23,9 @@ Every set of constructor arguments is checked against an allow-list (``check_kwa
 does not take, or a value outside the released range (no config builds more than the release; small ones are
 fine), is refused before anything is built; the build runs with the network closed (``recon.offline``).
 
+Why one file: it is the one place where a released file's own words (an args string, a config) decide what gets
+built; the parser, the allow-lists and the per-family builders are one safety argument, read and reviewed together.
+
 Example::
 
     >>> parse_model_string("AsymmetricCroCo3DStereo(img_size=(512, 512), depth_mode=('exp', -inf, inf))",

@@ -29,6 +29,9 @@ one with the same settings and gives the weights an uninterrupted run gives (on 
 thread count, as the determinism above) (tests/test_learned_training.py),
 so a run of hours can be done in parts. A checkpoint of other settings is refused, naming them.
 
+Why one file: the loop, its checkpoints, the held-out checks and the collapse stop share one state (step, sampler,
+generator, losses) whose every part must be saved and restored together for a resume to be bit-identical.
+
 ``--threads`` defaults to 1: on a shared 2-core machine two intra-op threads lose to one (a loaded
 core stalls every parallel region at its barrier; measured 2.3 vs 4.0 steps/s beside two busy
 processes, 5.0 vs 5.2 on an idle machine).
