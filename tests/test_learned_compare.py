@@ -19,7 +19,9 @@ from maskattn.models.learned import LearnedConfig, LearnedReconstructor
 SMALL = LearnedConfig(dim=32, depth=2, num_heads=2, head_dim=16, head_layers=(1,), camera_head="compare")
 EMBED = LearnedConfig(**{**SMALL.as_dict(), "head_layers": (1,), "camera_head": "compare-embed"})
 GATED = LearnedConfig(**{**SMALL.as_dict(), "head_layers": (1,), "camera_head": "compare-gated"})
-both = pytest.mark.parametrize("config", [SMALL, EMBED, GATED], ids=["compare", "compare-embed", "compare-gated"])
+GRID = LearnedConfig(**{**SMALL.as_dict(), "head_layers": (1,), "camera_head": "compare-grid"})
+both = pytest.mark.parametrize("config", [SMALL, EMBED, GATED, GRID],
+                               ids=["compare", "compare-embed", "compare-gated", "compare-grid"])
 
 
 def _frame0_dynamic(S=3, H=32, W=48, seed=0):
@@ -89,9 +91,43 @@ def test_twin_skipping_the_compare_call_lets_frame_0s_dynamic_pixels_move_the_po
     assert not torch.equal(poses[0][:, 1:], poses[1][:, 1:])
 
 
-@both
+@pytest.mark.parametrize("config", [SMALL, EMBED, GATED], ids=["compare", "compare-embed", "compare-gated"])
 def test_heads_true_is_exact_with_the_compare_head(config):
     images, _, masks = _frame0_dynamic()
     masks[0, 2, 16:32, 24:48] = True
     report = verify(LearnedReconstructor(config, seed=0), images, masks, heads=True, seeds=1)
     assert report.exact, str(report)
+
+
+def test_heads_true_refuses_the_grid_head_loudly():
+    # compare-grid feeds camera_head the depth head's inverse depth pooled to the token grid (a conv output):
+    # maskattn cannot follow where dynamic tokens sit in it, so heads=True refuses rather than guess
+    images, _, masks = _frame0_dynamic()
+    masks[0, 2, 16:32, 24:48] = True
+    with pytest.raises(MaskAttnError, match="camera_head"):
+        verify(LearnedReconstructor(GRID, seed=0), images, masks, heads=True, seeds=1)
+    # twin: the same call on compare-embed (no depth input) is exact, so the refusal is the grid input's
+    assert verify(LearnedReconstructor(EMBED, seed=0), images, masks, heads=True, seeds=1).exact
+
+
+def _poses(t):  # (B, S, 3) translations, identity rotations → (B, S, 4, 4)
+    pose = torch.eye(4).repeat(*t.shape[:2], 1, 1)
+    pose[..., :3, 3] = t
+    return pose
+
+
+def test_direction_loss_is_off_by_default_and_scores_the_direction_only():
+    from maskattn.models.losses import losses
+
+    depth = torch.full((1, 3, 4, 4), 2.0)
+    truth = _poses(torch.tensor([[[0.0, 0, 0], [1, 0, 0], [0, 0, 0]]]))  # frame 2 does not move: not scored
+    out = {"depth": depth.clone(), "depth_conf": torch.ones_like(depth), "focal": torch.ones(1, 3),
+           "cam2world": _poses(torch.tensor([[[0.0, 0, 0], [5, 0, 0], [0, 3, 0]]]))}  # right direction, 5× too far
+    off = losses(out, depth, truth, torch.ones(1))
+    on = losses(out, depth, truth, torch.ones(1), direction=2.0)
+    assert "direction" not in off and torch.equal(on["translation"], off["translation"])
+    assert float(on["direction"]) < 1e-6 and torch.allclose(on["total"], off["total"])
+    # twin: the same magnitude the other way round costs 1 − cos = 2, weighted by 2
+    out["cam2world"] = _poses(torch.tensor([[[0.0, 0, 0], [-5, 0, 0], [0, 3, 0]]]))
+    off, on = losses(out, depth, truth, torch.ones(1)), losses(out, depth, truth, torch.ones(1), direction=2.0)
+    assert abs(float(on["direction"]) - 2.0) < 1e-5 and abs(float(on["total"] - off["total"]) - 4.0) < 1e-4

@@ -66,7 +66,7 @@ class LearnedConfig:
     head_dim: int = 48        # channels of the depth head
     head_layers: tuple = (0, 2)  # blocks (0-based pair index) whose tokens the depth head reads
     max_grid: int = 32        # largest token grid side the position embedding covers
-    camera_head: str = "pooled"  # "pooled" (learned-v2); "compare", "compare-embed", "compare-gated": + frame i → frame 0
+    camera_head: str = "pooled"  # "pooled" (learned-v2); "compare", "compare-embed", "compare-gated", "compare-grid": + frame i → frame 0
 
     def as_dict(self) -> dict:
         """The fields as JSON values (tuples as lists): what a weights file's metadata stores (``from_dict`` reads)."""
@@ -99,6 +99,9 @@ class LearnedConfig:
             camera += 2 * D + (1 if shared else 2) * (D * D + D) + 2 * 2 * (D // H) + 6 * H * D + shared
             if self.camera_head == "compare-gated":  # GATES pooling weights from the final tokens, 2·heads flows each
                 camera += (D * GATES + GATES) + GATES * 2 * H * D
+            if self.camera_head == "compare-grid":  # conv over [flow, 1/depth, flow/depth] on the token grid, pooled
+                cin = 4 * H + 1
+                camera += (cin * GRID * 9 + GRID) + (GRID * GRID * 9 + GRID) + GRID * D
         depth_head = L * 2 * D + L * (D * C + C) + (C * C * 9 + C)
         c = C
         for _ in range(int(math.log2(P))):
@@ -137,8 +140,9 @@ _RANGES = {"dim": (1, 4096), "depth": (1, 64), "num_heads": (1, 256), "patch_siz
            "head_dim": (1, 4096), "max_grid": (1, 1024)}
 
 
-CAMERA_HEADS = ("pooled", "compare", "compare-embed", "compare-gated")
+CAMERA_HEADS = ("pooled", "compare", "compare-embed", "compare-gated", "compare-grid")
 GATES = 4  # camera_head="compare-gated": flow poolings weighted by the final tokens (which know depth: parallax)
+GRID = 32  # camera_head="compare-grid": channels of the conv over the per-token flow and inverse depth
 
 
 def _check_fields(d: dict) -> None:
@@ -234,7 +238,7 @@ class CompareAttention(nn.Module):
         self.log_temperature = nn.Parameter(torch.tensor(math.log(4.0))) if shared else None
         self.gain = 10.0 if shared else 1.0
 
-    def forward(self, patches: torch.Tensor, h: int, w: int, weights=None) -> torch.Tensor:
+    def forward(self, patches: torch.Tensor, h: int, w: int, weights=None, with_flow: bool = False):
         B, S, N, _ = patches.shape
         x = self.norm(patches)
         q = rearrange(self.q(x), "b s n (g d) -> b g (s n) d", g=self.num_heads)
@@ -250,7 +254,8 @@ class CompareAttention(nn.Module):
         moments = [flow.mean(1), (flow * gx).mean(1), (flow * gy).mean(1)]
         if weights is not None:  # (B·S, hw, G), summing to 1 over the tokens: G weighted mean flows
             moments.append(torch.einsum("bng,bnc->bgc", weights, flow).flatten(1))
-        return self.gain * torch.cat(moments, dim=-1)
+        feats = self.gain * torch.cat(moments, dim=-1)
+        return (feats, self.gain * flow) if with_flow else feats  # flow: (B·S, hw, 2·heads)
 
 
 class CameraHead(nn.Module):
@@ -261,20 +266,27 @@ class CameraHead(nn.Module):
     ``compare="compare-embed"`` compares the patch embeddings (``embed``, before the position embedding);
     ``compare="compare-gated"`` adds ``GATES`` means of that flow weighted by sigmoid gates of the final patch
     tokens (normalised by their sum — no softmax, which ``mask_dynamic`` would take for attention): flows
-    weighted by what the tokens know of depth, the parallax that tells translation from rotation."""
+    weighted by what the tokens know of depth, the parallax that tells translation from rotation;
+    ``compare="compare-grid"`` is ``compare-embed`` plus a small conv over the per-token flow grid beside the
+    depth head's inverse depth at token resolution (``inv_depth``, detached, per frame ÷ its mean) and their
+    products, mean-pooled: a translation's flow scales with inverse depth, a rotation's does not."""
 
     def __init__(self, dim: int, patch_start: int, compare: str | None = None, num_heads: int = 4):
         super().__init__()
         self.patch_start = patch_start
         self.norm = nn.LayerNorm(dim)
-        self.on_embed = compare in ("compare-embed", "compare-gated")
+        self.on_embed = compare in ("compare-embed", "compare-gated", "compare-grid")
         self.compare = CompareAttention(dim, num_heads, shared=self.on_embed) if compare else None
         self.gates = nn.Linear(dim, GATES) if compare == "compare-gated" else None
-        extra = (6 * num_heads if compare else 0) + (GATES * 2 * num_heads if self.gates is not None else 0)
+        self.grid = nn.Sequential(nn.Conv2d(4 * num_heads + 1, GRID, 3, padding=1), nn.GELU(),
+                                  nn.Conv2d(GRID, GRID, 3, padding=1), nn.GELU()) if compare == "compare-grid" else None
+        extra = (6 * num_heads if compare else 0) + (GATES * 2 * num_heads if self.gates is not None else 0) \
+            + (GRID if self.grid is not None else 0)
         self.mlp = nn.Sequential(nn.Linear(2 * dim + extra, dim), nn.GELU(), nn.Linear(dim, dim), nn.GELU(),
                                  nn.Linear(dim, 10))
 
-    def forward(self, tokens: torch.Tensor, frames: int = 1, h: int = 0, w: int = 0, embed=None) -> torch.Tensor:
+    def forward(self, tokens: torch.Tensor, frames: int = 1, h: int = 0, w: int = 0, embed=None,
+                inv_depth=None) -> torch.Tensor:
         x = self.norm(tokens)
         pooled = [x[:, 0], x[:, self.patch_start:].mean(dim=1)]
         if self.compare is not None:
@@ -283,7 +295,14 @@ class CameraHead(nn.Module):
             if self.gates is not None:
                 g = torch.sigmoid(self.gates(x[:, self.patch_start:]))
                 weights = g / g.sum(dim=1, keepdim=True)
-            pooled.append(self.compare(patches.reshape(-1, frames, *patches.shape[1:]), h, w, weights))
+            patches = patches.reshape(-1, frames, *patches.shape[1:])
+            if self.grid is None:
+                pooled.append(self.compare(patches, h, w, weights))
+            else:  # inv_depth (B·S, 1, h, w)
+                feats, flow = self.compare(patches, h, w, weights, with_flow=True)
+                flow = rearrange(flow, "bs (h w) c -> bs c h w", h=h, w=w)
+                grid = self.grid(torch.cat([flow, inv_depth, flow * inv_depth], dim=1))
+                pooled += [feats, grid.mean(dim=(2, 3))]
         return self.mlp(torch.cat(pooled, dim=-1))
 
 
@@ -374,8 +393,12 @@ class LearnedReconstructor(nn.Module):
             x = global_block(x.reshape(B, S * T, C)).reshape(B * S, T, C)
             if i in self.config.head_layers:
                 taps.append(x)
-        cam = self.camera_head(x, S, h, w, embed if self.camera_head.on_embed else None).reshape(B, S, 10)
         dense = self.depth_head(taps, h, w)
+        inv_depth = None
+        if self.camera_head.grid is not None:  # the depth head's inverse depth at token resolution, no gradient
+            inv = F.avg_pool2d(torch.exp(-dense[:, :1].detach().clamp(-8, 8)), P)
+            inv_depth = inv / inv.mean(dim=(2, 3), keepdim=True)
+        cam = self.camera_head(x, S, h, w, embed if self.camera_head.on_embed else None, inv_depth).reshape(B, S, 10)
         dense = rearrange(dense, "(b s) two hh ww -> two b s hh ww", b=B)
         pose = torch.eye(4, dtype=cam.dtype, device=cam.device).repeat(B, S, 1, 1)  # on the input's device (CUDA)
         rot = rotation_from_6d(cam[..., 3:9] + torch.tensor([1.0, 0, 0, 0, 1, 0], dtype=cam.dtype, device=cam.device))

@@ -29,8 +29,12 @@ def relative_poses(cam2world: torch.Tensor) -> torch.Tensor:
     return torch.linalg.inv(cam2world[:, :1]) @ cam2world
 
 
-def losses(out: dict, depth: torch.Tensor, cam2world: torch.Tensor, focal: torch.Tensor) -> dict:
+def losses(out: dict, depth: torch.Tensor, cam2world: torch.Tensor, focal: torch.Tensor, direction: float = 0.0) -> dict:
     """{term: scalar tensor} and ``"total"`` (the weighted sum) for one batch.
+
+    ``direction`` > 0 adds a term ``"direction"``, 1 − cos between the predicted and true translation of
+    each frame 1…S−1 that moves (unit vectors: the magnitude-dominated L1 cannot settle for the mean
+    direction), with that weight; 0 (the default) leaves the terms and total of earlier runs unchanged.
 
     ``depth`` (B, S, H, W) true z-depth (non-finite = no surface), ``cam2world`` (B, S, 4, 4), ``focal`` (B,) pixels.
     """
@@ -57,4 +61,9 @@ def losses(out: dict, depth: torch.Tensor, cam2world: torch.Tensor, focal: torch
         "scale": ((mean_log_pred - mean_log_gt) ** 2).mean(),
     }
     terms["total"] = sum(WEIGHTS[k] * v for k, v in terms.items())
+    if direction:
+        moves = (t_gt.norm(dim=-1) > 1e-6).to(t_gt.dtype)
+        cos = torch.nn.functional.cosine_similarity(t_pred, t_gt, dim=-1, eps=1e-8)
+        terms["direction"] = ((1 - cos) * moves).sum() / moves.sum().clamp(min=1)
+        terms["total"] = terms["total"] + direction * terms["direction"]
     return terms

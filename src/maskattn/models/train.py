@@ -125,7 +125,8 @@ def _plot(path: Path, history: dict, evals: list | None = None) -> None:
 def train(out, *, steps: int, seed: int = 0, batch_size: int = 4, frames: int = 4, size=(48, 64), lr: float = 5e-4,
           pool: int = 0, warmup: int = 100, config: LearnedConfig | None = None, threads: int | None = 1,
           eval_every: int = 0, eval_clips: int = 16, progress: bool = True, command: str | None = None,
-          collapse_below: float = 0.05, checkpoint_every: int = 0, resume=None, motion_scale: float = 1.0) -> dict:
+          collapse_below: float = 0.05, checkpoint_every: int = 0, resume=None, motion_scale: float = 1.0,
+          direction: float = 0.0) -> dict:
     """Train, write ``out`` (+ ``.loss.png``, ``.loss.json``) and return the training record."""
     from tqdm import tqdm
 
@@ -145,13 +146,15 @@ def train(out, *, steps: int, seed: int = 0, batch_size: int = 4, frames: int = 
         torch.set_num_threads(threads)
     try:
         return _train(out, steps, seed, batch_size, frames, size, lr, pool, warmup, config, eval_every, eval_clips,
-                      progress, command, tqdm, evaluate, collapse_below, checkpoint_every, resume, motion_scale)
+                      progress, command, tqdm, evaluate, collapse_below, checkpoint_every, resume, motion_scale,
+                      direction)
     finally:
         torch.set_num_threads(before)  # a caller's (a test process's) thread count is left as it was
 
 
 def _train(out, steps, seed, batch_size, frames, size, lr, pool, warmup, config, eval_every, eval_clips, progress,
-           command, tqdm, evaluate, collapse_below, checkpoint_every=0, resume=None, motion_scale=1.0) -> dict:
+           command, tqdm, evaluate, collapse_below, checkpoint_every=0, resume=None, motion_scale=1.0,
+           direction=0.0) -> dict:
     from maskattn.models.evaluate import collapsed
 
     torch.manual_seed(seed)
@@ -164,12 +167,14 @@ def _train(out, steps, seed, batch_size, frames, size, lr, pool, warmup, config,
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": 0.05}, {"params": other, "weight_decay": 0.0}],
                             lr=lr, betas=(0.9, 0.95))
     cache: dict = {}
-    history = {k: [] for k in list(WEIGHTS) + ["total"]}
+    history = {k: [] for k in list(WEIGHTS) + (["direction"] if direction else []) + ["total"]}
     evals: list = []
     # what a checkpoint must share with this run for the resumed run to be the uninterrupted one
     settings = {"seed": seed, "steps": steps, "batch": batch_size, "frames": frames, "size": list(size), "lr": lr,
                 "pool": pool, "warmup": warmup, "config": config.as_dict(), "eval_every": eval_every,
                 "eval_clips": eval_clips, "collapse_below": collapse_below, "motion_scale": motion_scale}
+    if direction:  # only when on: checkpoints of earlier runs keep resuming
+        settings["direction"] = direction
     first, spent = 0, 0.0
     if resume is not None:
         first, spent = _resume(Path(resume), settings, model, opt, rng, history, evals)
@@ -191,7 +196,7 @@ def _train(out, steps, seed, batch_size, frames, size, lr, pool, warmup, config,
         images, depth, cam, focal = data
         for g in opt.param_groups:
             g["lr"] = _lr(step, steps, lr, warm)
-        terms = losses(model(images), depth, cam, focal)
+        terms = losses(model(images), depth, cam, focal, direction=direction)
         if not torch.isfinite(terms["total"]):
             raise MaskAttnError("finite losses", got=f"{ {k: float(v) for k, v in terms.items()} } at step {step}",
                                 fix="lower --lr")
@@ -374,10 +379,14 @@ def main(argv=None) -> int:
                    help="stop when the held-out poses vary by less than this share of the truth's (0: never)")
     p.add_argument("--motion-scale", type=float, default=1.0,
                    help="multiply the clips' camera motion per frame (wider baselines; held-out checks use it too)")
-    p.add_argument("--camera-head", choices=("pooled", "compare", "compare-embed", "compare-gated"), default="pooled",
+    p.add_argument("--direction-loss", type=float, default=0.0,
+                   help="weight of a 1 − cos loss on the translation direction beside the L1 (0: off, as learned-v2)")
+    p.add_argument("--camera-head", choices=("pooled", "compare", "compare-embed", "compare-gated", "compare-grid"),
+                   default="pooled",
                    help="pooled: camera token + mean patch token (learned-v2); compare: + every frame's patch tokens "
                         "attending to frame 0's; compare-embed: the same on the patch embeddings; compare-gated: + flows pooled by "
-                        "gates of the final tokens (LearnedConfig.camera_head)")
+                        "gates of the final tokens; compare-grid: compare-embed + a conv over the flow grid and the "
+                        "detached inverse depth (LearnedConfig.camera_head)")
     p.add_argument("--checkpoint-every", type=int, default=0, help="write <out>.step<N>.ckpt every N steps (0: never)")
     p.add_argument("--resume", default=None, help="a .ckpt of this run (same settings) to go on from")
     p.add_argument("--no-progress", action="store_true")
@@ -389,7 +398,7 @@ def main(argv=None) -> int:
                        size=args.size, lr=args.lr, pool=args.pool, warmup=args.warmup, threads=args.threads,
                        eval_every=args.eval_every, eval_clips=args.eval_clips, progress=not args.no_progress,
                        collapse_below=args.collapse_below, checkpoint_every=args.checkpoint_every, resume=args.resume,
-                       motion_scale=args.motion_scale, config=LearnedConfig(camera_head=args.camera_head),
+                       motion_scale=args.motion_scale, direction=args.direction_loss, config=LearnedConfig(camera_head=args.camera_head),
                        command="python -m maskattn.models.train " + " ".join(sys.argv[1:] if argv is None else argv))
     except MaskAttnError as err:
         print(f"error: {err}", file=sys.stderr)
