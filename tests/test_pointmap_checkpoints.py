@@ -290,18 +290,30 @@ def _dust3r_argv(tmp_path, form, seed=3):
 @needs("dust3r")
 @pytest.mark.parametrize("form", ["pth", "hub-folder"])
 def test_reconstruct_with_a_dust3r_checkpoint_through_the_cli(tmp_path, capsys, form):
-    """Small random weights (a linear head) make DUSt3R's global alignment of a chunk's pairs non-finite: the chunk
-    is refused loudly, after the file was read, checked and run. It is the alignment's points, not the cameras:
-    ``--intrinsics nominal`` (which replaces K after the alignment) is refused the same way."""
+    """A released-format DUSt3R checkpoint (small random weights, written here) through ``reconstruct --checkpoint F
+    --intrinsics nominal``: the aligner fits with that camera (``preset_focal``), exit 0, the rerun reuses every chunk,
+    ``eval`` exits 0. Left to fit its own focal, the same weights make the alignment non-finite: refused loudly
+    ("finite dust3r points"), after the file was read, checked and run."""
     from maskattn.cli.main import main
 
     _clip(tmp_path)
-    argv = _dust3r_argv(tmp_path, form) + ["--out", str(tmp_path / "run")]
+    run = tmp_path / "run"
+    argv = _dust3r_argv(tmp_path, form) + ["--out", str(run)]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for extra in ([], ["--intrinsics", "nominal"]):
-            assert main(argv + extra) == 2
-            assert "finite dust3r points" in capsys.readouterr().err
+        assert main(argv) == 2
+        assert "finite dust3r points" in capsys.readouterr().err
+        assert main(argv + ["--intrinsics", "nominal"]) == 0
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["reconstructor"] == "dust3r" and summary["intrinsics_source"] == "nominal"
+        assert summary["num_chunks"] >= 2
+        capsys.readouterr()
+        assert main(argv + ["--intrinsics", "nominal"]) == 0
+        assert "unchanged" in capsys.readouterr().out
+        assert main(["eval", str(run), "--masks-instant", str(tmp_path / "p" / "instantaneous"),
+                     "--masks-footprint", str(tmp_path / "p" / "footprint")]) == 0
+    capsys.readouterr()
+    argv[-1] = str(tmp_path / "other")
     assert main(argv + ["--random-init"]) == 2  # the twin of the dispatch: not both
     assert "either --random-init" in capsys.readouterr().err
     k = argv.index("--checkpoint")
@@ -409,7 +421,7 @@ def _small_croco(family, text, seed=3):
 
 
 @pytest.mark.parametrize("family", [pytest.param(f, marks=needs(f)) for f in ("mast3r", "monst3r")])
-def test_mast3r_and_monst3r_pth_and_hub_folder_load_as_upstreams_loaders(tmp_path, family):
+def test_mast3r_and_monst3r_pth_hub_and_converted_folders_load_as_upstreams_loaders(tmp_path, family):
     """MASt3R's ``load_model`` reads with ``weights_only=False`` itself; MonST3R's (``dust3r/model.py:26``) reads with
     torch's default, which on torch >= 2.6 needs ``argparse.Namespace`` allowed. Both ``eval`` the string: run here
     only on the file this test wrote."""
@@ -435,6 +447,17 @@ def test_mast3r_and_monst3r_pth_and_hub_folder_load_as_upstreams_loaders(tmp_pat
     from_hub, how = releases._croco_model(family, hub)
     assert how == "hub-folder" and _same(from_hub, ref_hub) and _same(from_hub, made)
     assert all(torch.equal(a, b) for a, b in zip(_outputs(from_hub), _outputs(ref_hub)))
+    from safetensors.torch import save_file
+
+    conv = tmp_path / "converted"  # the refusals' recipe: the .pth's args string beside its state as safetensors
+    conv.mkdir()
+    with torch.serialization.safe_globals([argparse.Namespace]):  # its DPT heads alias tensors: save_file needs clones
+        ckpt = torch.load(p, weights_only=True)
+    save_file({k: v.clone() for k, v in ckpt["model"].items()}, str(conv / "model.safetensors"))
+    (conv / "config.json").write_text(json.dumps({"model": text}))
+    from_conv, how = releases._croco_model(family, conv)
+    assert how == "converted" and type(from_conv).__name__ == type(ref).__name__ and _same(from_conv, ref)
+    assert all(torch.equal(a, b) for a, b in zip(_outputs(from_conv), out_ref))
     # the twin: one tensor changed is seen to differ, in the weights and in the outputs
     state = made.state_dict()
     k = sorted(n for n, v in state.items() if v.is_floating_point() and v.numel() > 1 and "head" in n)[0]

@@ -15,6 +15,9 @@ What ``predict`` does, upstream's demo step by step on the chunk's network image
   ``demo_dust3r_ga.py`` does so), MonST3R's own for MonST3R with its demo's options and the optical-flow loss
   off (``flow_loss_weight=0``: no RAFT, no SAM2). A chunk of two frames goes through ``PairViewer``, one frame
   is duplicated first (both as upstream's demos do); its Prediction is the first view's.
+- a given K (``intrinsics=K`` or ``"nominal"``): the aligner fits with it (``aligned``: ``preset_focal`` and
+  ``preset_principal_point`` before the alignment, a pair through the optimizer too), so its depth and poses are
+  those of that camera, and the chunk's points are that depth back-projected with it (``pointmaps.consistent_points``).
 
 The alignment always runs on the CPU in float32, whatever the network's placement, seeded (torch and OpenCV's
 RANSAC, the global torch RNG put back afterwards) and on one torch thread (with several, the CPU's parallel
@@ -83,17 +86,26 @@ def _check_niter(niter) -> int:
     return niter
 
 
-def aligned(name: str, out: dict, n_images: int, niter: int = 300, seed: int = SEED):
+def aligned(name: str, out: dict, n_images: int, niter: int = 300, seed: int = SEED, known=None):
     """Upstream's global alignment of ``out`` (the pairwise dict ``inference`` returns) as the demos run it, on the CPU,
     seeded inside ``torch.random.fork_rng``; returns ``(points, depth, conf, K, cam2world)`` as numpy (S, ...) in
-    upstream's own conventions (principal point on integer pixel centres). Call inside ``upstream(name)``."""
+    upstream's own conventions (principal point on integer pixel centres). Call inside ``upstream(name)``.
+
+    ``known``: (n_images, 3, 3) K of the network images in those conventions, or None. Given, the aligner fits with
+    that camera, as upstream's known-intrinsics recipe: ``preset_focal`` (the mean of fx and fy: the aligner has one
+    focal per image) and ``preset_principal_point`` (``optimize_pp=True`` only so that the preset takes), before
+    ``compute_global_alignment``; a pair goes through the ``PointCloudOptimizer`` too (``PairViewer`` fits its own
+    focal), and MonST3R's focal is per image (all preset: ``shared_focal`` has nothing left to share)."""
     import cv2
     from dust3r.cloud_opt import GlobalAlignerMode, global_aligner
 
     _check_niter(niter)
-    pair = n_images <= 2
+    focals, pps = _known_camera(known, n_images)
+    pair = n_images <= 2 and focals is None
     mode = GlobalAlignerMode.PairViewer if pair else GlobalAlignerMode.PointCloudOptimizer
     kw = dict(MONST3R_OPTIONS, num_total_iter=niter) if name == "monst3r" and not pair else {}
+    if focals is not None:
+        kw.update(optimize_pp=True, **({"shared_focal": False} if name == "monst3r" else {}))
     threads = torch.get_num_threads()
     with torch.random.fork_rng(devices=[]), torch.enable_grad():
         torch.manual_seed(seed)
@@ -101,6 +113,9 @@ def aligned(name: str, out: dict, n_images: int, niter: int = 300, seed: int = S
         torch.set_num_threads(1)  # several threads: the CPU's reductions change the last bits from run to run
         try:
             scene = global_aligner(out, device="cpu", mode=mode, verbose=False, **kw)
+            if focals is not None:
+                scene.preset_focal(focals)
+                scene.preset_principal_point(pps)
             if not pair:
                 scene.compute_global_alignment(init="mst", niter=niter, schedule="cosine", lr=0.01)
             with torch.no_grad():
@@ -110,6 +125,22 @@ def aligned(name: str, out: dict, n_images: int, niter: int = 300, seed: int = S
         finally:
             torch.set_num_threads(threads)
     return points, depth, conf, K, cam
+
+
+def _known_camera(known, n_images: int):
+    """(focals, principal points) for the aligner's presets from ``known`` (n_images, 3, 3), or (None, None)."""
+    if known is None:
+        return None, None
+    K = np.asarray(known, np.float64)
+    if K.shape != (n_images, 3, 3):
+        raise MaskAttnError(f"one K per image of the alignment ({n_images}, 3, 3)", got=f"shape {K.shape}")
+    fx, fy = K[:, 0, 0], K[:, 1, 1]
+    if not (np.all(np.isfinite(K)) and np.all(fx > 0) and np.all(fy > 0)):
+        raise MaskAttnError("a given K with finite positive focal lengths", got=f"fx={fx.tolist()}, fy={fy.tolist()}")
+    if np.any(np.abs(fx - fy) > 0.01 * (fx + fy) / 2):
+        raise MaskAttnError("a K with fx = fy (to 1 %) for the CroCo line: its global aligner has one focal per image",
+                            got=f"fx={fx[0]:.4g}, fy={fy[0]:.4g}", fix="pass square-pixel intrinsics, or none (fitted)")
+    return [float(f) for f in (fx + fy) / 2], [torch.tensor(k[:2, 2], dtype=torch.float32) for k in K]
 
 
 def _numpy(values) -> np.ndarray:
@@ -136,17 +167,21 @@ class CroCoReconstructor(PointmapReconstructor):
         self.scene_graph = _check_scene_graph(scene_graph)
         self.niter = _check_niter(niter)
         self.alignment = "cpu-fp32"  # recorded: whatever the placement, the aligner runs there
+        self._pairs = {}  # number of images -> make_pairs' index pairs
         super().__init__(family.model, **options)
 
     def pairs(self, n_images: int):
-        """``make_pairs``' (i, j) index pairs for ``n_images`` images (call inside ``upstream``)."""
-        from dust3r.image_pairs import make_pairs
+        """``make_pairs``' (i, j) index pairs for ``n_images`` images (computed once per number of images)."""
+        if n_images not in self._pairs:
+            with upstream(self.name):
+                from dust3r.image_pairs import make_pairs
 
-        imgs = [dict(idx=i, instance=str(i)) for i in range(n_images)]
-        return [(a["idx"], b["idx"]) for a, b in make_pairs(imgs, scene_graph=self.scene_graph, prefilter=None,
-                                                           symmetrize=True)]
+                imgs = [dict(idx=i, instance=str(i)) for i in range(n_images)]
+                self._pairs[n_images] = [(a["idx"], b["idx"]) for a, b in make_pairs(
+                    imgs, scene_graph=self.scene_graph, prefilter=None, symmetrize=True)]
+        return list(self._pairs[n_images])
 
-    def predict(self, x, masks) -> Prediction:
+    def predict(self, x, masks, known=None) -> Prediction:
         from maskattn.recon.device import forward
 
         x = torch.as_tensor(x, dtype=torch.float32)
@@ -158,9 +193,9 @@ class CroCoReconstructor(PointmapReconstructor):
         if S == 1:  # the demos: a single image is paired with a copy of itself
             x = torch.cat([x, x])
             masks = None if masks is None else torch.cat([masks, masks])
+            known = None if known is None else np.concatenate([known, known])
         n = len(x)
-        with upstream(self.name):
-            pairs = self.pairs(n)
+        pairs = self.pairs(n)
         i, j = (torch.tensor(v) for v in zip(*pairs))
         views = torch.stack([x[i], x[j]], 1)  # (B, 2, 3, h, w)
         pair_masks = None if masks is None else torch.stack([masks[i], masks[j]], 1)
@@ -168,8 +203,11 @@ class CroCoReconstructor(PointmapReconstructor):
         res1, res2 = forward(self.placement, model, views, masks=pair_masks, heads=self.heads,
                              call=lambda v: fam.run(model, v))
         out = self.pairwise(views, i.tolist(), j.tolist(), res1, res2)
+        if known is not None:  # maskattn's pixel centres (+0.5) → upstream's (integers)
+            known = np.array(known, np.float64)
+            known[:, :2, 2] -= 0.5
         with upstream(self.name):
-            points, depth, conf, K, cam = aligned(self.name, out, n, self.niter)
+            points, depth, conf, K, cam = aligned(self.name, out, n, self.niter, known=known)
         K = K.astype(np.float64)
         K[:, 0, 2] += 0.5  # upstream's pixel centres are integers; maskattn's at +0.5
         K[:, 1, 2] += 0.5

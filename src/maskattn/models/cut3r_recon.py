@@ -8,6 +8,8 @@ returns ``pts3d_in_self_view`` / ``conf_self`` (its own camera), ``pts3d_in_othe
 pts3d_in_self_view)``, confidence ``conf_self``, depth the z of ``pts3d_in_self_view``, a focal per frame from
 ``dust3r.post_process.estimate_focal_knowing_depth(pts3d_in_self_view, pp=(w//2, h//2), focal_mode="weiszfeld")``
 (upstream's pixel grid has its centres at integers: the principal point is ``(w//2 + 0.5, h//2 + 0.5)`` here).
+With a given K (``intrinsics=K`` or ``"nominal"``) no focal is fitted and the chunk's points are the depth
+back-projected with that K and the pose head's cameras (``pointmaps.consistent_points``), not ``geotrf``'s.
 
 Masking: the whole stream is exact under a block — every attention call masked from its keys' origins, and the
 image-level mean that keys its local memory (``_get_img_level_feat``) taken over the frame's static patch tokens
@@ -46,7 +48,7 @@ class CUT3RReconstructor(PointmapReconstructor):
         self._run, self._post = run, post
         super().__init__(model, **options)
 
-    def predict(self, x, masks) -> Prediction:
+    def predict(self, x, masks, known=None) -> Prediction:
         from maskattn.recon.device import forward
 
         S, _, h, w = x.shape
@@ -65,7 +67,7 @@ class CUT3RReconstructor(PointmapReconstructor):
         K = np.tile(np.eye(3), (S, 1, 1))
         K[:, 0, 0] = K[:, 1, 1] = focal
         K[:, 0, 2], K[:, 1, 2] = w // 2 + 0.5, h // 2 + 0.5  # upstream's integer pixel centres, moved to +0.5
-        if self.intrinsics is None:  # its own K is used: refuse a focal that explains nothing
+        if known is None:  # its own K is used: refuse a focal that explains nothing
             check_focal(K, range(S), "CUT3R focal lengths > 0 (estimate_focal_knowing_depth on its self-view points)",
                         fix="pass intrinsics=K (the frames' camera)")
         return Prediction(points.numpy(), self_pts[..., 2].numpy(), conf.numpy(), K, c2w.double().numpy())

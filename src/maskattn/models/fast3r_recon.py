@@ -22,7 +22,8 @@ and ``pts3d_local`` / ``conf_local`` (local head: the view's own camera). Upstre
 Principal point: upstream's pixel grids are integer indices with pp (W/2, H/2); maskattn puts pixel centres at +0.5,
 so K's principal point is (W/2 + 0.5, H/2 + 0.5). Given intrinsics (``intrinsics=K`` or ``"nominal"``, as
 ``--random-init`` runs pass) replace the estimated focal: the PnP runs with that camera (at the network's
-resolution), and they are what the chunk records. With ``masks`` (gating) every fit above — the quantiles, the Sim3,
+resolution), and they are what the chunk records, its points the depth back-projected with them and the
+poses (``pointmaps.consistent_points``: the PnP's reprojection error leaves none between them). With ``masks`` (gating) every fit above — the quantiles, the Sim3,
 the focal, the PnP — runs on static pixels only, so static outputs and the cameras do not depend on dynamic pixels;
 without masks it is upstream's exactly.
 """
@@ -136,25 +137,7 @@ class Fast3RReconstructor(PointmapReconstructor):
         super().__init__(family.model, **options)
         self.family = family
 
-    def __call__(self, frames, images, masks, suppression="none"):
-        self._frames_hw = tuple(np.shape(images)[1:3])  # for the known intrinsics at the network's resolution
-        return super().__call__(frames, images, masks, suppression)
-
-    def _known(self, S):
-        """Given / nominal intrinsics of the frames → (S, 3, 3) K of the network image, or None (estimate)."""
-        if self.intrinsics is None:
-            return None
-        from maskattn.models.inputs import frames_intrinsics
-
-        geo = self.geometry(self._frames_hw)
-        K = np.array(frames_intrinsics(self.intrinsics, S, self._frames_hw), np.float64)
-        K[:, 0] *= geo.resized[1] / geo.frame[1]
-        K[:, 1] *= geo.resized[0] / geo.frame[0]
-        K[:, 0, 2] -= geo.crop_left
-        K[:, 1, 2] -= geo.crop_top
-        return K
-
-    def predict(self, x, masks) -> Prediction:
+    def predict(self, x, masks, known=None) -> Prediction:
         from maskattn.recon.device import forward
 
         # random_image_idx_embedding (the release's True): each forward draws its views' image-index embeddings from
@@ -166,7 +149,7 @@ class Fast3RReconstructor(PointmapReconstructor):
                           heads=self.heads, call=lambda inp: self.family.run(self.model, inp))
         preds = [{k: v[0].numpy() for k, v in o.items() if k in self.family.outputs} for o in out]
         static = None if masks is None else ~np.asarray(masks, bool)
-        cam, K = cameras(preds, static, known=self._known(len(preds)))
+        cam, K = cameras(preds, static, known=known)
         st = np.ones(np.shape(preds[0]["conf"]), bool)
         pts = np.stack([align_local(p["pts3d_local"], p["pts3d_in_other_view"], p["conf"],
                                     st if static is None else static[i])[0].numpy() for i, p in enumerate(preds)])

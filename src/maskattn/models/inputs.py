@@ -131,6 +131,23 @@ class InputGeometry:
         K[:, 1] *= self.frame[0] / self.resized[0]
         return K
 
+    def intrinsics_to_network(self, K: np.ndarray) -> np.ndarray:
+        """(S, 3, 3) intrinsics of the frames → of the network image (pixel centres at +0.5): ``intrinsics_to_frames``
+        undone, so a known camera reaches the family's own fit at the resolution the network saw.
+
+        >>> g = InputGeometry((40, 60), (80, 120), "bilinear", (64, 112), crop_top=8, crop_left=4)
+        >>> K = np.array([[[50.0, 0, 30], [0, 50, 20], [0, 0, 1]]])
+        >>> bool(np.allclose(g.intrinsics_to_frames(g.intrinsics_to_network(K)), K))
+        True
+        """
+        K = np.array(K, dtype=np.float64, copy=True)
+        top, _, left, _ = self.pad
+        K[:, 0] *= self.resized[1] / self.frame[1]
+        K[:, 1] *= self.resized[0] / self.frame[0]
+        K[:, 0, 2] -= self.crop_left - left
+        K[:, 1, 2] -= self.crop_top - top
+        return K
+
 
 @dataclass(frozen=True)
 class _Crop:

@@ -30,7 +30,7 @@ from maskattn.errors import MaskAttnError
 from maskattn.models.inputs import InputGeometry, _model_name, _size, chosen_intrinsics, frames_intrinsics
 from maskattn.recon.types import ChunkOutput
 
-__all__ = ["FAMILIES", "dust3r_geometry", "Prediction", "PointmapReconstructor", "reconstructor"]
+__all__ = ["FAMILIES", "dust3r_geometry", "Prediction", "PointmapReconstructor", "consistent_points", "reconstructor"]
 
 # family -> the module that holds its ``reconstructor(family, model, **options)``
 _MODULES = {"dust3r": "croco_recon", "mast3r": "croco_recon", "monst3r": "croco_recon", "fast3r": "fast3r_recon",
@@ -85,12 +85,15 @@ class Prediction:
 class PointmapReconstructor:
     """A pointmap family on one chunk, masked with ``mask_dynamic`` for the gating variants.
 
-    A family's subclass sets ``name`` and implements ``predict(x, masks) -> Prediction`` (``x`` the chunk's network
-    images (S, 3, h, w) in [0, 1], ``masks`` (S, h, w) bool for gating, else None); this class replays the input
+    A family's subclass sets ``name`` and implements ``predict(x, masks, known) -> Prediction`` (``x`` the chunk's
+    network images (S, 3, h, w) in [0, 1], ``masks`` (S, h, w) bool for gating, else None, ``known`` the given K at
+    the network's resolution (S, 3, 3), pixel centres at +0.5, or None); this class replays the input
     geometry on images and masks (``geometry``: DUSt3R's loader at ``input_size`` unless the family overrides it)
     and brings every output back to the frames' resolution (rows and columns a crop removed: depth 0, invalid).
-    ``intrinsics`` (a (3, 3) or (S, 3, 3) K of the frames, or ``"nominal"``) replaces the derived ones in the
-    output (random weights predict no usable camera). ``checkpoint``, ``heads`` and the placement are recorded in
+    ``intrinsics`` (a (3, 3) or (S, 3, 3) K of the frames, or ``"nominal"``) is the chunk's camera: ``predict``
+    gets it at the network's resolution as ``known`` (the families that fit a camera fit with it: the CroCo line's
+    aligner, Fast3R's and Spann3R's PnP), and the chunk's points are its depth back-projected with it and the poses
+    (``consistent_points``), so depth, K, pose and points agree (random weights predict no usable camera). ``checkpoint``, ``heads`` and the placement are recorded in
     every saved chunk.
     """
 
@@ -113,7 +116,7 @@ class PointmapReconstructor:
     def geometry(self, size_hw) -> InputGeometry:
         return dust3r_geometry(size_hw, self.input_size)
 
-    def predict(self, x, masks) -> Prediction:  # pragma: no cover - each family's
+    def predict(self, x, masks, known=None) -> Prediction:  # pragma: no cover - each family's
         raise NotImplementedError
 
     def __call__(self, frames, images, masks, suppression="none") -> ChunkOutput:
@@ -122,20 +125,35 @@ class PointmapReconstructor:
         check_inputs(images, masks, suppression)
         geo = self.geometry(images.shape[1:3])
         x = geo.images(suppress(images, masks, suppression))
-        p = self.predict(x, geo.masks(masks) if suppression == "gating" else None)
         S = len(images)
+        given = None if self.intrinsics is None else frames_intrinsics(self.intrinsics, S, images.shape[1:3])
+        p = self.predict(x, geo.masks(masks) if suppression == "gating" else None,
+                         None if given is None else geo.intrinsics_to_network(given))
         for name, value in (("points", p.points), ("depth", p.depth), ("conf", p.conf)):
             if not np.all(np.isfinite(value)):
                 raise MaskAttnError(f"finite {self.name} {name}", got=f"non-finite values in chunk {int(frames[0])}…",
                                     fix="check the weights (--checkpoint) and the input size")
-        if self.intrinsics is not None:
-            K = frames_intrinsics(self.intrinsics, S, images.shape[1:3])
-        else:
-            K = geo.intrinsics_to_frames(p.intrinsics)
         depth = geo.to_frames(p.depth.astype(np.float32), 0.0)
-        pts = geo.to_frames(p.points.astype(np.float32), 0.0)
         conf = geo.to_frames(p.conf.astype(np.float32), 0.0)
-        return ChunkOutput(frames, depth, K, np.asarray(p.cam2world, np.float64), pts, conf, images)
+        cam2world = np.asarray(p.cam2world, np.float64)
+        if given is None:
+            K, pts = geo.intrinsics_to_frames(p.intrinsics), geo.to_frames(p.points.astype(np.float32), 0.0)
+        else:  # the chunk's points are what its depth, the given K and the poses give (fitted with that K, or the network's)
+            K, pts = given, consistent_points(depth, given, cam2world)
+        return ChunkOutput(frames, depth, K, cam2world, pts, conf, images)
+
+
+def consistent_points(depth: np.ndarray, K: np.ndarray, cam2world: np.ndarray) -> np.ndarray:
+    """(S, H, W, 3) float32: each valid pixel's depth (> 0) back-projected with its frame's K and pose; 0 elsewhere.
+
+    >>> d = np.array([[[2.0, 0.0]]]); K = np.array([[[1.0, 0, 0.5], [0, 1, 0.5], [0, 0, 1]]])
+    >>> consistent_points(d, K, np.eye(4)[None]).tolist()
+    [[[[0.0, 0.0, 2.0], [0.0, 0.0, 0.0]]]]
+    """
+    from maskattn.geometry import backproject
+
+    pts = np.stack([backproject(d.astype(np.float64), k, c) for d, k, c in zip(depth, K, cam2world)])
+    return np.where((depth > 0)[..., None], pts, 0.0).astype(np.float32)
 
 
 def reconstructor(name: str, *, checkpoint: str | None = None, seed: int = 0, **options) -> PointmapReconstructor:

@@ -262,8 +262,8 @@ def read_croco_like(checkpoint, family: str) -> tuple[str, dict, dict]:
     return how, load_model_rewrites(kwargs), state
 
 
-_CONVERT = ("give upstream's .pth, or convert it: safetensors.torch.save_file(ckpt['model'], 'DIR/model.safetensors'); "
-            "json.dump({'model': ckpt['args'].model}, open('DIR/config.json', 'w')) and pass DIR")
+_CONVERT = ("give upstream's .pth, or convert it: safetensors.torch.save_file({k: v.clone() for k, v in "
+            "ckpt['model'].items()}, 'DIR/model.safetensors'); json.dump({'model': ckpt['args'].model}, open('DIR/config.json', 'w')) and pass DIR")
 
 
 # ------------------------------------------------------------------ building

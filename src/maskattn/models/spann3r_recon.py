@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from maskattn.errors import MaskAttnError
-from maskattn.models.inputs import InputGeometry, _size, check_focal, frames_intrinsics
+from maskattn.models.inputs import InputGeometry, _size, check_focal
 from maskattn.models.pointmaps import PointmapReconstructor, Prediction
 
 __all__ = ["spann3r_geometry", "Spann3RReconstructor", "reconstructor"]
@@ -105,7 +105,7 @@ class Spann3RReconstructor(PointmapReconstructor):
             raise MaskAttnError("chunks of at least two frames for Spann3R (its forward decodes consecutive pairs)",
                                 got=f"chunk {short[0]} of {len(chunks[short[0]])} frame", fix="pass a larger --chunk")
 
-    def predict(self, x, masks) -> Prediction:
+    def predict(self, x, masks, known=None) -> Prediction:
         from maskattn.recon.device import forward
 
         S, _, h, w = x.shape
@@ -115,8 +115,9 @@ class Spann3RReconstructor(PointmapReconstructor):
         pts = torch.stack([p["pts3d" if s == 0 else "pts3d_in_other_view"][0] for s, p in enumerate(preds)]).double()
         conf = torch.stack([p["conf"][0] for p in preds]).numpy()
         static = np.ones((S, h, w), bool) if masks is None else ~np.asarray(masks, bool)
-        if self.intrinsics is not None:  # the given camera, at the network's pixels: poses agree with the K output
-            K = _to_network(frames_intrinsics(self.intrinsics, S, self._geo.frame), self._geo)
+        if known is not None:  # the given camera, at the network's pixels: poses agree with the K output
+            K = np.array(known, np.float64)
+            K[:, :2, 2] -= 0.5  # upstream's pixel grid: centres at integers
         else:
             first = pts[0].float().clone()
             first[torch.from_numpy(~static[0])] = torch.tensor([0.0, 0.0, 1.0])  # adds nothing to the fit's sums
@@ -129,22 +130,6 @@ class Spann3RReconstructor(PointmapReconstructor):
         Kh = K.copy()
         Kh[:, :2, 2] += 0.5  # the same camera with pixel centres at +0.5
         return Prediction(pts.numpy(), depth, conf, Kh, cam2world)
-
-    def __call__(self, frames, images, masks, suppression="none"):
-        self._geo = self.geometry(images.shape[1:3])  # predict maps a given K to the network's pixels with it
-        return super().__call__(frames, images, masks, suppression)
-
-
-def _to_network(K: np.ndarray, geo: InputGeometry) -> np.ndarray:
-    """(S, 3, 3) K of the frames (pixel centres at +0.5) → of the network image with centres at integers
-    (``InputGeometry.intrinsics_to_frames`` undone, then −0.5: upstream's pixel grid)."""
-    K = np.array(K, dtype=np.float64, copy=True)
-    K[:, 0] *= geo.resized[1] / geo.frame[1]
-    K[:, 1] *= geo.resized[0] / geo.frame[0]
-    K[:, 0, 2] -= geo.crop_left + 0.5
-    K[:, 1, 2] -= geo.crop_top + 0.5
-    return K
-
 
 def _poses(pts: np.ndarray, K: np.ndarray, static: np.ndarray):
     """demo.py's PnP-RANSAC per frame (K (S, 3, 3), pixel centres at integers) on its static pixels → (cam2world (S, 4, 4), depth (S, h, w))."""

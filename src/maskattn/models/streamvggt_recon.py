@@ -9,7 +9,8 @@ Per frame the loop returns ``camera_pose`` (1, 9: absT_quaR_FoV), ``depth`` (own
 ``vggt_cameras``, principal point moved by +0.5 to maskattn's pixel centres); points ``pts3d_in_other_view`` — the
 demo's ``world_points_from_depth`` is that pointmap (``demo_gradio.py:148``; the depth unprojection is commented
 out) — with ``depth_conf`` as their confidence (the demo's default "Depthmap and Camera Branch"); depth the depth
-head's.
+head's. With a given K (``intrinsics=K`` or ``"nominal"``) the chunk's points are the depth back-projected with
+that K and the camera head's poses (``pointmaps.consistent_points``), not the point head's.
 
 Each chunk is a fresh stream (``state_across_chunks = False``): the cache starts empty at the chunk's first frame, so
 chunks are independent as for every other family, and frame 0 of each chunk is its reference. One ``mask_dynamic``
@@ -66,7 +67,7 @@ class StreamVGGTReconstructor(PointmapReconstructor):
                                 got=repr(self.input_size), fix="use 518 (upstream's)")
         return vggt_geometry(size_hw, "crop", self.input_size)
 
-    def predict(self, x, masks) -> Prediction:
+    def predict(self, x, masks, known=None) -> Prediction:
         from maskattn.recon.device import forward
 
         images = x[None]
@@ -78,7 +79,7 @@ class StreamVGGTReconstructor(PointmapReconstructor):
         pts = torch.cat([r["pts3d_in_other_view"] for r in ress]).numpy()
         depth = torch.cat([r["depth"][..., 0] for r in ress]).numpy()
         conf = torch.cat([r["depth_conf"] for r in ress]).numpy()
-        if self.intrinsics is None and not (np.all(np.isfinite(K[:, :2, :2])) and np.all(K[:, [0, 1], [0, 1]] > 0)):
+        if known is None and not (np.all(np.isfinite(K[:, :2, :2])) and np.all(K[:, [0, 1], [0, 1]] > 0)):
             raise MaskAttnError("StreamVGGT fields of view that decode to finite positive focal lengths",
                                 got="non-finite or non-positive focal", fix="pass intrinsics=K (the frames' camera)")
         return Prediction(pts, depth, conf, K, cam)

@@ -57,7 +57,8 @@ CONVERT_FIX = ("convert it to safetensors where it was made (safetensors.torch.s
                "'weights.safetensors')) and pass that file")
 OMEGACONF_FIX = ("its args are an OmegaConf DictConfig (a Hydra run), which torch.load(weights_only=True) does not build: "
                  "convert it where it was made — ckpt = torch.load(f, weights_only=False); "
-                 "safetensors.torch.save_file(ckpt['model'], 'DIR/model.safetensors'); "
+                 "safetensors.torch.save_file({k: v.clone() for k, v in ckpt['model'].items()}, "
+                 "'DIR/model.safetensors'); "
                  "json.dump({'model': ckpt['args'].model}, open('DIR/config.json', 'w')) — and pass DIR")
 _FIRST = 5  # names listed per kind of mismatch
 _HUB_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*/[A-Za-z0-9][A-Za-z0-9_.-]*$")
