@@ -468,6 +468,39 @@ def test_mast3r_and_monst3r_pth_hub_and_converted_folders_load_as_upstreams_load
     assert not all(torch.equal(a, b) for a, b in zip(_outputs(edited), out_ref))
 
 
+@pytest.mark.parametrize("family", [pytest.param(f, marks=needs(f)) for f in ("mast3r", "monst3r")])
+def test_reconstruct_with_a_mast3r_or_monst3r_checkpoint_resumes_and_evaluates(tmp_path, capsys, family):
+    """Their released ``.pth`` form (a small build written here) through ``reconstruct --checkpoint F --intrinsics
+    nominal``: exit 0, the checkpoint recorded, the rerun reuses every chunk, ``eval`` exits 0; the twin: one tensor
+    changed under the same name is recomputed."""
+    from maskattn.cli.main import main
+
+    _clip(tmp_path)
+    text = TEXTS[family]
+    state = _small_croco(family, text).state_dict()
+    ckpt = tmp_path / f"{family}.pth"
+    torch.save({"args": argparse.Namespace(model=text, epoch=1), "model": state}, ckpt)
+    run = tmp_path / "run"
+    argv = ["reconstruct", "--frames", str(tmp_path / "s" / "frames"), "--model", family, "--checkpoint", str(ckpt),
+            "--intrinsics", "nominal", "--input-size", "64", "--align-iters", "10", "--variant", "none",
+            "--chunk", "6", "--overlap", "3", "--out", str(run)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(argv) == 0
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["reconstructor"] == family and summary["checkpoint"] == str(ckpt.resolve())
+        capsys.readouterr()
+        assert main(argv) == 0
+        assert "unchanged" in capsys.readouterr().out
+        assert main(["eval", str(run), "--masks-instant", str(tmp_path / "p" / "instantaneous"),
+                     "--masks-footprint", str(tmp_path / "p" / "footprint")]) == 0
+        k = sorted(n for n, v in state.items() if v.is_floating_point() and v.numel() > 1 and "head" in n)[0]
+        torch.save({"args": argparse.Namespace(model=text), "model": {**state, k: state[k] + 1}}, ckpt)
+        capsys.readouterr()
+        assert main(argv) == 0
+    assert "recomputed" in capsys.readouterr().out
+
+
 # ------------------------------------------------------------------ Fast3R: the hub folder vs upstream's from_pretrained
 def _fast3r_config(depth=10):
     """Small widths, the release's structure: its head's DPT widths (feature_dim 256) and hooks
