@@ -468,37 +468,48 @@ def test_mast3r_and_monst3r_pth_hub_and_converted_folders_load_as_upstreams_load
     assert not all(torch.equal(a, b) for a, b in zip(_outputs(edited), out_ref))
 
 
-@pytest.mark.parametrize("family", [pytest.param(f, marks=needs(f)) for f in ("mast3r", "monst3r")])
-def test_reconstruct_with_a_mast3r_or_monst3r_checkpoint_resumes_and_evaluates(tmp_path, capsys, family):
-    """Their released ``.pth`` form (a small build written here) through ``reconstruct --checkpoint F --intrinsics
-    nominal``: exit 0, the checkpoint recorded, the rerun reuses every chunk, ``eval`` exits 0; the twin: one tensor
-    changed under the same name is recomputed."""
+def _end_to_end(tmp_path, capsys, family, ckpt, edit, size=64, extra=()):
+    """``reconstruct --checkpoint ckpt --intrinsics nominal`` on a 10-frame clip: exit 0, the checkpoint recorded, the
+    rerun reuses every chunk, ``eval`` exits 0; then ``edit()`` changes one tensor of the file under the same name
+    and the rerun recomputes (the twin: other weights are not reused)."""
     from maskattn.cli.main import main
 
     _clip(tmp_path)
-    text = TEXTS[family]
-    state = _small_croco(family, text).state_dict()
-    ckpt = tmp_path / f"{family}.pth"
-    torch.save({"args": argparse.Namespace(model=text, epoch=1), "model": state}, ckpt)
     run = tmp_path / "run"
     argv = ["reconstruct", "--frames", str(tmp_path / "s" / "frames"), "--model", family, "--checkpoint", str(ckpt),
-            "--intrinsics", "nominal", "--input-size", "64", "--align-iters", "10", "--variant", "none",
-            "--chunk", "6", "--overlap", "3", "--out", str(run)]
+            "--intrinsics", "nominal", "--input-size", str(size), "--variant", "none", "--chunk", "6",
+            "--overlap", "3", "--out", str(run), *extra]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         assert main(argv) == 0
         summary = json.loads((run / "summary.json").read_text())
         assert summary["reconstructor"] == family and summary["checkpoint"] == str(ckpt.resolve())
+        assert summary["num_chunks"] >= 2 and summary["intrinsics_source"] == "nominal"
         capsys.readouterr()
         assert main(argv) == 0
         assert "unchanged" in capsys.readouterr().out
         assert main(["eval", str(run), "--masks-instant", str(tmp_path / "p" / "instantaneous"),
                      "--masks-footprint", str(tmp_path / "p" / "footprint")]) == 0
-        k = sorted(n for n, v in state.items() if v.is_floating_point() and v.numel() > 1 and "head" in n)[0]
-        torch.save({"args": argparse.Namespace(model=text), "model": {**state, k: state[k] + 1}}, ckpt)
+        edit()
         capsys.readouterr()
         assert main(argv) == 0
     assert "recomputed" in capsys.readouterr().out
+
+
+def _head_tensor(state, part="head"):
+    return sorted(n for n, v in state.items() if v.is_floating_point() and v.numel() > 1 and part in n)[0]
+
+
+@pytest.mark.parametrize("family", [pytest.param(f, marks=needs(f)) for f in ("mast3r", "monst3r")])
+def test_reconstruct_with_a_mast3r_or_monst3r_checkpoint_resumes_and_evaluates(tmp_path, capsys, family):
+    """Their released ``.pth`` form (a small build written here) end to end (``_end_to_end``)."""
+    text = TEXTS[family]
+    state = _small_croco(family, text).state_dict()
+    ckpt = tmp_path / f"{family}.pth"
+    torch.save({"args": argparse.Namespace(model=text, epoch=1), "model": state}, ckpt)
+    k = _head_tensor(state)
+    _end_to_end(tmp_path, capsys, family, ckpt, extra=("--align-iters", "10"), edit=lambda: torch.save(
+        {"args": argparse.Namespace(model=text), "model": {**state, k: state[k] + 1}}, ckpt))
 
 
 # ------------------------------------------------------------------ Fast3R: the hub folder vs upstream's from_pretrained
@@ -558,6 +569,27 @@ def test_fast3r_hub_folder_loads_as_upstreams_from_pretrained(tmp_path):
     assert not _same(edited, ref) and not all(torch.equal(a, b) for a, b in zip(_fast3r_outputs(edited), out_ref))
 
 
+@needs("fast3r")
+def test_reconstruct_with_a_fast3r_hub_folder_resumes_and_evaluates(tmp_path, capsys):
+    """Fast3R's hub folder (its release form; a small build written here) end to end (``_end_to_end``)."""
+    from safetensors.torch import load_file, save_file
+
+    from maskattn.models.croco import _own_modules
+    from maskattn.models.fast3r import _import, checkout
+
+    hub = tmp_path / "hub"
+    with _own_modules(checkout(), extra=("fast3r",)), _quiet():
+        torch.manual_seed(4)
+        _import(checkout()).Fast3R(**_fast3r_config()).eval().save_pretrained(str(hub))
+
+    def edit():
+        state = load_file(str(hub / "model.safetensors"))
+        k = _head_tensor(state)
+        save_file({**state, k: state[k] + 1}, str(hub / "model.safetensors"), metadata={"format": "pt"})
+
+    _end_to_end(tmp_path, capsys, "fast3r", hub, edit)
+
+
 # ------------------------------------------------------------------ StreamVGGT: its state dict vs upstream's demo loading
 def _small_streamvggt_import(monkeypatch, seed=5):
     """``maskattn.models.streamvggt._import`` made to return its model module with ``StreamVGGT`` a small build
@@ -574,8 +606,9 @@ def _small_streamvggt_import(monkeypatch, seed=5):
         full = vm.StreamVGGT
 
         def small(*args, **kwargs):
-            assert not args and not kwargs  # as both loaders call it: StreamVGGT()
-            with _patched(vm, StreamVGGT=full):
+            if args or kwargs:  # maskattn's own random build (upstream.build) passes its widths: the class as it is
+                return full(*args, **kwargs)
+            with _patched(vm, StreamVGGT=full):  # as both loaders call it: StreamVGGT()
                 return small_vggt(vm, th, "StreamVGGT", seed)
 
         vm.StreamVGGT = small  # on this import only (_own_modules drops it after the block)
@@ -615,6 +648,21 @@ def test_streamvggt_state_dict_loads_as_upstreams_demo(tmp_path, monkeypatch):
     torch.save({**state, k: state[k] + 1}, p)
     edited = releases._streamvggt_model(p)[0]
     assert not _same(edited, ref) and not all(torch.equal(a, b) for a, b in zip(outputs(edited), out_ref))
+
+
+@needs("streamvggt")
+def test_reconstruct_with_a_streamvggt_state_dict_resumes_and_evaluates(tmp_path, capsys, monkeypatch):
+    """StreamVGGT's state dict (its release form), the architecture made small for the loader
+    (``_small_streamvggt_import``), end to end (``_end_to_end``)."""
+    from maskattn.models.croco import _own_modules
+
+    sv = _small_streamvggt_import(monkeypatch)
+    p = tmp_path / "checkpoints.pth"
+    with _own_modules(sv.checkout(), extra=("streamvggt",)), _quiet():
+        state = sv._import(sv.checkout())[0].StreamVGGT().state_dict()
+    torch.save(state, p)
+    k = _head_tensor(state)
+    _end_to_end(tmp_path, capsys, "streamvggt", p, size=56, edit=lambda: torch.save({**state, k: state[k] + 1}, p))
 
 
 # ------------------------------------------------------------------ Spann3R: spann3r.pth vs upstream's demo loading
@@ -698,3 +746,26 @@ def test_spann3r_pth_loads_as_upstreams_demo(tmp_path, monkeypatch):
     torch.save({"model": {**state, k: state[k] + 1}}, ckpt)
     edited = releases._spann3r_model(ckpt, dust3r_kwargs={**kw, "patch_embed_cls": "PatchEmbedDust3R"})[0]
     assert not _same(edited, ref) and not all(torch.equal(a, b) for a, b in zip(outputs(edited, h, w), out_ref))
+
+
+@needs("spann3r")
+def test_reconstruct_with_a_spann3r_pth_resumes_and_evaluates(tmp_path, capsys, monkeypatch):
+    """Spann3R's ``spann3r.pth`` (its release form), the architecture made small for the loader (``_small_spann3r_import``
+    and a small DUSt3R for ``releases.SPANN3R_DUST3R``), end to end (``_end_to_end``)."""
+    from maskattn.models.croco import _own_modules
+
+    s3 = _small_spann3r_import(monkeypatch)
+    kw = {**releases.parse_model_string(SMALL_SPANN3R_DUST3R, "dust3r")[1], "patch_embed_cls": "PatchEmbedDust3R"}
+    monkeypatch.setattr(releases, "SPANN3R_DUST3R", kw)
+    d3, ckpt = tmp_path / "dust3r_small_dpt.pth", tmp_path / "spann3r.pth"
+    with _own_modules(s3.checkout(), extra=("spann3r",)), _quiet(), \
+            torch.serialization.safe_globals([argparse.Namespace]):
+        mod, _ = s3._import()
+        torch.manual_seed(6)
+        torch.save({"args": argparse.Namespace(model=SMALL_SPANN3R_DUST3R),
+                    "model": mod.AsymmetricCroCo3DStereo(**releases.parse_model_string(SMALL_SPANN3R_DUST3R, "dust3r")[1]
+                                                         ).state_dict()}, d3)
+        state = mod.Spann3R(dus3r_name=str(d3), use_feat=False).state_dict()
+    torch.save({"model": state}, ckpt)
+    k = _head_tensor(state, "downstream_head")
+    _end_to_end(tmp_path, capsys, "spann3r", ckpt, size=32, edit=lambda: torch.save({"model": {**state, k: state[k] + 1}}, ckpt))
