@@ -40,7 +40,7 @@ from typing import Iterable, Mapping
 import torch
 
 from maskattn.errors import LayoutError, MaskAttnError, UnmaskableAttentionError
-from maskattn.masking import backends, doors, hooks, images, origins, provenance, report, state, watch
+from maskattn.masking import backends, doors, hooks, images, origins, provenance, report, sdpa_door, state, watch
 from maskattn.masking import images as images_mod
 from maskattn.masking import heads as heads_door
 from maskattn.masking.adapters import Site, plan_for
@@ -75,6 +75,7 @@ class _Call:
     site: Site
     inputs: list  # only where the layout must be established on the call (else empty)
     seen: int = 0
+    through: int = 0  # of those, calls made through the attribute F.scaled_dot_product_attention (sdpa_door)
     entry: object = None
     sent: tuple | None = None  # (mask, its boolean twin or None, model mask given) that a keyword door handed the module
 
@@ -87,11 +88,26 @@ class _Recording:
 
     calls: list = field(default_factory=list)  # [(site name, rows, n_keys, ids or None)]
     seeds: list = field(default_factory=list)  # [[(b, s), ...] per patch embedding call]
+    # site name -> per visit of its module, in order: the number of attention calls it made, all through the
+    # attribute F.scaled_dot_product_attention (replayed without the mode: sdpa_door), or None (replayed watched)
+    visits: dict = field(default_factory=dict)
+    adopted: set = field(default_factory=set)  # sites found by behaviour on the recorded forward: always watched
 
 
 class _Replay:
     def __init__(self, recording: _Recording):
         self.recording, self.call, self.seed = recording, 0, 0
+        self.visits: dict = {}
+
+    def next_visit(self, site: Site):
+        """The number of calls the recorded visit of ``site`` at this place made through the attribute
+        F.scaled_dot_product_attention, or None: this visit is watched (``sdpa_door``)."""
+        n = self.visits.get(site.name, 0)
+        self.visits[site.name] = n + 1
+        plans = self.recording.visits.get(site.name)
+        if site.name in self.recording.adopted or plans is None or n >= len(plans):
+            return None
+        return plans[n]
 
     def next_call(self, site: Site, rows: int, n_keys: int):
         calls = self.recording.calls
@@ -368,6 +384,7 @@ class MaskSession:
         if self in sessions:
             sessions.remove(self)
         state.running()[:] = [r for r in state.running() if r[0] is not self]
+        sdpa_door.drop(self)
         if getattr(self._tls, "suspended", False):  # a replayed forward cut short: the mode back on its stack first
             self._tls.suspended = False
             watch.resume()
@@ -406,15 +423,39 @@ class MaskSession:
         site = self._by_module.get(id(module))
         if site is None:
             return None
-        if getattr(self._tls, "suspended", False):  # a replayed forward enters an attention module: watch inside it
+        record = _Call(site, [])
+        visit = self._visit(module, site, record)
+        if visit is not None and visit.kind is sdpa_door.FREE:
+            pass  # a replayed visit whose calls all come through F.scaled_dot_product_attention: the door masks them
+        elif getattr(self._tls, "suspended", False):  # a replayed forward enters an attention module: watch inside it
             self._tls.inside = getattr(self._tls, "inside", 0) + 1
             if self._tls.inside == 1:
                 watch.resume()
-        record = _Call(site, [])
         state.running().append((self, site, record))
         if site.door in doors.KWARG_DOORS:
             return doors.open_door(self, site, args, kwargs, record)
         return None
+
+    def _visit(self, module, site: Site, record: _Call):
+        """Open this visit of ``site``'s module on the door (``sdpa_door``): learned on a recorded forward, replayed
+        without the mode where the recording found every call of it through the attribute, else watched."""
+        replay, recording = getattr(self._tls, "replay", None), getattr(self._tls, "recording", None)
+        if recording is not None:
+            plans = recording.visits.setdefault(site.name, [])
+            plans.append(None)
+            # learned only where it can be replayed, and with no torch-function mode but the watcher (another one
+            # may compare the functions it sees with the attribute: it is left as it is)
+            learn = site.door == "intercept" and self.replay and torch._C._len_torch_function_stack() == 1
+            kind = sdpa_door.LEARN if learn else sdpa_door.PASS
+            return sdpa_door.push(sdpa_door.Visit(self, module, site, record, kind, index=len(plans) - 1))
+        if replay is None:
+            return None
+        expected = replay.next_visit(site)
+        free = (expected is not None and site.door == "intercept" and getattr(self._tls, "suspended", False)
+                and getattr(self._tls, "inside", 0) == 0 and sdpa_door.free_now() and len(state.sessions()) == 1
+                and not provenance.active() and torch._C._len_torch_function_stack() == 0)
+        kind = sdpa_door.FREE if free else sdpa_door.PASS
+        return sdpa_door.push(sdpa_door.Visit(self, module, site, record, kind, expected))
 
     def _begin_forward(self, args, kwargs) -> bool:
         """Replay the recording of this input geometry, or follow the tokens' origins and record them (True)."""
@@ -481,7 +522,9 @@ class MaskSession:
         site = self._by_module.get(id(module))
         if site is None:
             return
-        if getattr(self._tls, "suspended", False):
+        visit = sdpa_door.pop(self, module)
+        free = visit is not None and visit.kind is sdpa_door.FREE
+        if getattr(self._tls, "suspended", False) and not free:
             self._tls.inside = getattr(self._tls, "inside", 1) - 1
             if self._tls.inside == 0:
                 watch.suspend()
@@ -489,6 +532,17 @@ class MaskSession:
         if not running or running[-1][1] is not site:
             return
         _, _, record = running.pop()
+        if visit is not None and visit.kind is sdpa_door.LEARN:
+            recording = getattr(self._tls, "recording", None)
+            plans = recording.visits.get(site.name) if recording is not None else None
+            if plans is not None and visit.index < len(plans) and visit.installed and not visit.nested \
+                    and record.seen and record.through == record.seen:
+                plans[visit.index] = record.seen
+        if free and output is not None and record.seen != visit.expected:
+            raise _diverged(f"{site.name}: {visit.expected} attention call(s) through "
+                            "torch.nn.functional.scaled_dot_product_attention, as on the recorded forward",
+                            f"{record.seen} came through it (the others took a way the replay does not watch: a "
+                            "name bound at import, torch._C._nn, a softmax)")
         if site.door == "intercept" and record.seen == 0 and output is not None:
             raise UnmaskableAttentionError(
                 f"{site.name} ({type(module).__name__}): an attention module that calls "
@@ -513,6 +567,9 @@ class MaskSession:
                     fix=f"add the module to the {self.plan.adapter} adapter (maskattn.masking.adapters), or pass "
                         f"skip=['{name}'] if it is not attention over image tokens")
             site = self._new_site(name, module)
+            recording = getattr(self._tls, "recording", None)
+            if recording is not None:  # its first visit ran before its hooks: its visits are always watched
+                recording.adopted.add(name)
         return self, site, _Call(site, [])
 
     def _new_site(self, name: str, module) -> Site:

@@ -30,6 +30,7 @@ SOFTMAX_FUNCS = {torch.softmax, torch.Tensor.softmax, F.softmax, torch.special.s
 SDPA_ARGS = ("query", "key", "value", "attn_mask", "dropout_p", "is_causal", "scale", "enable_gqa")
 
 _TLS = threading.local()  # .depth, .mode
+DOOR_TLS = threading.local()  # sdpa_door's: .stack of visits, .within (> 0: a call made through the attribute door)
 _ORIGINS_TLS, _PROVENANCE_TLS = origins._TLS, provenance._TLS
 
 
@@ -46,6 +47,8 @@ class Watcher(TorchFunctionMode):
             else:
                 session, site, record = where
                 record.seen += 1
+                if getattr(DOOR_TLS, "within", 0):  # it came in through F.scaled_dot_product_attention
+                    record.through += 1
                 out = session.sdpa(site, func, call, record)
             if origins.active():  # each query keeps its identity through attention
                 origins.mark_output(out, query, inputs=(key, value))
@@ -59,6 +62,8 @@ class Watcher(TorchFunctionMode):
                 return out
             session, site, record = where
             record.seen += 1
+            if getattr(DOOR_TLS, "within", 0):
+                record.through += 1
             out = session.softmax(site, func, args, kwargs, record)
             if origins.active():
                 x = args[0] if args else kwargs.get("input")
