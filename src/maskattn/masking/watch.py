@@ -10,8 +10,16 @@ in this thread, or — for attention computed where no adapter pointed — the i
 not by class name). Every other op runs untouched; while a session needs to establish where patch
 tokens sit, the op's output is handed to ``provenance.follow``.
 
-Nothing is patched: a user's own replacement of ``F.scaled_dot_product_attention`` keeps running
-inside a block and stays installed after it.
+On a *replayed* forward (``session``: the key ids read back from the recorded forward of the same input
+geometry) the mode is left outside attention modules (``suspend`` / ``resume``), and also inside an attention
+module whose recorded visit made all its attention calls through the attribute
+``torch.nn.functional.scaled_dot_product_attention``: while such a module runs, that one attribute holds
+``sdpa_door.door``, which hands this thread's calls to the session and lets other threads' calls through; the
+module's post-hook refuses a visit whose door saw fewer calls than recorded (``sdpa_door``). That attribute is
+the only thing patched, and only while an attention module of a forward that can be replayed runs (none while
+another torch-function mode is active): a user's own replacement of ``F.scaled_dot_product_attention`` keeps
+running inside a block and is the installed object again after each module; code that compares a function with
+the attribute inside such a module sees the door.
 """
 
 from __future__ import annotations
