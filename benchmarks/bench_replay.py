@@ -1,23 +1,27 @@
 """What a masked forward of a small research-style model costs: followed op by op, replayed, and unmasked.
 
-Two models, each with 4 attention calls (issue 35's small research-style model, launch-bound):
+Two models (issue 35's small research-style model, launch-bound):
 
 - ``patterns``: the attention-patterns test model (a patch embedding, frame attention with the heads folded into the
-  batch, global attention; 4 frames of 3×3 patches, width 16): a forward of well under a millisecond, so what a block
-  costs per forward dominates;
-- ``research``: the same arrangement at a research model's size (4 frames of 224², patch 16, width 192, 3 heads, an
-  MLP after each attention): 196 tokens a frame, the size at which issue 35 measured 8–15 ms unmasked forwards.
+  batch, global attention; 4 frames of 3×3 patches, width 16; 2 attention calls): a forward of well under a
+  millisecond, so what a block costs per forward dominates;
+- ``research``: the same arrangement at a research model's scale (4 frames of 128², patch 16 — 64 tokens a frame —,
+  width 128, 2 heads, pre-norm blocks with their MLP inside each attention module; 4 attention calls): an 8–15 ms
+  unmasked forward, as issue 35 measured.
 
 Each row is the median of ``--rounds`` forwards after a warm-up, one torch thread, interleaved so that the machine's
 load falls on every row alike:
 
 - ``unmasked``: the model alone;
 - ``followed``: ``mask_dynamic(..., replay=False)``: every op's origins followed (the first forward of any geometry);
-- ``replayed``: a block whose forwards replay the recorded key ids (the watcher runs only inside attention modules);
-- ``replayed, new block each forward``: what a pipeline pays per chunk (a block per chunk, one forward each).
+- ``replayed``: a block whose forwards replay the recorded key ids (the watcher's mode runs only inside attention
+  modules whose calls do not all come through ``F.scaled_dot_product_attention``: none here, ``sdpa_door``);
+- ``replayed, new block each forward``: what a pipeline pays per chunk (a block per chunk, one forward each);
+- ``replayed, watched``: as ``in an open block`` with the mode entered inside every attention module (what replay
+  cost before ``sdpa_door``: its ``free_now`` made to say no), for the comparison on the same machine and load.
 
 The last column of the ``replayed, in an open block`` row is what each attention call costs the replayed forward
-((replayed − unmasked) ÷ 4 calls): the target is ≤ 20 µs idle.
+((replayed − unmasked) ÷ the attention calls of one forward, counted by the block): the target is ≤ 20 µs idle.
 
     python benchmarks/bench_replay.py --rounds 50
 """
@@ -39,6 +43,7 @@ from torch import nn  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
 from maskattn import mask_dynamic  # noqa: E402
+from maskattn.masking import sdpa_door  # noqa: E402
 from tests.test_attention_patterns import PATTERNS, Frames, _case  # noqa: E402
 
 
@@ -103,7 +108,8 @@ def main(argv=None) -> int:
 
 
 def _rows(name, model, images, masks, rounds: int) -> None:
-    times = {k: [] for k in ("unmasked", "followed", "replayed, a block per forward", "replayed, in an open block")}
+    times = {k: [] for k in ("unmasked", "followed", "replayed, a block per forward", "replayed, in an open block",
+                             "replayed, watched, in an open block")}
 
     def timed(row, fn):
         t = time.perf_counter()
@@ -111,8 +117,10 @@ def _rows(name, model, images, masks, rounds: int) -> None:
         times[row].append(time.perf_counter() - t)
 
     with torch.no_grad():
-        with mask_dynamic(model, masks):
+        with mask_dynamic(model, masks) as first:
             model(images)  # records this geometry
+    calls = sum(row["calls"] for row in first.report())  # attention calls of one forward
+    with torch.no_grad():
         for _ in range(rounds + 3):  # the rows interleaved, so the machine's load falls on each alike
             timed("unmasked", lambda: model(images))
             with mask_dynamic(model, masks, replay=False):
@@ -126,10 +134,17 @@ def _rows(name, model, images, masks, rounds: int) -> None:
             with mask_dynamic(model, masks):
                 model(images)
                 timed("replayed, in an open block", lambda: model(images))
+            free_now, sdpa_door.free_now = sdpa_door.free_now, lambda: False
+            try:
+                with mask_dynamic(model, masks):
+                    model(images)
+                    timed("replayed, watched, in an open block", lambda: model(images))
+            finally:
+                sdpa_door.free_now = free_now
     base = statistics.median(times["unmasked"][3:])
     for k, v in times.items():
         m = statistics.median(v[3:])
-        per_call = f" {(m - base) / 4 * 1e6:.0f} µs per attention call |" if k.endswith("open block") else ""
+        per_call = f" {(m - base) / calls * 1e6:.0f} µs per attention call ({calls}) |" if k.endswith("open block") else ""
         print(f"| {name} | {k} | {m * 1e3:.2f} ms | {m / base:.2f}x |{per_call}")
 
 
