@@ -266,3 +266,52 @@ def test_twin_the_same_call_in_the_blocks_own_thread_is_routed_to_the_session():
         finally:
             model.blocks[0].side = None
     assert not got  # refused: a call the recording did not make (rows × keys differ)
+
+
+# ---------------------------------------------------------------- an exception inside a mode-free module
+def test_an_exception_inside_a_mode_free_module_leaves_the_attribute_and_the_mode_as_they_were():
+    images, masks = _small_case()
+    model = _research()
+    followed, *_ = _replayed(model, images, masks)
+    held = []
+
+    def boom():
+        held.append(F.scaled_dot_product_attention)
+        raise RuntimeError("user code")
+
+    model.blocks[2].side = boom
+    with pytest.raises(RuntimeError, match="user code"), torch.no_grad(), mask_dynamic(model, masks):
+        model(images)
+    model.blocks[2].side = None
+    assert held == [sdpa_door.door]  # twin: while the module ran, the attribute was the door
+    assert F.scaled_dot_product_attention is BUILTIN and not getattr(watch.DOOR_TLS, "stack", None)
+    assert sdpa_door._INSTALLED["users"] == 0 and torch.overrides._get_current_function_mode() is None
+    with torch.no_grad(), mask_dynamic(model, masks) as session:
+        assert torch.equal(model(images), followed)
+    assert session.replayed == 1
+
+
+class Outer(StyleBlock):
+    """An attention module holding another one inside its forward (both call F.scaled_dot_product_attention)."""
+
+    def __init__(self, C: int, heads: int):
+        super().__init__(C, heads)
+        self.inner = StyleBlock(C, heads)
+
+    def forward(self, x):
+        return super().forward(self.inner(x))
+
+
+def test_nested_attention_modules_are_watched_and_exact(monkeypatch):
+    images, masks = _small_case()
+    model = _research()
+    model.blocks[1] = Outer(32, 2)
+    probe = Probe(monkeypatch)
+    followed, a, b, ops, session = _replayed(model, images, masks, probe)
+    names = {row["name"] for row in session.report()}
+    assert {"blocks.1", "blocks.1.inner"} <= names  # both are attention modules of the block
+    assert ops > 0 and session.replayed == 2  # the outer one (and the inner inside it) is watched …
+    assert torch.equal(followed, a) and torch.equal(a[_static(masks)], b[_static(masks)])  # … and exact
+    model.blocks[1] = StyleBlock(32, 2)  # twin: without the nesting no op passes the mode
+    *_, ops, _ = _replayed(model, images, masks, probe)
+    assert ops == 0
