@@ -315,3 +315,32 @@ def test_nested_attention_modules_are_watched_and_exact(monkeypatch):
     model.blocks[1] = StyleBlock(32, 2)  # twin: without the nesting no op passes the mode
     *_, ops, _ = _replayed(model, images, masks, probe)
     assert ops == 0
+
+
+def test_a_replacement_that_wrapped_the_door_itself_does_not_recurse(monkeypatch):
+    """A user who wraps the attribute while a masked module runs in another thread captures the door; the next
+    block puts the door over that wrapper: the door met again from inside it runs the builtin (no recursion)."""
+    images, masks = _small_case()
+    model = _research()
+    followed, *_ = _replayed(model, images, masks)
+    captured, ran = [], []
+
+    def capture():
+        captured.append(F.scaled_dot_product_attention)
+
+    model.blocks[0].side = capture
+    with torch.no_grad(), mask_dynamic(model, masks):
+        model(images)
+    model.blocks[0].side = None
+    original = captured[0]
+    assert original is sdpa_door.door  # twin: what was captured is the door, so a naive door would recurse
+
+    def mine(*args, **kwargs):
+        ran.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(F, "scaled_dot_product_attention", mine)
+    with torch.no_grad(), mask_dynamic(model, masks) as session:
+        a = model(images)
+    assert session.replayed == 1 and len(ran) == 4 and torch.equal(a, followed)
+    assert F.scaled_dot_product_attention is mine

@@ -36,7 +36,7 @@ from maskattn.masking import watch
 
 LEARN, FREE, PASS = "learn", "free", "pass"
 _BUILTIN = torch._C._nn.scaled_dot_product_attention
-_TLS = watch.DOOR_TLS  # .stack: [Visit] innermost last; .within: door calls being made (LEARN)
+_TLS = watch.DOOR_TLS  # .stack: [Visit] innermost last; .within: door calls being made (LEARN); .prior: inside it
 _LOCK = threading.Lock()
 _INSTALLED = {"users": 0, "prior": _BUILTIN}
 
@@ -55,27 +55,39 @@ class Visit:
 
 @functools.wraps(_BUILTIN)
 def door(*args, **kwargs):
+    prior = _INSTALLED["prior"]
+    if prior is not _BUILTIN and getattr(_TLS, "prior", 0):
+        return _BUILTIN(*args, **kwargs)  # the door again from inside the replacement it runs (one that wrapped it)
     stack = getattr(_TLS, "stack", None)
     visit = stack[-1] if stack else None
-    prior = _INSTALLED["prior"]
     if visit is None or visit.kind is PASS:
-        return prior(*args, **kwargs)
+        return _call_prior(prior, args, kwargs)
     if visit.kind is LEARN:
         _TLS.within = getattr(_TLS, "within", 0) + 1
         try:
-            return prior(*args, **kwargs)
+            return _call_prior(prior, args, kwargs)
         finally:
             _TLS.within -= 1
     if prior is not _BUILTIN:  # a user's own replacement: the watcher sees what it calls, as in a followed visit
         watch.resume()
         try:
-            return prior(*args, **kwargs)
+            return _call_prior(prior, args, kwargs)
         finally:
             watch.suspend()
     call = dict(zip(watch.SDPA_ARGS, args))
     call.update(kwargs)
     visit.record.seen += 1
     return visit.session.sdpa(visit.site, _BUILTIN, call, visit.record)
+
+
+def _call_prior(prior, args, kwargs):
+    if prior is _BUILTIN:
+        return prior(*args, **kwargs)
+    _TLS.prior = getattr(_TLS, "prior", 0) + 1
+    try:
+        return prior(*args, **kwargs)
+    finally:
+        _TLS.prior -= 1
 
 
 def _install() -> bool:
