@@ -344,3 +344,18 @@ def test_a_replacement_that_wrapped_the_door_itself_does_not_recurse(monkeypatch
         a = model(images)
     assert session.replayed == 1 and len(ran) == 4 and torch.equal(a, followed)
     assert F.scaled_dot_product_attention is mine
+
+
+def test_a_refused_forward_leaves_the_block_usable():
+    from maskattn.masking import state
+    images, masks = _small_case()
+    model = _research()
+    followed, *_ = _replayed(model, images, masks)
+    with torch.no_grad(), mask_dynamic(model, masks) as session:
+        model.blocks[3].style = "bound"
+        with pytest.raises(LayoutError, match=r"blocks\.3: 1 attention call"):
+            model(images)
+        assert not state.running() and not getattr(watch.DOOR_TLS, "stack", None)
+        model.blocks[3].style = "door"
+        a = model(images)  # twin: the same block, the recorded path again, replays exactly
+    assert session.replayed == 1 and torch.equal(a, followed)

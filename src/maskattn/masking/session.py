@@ -529,20 +529,21 @@ class MaskSession:
             if self._tls.inside == 0:
                 watch.suspend()
         running = state.running()
-        if not running or running[-1][1] is not site:
+        record = running.pop()[2] if running and running[-1][1] is site else None
+        if free and output is not None and visit.record.seen != visit.expected:  # no call of it may go unseen
+            seen = visit.record.seen
+            raise _diverged(f"{site.name}: {visit.expected} attention call(s) through "
+                            "torch.nn.functional.scaled_dot_product_attention, as on the recorded forward",
+                            f"{seen}" + (" (the others took a way a replay does not see without the mode: a name "
+                                         "bound at import, torch._C._nn, a softmax)" if seen < visit.expected else ""))
+        if record is None:
             return
-        _, _, record = running.pop()
         if visit is not None and visit.kind is sdpa_door.LEARN:
             recording = getattr(self._tls, "recording", None)
             plans = recording.visits.get(site.name) if recording is not None else None
             if plans is not None and visit.index < len(plans) and visit.installed and not visit.nested \
                     and record.seen and record.through == record.seen:
                 plans[visit.index] = record.seen
-        if free and output is not None and record.seen != visit.expected:
-            raise _diverged(f"{site.name}: {visit.expected} attention call(s) through "
-                            "torch.nn.functional.scaled_dot_product_attention, as on the recorded forward",
-                            f"{record.seen} came through it (the others took a way the replay does not watch: a "
-                            "name bound at import, torch._C._nn, a softmax)")
         if site.door == "intercept" and record.seen == 0 and output is not None:
             raise UnmaskableAttentionError(
                 f"{site.name} ({type(module).__name__}): an attention module that calls "
