@@ -19,6 +19,14 @@ Each visit pushes a ``Visit`` on this thread's stack and pops it when the module
   user's own replacement of the attribute is run under the watcher, as a followed visit would run it;
 - ``PASS``: any other visit (the mode sees its calls; ``door`` passes them to the object it replaced).
 
+A visit is replayed FREE only where its recorded visit made at least one call, all through the door, with no other
+attention module run inside it, and the module masks by interception (not by a mask keyword); and only while this
+is the thread's one open block, no other attention module is open, no other torch-function mode is active (none is
+learned under one either: such a mode may compare the functions it sees with the attribute) and ``heads=`` is off.
+What a FREE visit cannot see is a call *added* by another way while the recorded ones still come through the door
+(the same trust a replay puts in the model's Python path outside attention modules): ``replay=False`` for a model
+whose path inside an attention module changes between forwards of one input geometry.
+
 The attribute is one per process: it holds ``door`` while any visit that installed it runs (a count, under a
 lock) and gets back exactly the object that was there before when the last one returns. ``door`` routes the
 calls of the thread whose visit is running only; other threads pass straight through to that object.
