@@ -359,3 +359,35 @@ def test_a_refused_forward_leaves_the_block_usable():
         model.blocks[3].style = "door"
         a = model(images)  # twin: the same block, the recorded path again, replays exactly
     assert session.replayed == 1 and torch.equal(a, followed)
+
+
+def test_threads_replaying_mode_free_on_one_model_each_get_their_own_masks():
+    """Two threads, each its own blocks on one shared model, replay concurrently: the door is installed once for
+    both (a count) and routes each thread's calls to its own block."""
+    images, masks = _small_case()
+    model = _research()
+    other = masks.clone()
+    other[:, :, :, 32:] = ~other[:, :, :, 32:]  # another mask: the two threads' outputs differ
+    expected = {}
+    for key, m in (("a", masks), ("b", other)):
+        expected[key], *_ = _replayed(model, images, m)
+    assert not torch.equal(expected["a"], expected["b"])  # twin: a thread given the other's masks would be seen
+    got, errors = {"a": [], "b": []}, []
+
+    def run(key, m):
+        try:
+            for _ in range(10):
+                with torch.no_grad(), mask_dynamic(model, m) as session:
+                    got[key].append((model(images), session.replayed))
+        except BaseException as e:  # pragma: no cover - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=run, args=(k, m)) for k, m in (("a", masks), ("b", other))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    for key in ("a", "b"):
+        assert len(got[key]) == 10 and all(r == 1 and torch.equal(out, expected[key]) for out, r in got[key])
+    assert F.scaled_dot_product_attention is BUILTIN and sdpa_door._INSTALLED["users"] == 0
