@@ -76,11 +76,12 @@ def test_twin_the_networks_own_points_are_not_explained_by_a_given_camera(family
 
 
 @pytest.mark.parametrize("family", _families(*CROCO))
-@pytest.mark.parametrize("S", [3, 2])
+@pytest.mark.parametrize("S", [3, 2, 1])
 def test_the_aligner_fits_with_the_given_camera_and_its_twin_does_not(family, S):
-    """The CroCo line's global aligner (a pair too: the optimizer, not ``PairViewer``) returns the given K and points
-    that are its depth back-projected with it; left to itself (``known=None``) it fits another focal. (Fast3R's and
-    Spann3R's PnP with a given K: tests/test_fast3r_streamvggt_recon.py, tests/test_spann3r_recon.py.)"""
+    """The CroCo line's global aligner (a pair, or one frame with its copy, too: the optimizer, not ``PairViewer``)
+    returns the given K and points that are its depth back-projected with it; left to itself (``known=None``) it fits
+    another focal. (Fast3R's and Spann3R's PnP with a given K: tests/test_fast3r_streamvggt_recon.py,
+    tests/test_spann3r_recon.py.)"""
     rgb, _ = _clip(S)
     recon = _recon(family, intrinsics=GIVEN)
     geo = recon.geometry(rgb.shape[1:3])
