@@ -127,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--intrinsics", nargs="+", metavar="K",
                    help="the frames' camera for a network model: nominal (the pinhole --random-init uses, focal = frame "
                    "width, principal point at the centre) or FX FY CX CY in pixels of the frames; replaces the model's "
-                   "own cameras (default: its own; --random-init: nominal; summary.json records intrinsics_source "
+                   "own cameras, and the pointmap families fit with it (default: its own; --random-init: nominal; summary.json records intrinsics_source "
                    "nominal / given)")
     s.add_argument("--align-iters", type=int, help="model=dust3r / mast3r / monst3r: the iterations of upstream's global "
                    "alignment of each chunk's pairs (default 300, upstream's demos); fewer runs faster")
