@@ -195,3 +195,29 @@ def test_view_major_rows_are_matched_to_their_frames(B):
     if B > 1:
         with pytest.raises(LayoutError, match="reorders"):
             order.check_order(torch.cat(views), frames, "bs", "encoder")
+
+
+def test_the_memory_shortcut_holds_only_for_the_frames_own_bytes(full_checks):
+    """The identity proof compares addresses: the input's own rows pass with no pixel read; rows of the same
+    storage one frame further on (same shape and strides, other bytes) are not taken for them — the pixel check
+    runs and refuses the shift (the twin)."""
+    base = _frames(S=5)
+    frames = order.frames_of([base[:, :4]], 1, 4)
+    order.check_order(base[:, :4].flatten(0, 1), frames, "bs", "embed")
+    assert full_checks == [] and frames._views is None  # proven on the memory: no view of a frame was made
+    shifted = base[:, 1:].flatten(0, 1)
+    assert shifted.untyped_storage().data_ptr() == base.untyped_storage().data_ptr()
+    assert not order._same_memory(shifted, frames, "bs")
+    with pytest.raises(LayoutError, match="reorders"):
+        order.check_order(shifted, frames, "bs", "embed")
+    assert full_checks  # refused after the per-pixel confirmation
+
+
+def test_the_memory_shortcut_is_off_after_an_in_place_write():
+    """The input written in place after the frames were read (a model that shuffles its views in its own input
+    tensor) has another version: its same memory proves nothing, the fingerprints decide (the twin: unwritten)."""
+    images = _frames()
+    frames = order.frames_of([images], 1, 4)
+    assert order._same_memory(images.flatten(0, 1), frames, "bs")
+    images.mul_(1.0)
+    assert not order._same_memory(images.flatten(0, 1), frames, "bs")

@@ -67,9 +67,17 @@ class InputFrames:
     ``check_order``), else None; ``view(b, s)`` is one (3, H, W) frame either way.
     """
 
-    def __init__(self, views: list[torch.Tensor], B: int, S: int, tensor: torch.Tensor | None = None):
-        self.views, self.B, self.S, self.tensor = views, B, S, tensor
+    def __init__(self, views: list[torch.Tensor] | None, B: int, S: int, tensor: torch.Tensor | None = None):
+        self._views, self.B, self.S, self.tensor = views, B, S, tensor
         self.version = tensor._version if tensor is not None else None  # written in place since: no shortcut
+
+    @property
+    def views(self) -> list[torch.Tensor]:
+        """The S (B, 3, H, W) views: made when first asked for (a forward proven on the memory never asks)."""
+        if self._views is None:
+            with torch._C.DisableTorchFunction():  # maskattn's own indexing: no op of the model's
+                self._views = [self.tensor[:, s] for s in range(self.S)]
+        return self._views
 
     def view(self, b: int, s: int) -> torch.Tensor:
         return self.views[s][b]
@@ -82,7 +90,7 @@ def frames_of(found: list[torch.Tensor], B: int, S: int) -> InputFrames | None:
         t = found[0]
         if t.numel() == B * S * t.shape[-3:].numel():
             t5 = t.reshape(B, S, *t.shape[-3:])  # a view for every layout in which the frames are whole
-            return InputFrames([t5[:, s] for s in range(S)], B, S, t5)
+            return InputFrames(None, B, S, t5)
         return None
     if len(found) == S and all(t.ndim == 4 and t.shape[0] == B for t in found):
         return InputFrames(list(found), B, S)
@@ -165,13 +173,15 @@ def _same_memory(consumed: torch.Tensor, frames: InputFrames, order: str) -> boo
     t5 = frames.tensor
     if t5 is None or t5._version != frames.version or consumed.ndim != 4 or consumed.dtype != t5.dtype or consumed.device != t5.device:
         return False
-    if consumed.untyped_storage().data_ptr() != t5.untyped_storage().data_ptr() or consumed.stride()[1:] != t5.stride()[2:]:
-        return False
     B, S = frames.B, frames.S
-    pairs = _rows(B, S, order)
-    base = consumed.storage_offset()
-    return all(t5.storage_offset() + b * t5.stride(0) + s * t5.stride(1) == base + r * consumed.stride(0)
-               for r, (b, s) in enumerate(pairs))
+    cs, ts = consumed.stride(), t5.stride()
+    if consumed.shape[0] != B * S or consumed.shape[1:] != t5.shape[2:] or cs[1:] != ts[2:]:
+        return False
+    # row r starts at the address of its frame, with the frame's shape and strides: it reads the frame's own bytes
+    # (addresses, not storage offsets: one pointer each, no storage object made)
+    item, base, start = t5.element_size(), consumed.data_ptr(), t5.data_ptr()
+    return all(start + (b * ts[0] + s * ts[1]) * item == base + r * cs[0] * item
+               for r, (b, s) in enumerate(_rows(B, S, order)))
 
 
 def check_order(consumed: torch.Tensor, frames: InputFrames, order: str, where: str) -> None:
@@ -182,12 +192,12 @@ def check_order(consumed: torch.Tensor, frames: InputFrames, order: str, where: 
     is then compared only for rows that do not match, to confirm before refusing); else — duplicate or blank
     frames, which fingerprints cannot tell apart — every row is compared in full.
     """
+    if _same_memory(consumed, frames, order):  # no pixel read, no view made
+        return
     B, S = frames.B, frames.S
     pairs = _rows(B, S, order)
     expected = [frames.view(b, s) for b, s in pairs]
     with torch.no_grad():
-        if _same_memory(consumed, frames, order):
-            return
         ys, xs = _grid(*consumed.shape[-2:])
         tol = tolerance(consumed, *expected[:1])
         xc, yc = _fingerprints(consumed, ys, xs), _fingerprints(expected, ys, xs)
