@@ -92,6 +92,7 @@ class _Recording:
     # attribute F.scaled_dot_product_attention (replayed without the mode: sdpa_door), or None (replayed watched)
     visits: dict = field(default_factory=dict)
     adopted: set = field(default_factory=set)  # sites found by behaviour on the recorded forward: always watched
+    names: frozenset = frozenset()  # the site names of ``calls``: set once, when the recording is saved
 
 
 class _Replay:
@@ -143,26 +144,27 @@ _RECORDINGS_LOCK = threading.Lock()
 
 def _geometry(args, kwargs) -> tuple:
     """The structure of a forward's inputs: every tensor's shape, dtype, device and strides, and the plain values."""
-    parts: list = []
-
-    def walk(x, depth):
-        if isinstance(x, torch.Tensor):
-            parts.append(("T", tuple(x.shape), x.dtype, x.device, x.stride()))
-        elif isinstance(x, (list, tuple)) and depth < 6:
-            parts.append((type(x).__name__, len(x)))
-            for y in x:
-                walk(y, depth + 1)
-        elif isinstance(x, dict) and depth < 6:
-            parts.append(("dict", tuple(map(str, x))))
-            for y in x.values():
-                walk(y, depth + 1)
-        elif x is None or isinstance(x, (bool, int, float, str)):
-            parts.append(("V", x))
-        else:
-            parts.append(("O", type(x).__qualname__))
-
-    walk((args, kwargs), 0)
+    parts: list = [("tuple", 2)]
+    _walk(args, 1, parts)
+    _walk(kwargs, 1, parts)
     return tuple(parts)
+
+
+def _walk(x, depth: int, parts: list) -> None:
+    if isinstance(x, torch.Tensor):
+        parts.append(("T", x.shape, x.dtype, x.device, x.stride()))  # torch.Size: a tuple, equal and hashed as one
+    elif isinstance(x, (list, tuple)) and depth < 6:
+        parts.append((type(x).__name__, len(x)))
+        for y in x:
+            _walk(y, depth + 1, parts)
+    elif isinstance(x, dict) and depth < 6:
+        parts.append(("dict", tuple(map(str, x))))
+        for y in x.values():
+            _walk(y, depth + 1, parts)
+    elif x is None or isinstance(x, (bool, int, float, str)):
+        parts.append(("V", x))
+    else:
+        parts.append(("O", type(x).__qualname__))
 
 
 class MaskSession:
@@ -465,13 +467,14 @@ class MaskSession:
         self._tls.geometry = key
         with _RECORDINGS_LOCK:
             recording = _RECORDINGS.get(self.model, {}).get(key) if self.replay and not self.heads else None
-        missing = {c[0] for c in recording.calls} - set(self.stats) if recording is not None else ()
+        missing = recording.names.difference(self.stats) if recording is not None else ()
         if missing:  # sites found by behaviour on the recorded forward: watched from the start this time
             by_name = {n or "<model>": m for n, m in self.model.named_modules()}
             for name in missing:
                 if name in by_name and id(by_name[name]) not in self._skipped_ids:
                     self._new_site(name, by_name[name])
-        if recording is not None and all(c[0] in self.stats for c in recording.calls):
+            missing = recording.names.difference(self.stats)
+        if recording is not None and not missing:
             origins.stop()  # nothing to follow: the ids come from the recording
             self._tls.replay = _Replay(recording)
             self._tls.suspended = watch.suspend()  # and no op outside an attention module is seen
@@ -501,6 +504,7 @@ class MaskSession:
                 saved = _RECORDINGS.setdefault(self.model, {})
                 if len(saved) >= _RECORDINGS_PER_MODEL:
                     saved.pop(next(iter(saved)))
+                recording.names = frozenset(c[0] for c in recording.calls)  # no call is added to it after this
                 saved[self._tls.geometry] = recording
 
     def after(self, module, args, kwargs, output) -> None:
