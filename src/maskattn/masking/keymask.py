@@ -65,8 +65,10 @@ class KeyMask:
 
 def build(label: str, keymask: torch.Tensor, device, *, where: str, policy: str, seen_warnings: list) -> KeyMask:
     """A ``KeyMask`` from a (rows, N) bool mask, applying the full-row policy (``"unmask"`` warns, ``"raise"`` raises)."""
-    dead = keymask.all(dim=1)
-    full_rows = int(dead.sum())
+    n = keymask.shape[1]
+    counts = keymask.sum(dim=1)  # masked keys per row: one reduction gives the full rows and the total
+    dead = counts == n
+    full_rows, n_masked = torch.stack((dead.sum(), counts.sum())).tolist()  # one read-back for both
     if full_rows:
         msg = (f"{where}: {full_rows} attention row(s) would have every key masked (a frame whose "
                "patches are all dynamic, in a layer without special tokens)")
@@ -78,6 +80,8 @@ def build(label: str, keymask: torch.Tensor, device, *, where: str, policy: str,
             warnings.warn(msg + "; their keys are left unmasked there (full_frame='unmask')", stacklevel=6)
         keymask = keymask.clone()
         keymask[dead] = False
-    any_masked = bool(keymask.any())
-    return KeyMask(label, keymask.to(device) if any_masked else None, int(keymask.sum()),
-                   float(keymask.float().mean()), full_rows, host=keymask if any_masked and keymask.device.type == "cpu" else None)
+        n_masked = int(counts.masked_fill(dead, 0).sum())
+    any_masked = n_masked > 0
+    fraction = n_masked / keymask.numel() if keymask.numel() else float("nan")  # exact (was a float32 mean)
+    return KeyMask(label, keymask.to(device) if any_masked else None, n_masked, fraction, full_rows,
+                   host=keymask if any_masked and keymask.device.type == "cpu" else None)

@@ -93,6 +93,9 @@ class _Recording:
     visits: dict = field(default_factory=dict)
     adopted: set = field(default_factory=set)  # sites found by behaviour on the recorded forward: always watched
     names: frozenset = frozenset()  # the site names of ``calls``: set once, when the recording is saved
+    # id(ids) -> (ids, the int64 gather index of ``MaskSession._dynamic_at``): made once per recorded ids tensor,
+    # which the entry holds (its id cannot be reused while it is here), for every block that replays it
+    gathers: dict = field(default_factory=dict)
 
 
 class _Replay:
@@ -334,6 +337,8 @@ class MaskSession:
         grid = pixel_to_token(self.pixels, P)  # (B, S, h, w); checks H % P, W % P
         self.patch_size, self.grid = P, tuple(grid.shape[2:])
         self.tokens = grid.reshape(self.batch, self.frames, -1)
+        if hasattr(self, "_cache"):  # (set up after the first grid, where patch_size= is given)
+            self._cache.pop("dynamic, padded", None)  # read from the new tokens
 
     @property
     def pixel_shape(self) -> tuple[int, int, int, int]:
@@ -792,17 +797,31 @@ class MaskSession:
             cached = self._cache.get(key)
             entry = cached[1] if cached is not None and (replay is None or cached[0] is ids) else None
             if entry is None:
-                km = self._dynamic_at(ids)
-                label = f"followed: the keys' own origins, {int(km.sum())} of {rows * n_keys} row keys dynamic"
-                entry = build(label, km, device, where=site.name, policy=self.full_frame, seen_warnings=self.warnings)
+                km = self._dynamic_at(ids, replay.recording if replay is not None else None)
+                entry = build("", km, device, where=site.name, policy=self.full_frame, seen_warnings=self.warnings)
+                dynamic = entry.n_masked + entry.full_rows * n_keys  # a full row: all its keys were dynamic
+                entry.label = f"followed: the keys' own origins, {dynamic} of {rows * n_keys} row keys dynamic"
                 self._cache[key] = (ids, entry)
         return self._counted(site, entry, rows * n_keys, "followed: every key's own origin")
 
-    def _dynamic_at(self, ids: torch.Tensor) -> torch.Tensor:
-        """Bool, ids' shape: True where the id is a dynamic patch token of the block's masks (NONE: False)."""
-        dyn = self.tokens_in_input_order().reshape(-1)
-        dyn = torch.cat([dyn, dyn.new_zeros(1)])  # index len(dyn): what every negative id (no patch token) reads
-        return dyn[torch.where(ids >= 0, ids.long(), len(dyn) - 1)]  # one gather, no boolean indexing (no sync)
+    def _dynamic_at(self, ids: torch.Tensor, recording: "_Recording | None" = None) -> torch.Tensor:
+        """Bool, ids' shape: True where the id is a dynamic patch token of the block's masks (NONE: False).
+
+        Two halves, each made once: the block's token masks in input order with one False after them (in
+        ``_cache``, cleared whenever the masks' order changes), and the ids' gather index (a negative id — no patch
+        token — reads that False), kept in ``recording`` for ids read back from it (they do not change)."""
+        dyn = self._cache.get("dynamic, padded")
+        if dyn is None:
+            flat = self.tokens_in_input_order().reshape(-1)
+            dyn = self._cache["dynamic, padded"] = torch.cat([flat, flat.new_zeros(1)])
+        held = recording.gathers.get(id(ids)) if recording is not None else None
+        if held is not None and held[0] is ids:
+            index = held[1]
+        else:
+            index = torch.where(ids >= 0, ids.long(), -1)  # -1: the False after the tokens
+            if recording is not None:
+                recording.gathers[id(ids)] = (ids, index)
+        return dyn[index]  # one gather, no boolean indexing (no sync)
 
     def _established_ids(self, site: Site, rows: int, n_keys: int, keys) -> torch.Tensor | None:
         self._check_tokenized(site)
