@@ -129,3 +129,17 @@ def test_a_prepared_compact_plan_gives_what_compact_sdpa_gives():
         assert (plan[2] is None) == bool(((~keymask).sum(1) == (~keymask).sum(1).max()).all())
         ref = F.scaled_dot_product_attention(q, k, v, attn_mask=~keymask[:, None, None, :])
         assert torch.allclose(backends.compact_with(plan, F.scaled_dot_product_attention, q, k, v), ref, atol=1e-6)
+
+
+def test_a_key_masks_kept_backend_choice_is_per_kind_of_call():
+    """``KeyMask.chosen`` keeps ``backends.choose``'s answer per (backend, keys, model mask, device type): the same
+    key mask in a call that also carries the model's own mask still gets the bias path (the twin of the first)."""
+    from maskattn.masking import keymask
+    km = torch.zeros(4, 4096, dtype=torch.bool)
+    km[:, :1000] = True
+    entry = keymask.build("t", km, "cpu", where="attn", policy="unmask", seen_warnings=[])
+    want = backends.choose("auto", 4096, entry.fraction, model_mask=False)
+    assert entry.chosen("auto", 4096, False, "cpu") == want == "compact"
+    assert entry.chosen("auto", 4096, True, "cpu") == "bias"  # a model mask: never compact
+    assert entry.chosen("bias", 4096, False, "cpu") == "bias"
+    assert entry.chosen("auto", 4096, False, "cpu") == want  # kept apart, not overwritten by the other kinds

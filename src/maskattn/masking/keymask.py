@@ -45,6 +45,15 @@ class KeyMask:
             self.views[k] = v
         return v
 
+    def chosen(self, backend: str, n_keys: int, model_mask: bool, device_type: str) -> str:
+        """``backends.choose`` for a call with this key mask (it depends on nothing else): asked once per
+        (backend, keys, model mask, device type), then reused."""
+        k = ("backend", backend, n_keys, model_mask, device_type)
+        c = self.views.get(k)
+        if c is None:
+            c = self.views[k] = backends.choose(backend, n_keys, self.fraction, model_mask, device_type)
+        return c
+
     def compact(self) -> tuple:
         """The kept-key indices of this key mask for ``compact`` (``backends.compact_plan``): made once, then reused."""
         plan = self.views.get("compact")

@@ -138,7 +138,15 @@ def push(visit: Visit) -> Visit:
 def pop(session, module) -> Visit | None:
     """Close the visit ``session`` opened for ``module`` (and any left open inside it); None if there is none."""
     stack = getattr(_TLS, "stack", None)
-    if not stack or not any(v.module is module and v.session is session for v in stack):
+    if not stack:
+        return None
+    top = stack[-1]
+    if top.module is module and top.session is session:  # the usual case: the innermost visit closes
+        stack.pop()
+        if top.installed:
+            _uninstall()
+        return top
+    if not any(v.module is module and v.session is session for v in stack):
         return None
     while True:
         visit = stack.pop()

@@ -743,7 +743,6 @@ class MaskSession:
 
         ``keys``: (tensor, key axis, row axis, feature axes) of the call's keys, for a site without a declared
         layout: the mask is read from the keys' origins (``origins``), never from the call's shape."""
-        stats = self.stats[site.name]
         if site.layout is None and site.role != PASS:
             return self._entry_from_origins(site, rows, n_keys, device, keys)
         self._check_tokenized(site)
@@ -792,7 +791,7 @@ class MaskSession:
         # A replayed call hands back the recording's own ids tensor: known by identity (held in the entry, so its
         # id cannot be reused while cached); a followed one by its values.
         with torch._C.DisableTorchFunction():
-            key = ("recorded", id(ids), str(device)) if replay is not None else (
+            key = ("recorded", id(ids), device) if replay is not None else (
                 "origins", rows, n_keys, ids.numpy().tobytes(), str(device))
             cached = self._cache.get(key)
             entry = cached[1] if cached is not None and (replay is None or cached[0] is ids) else None
@@ -892,7 +891,7 @@ class MaskSession:
         if attn_mask is not None and attn_mask.is_floating_point() and attn_mask.dtype != q.dtype:
             attn_mask = attn_mask.to(q.dtype)  # judge rows left without a key in the dtype the kernel adds (autocast)
         model_mask = attn_mask is not None or is_causal
-        chosen = backends.choose(self.backend, k.shape[-2], entry.fraction, model_mask, k.device.type)
+        chosen = entry.chosen(self.backend, k.shape[-2], model_mask, k.device.type)
         if chosen == "flex":
             reason = backends.flex_refusal(q, k, v, call, model_mask)
             if reason is not None and self.backend == "auto":
