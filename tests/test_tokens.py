@@ -23,6 +23,16 @@ def test_pixel_to_token_is_any_pixel_of_the_patch(h, w, P, seed):
     assert torch.equal(pixel_to_token(m, P), token_grid(m, P))
 
 
+@given(st.integers(1, 4), st.integers(1, 4), st.sampled_from([1, 2, 7, 14]), st.integers(0, 2**31 - 1))
+def test_pixel_to_token_of_a_strided_view_is_any_pixel_of_the_patch(h, w, P, seed):
+    """The grid is read from the mask's bytes through any strides (a transposed view, as a swapped-axes mask
+    arrives), equal to the oracle's and to the grid of a contiguous copy."""
+    m = torch.from_numpy(np.random.default_rng(seed).random((1, 2, w * P, h * P)) < 0.05).transpose(-1, -2)
+    assert not m.is_contiguous() or min(h, w) * P == 1
+    assert torch.equal(pixel_to_token(m, P), token_grid(m, P))
+    assert torch.equal(pixel_to_token(m.contiguous(), P), pixel_to_token(m, P))
+
+
 def test_pixel_to_token_single_pixel_marks_exactly_its_patch():
     m = np.zeros((28, 42), bool)
     m[20, 29] = True
