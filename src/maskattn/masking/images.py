@@ -20,9 +20,10 @@ from torch import nn
 from maskattn.errors import LayoutError
 
 
-def image_convs(model: nn.Module) -> list[tuple[str, nn.Conv2d]]:
-    """Every Conv2d with kernel == stride (a patch embedding candidate; which one consumes the images is observed)."""
-    return [(n, m) for n, m in model.named_modules()
+def image_convs(model: nn.Module, named=None) -> list[tuple[str, nn.Conv2d]]:
+    """Every Conv2d with kernel == stride (a patch embedding candidate; which one consumes the images is observed).
+    ``named``: ``list(model.named_modules())`` where the caller walked the model already."""
+    return [(n, m) for n, m in (named if named is not None else model.named_modules())
             if isinstance(m, nn.Conv2d) and tuple(m.kernel_size) == tuple(m.stride) and m.kernel_size[0] > 1]
 
 

@@ -201,7 +201,8 @@ class MaskSession:
                  attention: Iterable[str] = ()):
         if not isinstance(model, torch.nn.Module):
             raise MaskAttnError("a torch.nn.Module", got=type(model).__name__)
-        _refuse_compiled(model)
+        named = list(model.named_modules())  # one walk of the model for every question below that needs one
+        _refuse_compiled(model, named)
         if backend not in backends.BACKENDS:
             raise MaskAttnError(f"backend in {backends.BACKENDS}", got=repr(backend))
         if full_frame not in FULL_FRAME_POLICIES:
@@ -215,7 +216,8 @@ class MaskSession:
         self.plan = plan_for(model)
         self._add_named_attention(attention)
         self.skip = tuple(skip)
-        if not self.plan.sites and (self.plan.adapter != "generic" or not images_mod.image_convs(model)):
+        convs = images_mod.image_convs(model, named)
+        if not self.plan.sites and (self.plan.adapter != "generic" or not convs):
             raise MaskAttnError(
                 "a model with attention modules", got=f"none found in {type(model).__name__} by the {self.plan.adapter} adapter",
                 fix="describe the model with an adapter, or check that this is a transformer")
@@ -233,7 +235,7 @@ class MaskSession:
         self._given_frames = None
         if images is not None:
             self.give_frames(images)
-        self._convs = {id(m): (n, m) for n, m in images_mod.image_convs(model)}
+        self._convs = {id(m): (n, m) for n, m in convs}
         self._require_consumer = any(m.in_channels == 3 for _, m in self._convs.values())
         self.patch_size = patch_size if patch_size is not None else self.plan.patch_size
         self.patch_source = "patch_size=" if patch_size is not None else (f"{self.plan.adapter} adapter" if self.plan.patch_size else None)
@@ -249,7 +251,7 @@ class MaskSession:
         self.warnings: list[str] = []
         self._by_module = {id(s.module): s for s in self.sites}
         self._skipped_ids = {id(s.module) for s in self.plan.sites if self._skipped(s.name)}
-        self._names = {id(m): n for n, m in model.named_modules()}
+        self._names = {id(m): n for n, m in named}
         self._cache: dict = {}
         self.last_entry: dict = {}  # site name -> the KeyMask of its latest call (None: nothing masked)
         self._tls = threading.local()
@@ -1043,9 +1045,10 @@ class MaskSession:
         return report.summary(self)
 
 
-def _refuse_compiled(model) -> None:
+def _refuse_compiled(model, named=None) -> None:
+    modules = (m for _, m in named) if named is not None else model.modules()
     compiled = type(model).__name__ == "OptimizedModule" or any(
-        getattr(m, "_compiled_call_impl", None) is not None for m in model.modules())
+        getattr(m, "_compiled_call_impl", None) is not None for m in modules)
     if compiled:
         raise MaskAttnError(
             "an eager (uncompiled) model: masking runs in Python around each attention call",
