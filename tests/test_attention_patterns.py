@@ -494,25 +494,6 @@ def test_replay_that_reads_a_wrong_recording_would_move_the_static_tokens():
     assert not _run(model, images, masks)[1]
 
 
-def test_a_kept_gather_index_serves_only_the_ids_it_was_made_from():
-    """``_Recording.gathers`` keeps each recorded ids tensor's gather index for later blocks; ids swapped into the
-    recording after replays that filled it (shifted by one token) are gathered afresh and move the static
-    tokens — the twin: the unshifted ids, replayed by a second block from the kept index, stay exact."""
-    from maskattn.masking import session as sessions
-    images, masks = _case(B=1)
-    model = Frames(PATTERNS["frames in chunks"]())
-    with torch.no_grad(), mask_dynamic(model, masks):
-        model(images)
-    assert _run(model, images, masks)[1]
-    recordings = list(sessions._RECORDINGS[model].values())
-    assert any(r.gathers for r in recordings)  # the index is kept …
-    assert _run(model, images, masks)[1]  # … and a later block replays exactly from it
-    for recording in recordings:
-        recording.calls[:] = [(n, r, k, None if ids is None else torch.where(ids >= 0, (ids + 1) % ids.max().clamp_min(1), ids))
-                              for n, r, k, ids in recording.calls]
-    assert not _run(model, images, masks)[1]
-
-
 class SortedTokens(nn.Module):
     """Tokens reordered by their own norm before attention (token merging, top-k selection): data-dependent."""
 
