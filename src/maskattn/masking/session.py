@@ -92,6 +92,10 @@ class _Recording:
     # attribute F.scaled_dot_product_attention (replayed without the mode: sdpa_door), or None (replayed watched)
     visits: dict = field(default_factory=dict)
     adopted: set = field(default_factory=set)  # sites found by behaviour on the recorded forward: always watched
+    names: frozenset = frozenset()  # the site names of ``calls``: set once, when the recording is saved
+    # id(ids) -> (ids, the int64 gather index of ``MaskSession._dynamic_at``): made once per recorded ids tensor,
+    # which the entry holds (its id cannot be reused while it is here), for every block that replays it
+    gathers: dict = field(default_factory=dict)
 
 
 class _Replay:
@@ -143,26 +147,27 @@ _RECORDINGS_LOCK = threading.Lock()
 
 def _geometry(args, kwargs) -> tuple:
     """The structure of a forward's inputs: every tensor's shape, dtype, device and strides, and the plain values."""
-    parts: list = []
-
-    def walk(x, depth):
-        if isinstance(x, torch.Tensor):
-            parts.append(("T", tuple(x.shape), x.dtype, x.device, x.stride()))
-        elif isinstance(x, (list, tuple)) and depth < 6:
-            parts.append((type(x).__name__, len(x)))
-            for y in x:
-                walk(y, depth + 1)
-        elif isinstance(x, dict) and depth < 6:
-            parts.append(("dict", tuple(map(str, x))))
-            for y in x.values():
-                walk(y, depth + 1)
-        elif x is None or isinstance(x, (bool, int, float, str)):
-            parts.append(("V", x))
-        else:
-            parts.append(("O", type(x).__qualname__))
-
-    walk((args, kwargs), 0)
+    parts: list = [("tuple", 2)]
+    _walk(args, 1, parts)
+    _walk(kwargs, 1, parts)
     return tuple(parts)
+
+
+def _walk(x, depth: int, parts: list) -> None:
+    if isinstance(x, torch.Tensor):
+        parts.append(("T", x.shape, x.dtype, x.device, x.stride()))  # torch.Size: a tuple, equal and hashed as one
+    elif isinstance(x, (list, tuple)) and depth < 6:
+        parts.append((type(x).__name__, len(x)))
+        for y in x:
+            _walk(y, depth + 1, parts)
+    elif isinstance(x, dict) and depth < 6:
+        parts.append(("dict", tuple(map(str, x))))
+        for y in x.values():
+            _walk(y, depth + 1, parts)
+    elif x is None or isinstance(x, (bool, int, float, str)):
+        parts.append(("V", x))
+    else:
+        parts.append(("O", type(x).__qualname__))
 
 
 class MaskSession:
@@ -196,7 +201,8 @@ class MaskSession:
                  attention: Iterable[str] = ()):
         if not isinstance(model, torch.nn.Module):
             raise MaskAttnError("a torch.nn.Module", got=type(model).__name__)
-        _refuse_compiled(model)
+        named = list(model.named_modules())  # one walk of the model for every question below that needs one
+        _refuse_compiled(model, named)
         if backend not in backends.BACKENDS:
             raise MaskAttnError(f"backend in {backends.BACKENDS}", got=repr(backend))
         if full_frame not in FULL_FRAME_POLICIES:
@@ -210,7 +216,8 @@ class MaskSession:
         self.plan = plan_for(model)
         self._add_named_attention(attention)
         self.skip = tuple(skip)
-        if not self.plan.sites and (self.plan.adapter != "generic" or not images_mod.image_convs(model)):
+        convs = images_mod.image_convs(model, named)
+        if not self.plan.sites and (self.plan.adapter != "generic" or not convs):
             raise MaskAttnError(
                 "a model with attention modules", got=f"none found in {type(model).__name__} by the {self.plan.adapter} adapter",
                 fix="describe the model with an adapter, or check that this is a transformer")
@@ -228,7 +235,7 @@ class MaskSession:
         self._given_frames = None
         if images is not None:
             self.give_frames(images)
-        self._convs = {id(m): (n, m) for n, m in images_mod.image_convs(model)}
+        self._convs = {id(m): (n, m) for n, m in convs}
         self._require_consumer = any(m.in_channels == 3 for _, m in self._convs.values())
         self.patch_size = patch_size if patch_size is not None else self.plan.patch_size
         self.patch_source = "patch_size=" if patch_size is not None else (f"{self.plan.adapter} adapter" if self.plan.patch_size else None)
@@ -244,7 +251,7 @@ class MaskSession:
         self.warnings: list[str] = []
         self._by_module = {id(s.module): s for s in self.sites}
         self._skipped_ids = {id(s.module) for s in self.plan.sites if self._skipped(s.name)}
-        self._names = {id(m): n for n, m in model.named_modules()}
+        self._names = {id(m): n for n, m in named}
         self._cache: dict = {}
         self.last_entry: dict = {}  # site name -> the KeyMask of its latest call (None: nothing masked)
         self._tls = threading.local()
@@ -332,6 +339,8 @@ class MaskSession:
         grid = pixel_to_token(self.pixels, P)  # (B, S, h, w); checks H % P, W % P
         self.patch_size, self.grid = P, tuple(grid.shape[2:])
         self.tokens = grid.reshape(self.batch, self.frames, -1)
+        if hasattr(self, "_cache"):  # (set up after the first grid, where patch_size= is given)
+            self._cache.pop("dynamic, padded", None)  # read from the new tokens
 
     @property
     def pixel_shape(self) -> tuple[int, int, int, int]:
@@ -465,13 +474,14 @@ class MaskSession:
         self._tls.geometry = key
         with _RECORDINGS_LOCK:
             recording = _RECORDINGS.get(self.model, {}).get(key) if self.replay and not self.heads else None
-        missing = {c[0] for c in recording.calls} - set(self.stats) if recording is not None else ()
+        missing = recording.names.difference(self.stats) if recording is not None else ()
         if missing:  # sites found by behaviour on the recorded forward: watched from the start this time
             by_name = {n or "<model>": m for n, m in self.model.named_modules()}
             for name in missing:
                 if name in by_name and id(by_name[name]) not in self._skipped_ids:
                     self._new_site(name, by_name[name])
-        if recording is not None and all(c[0] in self.stats for c in recording.calls):
+            missing = recording.names.difference(self.stats)
+        if recording is not None and not missing:
             origins.stop()  # nothing to follow: the ids come from the recording
             self._tls.replay = _Replay(recording)
             self._tls.suspended = watch.suspend()  # and no op outside an attention module is seen
@@ -501,6 +511,7 @@ class MaskSession:
                 saved = _RECORDINGS.setdefault(self.model, {})
                 if len(saved) >= _RECORDINGS_PER_MODEL:
                     saved.pop(next(iter(saved)))
+                recording.names = frozenset(c[0] for c in recording.calls)  # no call is added to it after this
                 saved[self._tls.geometry] = recording
 
     def after(self, module, args, kwargs, output) -> None:
@@ -734,7 +745,6 @@ class MaskSession:
 
         ``keys``: (tensor, key axis, row axis, feature axes) of the call's keys, for a site without a declared
         layout: the mask is read from the keys' origins (``origins``), never from the call's shape."""
-        stats = self.stats[site.name]
         if site.layout is None and site.role != PASS:
             return self._entry_from_origins(site, rows, n_keys, device, keys)
         self._check_tokenized(site)
@@ -783,22 +793,36 @@ class MaskSession:
         # A replayed call hands back the recording's own ids tensor: known by identity (held in the entry, so its
         # id cannot be reused while cached); a followed one by its values.
         with torch._C.DisableTorchFunction():
-            key = ("recorded", id(ids), str(device)) if replay is not None else (
+            key = ("recorded", id(ids), device) if replay is not None else (
                 "origins", rows, n_keys, ids.numpy().tobytes(), str(device))
             cached = self._cache.get(key)
             entry = cached[1] if cached is not None and (replay is None or cached[0] is ids) else None
             if entry is None:
-                km = self._dynamic_at(ids)
-                label = f"followed: the keys' own origins, {int(km.sum())} of {rows * n_keys} row keys dynamic"
-                entry = build(label, km, device, where=site.name, policy=self.full_frame, seen_warnings=self.warnings)
+                km = self._dynamic_at(ids, replay.recording if replay is not None else None)
+                entry = build("", km, device, where=site.name, policy=self.full_frame, seen_warnings=self.warnings)
+                dynamic = entry.n_masked + entry.full_rows * n_keys  # a full row: all its keys were dynamic
+                entry.label = f"followed: the keys' own origins, {dynamic} of {rows * n_keys} row keys dynamic"
                 self._cache[key] = (ids, entry)
         return self._counted(site, entry, rows * n_keys, "followed: every key's own origin")
 
-    def _dynamic_at(self, ids: torch.Tensor) -> torch.Tensor:
-        """Bool, ids' shape: True where the id is a dynamic patch token of the block's masks (NONE: False)."""
-        dyn = self.tokens_in_input_order().reshape(-1)
-        dyn = torch.cat([dyn, dyn.new_zeros(1)])  # index len(dyn): what every negative id (no patch token) reads
-        return dyn[torch.where(ids >= 0, ids.long(), len(dyn) - 1)]  # one gather, no boolean indexing (no sync)
+    def _dynamic_at(self, ids: torch.Tensor, recording: "_Recording | None" = None) -> torch.Tensor:
+        """Bool, ids' shape: True where the id is a dynamic patch token of the block's masks (NONE: False).
+
+        Two halves, each made once: the block's token masks in input order with one False after them (in
+        ``_cache``, cleared whenever the masks' order changes), and the ids' gather index (a negative id — no patch
+        token — reads that False), kept in ``recording`` for ids read back from it (they do not change)."""
+        dyn = self._cache.get("dynamic, padded")
+        if dyn is None:
+            flat = self.tokens_in_input_order().reshape(-1)
+            dyn = self._cache["dynamic, padded"] = torch.cat([flat, flat.new_zeros(1)])
+        held = recording.gathers.get(id(ids)) if recording is not None else None
+        if held is not None and held[0] is ids:
+            index = held[1]
+        else:
+            index = torch.where(ids >= 0, ids.long(), -1)  # -1: the False after the tokens
+            if recording is not None:
+                recording.gathers[id(ids)] = (ids, index)
+        return dyn[index]  # one gather, no boolean indexing (no sync)
 
     def _established_ids(self, site: Site, rows: int, n_keys: int, keys) -> torch.Tensor | None:
         self._check_tokenized(site)
@@ -869,7 +893,7 @@ class MaskSession:
         if attn_mask is not None and attn_mask.is_floating_point() and attn_mask.dtype != q.dtype:
             attn_mask = attn_mask.to(q.dtype)  # judge rows left without a key in the dtype the kernel adds (autocast)
         model_mask = attn_mask is not None or is_causal
-        chosen = backends.choose(self.backend, k.shape[-2], entry.fraction, model_mask, k.device.type)
+        chosen = entry.chosen(self.backend, k.shape[-2], model_mask, k.device.type)
         if chosen == "flex":
             reason = backends.flex_refusal(q, k, v, call, model_mask)
             if reason is not None and self.backend == "auto":
@@ -1021,9 +1045,10 @@ class MaskSession:
         return report.summary(self)
 
 
-def _refuse_compiled(model) -> None:
+def _refuse_compiled(model, named=None) -> None:
+    modules = (m for _, m in named) if named is not None else model.modules()
     compiled = type(model).__name__ == "OptimizedModule" or any(
-        getattr(m, "_compiled_call_impl", None) is not None for m in model.modules())
+        getattr(m, "_compiled_call_impl", None) is not None for m in modules)
     if compiled:
         raise MaskAttnError(
             "an eager (uncompiled) model: masking runs in Python around each attention call",
