@@ -39,6 +39,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))  # this tree's maskattn, not an installed one
 from torch import nn  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
