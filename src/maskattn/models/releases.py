@@ -295,29 +295,65 @@ def _dec_blocks2(state: dict) -> dict:
 
 
 def _croco_model(family: str, checkpoint):
-    from maskattn.models.croco import _import_model_module, _own_modules, checkout
     from maskattn.recon.weights import load_weights
 
     how, kwargs, state = read_croco_like(checkpoint, family)
-    path = checkout(family)
-    with _own_modules(path):
-        mod, _ = _import_model_module(family, path)
-        cls = getattr(mod, CLASSES[family][0])
-        model = _built(family, lambda: cls(**copy.deepcopy(kwargs)), checkpoint)
+    model = build_release(family, kwargs, checkpoint)
     load_weights(model, _dec_blocks2(state), family=family, path=checkpoint)
     return model.eval(), how
 
 
+def build_release(family: str, kwargs: dict | None = None, where="the release's arguments"):
+    """The architecture of ``family``'s release (random weights, offline, seeded; not yet loaded): ``kwargs`` are the
+    checked, rewritten constructor arguments ``read_croco_like`` returns for the CroCo line and CUT3R (CUT3R's are
+    its config's), or None for StreamVGGT (``StreamVGGT()``) and Spann3R (``Spann3R`` around ``SPANN3R_DUST3R``).
+    Under ``with torch.device("meta")`` it builds the full size without allocating (tests/test_release_builds.py)."""
+    from maskattn.models.croco import _import_model_module, _own_modules, checkout
+
+    if family in ("dust3r", "mast3r", "monst3r"):
+        path = checkout(family)
+        with _own_modules(path):
+            mod, _ = _import_model_module(family, path)
+            cls = getattr(mod, CLASSES[family][0])
+            return _built(family, lambda: cls(**copy.deepcopy(kwargs)), where)
+    if family == "cut3r":
+        from maskattn.models.cut3r import _import, checkout as cut3r_checkout
+
+        path = cut3r_checkout()
+        with _own_modules(os.path.join(path, "src")):
+            M = _import(path)
+            return _built("cut3r", lambda: M.ARCroco3DStereo(M.ARCroco3DStereoConfig(**copy.deepcopy(kwargs))), where)
+    if family == "streamvggt":
+        from maskattn.models.streamvggt import _import, checkout as sv_checkout
+
+        root = sv_checkout()
+        with _own_modules(root, extra=("streamvggt",)):
+            mod, _ = _import(root)
+            return _built("streamvggt", lambda: mod.StreamVGGT(), where)  # img_size=518, patch 14, embed_dim 1024
+    if family == "spann3r":
+        from maskattn.models.family import _patched
+        from maskattn.models.spann3r import _import, checkout as s3_checkout
+
+        kw = kwargs or SPANN3R_DUST3R
+        with _own_modules(s3_checkout(), extra=("spann3r",)):
+            mod, _ = _import()
+            d3 = mod.AsymmetricCroCo3DStereo
+
+            def make():
+                with _patched(d3, from_pretrained=classmethod(lambda cls, name, **k: cls(**kw))):  # built, not loaded
+                    return mod.Spann3R(dus3r_name="(built as DUSt3R 512 dpt)", use_feat=False)
+
+            return _built("spann3r", make, where)
+    raise MaskAttnError("a pointmap family with a release architecture (dust3r, mast3r, monst3r, cut3r, streamvggt, "
+                        "spann3r; Fast3R's is its hub folder's config)", got=repr(family))
+
+
 def _cut3r_model(checkpoint):
-    from maskattn.models.croco import _own_modules
-    from maskattn.models.cut3r import _RoPE2D, _import, checkout
+    from maskattn.models.cut3r import _RoPE2D
     from maskattn.recon.weights import load_weights
 
     how, kwargs, state = read_croco_like(checkpoint, "cut3r")
-    path = checkout()
-    with _own_modules(os.path.join(path, "src")):
-        M = _import(path)
-        model = _built("cut3r", lambda: M.ARCroco3DStereo(M.ARCroco3DStereoConfig(**copy.deepcopy(kwargs))), checkpoint)
+    model = build_release("cut3r", kwargs, checkpoint)
     load_weights(model, state, family="cut3r", path=checkpoint)
     rope = _RoPE2D(float(kwargs.get("pos_embed", "RoPE100")[4:]))  # as build_cut3r: any position, CUDA or not
     model.rope = rope
@@ -348,15 +384,10 @@ def _fast3r_model(checkpoint):
 
 
 def _streamvggt_model(checkpoint):
-    from maskattn.models.croco import _own_modules
-    from maskattn.models.streamvggt import _import, checkout
     from maskattn.recon.weights import load_weights, read_weights
 
     state = read_weights(checkpoint, "streamvggt")  # checked before the full-size build, which takes a while
-    root = checkout()
-    with _own_modules(root, extra=("streamvggt",)):
-        mod, _ = _import(root)
-        model = _built("streamvggt", lambda: mod.StreamVGGT(), checkpoint)  # img_size=518, patch 14, embed_dim 1024
+    model = build_release("streamvggt", None, checkpoint)
     load_weights(model, state, family="streamvggt", configuration="full-size", path=checkpoint)
     return model.eval(), "state-dict"
 
@@ -373,23 +404,10 @@ SPANN3R_DUST3R = dict(pos_embed="RoPE100", patch_embed_cls="PatchEmbedDust3R", i
 
 
 def _spann3r_model(checkpoint, dust3r_kwargs=None):
-    from maskattn.models.croco import _own_modules
-    from maskattn.models.family import _patched
-    from maskattn.models.spann3r import _import, checkout
     from maskattn.recon.weights import load_weights, read_release
 
     state, _ = read_release(checkpoint, "spann3r")  # its 'model'; optimiser, scaler, args, epoch unread
-    kw = dust3r_kwargs or SPANN3R_DUST3R
-    path = checkout()
-    with _own_modules(path, extra=("spann3r",)):
-        mod, _ = _import()
-        d3 = mod.AsymmetricCroCo3DStereo
-
-        def make():
-            with _patched(d3, from_pretrained=classmethod(lambda cls, name, **k: cls(**kw))):  # built, not loaded
-                return mod.Spann3R(dus3r_name="(built as DUSt3R 512 dpt)", use_feat=False)
-
-        model = _built("spann3r", make, checkpoint)
+    model = build_release("spann3r", dust3r_kwargs, checkpoint)
     load_weights(model, state, family="spann3r", path=checkpoint)
     return model.eval(), "pth"
 
